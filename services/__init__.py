@@ -1,0 +1,1 @@
+"""One thin module per process: subscribe, call the library, publish. None imports another."""
