@@ -1,0 +1,104 @@
+"""Settings of the 4D association stage (the ``[association]`` table of a TOML config).
+
+Every field is documented with its unit; configs/association.toml lists the defaults.
+Defaults follow the public 4D Association release's Shelf settings where one exists.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from appliance.errors import ConfigError
+
+
+@dataclass
+class AssociationConfig:
+    """Parameters of graph construction, bundle solving, triangulation and tracking."""
+
+    # -- graph edges ------------------------------------------------------------------
+    #: PAF scores are raised to this power before use (the C++ reader uses 0.2).
+    paf_power: float = 0.2
+    #: Raw PAF score at or below which a limb candidate (parsing edge) is dropped.
+    min_paf: float = 0.0
+    #: Cross-view edge: ray-to-ray distance (metres) at which the edge weight reaches 0
+    #: (weight = 1 - d / max_epi_dist; no edge beyond).
+    max_epi_dist: float = 0.15
+    #: Temporal edge: previous-3D-joint-to-ray distance (metres) at which the weight reaches 0.
+    max_temp_dist: float = 0.2
+    # -- bundle (clique) score: weighted mean of the terms below -----------------------
+    w_epi: float = 2.0
+    w_temp: float = 2.0
+    w_paf: float = 1.0
+    w_view: float = 2.0
+    w_hier: float = 0.5
+    #: View-count term = 1 - exp(-0.5 (k / view_count_welsch)^2) for a bundle seen in k views.
+    view_count_welsch: float = 1.5
+    # -- assignment --------------------------------------------------------------------
+    #: A bundle touching no assigned node joins an existing person only with at least this
+    #: many consistent parsing / cross-view edges to that person (else a new person starts).
+    min_check_count: int = 1
+    #: A new (untracked) person needs at least this many assigned 2D nodes to survive.
+    min_assign_count: int = 5
+    # -- triangulation -------------------------------------------------------------------
+    #: A joint is triangulated from at least this many views (>= 2).
+    min_views: int = 2
+    #: Views whose ray passes farther than this (metres) from the triangulated joint are
+    #: dropped one by one (worst first) while at least ``min_views`` remain.
+    triangulate_thresh: float = 0.08
+    # -- tracking -------------------------------------------------------------------------
+    #: A new track needs at least this many triangulated joints in its first frame.
+    birth_min_joints: int = 6
+    #: A track is reported only after it has been seen in this many frames.
+    birth_frames: int = 2
+    #: A track unseen for more than this many frames dies.
+    death_frames: int = 5
+    #: A joint not triangulated this frame is carried from its last estimate (moved with
+    #: the person) for at most this many frames, with confidence multiplied by
+    #: ``hold_confidence`` per frame; 0 disables.
+    hold_frames: int = 10
+    hold_confidence: float = 0.7
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "AssociationConfig":
+        """Build from the ``[association]`` table; unknown keys or bad types -> ConfigError."""
+        if d is None:
+            return cls()
+        if not isinstance(d, dict):
+            raise ConfigError(f"[association] must be a table, got {type(d).__name__}")
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise ConfigError(f"[association]: unknown key(s) {', '.join(unknown)}")
+        values = {}
+        for key, value in d.items():
+            ftype = known[key].type
+            want = int if ftype in (int, "int") else float
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"[association] {key}: expected a number, got {value!r}")
+            if want is int and not float(value).is_integer():
+                raise ConfigError(f"[association] {key}: expected an integer, got {value!r}")
+            values[key] = want(value)
+        cfg = cls(**values)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        """Raise ConfigError on out-of-range values."""
+        positive = ("paf_power", "max_epi_dist", "max_temp_dist", "view_count_welsch", "triangulate_thresh")
+        for key in positive:
+            if getattr(self, key) <= 0:
+                raise ConfigError(f"[association] {key} must be > 0, got {getattr(self, key)}")
+        weights = ("w_epi", "w_temp", "w_paf", "w_view", "w_hier")
+        if any(getattr(self, k) < 0 for k in weights) or sum(getattr(self, k) for k in weights) <= 0:
+            raise ConfigError("[association] weights w_* must be >= 0 and not all 0")
+        if self.min_views < 2:
+            raise ConfigError(f"[association] min_views must be >= 2, got {self.min_views}")
+        for key in ("min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
+                    "death_frames", "hold_frames"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")
+        if not 0.0 <= self.hold_confidence <= 1.0:
+            raise ConfigError(f"[association] hold_confidence must be in [0, 1], got {self.hold_confidence}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)

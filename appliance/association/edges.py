@@ -1,0 +1,168 @@
+"""Graph construction for 4D association: joint rays, cross-view, temporal and limb edges.
+
+Node layout (shared with :mod:`appliance.association.solver`): all 2D joint candidates of
+one frame in one flat array, ordered view-major, then joint, then candidate:
+``node = off[v, j] + c`` for candidate ``c`` of joint ``j`` in view ``v`` (``cnt[v, j]``
+candidates). Rays are unit directions in the **world** frame (metres), starting at the
+camera centre ``centers[v]``.
+
+Edge weights (all in [0, 1], -1 = no edge):
+
+- cross-view (epipolar) edge between candidates of the same joint in two views:
+  ``1 - d / max_epi_dist`` with ``d`` the ray-to-ray distance in metres;
+- temporal edge between a tracked 3D joint and a candidate: ``1 - d / max_temp_dist``
+  with ``d`` the point-to-ray distance;
+- parsing edge: the PAF score raised to ``paf_power`` (kept in the flat PAF buffer).
+
+Cross-view edges are stored per joint in a square block over that joint's candidates of
+all views: ``epi[eoff[j] + jloc[n1] * jn[j] + jloc[n2]]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def world_rays(xy, node_view, R):
+    """Unit world ray directions (N, 3) from undistorted normalized coordinates (N, 2)."""
+    n = xy.shape[0]
+    out = np.empty((n, 3))
+    for i in range(n):
+        v = node_view[i]
+        x = xy[i, 0]
+        y = xy[i, 1]
+        # d = R^T [x, y, 1]
+        dx = R[v, 0, 0] * x + R[v, 1, 0] * y + R[v, 2, 0]
+        dy = R[v, 0, 1] * x + R[v, 1, 1] * y + R[v, 2, 1]
+        dz = R[v, 0, 2] * x + R[v, 1, 2] * y + R[v, 2, 2]
+        s = 1.0 / np.sqrt(dx * dx + dy * dy + dz * dz)
+        out[i, 0] = dx * s
+        out[i, 1] = dy * s
+        out[i, 2] = dz * s
+    return out
+
+
+@njit(cache=True, inline="always")
+def _line_line_dist(c1, d1, c2, d2):
+    """Distance (metres) between the lines c1 + s d1 and c2 + s d2 (unit directions)."""
+    nx = d1[1] * d2[2] - d1[2] * d2[1]
+    ny = d1[2] * d2[0] - d1[0] * d2[2]
+    nz = d1[0] * d2[1] - d1[1] * d2[0]
+    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+    wx = c1[0] - c2[0]
+    wy = c1[1] - c2[1]
+    wz = c1[2] - c2[2]
+    if nn < 1e-6:  # parallel rays: point-to-line distance
+        px = wy * d1[2] - wz * d1[1]
+        py = wz * d1[0] - wx * d1[2]
+        pz = wx * d1[1] - wy * d1[0]
+        return np.sqrt(px * px + py * py + pz * pz)
+    return abs(wx * nx + wy * ny + wz * nz) / nn
+
+
+@njit(cache=True)
+def epipolar_edges(off, cnt, rays, centers, max_epi_dist):
+    """Cross-view edges per joint.
+
+    Returns ``(epi, eoff, jloc, jn)``: the flat edge buffer, each joint's block offset,
+    each node's index inside its joint block and each joint's total candidate count.
+    """
+    V, J = cnt.shape
+    N = rays.shape[0]
+    jn = np.zeros(J, np.int64)
+    jloc = np.empty(N, np.int64)
+    for j in range(J):
+        k = 0
+        for v in range(V):
+            for c in range(cnt[v, j]):
+                jloc[off[v, j] + c] = k
+                k += 1
+        jn[j] = k
+    eoff = np.zeros(J + 1, np.int64)
+    for j in range(J):
+        eoff[j + 1] = eoff[j] + jn[j] * jn[j]
+    epi = np.full(eoff[J], -1.0)
+    for j in range(J):
+        nj = jn[j]
+        base = eoff[j]
+        for v1 in range(V):
+            for c1 in range(cnt[v1, j]):
+                n1 = off[v1, j] + c1
+                l1 = jloc[n1]
+                for v2 in range(v1 + 1, V):
+                    for c2 in range(cnt[v2, j]):
+                        n2 = off[v2, j] + c2
+                        d = _line_line_dist(centers[v1], rays[n1], centers[v2], rays[n2])
+                        if d < max_epi_dist:
+                            w = 1.0 - d / max_epi_dist
+                            l2 = jloc[n2]
+                            epi[base + l1 * nj + l2] = w
+                            epi[base + l2 * nj + l1] = w
+    return epi, eoff, jloc, jn
+
+
+@njit(cache=True)
+def temporal_edges(node_view, node_joint, rays, centers, track_joints, track_valid, max_temp_dist):
+    """Temporal edges (T, N): tracked 3D joint (metres, world) to candidate ray."""
+    T = track_joints.shape[0]
+    N = rays.shape[0]
+    temp = np.full((T, N), -1.0)
+    for t in range(T):
+        for n in range(N):
+            j = node_joint[n]
+            if not track_valid[t, j]:
+                continue
+            c = centers[node_view[n]]
+            wx = track_joints[t, j, 0] - c[0]
+            wy = track_joints[t, j, 1] - c[1]
+            wz = track_joints[t, j, 2] - c[2]
+            d = rays[n]
+            px = wy * d[2] - wz * d[1]
+            py = wz * d[0] - wx * d[2]
+            pz = wx * d[1] - wy * d[0]
+            dist = np.sqrt(px * px + py * py + pz * pz)
+            if dist < max_temp_dist:
+                temp[t, n] = 1.0 - dist / max_temp_dist
+    return temp
+
+
+@njit(cache=True)
+def limb_nodes(off, cnt, paf_flat, paf_off, paf_a, paf_b, min_paf):
+    """Limb candidates (bone nodes): per PAF pair and view, the candidate pairs with PAF > min_paf.
+
+    ``paf_flat`` holds the PAF matrices already raised to ``paf_power``; ``min_paf`` is on
+    the same scale. Returns ``(bone_a, bone_b, bone_paf, boff)``: flat node of joint a and
+    of joint b, the PAF score, and ``boff[p, v]`` / ``boff[p, v + 1]`` bounds per (pair, view)
+    (``boff`` has shape (P, V + 1)).
+    """
+    V = cnt.shape[0]
+    P = paf_a.shape[0]
+    total = 0
+    for p in range(P):
+        for v in range(V):
+            total += cnt[v, paf_a[p]] * cnt[v, paf_b[p]]
+    bone_a = np.empty(total, np.int64)
+    bone_b = np.empty(total, np.int64)
+    bone_paf = np.empty(total)
+    boff = np.zeros((P, V + 1), np.int64)
+    k = 0
+    for p in range(P):
+        a = paf_a[p]
+        b = paf_b[p]
+        for v in range(V):
+            boff[p, v] = k
+            na = cnt[v, a]
+            nb = cnt[v, b]
+            base = paf_off[v, p]
+            for i in range(na):
+                for jj in range(nb):
+                    s = paf_flat[base + i * nb + jj]
+                    if s > min_paf:
+                        bone_a[k] = off[v, a] + i
+                        bone_b[k] = off[v, b] + jj
+                        bone_paf[k] = s
+                        k += 1
+        boff[p, V] = k
+    return bone_a[:k], bone_b[:k], bone_paf[:k], boff
