@@ -1,0 +1,431 @@
+"""Registry of bus message types: name, schema version, fields with dtype/shape constraints.
+
+A message body is a dict; its schema is a :class:`Struct` of field specs. Spec kinds:
+``Int``, ``Float`` (ints accepted), ``Str`` (optional choices), ``Bool``, ``Array`` (allowed
+dtypes and one or more allowed shapes, ``None`` = any length on that axis), ``List`` (item spec,
+optional exact length), ``Struct`` (required + optional fields), ``Nullable``.
+:func:`register` adds a type (other packages may add their own); :data:`REGISTRY` maps names.
+
+Units: pixels are OpenCV image coordinates of the named camera; 3D is the rig's world frame in
+metres (z up); times are integer nanoseconds (``time.time_ns()`` clock of the publishing host).
+
+Message types, version 1 (fields; ``?`` = optional):
+
+- ``calibration``: ``cameras``: list of {``name`` str, ``K`` (3,3) f8 px, ``R`` (3,3) f8
+  world->camera, ``t`` (3,) f8 metres, ``width``/``height`` int px, ``dist`` (5,) f8 OpenCV
+  k1 k2 p1 p2 k3}.
+- ``camera_frame``: ``camera`` str, ``seq`` int (hardware trigger sequence number, the same for
+  all cameras of one exposure), ``t_trigger_ns`` int, ``t_host_ns`` int (host receive time),
+  ``encoding`` one of rgb8/bgr8/mono8/bayer_rggb8, ``image`` uint8 (H,W) or (H,W,3).
+  Real grabbers and the simulator publish the same message.
+- ``body_detections``: ``frame`` int, ``seq`` int, ``timestamp_ns`` int, ``views``: list (rig
+  order) of {``camera`` str, ``joints``: 25 arrays (n,3) f4/f8 [x px, y px, score],
+  ``pafs``: 26 arrays (n_a,n_b) f4/f8 raw PAF scores in ``body25.PAF_PAIRS`` order}.
+- ``hand_detections``: ``frame``, ``seq``, ``timestamp_ns``, ``views``: list of {``camera``,
+  ``hands``: list of {``box`` (4,) [x0 y0 x1 y1] px, ``score`` float, ``keypoints`` (21,3)
+  [x px, y px, score], ``chirality`` left/right/unknown, ``chirality_score`` float,
+  ``pose``? {``params`` (P,) pose-regression parameters, ``joints_2d`` (21,2) px} }}.
+- ``face_detections``: as hands with ``faces``: list of {``box``, ``score``, ``keypoints`` (68,3)}.
+- ``skeletons``: ``frame``, ``timestamp_ns``, ``people``: list of {``id`` int track id,
+  ``joints`` (25,4) f4/f8: x y z metres + confidence in BODY25 order; a missing joint is NaN
+  xyz and confidence 0}.
+- ``smplx``: ``frame``, ``timestamp_ns``, ``people``: list of {``id``, ``betas`` (B,),
+  ``global_orient`` (3,) axis-angle rad, ``transl`` (3,) metres, ``body_pose`` (21,3),
+  ``left_hand_pose`` (15,3), ``right_hand_pose`` (15,3), ``jaw_pose`` (3,), ``expression``
+  (E,)}, all float16 or float32 (compact, for remote clients).
+- ``heartbeat``: ``service`` str, ``pid`` int, ``state`` starting/ready/running/stopping,
+  ``mode`` live/replay, ``uptime_s``, ``msgs_in``, ``msgs_out``, ``dropped`` (live queue
+  overflow, newest wins), ``rejected`` (bad messages), ``errors`` (processing failures),
+  ``latency_ms`` (mean receive->publish
+  over the last interval), ``latency_ms_max``, ``fps`` (outputs per second over the last
+  interval), ``last_error`` str ("" if none).
+- ``end_of_stream``: ``source`` service name, ``stream`` key it ends, ``frames`` int (messages
+  published on it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from appliance.errors import DataFormatError
+
+
+class MessageError(DataFormatError):
+    """A bus message failed to decode or validate; names the type and the field."""
+
+    def __init__(self, type_name: str, field_path: str, reason: str):
+        self.type_name = type_name
+        self.field_path = field_path
+        self.reason = reason
+        where = f".{field_path}" if field_path else ""
+        super().__init__(f"message {type_name}{where}: {reason}")
+
+
+class _Bad(Exception):
+    """Internal: a validation failure at a field path."""
+
+    def __init__(self, path: str, reason: str):
+        self.path, self.reason = path, reason
+
+
+class Spec:
+    def check(self, value: Any, path: str) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def _join(path: str, name: str | int) -> str:
+    if isinstance(name, int):
+        return f"{path}[{name}]"
+    return f"{path}.{name}" if path else name
+
+
+class Int(Spec):
+    def check(self, value, path):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise _Bad(path, f"expected int, got {type(value).__name__}")
+
+
+class Float(Spec):
+    def check(self, value, path):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise _Bad(path, f"expected float, got {type(value).__name__}")
+
+
+class Bool(Spec):
+    def check(self, value, path):
+        if not isinstance(value, (bool, np.bool_)):
+            raise _Bad(path, f"expected bool, got {type(value).__name__}")
+
+
+class Str(Spec):
+    def __init__(self, choices: tuple[str, ...] | None = None):
+        self.choices = choices
+
+    def check(self, value, path):
+        if not isinstance(value, str):
+            raise _Bad(path, f"expected str, got {type(value).__name__}")
+        if self.choices is not None and value not in self.choices:
+            raise _Bad(path, f"{value!r} is not one of {list(self.choices)}")
+
+
+class Array(Spec):
+    """A numpy array of one of ``dtypes`` (names) and one of ``shapes`` (None = any size)."""
+
+    def __init__(self, dtypes: str | tuple[str, ...], *shapes: tuple):
+        self.dtypes = tuple(np.dtype(d) for d in ((dtypes,) if isinstance(dtypes, str) else dtypes))
+        self.shapes = shapes
+
+    def check(self, value, path):
+        if not isinstance(value, np.ndarray):
+            raise _Bad(path, f"expected array, got {type(value).__name__}")
+        if value.dtype not in self.dtypes:
+            raise _Bad(path, f"dtype {value.dtype} not allowed (expected {'/'.join(str(d) for d in self.dtypes)})")
+        if self.shapes and not any(_shape_ok(value.shape, s) for s in self.shapes):
+            want = " or ".join(_fmt_shape(s) for s in self.shapes)
+            raise _Bad(path, f"shape {value.shape} does not match {want}")
+
+
+def _shape_ok(shape: tuple, pattern: tuple) -> bool:
+    return len(shape) == len(pattern) and all(p is None or p == s for s, p in zip(shape, pattern))
+
+
+def _fmt_shape(pattern: tuple) -> str:
+    return "(" + ", ".join("*" if p is None else str(p) for p in pattern) + ")"
+
+
+class List(Spec):
+    def __init__(self, item: Spec, length: int | None = None, min_length: int = 0):
+        self.item, self.length, self.min_length = item, length, min_length
+
+    def check(self, value, path):
+        if not isinstance(value, (list, tuple)):
+            raise _Bad(path, f"expected list, got {type(value).__name__}")
+        if self.length is not None and len(value) != self.length:
+            raise _Bad(path, f"expected {self.length} items, got {len(value)}")
+        if len(value) < self.min_length:
+            raise _Bad(path, f"expected at least {self.min_length} items, got {len(value)}")
+        for i, v in enumerate(value):
+            self.item.check(v, _join(path, i))
+
+
+class Nullable(Spec):
+    def __init__(self, inner: Spec):
+        self.inner = inner
+
+    def check(self, value, path):
+        if value is not None:
+            self.inner.check(value, path)
+
+
+class Struct(Spec):
+    """A dict with required ``fields`` and ``optional`` ones; unknown keys are allowed (forward compat)."""
+
+    def __init__(self, fields: dict[str, Spec], optional: dict[str, Spec] | None = None):
+        self.fields = fields
+        self.optional = optional or {}
+
+    def check(self, value, path):
+        if not isinstance(value, dict):
+            raise _Bad(path, f"expected map, got {type(value).__name__}")
+        for name, spec in self.fields.items():
+            if name not in value:
+                raise _Bad(_join(path, name), "missing required field")
+            spec.check(value[name], _join(path, name))
+        for name, spec in self.optional.items():
+            if name in value:
+                spec.check(value[name], _join(path, name))
+
+
+@dataclass
+class MessageType:
+    """One registered message type. ``extra_check(body)`` may raise ``_Bad`` for cross-field rules."""
+
+    name: str
+    version: int
+    body: Struct
+    doc: str = ""
+    extra_check: Callable[[dict], None] | None = field(default=None, repr=False)
+
+    def validate(self, body: dict) -> None:
+        """Raise :class:`MessageError` naming the field unless ``body`` fits the schema."""
+        try:
+            self.body.check(body, "")
+            if self.extra_check is not None:
+                self.extra_check(body)
+        except _Bad as bad:
+            raise MessageError(self.name, bad.path, bad.reason) from None
+
+
+REGISTRY: dict[str, MessageType] = {}
+
+
+def register(mt: MessageType) -> MessageType:
+    if mt.name in REGISTRY and REGISTRY[mt.name] is not mt:
+        raise ValueError(f"message type {mt.name!r} is already registered")
+    REGISTRY[mt.name] = mt
+    return mt
+
+
+def get(name: str) -> MessageType:
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise MessageError(name, "", f"unknown message type (known: {sorted(REGISTRY)})") from None
+
+
+# -- the appliance's message types ----------------------------------------------------------
+F = ("float32", "float64")
+F16 = ("float16", "float32")
+_TIMED = {"frame": Int(), "timestamp_ns": Int()}
+
+register(
+    MessageType(
+        "calibration",
+        1,
+        Struct(
+            {
+                "cameras": List(
+                    Struct(
+                        {
+                            "name": Str(),
+                            "K": Array("float64", (3, 3)),
+                            "R": Array("float64", (3, 3)),
+                            "t": Array("float64", (3,)),
+                            "width": Int(),
+                            "height": Int(),
+                            "dist": Array("float64", (5,)),
+                        }
+                    ),
+                    min_length=1,
+                )
+            }
+        ),
+        "the rig's cameras (pixels, metres, world->camera)",
+    )
+)
+
+register(
+    MessageType(
+        "camera_frame",
+        1,
+        Struct(
+            {
+                "camera": Str(),
+                "seq": Int(),
+                "t_trigger_ns": Int(),
+                "t_host_ns": Int(),
+                "encoding": Str(("rgb8", "bgr8", "mono8", "bayer_rggb8")),
+                "image": Array("uint8", (None, None), (None, None, 3)),
+            }
+        ),
+        "one camera image with trigger sequence number and timestamps",
+    )
+)
+
+
+def _check_body_views(body: dict) -> None:
+    from appliance.skeletons import body25
+
+    for v, view in enumerate(body["views"]):
+        joints, pafs = view["joints"], view["pafs"]
+        for p, (a, b) in enumerate(body25.PAF_PAIRS):
+            na, nb = len(joints[a]), len(joints[b])
+            shape = pafs[p].shape
+            if na and nb and shape != (na, nb):
+                raise _Bad(f"views[{v}].pafs[{p}]", f"shape {shape} does not match candidate counts ({na}, {nb})")
+            if (not na or not nb) and pafs[p].size:
+                raise _Bad(f"views[{v}].pafs[{p}]", f"shape {shape} but joint {a} or {b} has no candidates")
+
+
+register(
+    MessageType(
+        "body_detections",
+        1,
+        Struct(
+            {
+                **_TIMED,
+                "seq": Int(),
+                "views": List(
+                    Struct(
+                        {
+                            "camera": Str(),
+                            "joints": List(Array(F, (None, 3)), length=25),
+                            "pafs": List(Array(F, (None, None)), length=26),
+                        }
+                    )
+                ),
+            }
+        ),
+        "multi-view BODY25 joint candidates and PAF scores (pixels)",
+        extra_check=_check_body_views,
+    )
+)
+
+_BOX = {"box": Array(F, (4,)), "score": Float()}
+register(
+    MessageType(
+        "hand_detections",
+        1,
+        Struct(
+            {
+                **_TIMED,
+                "seq": Int(),
+                "views": List(
+                    Struct(
+                        {
+                            "camera": Str(),
+                            "hands": List(
+                                Struct(
+                                    {
+                                        **_BOX,
+                                        "keypoints": Array(F, (21, 3)),
+                                        "chirality": Str(("left", "right", "unknown")),
+                                        "chirality_score": Float(),
+                                    },
+                                    optional={
+                                        "pose": Nullable(
+                                            Struct({"params": Array(F, (None,)), "joints_2d": Array(F, (21, 2))})
+                                        )
+                                    },
+                                )
+                            ),
+                        }
+                    )
+                ),
+            }
+        ),
+        "per view hand boxes, 21 keypoints (pixels), chirality, optional pose regression",
+    )
+)
+
+register(
+    MessageType(
+        "face_detections",
+        1,
+        Struct(
+            {
+                **_TIMED,
+                "seq": Int(),
+                "views": List(
+                    Struct({"camera": Str(), "faces": List(Struct({**_BOX, "keypoints": Array(F, (68, 3))}))})
+                ),
+            }
+        ),
+        "per view face boxes and 68 keypoints (pixels)",
+    )
+)
+
+register(
+    MessageType(
+        "skeletons",
+        1,
+        Struct({**_TIMED, "people": List(Struct({"id": Int(), "joints": Array(F, (25, 4))}))}),
+        "tracked 3D BODY25 skeletons, metres, world frame, per-joint confidence",
+    )
+)
+
+register(
+    MessageType(
+        "smplx",
+        1,
+        Struct(
+            {
+                **_TIMED,
+                "people": List(
+                    Struct(
+                        {
+                            "id": Int(),
+                            "betas": Array(F16, (None,)),
+                            "global_orient": Array(F16, (3,)),
+                            "transl": Array(F16, (3,)),
+                            "body_pose": Array(F16, (21, 3)),
+                            "left_hand_pose": Array(F16, (15, 3)),
+                            "right_hand_pose": Array(F16, (15, 3)),
+                            "jaw_pose": Array(F16, (3,)),
+                            "expression": Array(F16, (None,)),
+                        }
+                    )
+                ),
+            }
+        ),
+        "compact SMPL-X-layout parameters per person (axis-angle radians, metres)",
+    )
+)
+
+register(
+    MessageType(
+        "heartbeat",
+        1,
+        Struct(
+            {
+                "service": Str(),
+                "pid": Int(),
+                "state": Str(("starting", "ready", "running", "stopping")),
+                "mode": Str(("live", "replay")),
+                "uptime_s": Float(),
+                "msgs_in": Int(),
+                "msgs_out": Int(),
+                "dropped": Int(),
+                "rejected": Int(),
+                "errors": Int(),
+                "latency_ms": Float(),
+                "latency_ms_max": Float(),
+                "fps": Float(),
+                "last_error": Str(),
+            }
+        ),
+        "service health counters, about once a second",
+    )
+)
+
+register(
+    MessageType(
+        "end_of_stream",
+        1,
+        Struct({"source": Str(), "stream": Str(), "frames": Int()}),
+        "a finite stream has ended after `frames` messages",
+    )
+)

@@ -1,0 +1,418 @@
+"""Service base: one OS process that subscribes, calls the library, publishes.
+
+A service subclasses :class:`Service` and is started with :func:`main` from
+``services/<name>.py`` (``python -m services.<name> --config FILE [--section NAME]``).
+
+What the base does for every service:
+
+- loads its ``[services.<section>]`` table and the shared ``[bus]`` table, opens one Zenoh
+  session (client of the router, see appliance.bus.session) and closes it on exit;
+- input queues: one per subscription, fed by Zenoh callbacks, drained by the main thread in
+  arrival order. ``mode = "live"`` (default): data queues are bounded to ``queue_size``
+  (default 2) and the *newest* message wins (the oldest is dropped and counted);
+  control inputs (calibration, end-of-stream) are never dropped. ``mode = "replay"``: all
+  queues are unbounded and publishers block instead of dropping: lossless and in order;
+- decode + validation of every input (appliance.bus.codec); a bad message is counted as
+  *rejected*, logged with its key and the reason, and the service goes on; an exception in a
+  handler is counted as an *error*, logged, and the service goes on;
+- a heartbeat (``heartbeat`` message) on ``mocap/<rig>/service/<section>/heartbeat`` every
+  ``heartbeat_s`` (default 1.0) seconds with msgs in/out, dropped, rejected, errors, fps and
+  processing latency (receive -> handled, milliseconds);
+- end of stream: with ``eos_from = ["svc", ...]`` the service ends (exit code 0) once every
+  listed service has sent ``end_of_stream`` and all announced messages were handled
+  (hook :meth:`Service.on_streams_ended`);
+- clean shutdown on SIGINT / SIGTERM (exit code 0).
+
+Common settings of every ``[services.<name>]`` table: ``module``, ``mode`` (live/replay;
+default: top-level ``mode`` or live), ``queue_size`` (2), ``heartbeat_s`` (1.0), ``eos_from``
+([]), ``restart`` (supervisor, default true in live mode), ``sink`` (supervisor: replay
+ends when all sinks have exited), ``log_level`` ("INFO").
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from appliance.bus import keys
+from appliance.bus.codec import decode, encode
+from appliance.bus.schemas import MessageError
+from appliance.bus.session import BusSettings, open_session, shm_provider
+from appliance.errors import ApplianceError, ConfigError
+from appliance.service.config import Settings, load_config, service_section
+
+#: payloads at least this big go through a shared-memory buffer when SHM is available
+SHM_MIN_BYTES = 256 * 1024
+
+
+@dataclass
+class _Subscription:
+    key: str
+    type_name: str
+    handler: Callable[[dict, str], None]
+    lossless: bool
+    capacity: int
+    counted: bool = True
+    queue: deque = field(default_factory=deque)
+    zenoh_sub: object = None
+
+
+class Publisher:
+    """Encodes and publishes one message type on one key; counts messages out."""
+
+    def __init__(self, service: "Service", key: str, type_name: str, zpub, use_shm: bool):
+        self.service, self.key, self.type_name, self._pub = service, key, type_name, zpub
+        self._shm = shm_provider() if use_shm else None
+
+    def put(self, body: dict) -> None:
+        data = encode(self.type_name, body)
+        if self._shm is not None and len(data) >= SHM_MIN_BYTES:
+            try:
+                buf = self._shm.alloc(len(data))
+                buf[0 : len(data)] = data
+                self._pub.put(buf)
+                self.service.msgs_out += 1
+                return
+            except Exception:  # noqa: BLE001 - pool exhausted / no SHM: TCP fallback
+                pass
+        self._pub.put(data)
+        self.service.msgs_out += 1
+
+
+class Service:
+    """Base class of every appliance service (see module docstring)."""
+
+    #: zenoh mode of this process's session
+    session_mode = "client"
+    #: seconds the main loop waits for input when :meth:`tick` has nothing to do
+    idle_wait_s = 0.05
+    #: seconds to wait for announced messages after all end-of-stream messages arrived
+    eos_grace_s = 5.0
+
+    def __init__(self, config: dict, section: str, config_path: str | Path = "config"):
+        self.config = config
+        self.section = section
+        self.config_path = str(config_path)
+        keys.check_name(section, "service section")
+        self.settings = Settings(service_section(config, section, config_path), f"services.{section}")
+        self.bus = BusSettings.from_dict(config.get("bus"))
+        self.rig = self.bus.rig
+        s = self.settings
+        self.mode = s.get("mode", config.get("mode", "live"), str)
+        if self.mode not in ("live", "replay"):
+            raise ConfigError(f"[services.{section}] mode = {self.mode!r}: expected live or replay")
+        self.queue_size = s.get("queue_size", 2, int)
+        self.heartbeat_s = s.get("heartbeat_s", 1.0, float)
+        self.eos_from = list(s.get("eos_from", [], list))
+        self.log = logging.getLogger(section)
+        # counters (heartbeat)
+        self.msgs_in = self.msgs_out = self.dropped = self.rejected = self.errors = 0
+        self.last_error = ""
+        self._lat_sum = 0.0
+        self._lat_n = 0
+        self._lat_max = 0.0
+        self._started = time.monotonic()
+        # input machinery
+        self._cond = threading.Condition()
+        self._subs: list[_Subscription] = []
+        self._seq = 0
+        self._stop = threading.Event()
+        self.exit_code = 0
+        self.state = "starting"
+        self.session = None
+        self._handled_by_key: dict[str, int] = {}
+        self._eos: dict[str, dict] = {}
+        self._eos_complete_at: float | None = None
+        self.configure(s)
+        s.finish()
+
+    # -- hooks for subclasses -----------------------------------------------------------
+    def configure(self, s: Settings) -> None:
+        """Read this service's own settings from ``s`` (before the session opens)."""
+
+    def setup(self) -> None:
+        """Declare subscriptions (:meth:`subscribe`) and publishers (:meth:`publisher`)."""
+
+    def tick(self) -> bool:
+        """Do periodic work when no input is pending; return True if there may be more."""
+        return False
+
+    def on_end_of_stream(self, body: dict) -> None:
+        """Called for every ``end_of_stream`` message (before the ``eos_from`` bookkeeping)."""
+
+    def on_streams_ended(self) -> None:
+        """All ``eos_from`` streams ended and were handled: by default stop with exit code 0."""
+        self.stop(0)
+
+    def teardown(self) -> None:
+        """Release resources (files, viewers) before the session closes."""
+
+    # -- API for subclasses ---------------------------------------------------------------
+    def subscribe(
+        self,
+        key: str,
+        type_name: str,
+        handler: Callable[[dict, str], None],
+        lossless: bool = False,
+        counted: bool = True,
+    ):
+        """Queue messages of ``type_name`` on ``key`` for ``handler(body, key)`` (main thread).
+
+        ``lossless``: never drop (control inputs); ``counted``: include in msgs_in / latency
+        (False for monitoring inputs such as other services' heartbeats).
+        """
+        sub = _Subscription(
+            key, type_name, handler, lossless or self.mode == "replay", max(1, self.queue_size), counted
+        )
+        sub.zenoh_sub = self.session.declare_subscriber(key, lambda sample, _s=sub: self._on_sample(_s, sample))
+        self._subs.append(sub)
+        return sub
+
+    def publisher(self, key: str, type_name: str, control: bool = False, use_shm: bool = False) -> Publisher:
+        """A publisher of ``type_name`` on ``key``: blocks when congested in replay mode or for
+        control messages, drops (newest wins downstream) in live mode."""
+        import zenoh
+
+        block = control or self.mode == "replay"
+        zpub = self.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        return Publisher(self, key, type_name, zpub, use_shm and self.bus.shm)
+
+    def stop(self, code: int = 0) -> None:
+        """Ask the main loop to finish; the process exits with ``code``."""
+        self.exit_code = code
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def record_error(self, what: str, exc: BaseException | None = None) -> None:
+        """Count a processing error, log it (with traceback for the first few) and go on."""
+        self.errors += 1
+        self.last_error = what if exc is None else f"{what}: {exc}"
+        self.log.error("%s", self.last_error, exc_info=exc if self.errors <= 3 else None)
+
+    # -- machinery --------------------------------------------------------------------------
+    def _on_sample(self, sub: _Subscription, sample) -> None:
+        data = sample.payload.to_bytes()
+        key = str(sample.key_expr)
+        t = time.perf_counter()
+        with self._cond:
+            self._seq += 1
+            if not sub.lossless and len(sub.queue) >= sub.capacity:
+                sub.queue.popleft()
+                self.dropped += 1
+            sub.queue.append((self._seq, t, key, data))
+            self._cond.notify()
+
+    def _pop(self):
+        with self._cond:
+            best = None
+            for sub in self._subs:
+                if sub.queue and (best is None or sub.queue[0][0] < best.queue[0][0]):
+                    best = sub
+            if best is None:
+                return None
+            return best, best.queue.popleft()
+
+    def _handle(self, sub: _Subscription, item) -> None:
+        _, t_recv, key, data = item
+        self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
+        try:
+            body = decode(data, sub.type_name)
+        except MessageError as exc:
+            self._reject(key, exc)
+            return
+        if sub.counted:
+            self.msgs_in += 1
+        try:
+            sub.handler(body, key)
+        except MessageError as exc:  # well-formed but unusable (e.g. wrong number of views)
+            self._reject(key, exc)
+        except ApplianceError as exc:
+            self.record_error(f"message on {key}", exc)
+        except Exception as exc:  # noqa: BLE001 - a service never dies from one message
+            self.record_error(f"handler failed on {key}", exc)
+        if not sub.counted:
+            return
+        lat = time.perf_counter() - t_recv
+        self._lat_sum += lat
+        self._lat_n += 1
+        self._lat_max = max(self._lat_max, lat)
+
+    def _reject(self, key: str, exc: MessageError) -> None:
+        self.rejected += 1
+        self.last_error = f"rejected on {key}: {exc}"
+        if self.rejected <= 10 or self.rejected % 100 == 0:
+            self.log.warning("rejected message #%d on %s: %s", self.rejected, key, exc)
+
+    def _on_eos(self, body: dict, key: str) -> None:
+        self.on_end_of_stream(body)
+        if body["source"] in self.eos_from:
+            self._eos[body["source"]] = body
+
+    def _eos_check(self) -> None:
+        if not self.eos_from or set(self.eos_from) - set(self._eos):
+            return
+        missing = {
+            b["stream"]: (self._handled_by_key.get(b["stream"], 0), b["frames"])
+            for b in self._eos.values()
+            if self._handled_by_key.get(b["stream"], 0) < b["frames"]
+        }
+        now = time.monotonic()
+        if missing:
+            if self._eos_complete_at is None:
+                self._eos_complete_at = now
+            if now - self._eos_complete_at < self.eos_grace_s:
+                return
+            self.log.warning("end of stream with messages missing (got, announced): %s", missing)
+        self._eos = {}
+        self.eos_from = []
+        self.on_streams_ended()
+
+    def heartbeat_body(self) -> dict:
+        now = time.monotonic()
+        dt = max(1e-6, now - getattr(self, "_hb_last_t", self._started))
+        fps = (self.msgs_out - getattr(self, "_hb_last_out", 0)) / dt
+        self._hb_last_t, self._hb_last_out = now, self.msgs_out
+        n = self._lat_n
+        body = {
+            "service": self.section,
+            "pid": os.getpid(),
+            "state": self.state,
+            "mode": self.mode,
+            "uptime_s": now - self._started,
+            "msgs_in": self.msgs_in,
+            "msgs_out": self.msgs_out,
+            "dropped": self.dropped,
+            "rejected": self.rejected,
+            "errors": self.errors,
+            "latency_ms": 1000.0 * self._lat_sum / n if n else 0.0,
+            "latency_ms_max": 1000.0 * self._lat_max,
+            "fps": fps,
+            "last_error": self.last_error[:300],
+        }
+        self._lat_sum, self._lat_n, self._lat_max = 0.0, 0, 0.0
+        return body
+
+    def _send_heartbeat(self) -> None:
+        try:
+            self._hb_pub.put(encode("heartbeat", self.heartbeat_body()))
+        except Exception as exc:  # noqa: BLE001 - never let the heartbeat kill the service
+            self.log.debug("heartbeat failed: %s", exc)
+
+    def _heartbeat_loop(self) -> None:
+        while not self._hb_stop.wait(self.heartbeat_s):
+            self._send_heartbeat()
+
+    def _install_signals(self) -> None:
+        def on_signal(signum, _frame):
+            self.log.info("signal %d: stopping", signum)
+            self.stop(self.exit_code)
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+
+    def run(self) -> int:
+        """Open the session, set up, serve until stopped; returns the exit code."""
+        self._install_signals()
+        with open_session(self.bus, self.session_mode) as session:
+            self.session = session
+            self._hb_pub = session.declare_publisher(keys.heartbeat(self.rig, self.section))
+            self._send_heartbeat()
+            self._hb_stop = threading.Event()
+            try:
+                self.setup()
+                self.subscribe(keys.end_of_stream(self.rig), "end_of_stream", self._on_eos, lossless=True, counted=False)
+                self.state = "ready"
+                self._send_heartbeat()
+                hb = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
+                hb.start()
+                self.log.debug("ready")
+                self._loop()
+            finally:
+                self.state = "stopping"
+                self._hb_stop.set()
+                try:
+                    self.teardown()
+                finally:
+                    self._send_heartbeat()
+                    for sub in self._subs:
+                        try:
+                            sub.zenoh_sub.undeclare()
+                        except Exception:  # noqa: BLE001
+                            pass
+        return self.exit_code
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            item = self._pop()
+            if item is not None:
+                if self.state == "ready":
+                    self.state = "running"
+                self._handle(*item)
+                continue
+            if self.tick():
+                continue
+            self._eos_check()
+            if self._stop.is_set():
+                break
+            with self._cond:
+                if not any(s.queue for s in self._subs) and not self._stop.is_set():
+                    self._cond.wait(self.idle_wait_s)
+
+
+def _die_with_supervisor() -> None:
+    """Under the supervisor (env APPLIANCE_SUPERVISOR_PID): get SIGTERM when it dies (Linux)."""
+    pid = os.environ.get("APPLIANCE_SUPERVISOR_PID")
+    if not pid:
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:  # noqa: BLE001 - not Linux: the supervisor still stops us normally
+        return
+    if os.getppid() != int(pid):  # it died before prctl took effect
+        sys.exit(1)
+
+
+def main(service_cls: type[Service], argv: list[str] | None = None, default_section: str | None = None) -> int:
+    """Command-line entry of a service module: ``--config FILE [--section NAME]``."""
+    name = default_section or service_cls.__module__.rsplit(".", 1)[-1]
+    parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=(service_cls.__doc__ or "").split("\n")[0])
+    parser.add_argument("--config", required=True, help="appliance config (.toml or .json)")
+    parser.add_argument("--section", default=name, help=f"service table [services.NAME] (default {name})")
+    args = parser.parse_args(argv)
+    _die_with_supervisor()
+    cfg_level = "INFO"
+    try:
+        config = load_config(args.config)
+        cfg_level = str(config.get("services", {}).get(args.section, {}).get("log_level", "INFO")).upper()
+        logging.basicConfig(
+            level=getattr(logging, cfg_level, logging.INFO),
+            format=f"%(asctime)s {args.section}[%(process)d] %(levelname)s: %(message)s",
+            stream=sys.stderr,
+        )
+        service = service_cls(config, args.section, args.config)
+        return service.run()
+    except ApplianceError as exc:
+        print(f"{args.section}: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+    except KeyboardInterrupt:
+        return 130

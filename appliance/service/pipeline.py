@@ -1,0 +1,87 @@
+"""The offline replay pipeline: the same multi-process services as live, lossless.
+
+    router -> replay_source -> association -> recorder (JSON lines) [+ rerun_logger (.rrd)]
+
+:func:`replay_config` builds the config (a fresh loopback port per run, ``mode = "replay"``);
+:func:`run_replay` writes it next to the output and runs it under the supervisor.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from appliance.bus.session import free_local_port
+from appliance.service.supervisor import Supervisor
+
+
+@dataclass
+class ReplayResult:
+    exit_code: int
+    wall_s: float
+    out: Path
+    rrd: Path | None
+    frames_written: int
+
+
+def replay_config(
+    dataset: str | Path,
+    out: str | Path,
+    rrd: str | Path | None = None,
+    max_frames: int = 0,
+    base: dict | None = None,
+    rig: str = "replay",
+) -> dict:
+    """Config of a replay run. ``base`` (e.g. configs/replay.toml) may add an ``[association]``
+    table and extra settings for ``[services.association]`` (module override etc.)."""
+    base = base or {}
+    base_services = base.get("services", {})
+    wait_for = ["association", "recorder"] + (["rerun_logger"] if rrd else [])
+    services = {
+        "router": {"module": "router"},
+        "replay_source": {"dataset": str(dataset), "max_frames": int(max_frames), "wait_for": wait_for},
+        "association": dict(base_services.get("association", {})),
+        "recorder": {"out": str(out), "eos_from": ["association"], "sink": True},
+    }
+    if rrd:
+        services["rerun_logger"] = {"rrd": str(rrd), "eos_from": ["replay_source", "association"], "sink": True}
+    cfg = {
+        "mode": "replay",
+        "bus": {"rig": rig, "endpoint": f"tcp/127.0.0.1:{free_local_port()}", "shm": True},
+        "supervisor": {"status": False},
+        "services": services,
+    }
+    for key, value in base.items():
+        if key not in ("mode", "bus", "supervisor", "services"):
+            cfg[key] = value
+    return cfg
+
+
+def run_replay(
+    dataset: str | Path,
+    out: str | Path,
+    rrd: str | Path | None = None,
+    max_frames: int = 0,
+    base: dict | None = None,
+    timeout_s: float = 600.0,
+) -> ReplayResult:
+    """Run the replay pipeline; the services' messages go to stderr."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists():
+        out.unlink()
+    cfg = replay_config(dataset, out, rrd, max_frames, base)
+    cfg_path = out.with_name(out.name + ".replay-config.json")
+    cfg_path.write_text(json.dumps(cfg, indent=2))
+    try:
+        code = Supervisor(cfg, cfg_path, replay=True).run_replay(timeout_s)
+    finally:
+        cfg_path.unlink(missing_ok=True)
+    frames = 0
+    if out.exists():
+        with out.open() as f:
+            frames = max(0, sum(1 for _ in f) - 1)
+    return ReplayResult(code, time.perf_counter() - t0, out, Path(rrd) if rrd else None, frames)

@@ -1,0 +1,285 @@
+"""Supervisor: starts the configured services as OS processes and keeps them running.
+
+``appliance up --config configs/<name>.toml`` runs :meth:`Supervisor.run_live`: a router
+(services/router.py; added first unless ``[supervisor] router = false`` or the config has a
+service with ``module = "router"``), then every ``[services.<name>]`` in file order, each as
+``python -m services.<module> --config FILE --section <name>``. A service that dies is
+restarted after a backoff (``restart_backoff_s`` doubling up to ``restart_backoff_max_s``;
+reset once it has run ``stable_after_s``), and counted. Ctrl-C / SIGTERM stops all (SIGTERM,
+then SIGKILL after ``stop_timeout_s``). A one-line status (fps, latency, drops, rejects,
+restarts per service, from their heartbeats) is shown on stderr every ``status_interval_s``.
+
+:meth:`Supervisor.run_replay` (``appliance replay``) runs the same processes without restarts
+and returns when every service with ``sink = true`` has exited 0; any service exiting
+non-zero stops the run and its exit code is returned.
+
+Children get ``APPLIANCE_SUPERVISOR_PID`` so they die with the supervisor (Linux prctl).
+
+``[supervisor]`` settings (defaults): router = true, restart_backoff_s = 0.5,
+restart_backoff_max_s = 10.0, stable_after_s = 10.0, stop_timeout_s = 5.0, status = true,
+status_interval_s = 1.0.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from appliance.bus import keys
+from appliance.bus.codec import decode
+from appliance.bus.session import BusSettings, open_session
+from appliance.errors import ConfigError
+
+DEFAULTS = {
+    "router": True,
+    "restart_backoff_s": 0.5,
+    "restart_backoff_max_s": 10.0,
+    "stable_after_s": 10.0,
+    "stop_timeout_s": 5.0,
+    "status": True,
+    "status_interval_s": 1.0,
+}
+
+
+@dataclass
+class Managed:
+    """One supervised service process."""
+
+    name: str
+    module: str
+    restart: bool
+    sink: bool
+    proc: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    failures_in_row: int = 0
+    next_start: float | None = None
+    exit_code: int | None = None
+    heartbeat: dict = field(default_factory=dict)
+
+
+class Supervisor:
+    def __init__(self, config: dict, config_path: str | Path, replay: bool = False, python: str = sys.executable):
+        self.config = config
+        self.config_path = str(config_path)
+        self.replay = replay
+        self.python = python
+        sup = dict(DEFAULTS)
+        user = config.get("supervisor", {})
+        unknown = set(user) - set(DEFAULTS)
+        if unknown:
+            raise ConfigError(f"{config_path}: [supervisor] unknown setting(s) {sorted(unknown)}")
+        sup.update(user)
+        self.settings = sup
+        self.bus = BusSettings.from_dict(config.get("bus"))
+        services = config.get("services", {})
+        if not services:
+            raise ConfigError(f"{config_path}: no [services.*] tables")
+        self.services: list[Managed] = []
+        has_router = any(sec.get("module", name) == "router" for name, sec in services.items())
+        if sup["router"] and not has_router:
+            raise ConfigError(
+                f"{config_path}: add a [services.router] table (module = \"router\"), "
+                "or set [supervisor] router = false to use an external router"
+            )
+        for name, sec in services.items():
+            keys.check_name(name, "service name")
+            module = sec.get("module", name)
+            if not (Path(__file__).resolve().parents[2] / "services" / f"{module}.py").exists():
+                raise ConfigError(f"{config_path}: [services.{name}] module {module!r}: no services/{module}.py")
+            restart = bool(sec.get("restart", not replay))
+            self.services.append(Managed(name, module, restart and not replay, bool(sec.get("sink", False))))
+        # the router first
+        self.services.sort(key=lambda m: m.module != "router")
+        self._stop = threading.Event()
+        self._status_len = 0
+
+    # -- processes ---------------------------------------------------------------------
+    def _spawn(self, m: Managed) -> None:
+        env = dict(os.environ, APPLIANCE_SUPERVISOR_PID=str(os.getpid()))
+        cmd = [self.python, "-m", f"services.{m.module}", "--config", self.config_path, "--section", m.name]
+        m.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
+        m.started_at = time.monotonic()
+        m.next_start = None
+        m.exit_code = None
+
+    def start_all(self) -> None:
+        for m in self.services:
+            self._spawn(m)
+
+    def pid(self, name: str) -> int | None:
+        m = self._get(name)
+        return m.proc.pid if m.proc is not None and m.proc.poll() is None else None
+
+    def _get(self, name: str) -> Managed:
+        for m in self.services:
+            if m.name == name:
+                return m
+        raise KeyError(name)
+
+    def poll(self) -> list[Managed]:
+        """Reap exited services, schedule/perform restarts; returns those that exited now."""
+        now = time.monotonic()
+        exited = []
+        for m in self.services:
+            if m.proc is not None:
+                code = m.proc.poll()
+                if code is None:
+                    if m.failures_in_row and now - m.started_at > self.settings["stable_after_s"]:
+                        m.failures_in_row = 0
+                    continue
+                m.exit_code = code
+                m.proc = None
+                exited.append(m)
+                if m.restart and not self._stop.is_set():
+                    m.failures_in_row += 1
+                    delay = min(
+                        self.settings["restart_backoff_max_s"],
+                        self.settings["restart_backoff_s"] * 2 ** (m.failures_in_row - 1),
+                    )
+                    m.next_start = now + delay
+                    self._print(f"supervisor: {m.name} exited with code {code}; restart in {delay:.1f} s")
+            elif m.next_start is not None and now >= m.next_start and not self._stop.is_set():
+                m.restarts += 1
+                self._spawn(m)
+        return exited
+
+    def stop_all(self) -> None:
+        """SIGTERM every service (router last), then SIGKILL after stop_timeout_s."""
+        self._stop.set()
+        procs = [m for m in self.services if m.proc is not None]
+        order = [m for m in procs if m.module != "router"] + [m for m in procs if m.module == "router"]
+        for m in order:
+            if m.module == "router":
+                # let the others close their sessions first
+                t_end = time.monotonic() + self.settings["stop_timeout_s"]
+                while time.monotonic() < t_end and any(o.proc.poll() is None for o in order if o is not m):
+                    time.sleep(0.02)
+            try:
+                m.proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + self.settings["stop_timeout_s"]
+        for m in order:
+            try:
+                m.proc.wait(max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                m.proc.kill()
+                m.proc.wait()
+            m.exit_code = m.proc.returncode
+            m.proc = None
+
+    # -- heartbeats / status --------------------------------------------------------------
+    def _on_heartbeat(self, sample) -> None:
+        try:
+            hb = decode(sample.payload.to_bytes(), "heartbeat")
+        except Exception:  # noqa: BLE001 - a bad heartbeat is not the supervisor's problem
+            return
+        for m in self.services:
+            if m.name == hb["service"]:
+                m.heartbeat = dict(hb, received=time.monotonic())
+
+    def status_line(self) -> str:
+        parts = []
+        for m in self.services:
+            if m.module == "router":
+                continue
+            hb = m.heartbeat
+            if m.proc is None:
+                state = "DOWN"
+            elif not hb:
+                state = "start"
+            else:
+                state = f"{hb['fps']:.1f}fps {hb['latency_ms']:.1f}ms"
+                if hb["dropped"]:
+                    state += f" drop{hb['dropped']}"
+                if hb["rejected"]:
+                    state += f" rej{hb['rejected']}"
+                if hb["errors"]:
+                    state += f" err{hb['errors']}"
+            if m.restarts:
+                state += f" restarts{m.restarts}"
+            parts.append(f"{m.name}: {state}")
+        return " | ".join(parts)
+
+    def _print(self, text: str) -> None:
+        if self._status_len and sys.stderr.isatty():
+            sys.stderr.write("\r" + " " * self._status_len + "\r")
+            self._status_len = 0
+        print(text, file=sys.stderr, flush=True)
+
+    def _show_status(self) -> None:
+        line = self.status_line()
+        if sys.stderr.isatty():
+            width = 160
+            line = line[:width]
+            sys.stderr.write("\r" + line.ljust(self._status_len))
+            sys.stderr.flush()
+            self._status_len = len(line)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    # -- run modes -------------------------------------------------------------------------
+    def run_live(self) -> int:
+        """Run until SIGINT/SIGTERM; returns 0."""
+        prev = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def on_signal(signum, _frame):
+            self._stop.set()
+
+        for s in prev:
+            signal.signal(s, on_signal)
+        self.start_all()
+        try:
+            with open_session(self.bus, "client") as session:
+                sub = session.declare_subscriber(keys.heartbeats(self.bus.rig), self._on_heartbeat)
+                next_status = time.monotonic() + self.settings["status_interval_s"]
+                while not self._stop.is_set():
+                    self.poll()
+                    if self.settings["status"] and time.monotonic() >= next_status:
+                        self._show_status()
+                        next_status += self.settings["status_interval_s"]
+                    self._stop.wait(0.05)
+                sub.undeclare()
+        finally:
+            self.stop_all()
+            for s, h in prev.items():
+                signal.signal(s, h)
+            if self._status_len:
+                print(file=sys.stderr)
+        return 0
+
+    def run_replay(self, timeout_s: float = 600.0) -> int:
+        """Run until all sinks exited 0 (returns 0), a service failed (its code) or timeout (124)."""
+        sinks = [m for m in self.services if m.sink]
+        if not sinks:
+            raise ConfigError(f"{self.config_path}: replay needs at least one service with sink = true")
+        self.start_all()
+        deadline = time.monotonic() + timeout_s
+        code = 0
+        try:
+            while True:
+                for m in self.poll():
+                    if m.exit_code != 0:
+                        self._print(f"supervisor: {m.name} failed (exit code {m.exit_code}); stopping")
+                        code = m.exit_code if m.exit_code and m.exit_code > 0 else 1
+                        return code
+                    if not m.sink:
+                        self._print(f"supervisor: {m.name} exited before the end of the stream; stopping")
+                        return 1
+                if all(m.proc is None and m.exit_code == 0 for m in sinks):
+                    return 0
+                if time.monotonic() > deadline:
+                    self._print(f"supervisor: replay timed out after {timeout_s:.0f} s")
+                    return 124
+                time.sleep(0.02)
+        except KeyboardInterrupt:
+            return 130
+        finally:
+            self.stop_all()

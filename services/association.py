@@ -1,0 +1,117 @@
+"""Association: multi-view BODY25 detections in, tracked 3D skeletons out.
+
+Thin wrapper of the library Associator (appliance.association): per detection message it calls
+``Associator.step`` and publishes every person's 3D skeleton (BODY25 order, metres, world
+frame, per-joint confidence, track id). The Associator is (re)built when the calibration
+changes; tracks persist otherwise.
+
+Inputs:
+    mocap/<rig>/calibration           calibration (subscription; at start-up also queried)
+    mocap/<rig>/detections/body       body_detections (pixels)
+    mocap/<rig>/control/eos           end_of_stream of detections/body -> forwarded for skeletons
+Outputs:
+    mocap/<rig>/skeletons             skeletons: per person id + (25, 4) x y z metres, confidence
+    mocap/<rig>/control/eos           end_of_stream (stream = skeletons key)
+Settings ([services.association]):
+    associator = "appliance.association"  module providing Associator and AssociationConfig
+    association_config = ""               optional TOML file whose [association] table (or whole
+                                          content) configures the Associator
+  and the top-level ``[association]`` table of the config (overrides the file's values).
+A detection message whose views do not match the calibration is rejected (counted).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+
+import numpy as np
+
+from appliance.bus import keys
+from appliance.bus.convert import cameras_from_body, detections_from_body, skeletons_body
+from appliance.bus.schemas import MessageError
+from appliance.errors import ConfigError
+from appliance.service.base import Service, main
+from appliance.service.config import load_config
+
+
+class AssociationService(Service):
+    """Run 4D association on multi-view BODY25 detections; publish tracked 3D skeletons."""
+
+    def configure(self, s):
+        module_name = s.get("associator", "appliance.association", str)
+        try:
+            mod = importlib.import_module(module_name)
+            self._associator_cls = getattr(mod, "Associator")
+        except (ImportError, AttributeError) as exc:
+            raise ConfigError(
+                f"[services.{self.section}] associator = {module_name!r}: cannot load Associator ({exc})"
+            ) from None
+        self._config_cls = getattr(mod, "AssociationConfig", None)
+        table: dict = {}
+        path = s.get("association_config", "", str)
+        if path:
+            file_cfg = load_config(path)
+            table.update(file_cfg.get("association", file_cfg))
+        table.update(self.config.get("association", {}))
+        self.association_table = table
+        self.assoc_config = self._config_cls.from_dict(table) if self._config_cls is not None else table
+        self.associator = None
+        self.cameras = None
+        self._calib_sig = None
+        self._published = 0
+        self._last_query = 0.0
+
+    def setup(self):
+        rig = self.rig
+        self.subscribe(keys.calibration(rig), "calibration", self.on_calibration, lossless=True)
+        self.subscribe(keys.body_detections(rig), "body_detections", self.on_detections)
+        self.pub_skel = self.publisher(keys.skeletons(rig), "skeletons")
+        self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
+
+    def tick(self) -> bool:
+        # live start-up after the source: ask for the calibration (the source serves it)
+        if self.cameras is None and self.mode == "live" and time.monotonic() - self._last_query > 2.0:
+            self._last_query = time.monotonic()
+            self.session.get(keys.calibration(self.rig), self._on_calibration_reply, timeout=1.0)
+        return False
+
+    def _on_calibration_reply(self, reply) -> None:
+        ok = reply.ok
+        if ok is None:
+            return
+        # hand it to the main thread through the calibration subscription's queue
+        sub = next(s for s in self._subs if s.type_name == "calibration")
+        self._on_sample(sub, ok)
+
+    def on_calibration(self, body, key):
+        sig = b"".join(np.asarray(c[k]).tobytes() for c in body["cameras"] for k in ("K", "R", "t", "dist"))
+        sig += repr([(c["name"], c["width"], c["height"]) for c in body["cameras"]]).encode()
+        if sig == self._calib_sig:
+            return
+        self.cameras = cameras_from_body(body)
+        self.associator = self._associator_cls(self.cameras, config=self.assoc_config)
+        self._calib_sig = sig
+        self.log.info("calibration: %d cameras %s", len(self.cameras), self.cameras.names)
+
+    def on_detections(self, body, key):
+        if self.associator is None:
+            raise MessageError("body_detections", "", "no calibration received yet")
+        names = [v["camera"] for v in body["views"]]
+        if names != self.cameras.names:
+            raise MessageError(
+                "body_detections", "views", f"cameras {names} do not match the calibration {self.cameras.names}"
+            )
+        frame = detections_from_body(body)
+        people = self.associator.step(frame)
+        self.pub_skel.put(skeletons_body(body["frame"], body["timestamp_ns"], people))
+        self._published += 1
+
+    def on_end_of_stream(self, body):
+        if body["stream"] == keys.body_detections(self.rig):
+            self.pub_eos.put({"source": self.section, "stream": self.pub_skel.key, "frames": self._published})
+
+
+if __name__ == "__main__":
+    sys.exit(main(AssociationService))

@@ -1,0 +1,78 @@
+"""Recorder: writes the 3D skeleton stream to a JSON Lines file (the replay output format).
+
+File format: first line ``{"joint_names": [25 BODY25 names]}``; then one line per frame,
+in arrival order (= frame order; replay is lossless and ordered)::
+
+    {"frame": k, "people": [{"id": int, "joints": [[x, y, z, conf] or null, ... 25 ...]}]}
+
+x y z in metres in the dataset's world frame; a joint is null when it is missing (NaN
+position or confidence 0). Values are rounded to 1e-6.
+
+Inputs:
+    mocap/<rig>/skeletons             skeletons
+    mocap/<rig>/control/eos           with eos_from = ["association"]: exit 0 at the end
+Outputs: the file only (and the heartbeat).
+Settings ([services.recorder]):
+    out = "out/skeletons.jsonl"       output file (folders are created)
+    flush_every = 30                  flush the file every N frames
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from appliance.bus import keys
+from appliance.service.base import Service, main
+from appliance.skeletons import body25
+
+
+def frame_record(body: dict) -> dict:
+    """``skeletons`` body -> the JSON-lines record of one frame."""
+    people = []
+    for person in body["people"]:
+        joints = []
+        for x, y, z, c in np.asarray(person["joints"], dtype=np.float64):
+            if c <= 0 or not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                joints.append(None)
+            else:
+                joints.append([round(float(x), 6), round(float(y), 6), round(float(z), 6), round(float(c), 6)])
+        people.append({"id": int(person["id"]), "joints": joints})
+    return {"frame": int(body["frame"]), "people": people}
+
+
+class Recorder(Service):
+    """Write the skeleton stream to a JSON Lines file."""
+
+    def configure(self, s):
+        self.out_path = Path(s.get("out", "out/skeletons.jsonl", str))
+        self.flush_every = s.get("flush_every", 30, int)
+        self.frames_written = 0
+        self._file = None
+
+    def setup(self):
+        self.out_path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.out_path.open("w")
+        self._file.write(json.dumps({"joint_names": list(body25.JOINT_NAMES)}) + "\n")
+        self._file.flush()
+        self.subscribe(keys.skeletons(self.rig), "skeletons", self.on_skeletons)
+
+    def on_skeletons(self, body, key):
+        self._file.write(json.dumps(frame_record(body), separators=(",", ":")) + "\n")
+        self.frames_written += 1
+        self.msgs_out += 1
+        if self.frames_written % self.flush_every == 0:
+            self._file.flush()
+
+    def teardown(self):
+        if self._file is not None:
+            self._file.close()
+            self.log.info("%s: %d frames", self.out_path, self.frames_written)
+
+
+if __name__ == "__main__":
+    sys.exit(main(Recorder))

@@ -1,0 +1,81 @@
+"""Rerun logger: the rig, each view's 2D detections and the 3D skeletons, on a ``frame`` timeline.
+
+Uses appliance.viz.rerun_log (entity layout documented there): cameras as posed pinholes,
+BODY25 candidates in image space per camera, skeletons coloured per track id.
+
+Inputs:
+    mocap/<rig>/calibration           calibration (logged once, static)
+    mocap/<rig>/detections/body       body_detections (if log_detections)
+    mocap/<rig>/skeletons             skeletons
+    mocap/<rig>/control/eos           with eos_from = [...]: flush and exit 0 at the end
+Outputs: an .rrd file or a viewer (and the heartbeat).
+Settings ([services.rerun_logger]):
+    rrd = ""                 write this .rrd file ("" = no file)
+    spawn = false            open a local viewer (needs a display) when rrd and connect are empty
+    connect = ""             stream to a running viewer, e.g. "rerun+http://127.0.0.1:9876/proxy"
+    log_detections = true    log the 2D detections
+    application_id = "mocap_appliance"
+"""
+
+from __future__ import annotations
+
+import sys
+
+from appliance.bus import keys
+from appliance.bus.convert import cameras_from_body, detections_from_body
+from appliance.errors import ConfigError
+from appliance.service.base import Service, main
+
+
+class RerunLogger(Service):
+    """Log calibration, detections and skeletons to rerun (file or viewer)."""
+
+    def configure(self, s):
+        self.rrd = s.get("rrd", "", str)
+        self.spawn = s.get("spawn", False, bool)
+        self.connect = s.get("connect", "", str)
+        self.log_detections = s.get("log_detections", True, bool)
+        self.application_id = s.get("application_id", "mocap_appliance", str)
+        if not (self.rrd or self.spawn or self.connect):
+            raise ConfigError(f"[services.{self.section}]: set rrd, connect or spawn = true")
+        self.viz = None
+        self._rig_logged = None
+
+    def setup(self):
+        from pathlib import Path
+
+        from appliance.viz.rerun_log import RerunLog
+
+        if self.rrd:
+            Path(self.rrd).parent.mkdir(parents=True, exist_ok=True)
+        self.viz = RerunLog(self.application_id, rrd_path=self.rrd or None, spawn=self.spawn, connect_url=self.connect or None)
+        rig = self.rig
+        self.subscribe(keys.calibration(rig), "calibration", self.on_calibration, lossless=True)
+        if self.log_detections:
+            self.subscribe(keys.body_detections(rig), "body_detections", self.on_detections)
+        self.subscribe(keys.skeletons(rig), "skeletons", self.on_skeletons)
+
+    def on_calibration(self, body, key):
+        names = [c["name"] for c in body["cameras"]]
+        if names == self._rig_logged:
+            return
+        self.viz.log_rig(cameras_from_body(body))
+        self._rig_logged = names
+
+    def on_detections(self, body, key):
+        self.viz.set_frame(body["frame"])
+        for view, det in zip(body["views"], detections_from_body(body)):
+            self.viz.log_detections(view["camera"], det)
+
+    def on_skeletons(self, body, key):
+        self.viz.set_frame(body["frame"])
+        self.viz.log_skeletons([(p["id"], p["joints"]) for p in body["people"]])
+        self.msgs_out += 1
+
+    def teardown(self):
+        if self.viz is not None:
+            self.viz.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main(RerunLogger))

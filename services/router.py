@@ -1,0 +1,25 @@
+"""Router: the Zenoh router every other service connects to (a Python session in router mode).
+
+Inputs: none. Outputs: mocap/<rig>/service/<section>/heartbeat.
+Settings ([services.router]): only the common ones (see appliance.service.base). The endpoint
+it listens on is ``[bus] endpoint`` (default tcp/127.0.0.1:7447, loopback only).
+
+Run: ``python -m services.router --config FILE [--section router]``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from appliance.service.base import Service, main
+
+
+class RouterService(Service):
+    """Zenoh router for the appliance's services (listens on [bus] endpoint)."""
+
+    session_mode = "router"
+    idle_wait_s = 0.5
+
+
+if __name__ == "__main__":
+    sys.exit(main(RouterService))
