@@ -117,8 +117,7 @@ class _HandDraw:
     regression_other: tuple[np.ndarray, np.ndarray]
 
 
-def _draw_hand(joints_world, pose, visible, camera, cfg, rng) -> _HandDraw:
-    uv, depth = camera.project(joints_world, return_depth=True)
+def _draw_hand(uv, depth, pose, visible, camera, cfg, rng) -> _HandDraw:
     inside = in_image(uv, depth, camera)
     seen = visible & inside
     # fixed number of draws per hand, whatever the outcome (order independence)
@@ -205,7 +204,8 @@ def simulate_hand_view(
     P = hands_world.shape[0]
     hand_pose = np.asarray(hand_pose, dtype=np.float64).reshape(P, 2, -1)
     visible = np.asarray(visible, dtype=bool).reshape(P, 2, NUM_HAND_JOINTS)
-    draws = [[_draw_hand(hands_world[p, s], hand_pose[p, s], visible[p, s], camera, cfg, rng) for s in (LEFT, RIGHT)]
+    uv, depth = camera.project(hands_world, return_depth=True)
+    draws = [[_draw_hand(uv[p, s], depth[p, s], hand_pose[p, s], visible[p, s], camera, cfg, rng) for s in (LEFT, RIGHT)]
              for p in range(P)]
     K = hand_pose.shape[-1]
     results = []

@@ -1,0 +1,313 @@
+"""Write a simulated dataset: calibration, ground truth, detections, optional images.
+
+Layout of ``DIR`` (readable by :func:`appliance.datasets.fourda.load_dataset`, so
+``appliance replay`` and ``appliance eval shelf`` take it as they take Shelf)::
+
+    calibration.json          4D Association calibration (with distCoeff), cameras "0".."N-1"
+    detection/<cam>.txt       BODY25 candidates + raw PAF scores, 4D Association text layout
+    gt.txt                    Shelf-layout ground truth: 15 joints in Shelf order (bottom of
+                              head = top of the neck, top of head = the crown, 15th = hip
+                              midpoint), 4th row 1, ids = person ids, metres, world z up
+    groundtruth.npz           full ground truth: person_ids (P,), present (T,P), joints_body25
+                              (T,P,25,3), hands (T,P,2,21,3) [left,right], face68 (T,P,68,3),
+                              hand_pose (T,P,2,K); float32 metres / radians
+    hands/<cam>.jsonl         one line per frame: the hand detector's answers to the coarse RoIs
+                              of the ground-truth skeletons (see appliance.sim.hand_detections)
+    faces/<cam>.jsonl         one line per frame: face boxes + 68 landmarks
+    images/<cam>/<frame>.jpg  rendered RGB frames (with --images), 6-digit frame numbers, JPEG
+                              quality 95 (PNG takes 8x longer to encode at 1024 x 1024)
+    scene.json                what made it: scene, seed, counts, sim settings
+
+Pixels are OpenCV pixels of the full-resolution camera. Every file is written with fixed
+number formatting (6 decimals in text files, 3 in JSON lines), so the same arguments give
+the same bytes; visibility always comes from the reduced-resolution depth buffer, so the
+detections do not depend on ``--images``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from appliance.datasets.detections import write_detection_file
+from appliance.datasets.groundtruth import write_skeleton_file
+from appliance.errors import ApplianceError
+from appliance.sim.config import SimConfig
+from appliance.sim.detections import FrameDetections, FrameSimulator
+from appliance.skeletons import body25 as B
+
+FORMAT_VERSION = 1
+#: File extension of written frames.
+IMAGE_EXT = "jpg"
+
+
+@dataclass
+class ExportSummary:
+    """Figures of one export (seconds, counts)."""
+
+    out: str
+    frames: int
+    cameras: int
+    people: int
+    seconds: float
+    seconds_detections: float = 0.0
+    seconds_images: float = 0.0
+    body_candidates: int = 0
+    hand_boxes: int = 0
+    faces: int = 0
+    files: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "files"}
+
+
+def _r(a, nd: int = 3):
+    """Array -> nested lists of rounded floats (deterministic JSON)."""
+    return np.round(np.asarray(a, dtype=np.float64), nd).tolist()
+
+
+def hands_record(fd: FrameDetections, view: int) -> dict:
+    """One JSON-lines record of a view's hand answers (pixels)."""
+    rois = []
+    for res in fd.hands[view]:
+        roi = res.roi
+        rois.append({
+            "person": int(roi.person), "side": "left" if roi.side == 0 else "right",
+            "center": _r(roi.center, 2), "radius": round(float(roi.radius), 2),
+            "hands": [{"box": _r(d.box, 2), "score": round(float(d.score), 3), "keypoints": _r(d.keypoints),
+                       "pose": _r(d.pose, 4), "joints_2d": _r(d.joints2d)} for d in res.detections],
+        })
+    return {"frame": int(fd.frame), "rois": rois}
+
+
+def faces_record(fd: FrameDetections, view: int) -> dict:
+    return {"frame": int(fd.frame), "faces": [
+        {"box": _r(f.box, 2), "score": round(float(f.score), 3), "keypoints": _r(f.landmarks)} for f in fd.faces[view]]}
+
+
+def shelf_gt_frame(seq, t: int) -> dict:
+    """Shelf-layout ground truth of frame ``t``: person id -> (15, 4), 4th row 1."""
+    from appliance.sim.scenes import scene_gt_shelf15
+
+    out = {}
+    for pid, joints in scene_gt_shelf15(seq, t).items():
+        m = np.ones((15, 4))
+        m[:, :3] = joints
+        out[int(pid)] = m
+    return out
+
+
+def export_sequence(seq, cameras, out_dir: str | Path, cfg: SimConfig | None = None, seed: int = 0,
+                    images: bool = False, meta: dict | None = None, progress=None,
+                    gt_frame=shelf_gt_frame) -> ExportSummary:
+    """Simulate detections of every frame of ``seq`` for ``cameras`` and write ``out_dir``.
+
+    Args:
+        seq: a scene sequence (:func:`appliance.sim.scenes.build_scene`).
+        cameras: the rig (CameraGroup), full resolution.
+        cfg: simulator settings (default :class:`SimConfig`); seed: detection noise seed.
+        images: also render and write RGB PNGs.
+        meta: extra entries for ``scene.json``; progress: optional callable(frame, total).
+        gt_frame: callable(seq, t) -> {person id: (15, 4)} for gt.txt.
+    """
+    cfg = cfg or SimConfig()
+    out = Path(out_dir)
+    t_start = time.perf_counter()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for sub in ("detection", "hands", "faces"):
+            (out / sub).mkdir(exist_ok=True)
+    except OSError as exc:
+        raise ApplianceError(f"{out}: cannot create the dataset folder ({exc.strerror})") from exc
+    T = int(np.asarray(seq.present).shape[0])
+    V = len(cameras)
+    sim = FrameSimulator(cameras, cfg, seed=seed)
+    body = [[] for _ in range(V)]
+    hand_lines = [[] for _ in range(V)]
+    face_lines = [[] for _ in range(V)]
+    gt_frames = []
+    summary = ExportSummary(str(out), T, V, int(np.asarray(seq.person_ids).shape[0]), 0.0)
+    renderer = None
+    if images:
+        from appliance.render import Renderer
+
+        renderer = Renderer(cameras[0].width, cameras[0].height, room=True)
+        for cam in cameras:
+            (out / "images" / cam.name).mkdir(parents=True, exist_ok=True)
+    t_img = 0.0
+    for t in range(T):
+        fd = sim.simulate(seq, t)
+        for v in range(V):
+            body[v].append(fd.body[v])
+            hand_lines[v].append(json.dumps(hands_record(fd, v), separators=(",", ":")))
+            face_lines[v].append(json.dumps(faces_record(fd, v), separators=(",", ":")))
+            summary.body_candidates += sum(len(c) for c in fd.body[v].joints)
+            summary.hand_boxes += sum(len(r.detections) for r in fd.hands[v])
+            summary.faces += len(fd.faces[v])
+        gt_frames.append(gt_frame(seq, t))
+        if renderer is not None:
+            t0 = time.perf_counter()
+            write_frame_images(renderer, cameras, seq, t, out / "images")
+            t_img += time.perf_counter() - t0
+        if progress is not None:
+            progress(t + 1, T)
+    for v, cam in enumerate(cameras):
+        write_detection_file(out / "detection" / f"{cam.name}.txt", body[v], cam.width, cam.height)
+        (out / "hands" / f"{cam.name}.jsonl").write_text("\n".join(hand_lines[v]) + "\n")
+        (out / "faces" / f"{cam.name}.jsonl").write_text("\n".join(face_lines[v]) + "\n")
+    cameras.save(out / "calibration.json")
+    write_skeleton_file(out / "gt.txt", 15, gt_frames)
+    write_full_groundtruth(out / "groundtruth.npz", seq)
+    info = {"format_version": FORMAT_VERSION, "frames": T, "cameras": V, "seed": int(seed),
+            "person_ids": [int(p) for p in np.asarray(seq.person_ids)], "images": bool(images),
+            "sim": cfg.to_dict()}
+    info.update(meta or {})
+    (out / "scene.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    summary.seconds = time.perf_counter() - t_start
+    summary.seconds_images = t_img
+    summary.seconds_detections = summary.seconds - t_img
+    summary.files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    return summary
+
+
+def write_full_groundtruth(path: Path, seq) -> None:
+    """``groundtruth.npz`` (see the module docstring); deterministic bytes."""
+    arrays = {
+        "person_ids": np.asarray(seq.person_ids, dtype=np.int32),
+        "present": np.asarray(seq.present, dtype=bool),
+        "joints_body25": np.asarray(seq.joints_body25, dtype=np.float32),
+        "hands": np.asarray(seq.hands, dtype=np.float32),
+        "face68": np.asarray(seq.face68, dtype=np.float32),
+        "hand_pose": np.asarray(seq.hand_pose, dtype=np.float32),
+    }
+    np.savez_compressed(path, **arrays)
+
+
+def person_meshes(seq, t: int):
+    """Renderer meshes of the people present in frame ``t`` (instance = person index)."""
+    from appliance.render import Mesh
+
+    idx = np.flatnonzero(np.asarray(seq.present[t], dtype=bool))
+    if len(idx) == 0:
+        return []
+    verts = seq.vertices(t)
+    return [Mesh(verts[p], seq.faces, seq.vertex_colors[p], instance=int(p)) for p in idx]
+
+
+def write_frame_images(renderer, cameras, seq, t: int, root: Path) -> None:
+    """Render frame ``t`` in every camera and write ``root/<cam>/<t:06d>.jpg``."""
+    import cv2
+
+    meshes = person_meshes(seq, t)
+    for cam in cameras:
+        res = renderer.render(cam, meshes)
+        ok = cv2.imwrite(str(root / cam.name / f"{t:06d}.{IMAGE_EXT}"), res.rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+        if not ok:
+            raise ApplianceError(f"{root / cam.name}: cannot write image of frame {t}")
+
+
+# -- pictures -------------------------------------------------------------------------------
+
+#: BODY25 limbs drawn on pictures (the PAF tree without the feet details).
+_DRAW_LIMBS = [pair for pair in B.PAF_PAIRS]
+_PALETTE = [(230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240),
+            (240, 50, 230), (210, 245, 60), (250, 190, 190), (0, 128, 128)]
+
+
+def contact_sheet(seq, cameras, t: int, path: str | Path, scale: float = 0.5) -> Path:
+    """One frame set: every view rendered, ground-truth skeletons drawn, tiled into a PNG.
+
+    ``scale`` shrinks each view (0.5: 512 px tiles for a 1024 px rig).
+    """
+    import cv2
+
+    from appliance.render import Renderer
+
+    if not 0 <= t < np.asarray(seq.present).shape[0]:
+        raise ApplianceError(f"contact sheet: frame {t} is outside the sequence (0..{np.asarray(seq.present).shape[0] - 1})")
+    renderer = Renderer(cameras[0].width, cameras[0].height, room=True)
+    meshes = person_meshes(seq, t)
+    idx = np.flatnonzero(np.asarray(seq.present[t], dtype=bool))
+    joints = np.asarray(seq.joints_body25[t], dtype=np.float64)
+    tiles = []
+    for cam in cameras:
+        img = np.ascontiguousarray(renderer.render(cam, meshes).rgb[..., ::-1])
+        thick = max(2, int(round(cam.width / 300)))
+        for k, p in enumerate(idx):
+            color = _PALETTE[int(np.asarray(seq.person_ids)[p]) % len(_PALETTE)][::-1]
+            uv, z = cam.project(joints[p], return_depth=True)
+            for a, b in _DRAW_LIMBS:
+                if z[a] > 0 and z[b] > 0 and np.isfinite(uv[[a, b]]).all():
+                    pa = tuple(int(round(x)) for x in uv[a])
+                    pb = tuple(int(round(x)) for x in uv[b])
+                    cv2.line(img, pa, pb, color, thick, cv2.LINE_AA)
+            for j in range(B.NUM_JOINTS):
+                if z[j] > 0 and np.isfinite(uv[j]).all():
+                    cv2.circle(img, tuple(int(round(x)) for x in uv[j]), thick + 1, color, -1, cv2.LINE_AA)
+        if scale != 1.0:
+            img = cv2.resize(img, (int(cam.width * scale), int(cam.height * scale)), interpolation=cv2.INTER_AREA)
+        cv2.putText(img, f"camera {cam.name}  frame {t}", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2,
+                    cv2.LINE_AA)
+        tiles.append(img)
+    cols = int(np.ceil(np.sqrt(len(tiles))))
+    rows = int(np.ceil(len(tiles) / cols))
+    h = max(t_.shape[0] for t_ in tiles)
+    w = max(t_.shape[1] for t_ in tiles)
+    sheet = np.zeros((rows * h, cols * w, 3), np.uint8)
+    for i, tile in enumerate(tiles):
+        r, c = divmod(i, cols)
+        sheet[r * h:r * h + tile.shape[0], c * w:c * w + tile.shape[1]] = tile
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), sheet):
+        raise ApplianceError(f"{path}: cannot write the contact sheet")
+    return path
+
+
+def write_rrd(seq, cameras, path: str | Path, dataset_dir: str | Path | None = None, max_frames: int | None = None,
+              fps: float = 30.0) -> Path:
+    """A rerun recording of the scene: cameras, ground-truth 3D skeletons, 2D detections.
+
+    Entity paths: ``world/cameras/<cam>`` (pinhole + pose), ``world/gt/<person>`` (3D limbs),
+    ``world/cameras/<cam>/image/body`` (detected BODY25 candidates, from ``dataset_dir``),
+    ``world/cameras/<cam>/image`` (the frames, when the dataset has images). Timeline ``frame``.
+    """
+    import rerun as rr
+
+    from appliance.datasets.fourda import load_dataset
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("appliance_sim")
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    for cam in cameras:
+        ent = f"world/cameras/{cam.name}"
+        rec.log(ent, rr.Transform3D(translation=cam.center, mat3x3=cam.R.T), static=True)
+        rec.log(ent + "/image", rr.Pinhole(image_from_camera=cam.K, width=cam.width, height=cam.height), static=True)
+    frames = None
+    if dataset_dir is not None and (Path(dataset_dir) / "detection").is_dir():
+        frames = load_dataset(dataset_dir).frames
+    T = int(np.asarray(seq.present).shape[0])
+    if max_frames is not None:
+        T = min(T, int(max_frames))
+    ids = np.asarray(seq.person_ids)
+    for t in range(T):
+        rec.set_time("frame", sequence=t)
+        joints = np.asarray(seq.joints_body25[t], dtype=np.float64)
+        for p in np.flatnonzero(np.asarray(seq.present[t], dtype=bool)):
+            strips = [joints[p, [a, b]] for a, b in _DRAW_LIMBS]
+            rec.log(f"world/gt/{int(ids[p])}", rr.LineStrips3D(strips, colors=[_PALETTE[int(ids[p]) % len(_PALETTE)]]))
+        if frames is not None:
+            for v, cam in enumerate(cameras):
+                pts = np.concatenate([c[:, :2] for c in frames[t][v].joints]) if frames[t][v].joints else np.zeros((0, 2))
+                rec.log(f"world/cameras/{cam.name}/image/body", rr.Points2D(pts, radii=3.0))
+                img = Path(dataset_dir) / "images" / cam.name / f"{t:06d}.{IMAGE_EXT}"
+                if img.exists():
+                    rec.log(f"world/cameras/{cam.name}/image", rr.EncodedImage(path=img))
+    rec.flush()
+    return path
