@@ -1,0 +1,227 @@
+"""The anny body model (PyPI ``anny``, Apache-2.0 code, CC0 assets) as a :class:`BodyModel`.
+
+Only anny's own default topology and rig are used (``topology="anny"``, ``rig="anny"``):
+never its ``smplx``/``smpl`` topologies, which download non-commercial files. Everything
+works offline once anny's model data is built; the first build takes ~1-2 min and ~1.8 GB
+of RAM and is cached by anny under ``ANNY_CACHE_DIR`` (default ``<repo>/.cache/anny``, the
+Makefile exports the same path); later loads take ~2 s.
+
+Mesh: 13718 vertices, 27420 triangles (eyes and mouth cavity included), 104 bones with
+articulated fingers and toes, 52 ARKit-style facial expression blendshapes.
+
+Frames and units: the canonical frame is anny's: metres, z up, x towards the person's own
+left, the person looking along -y; the rest pose is an A-pose with the pelvis near the
+origin. Pose parameters are anny's ``local-ref`` deltas: for each bone a rotation about its
+head, expressed in axes that are world-aligned when every parent is in the reference pose
+(so "rotate the left knee by +a about +x" bends the knee the same way whatever the hips
+do). The root's delta also carries the root translation (its head's canonical position).
+
+All tensors are float32 on the CPU.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import roma
+import torch
+
+from appliance.bodymodels.base import BodyModel, RestBody
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CACHE_DIR = REPO_ROOT / ".cache" / "anny"
+DTYPE = torch.float32
+
+_LOCK = threading.Lock()
+
+
+def anny_cache_dir() -> Path:
+    """Where anny caches its built model data: ``$ANNY_CACHE_DIR`` or ``<repo>/.cache/anny``."""
+    return Path(os.environ.get("ANNY_CACHE_DIR") or DEFAULT_CACHE_DIR)
+
+
+@functools.lru_cache(maxsize=1)
+def load_anny_model() -> "AnnyBodyModel":
+    """The process-wide :class:`AnnyBodyModel` (built once, then cached on disk by anny)."""
+    with _LOCK:
+        cache = anny_cache_dir()
+        cache.mkdir(parents=True, exist_ok=True)
+        os.environ.setdefault("ANNY_CACHE_DIR", str(cache))
+        import anny
+        import anny.paths
+
+        anny.paths.set_anny_cache_path(cache)
+        model = anny.Anny(
+            rig="anny",
+            topology="anny",
+            facial_actions="all",
+            skinning_method="lbs",
+        )
+        return AnnyBodyModel(model.to(DTYPE))
+
+
+class AnnyBodyModel(BodyModel):
+    """Batched rest shapes, forward kinematics and skinning on top of an ``anny.Anny``."""
+
+    name = "anny"
+
+    def __init__(self, anny_model) -> None:
+        import anny.utils.kinematics as kinematics
+
+        self._anny = anny_model
+        self._kinematics = kinematics
+        m = anny_model
+        self.faces = m.faces.to(torch.int64)
+        self.num_vertices = int(m.template_vertices.shape[0])
+        self.bone_labels = list(m.bone_labels)
+        self.bone_parents = [int(p) for p in m.bone_parents]
+        self.num_bones = len(self.bone_labels)
+        self.bone_index = {name: i for i, name in enumerate(self.bone_labels)}
+        self.phenotype_labels = list(m.phenotype_labels)
+        self.expression_labels = list(m.facial_action_labels)
+        self.reference_orientations = m.reference_bone_orientations.to(DTYPE)
+        self._chain = (m.kinematic_chain_levels, m.kinematic_chain_indices)
+
+        # Skinning weights of the points: vertices, then one point per bone head.
+        w = m.vertex_bone_weights.to(DTYPE)
+        idx = m.vertex_bone_indices.to(torch.int64)
+        k = w.shape[1]
+        head_w = torch.zeros((self.num_bones, k), dtype=DTYPE)
+        head_w[:, 0] = 1.0
+        head_idx = torch.zeros((self.num_bones, k), dtype=torch.int64)
+        head_idx[:, 0] = torch.arange(self.num_bones)
+        self.point_weights = torch.cat([w, head_w])
+        self.point_bone_indices = torch.cat([idx, head_idx])
+        self.num_points = self.num_vertices + self.num_bones
+
+        # Facial expression blendshapes, restricted to the vertices they move.
+        labels = list(m.blendshape_labels)
+        rows = [labels.index(f"facial_action:{e}") for e in self.expression_labels]
+        face_bs = m.blendshapes[rows].to(DTYPE)  # (E, V, 3)
+        moved = face_bs.abs().amax(dim=(0, 2)) > 1e-7
+        self.expression_vertex_ids = torch.nonzero(moved).flatten()
+        self._expression_bs = face_bs[:, self.expression_vertex_ids].contiguous()  # (E, Vf, 3)
+        slot = torch.full((self.num_points,), -1, dtype=torch.int64)
+        slot[self.expression_vertex_ids] = torch.arange(len(self.expression_vertex_ids))
+        self._expression_slot = slot
+        self._rest_cache: dict[bytes, RestBody] = {}
+
+    # ------------------------------------------------------------------ rest shapes
+    @torch.no_grad()
+    def rest(self, phenotypes: torch.Tensor) -> RestBody:
+        """Rest bodies for (P, 6) phenotypes (gender, age, muscle, weight, height, proportions
+        in [0, 1], anny's definitions); cached per distinct phenotype row."""
+        phen = torch.as_tensor(phenotypes, dtype=DTYPE).reshape(-1, len(self.phenotype_labels))
+        out_v, out_p = [], []
+        for row in phen:
+            key = row.numpy().tobytes()
+            hit = self._rest_cache.get(key)
+            if hit is None:
+                hit = self._rest_one(row[None])
+                self._rest_cache[key] = hit
+            out_v.append(hit.vertices)
+            out_p.append(hit.bone_poses)
+        return RestBody(torch.cat(out_v), torch.cat(out_p), phen.clone())
+
+    def _rest_one(self, phen: torch.Tensor) -> RestBody:
+        m = self._anny
+        coeffs = m._get_phenotype_blendshape_coefficients(
+            phen,
+            torch.zeros((1, len(m.local_change_labels)), dtype=DTYPE),
+            torch.zeros((1, len(self.expression_labels)), dtype=DTYPE),
+        )
+        rest = m.get_rest_model(coeffs)
+        return RestBody(
+            rest["rest_vertices"].to(DTYPE).contiguous(),
+            rest["rest_bone_poses"].to(DTYPE).contiguous(),
+            phen.clone(),
+        )
+
+    # ------------------------------------------------------------------ expressions
+    def expression_offsets(self, weights: torch.Tensor, point_indices: torch.Tensor) -> torch.Tensor:
+        """(B, S, 3) rest offsets of the points ``point_indices`` (into vertices + bone heads)
+        for (B, 52) expression weights (0 = neutral, 1 = full action unit)."""
+        weights = torch.as_tensor(weights, dtype=DTYPE)
+        slots = self._expression_slot[point_indices]
+        out = torch.zeros((weights.shape[0], len(point_indices), 3), dtype=DTYPE)
+        sel = slots >= 0
+        if bool(sel.any()):
+            bs = self._expression_bs[:, slots[sel]]  # (E, S', 3)
+            out[:, sel] = torch.einsum("be,esd->bsd", weights, bs)
+        return out
+
+    # ------------------------------------------------------------------ kinematics
+    @torch.no_grad()
+    def forward_kinematics(
+        self, rest_bone_poses: torch.Tensor, rotations: torch.Tensor, root_translation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bone transforms (rest -> posed, for skinning) and posed bone poses, (B, J, 4, 4).
+
+        ``rest_bone_poses`` (B, J, 4, 4); ``rotations`` (B, J, 3, 3) local-ref rotations (see
+        module docstring); ``root_translation`` (B, 3) the posed root-head position (metres,
+        canonical frame).
+        """
+        b = rotations.shape[0]
+        delta = torch.zeros((b, self.num_bones, 4, 4), dtype=DTYPE)
+        delta[..., :3, :3] = rotations
+        delta[..., 3, 3] = 1.0
+        delta[:, 0, :3, 3] = root_translation
+        return self._kinematics.forward_kinematic(
+            self._chain, rest_bone_poses, delta, "local-ref", self.reference_orientations
+        )
+
+    @staticmethod
+    def rotvec_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
+        """(..., 3) rotation vectors (radians) -> (..., 3, 3) matrices."""
+        return roma.rotvec_to_rotmat(torch.as_tensor(rotvec, dtype=DTYPE))
+
+    # ------------------------------------------------------------------ skinning
+    def skin(
+        self, rest_points: torch.Tensor, point_indices: torch.Tensor, transforms: torch.Tensor
+    ) -> torch.Tensor:
+        """Linear blend skinning of (B, S, 3) rest points (indices ``point_indices`` into
+        vertices + bone heads) by (B, J, 4, 4) bone transforms -> (B, S, 3)."""
+        w = self.point_weights[point_indices]  # (S, K)
+        idx = self.point_bone_indices[point_indices]  # (S, K)
+        t = transforms[:, :, :3, :]  # (B, J, 3, 4)
+        blended = torch.einsum("sk,bskij->bsij", w, t[:, idx])  # (B, S, 3, 4)
+        return torch.einsum("bsij,bsj->bsi", blended[..., :3], rest_points) + blended[..., 3]
+
+    def skin_all_vertices(self, rest_vertices: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+        """(B, V, 3) posed mesh vertices for (B, V, 3) rest vertices."""
+        return self.skin(rest_vertices, torch.arange(self.num_vertices), transforms)
+
+
+def bone_heads_numpy(model: AnnyBodyModel, rest: RestBody) -> dict[str, np.ndarray]:
+    """Name -> (P, 3) rest bone heads (convenience for the skeleton mappings)."""
+    heads = rest.bone_heads.numpy()
+    return {name: heads[:, i] for i, name in enumerate(model.bone_labels)}
+
+
+@functools.lru_cache(maxsize=1)
+def coco_keypoint_weights() -> dict[str, np.ndarray]:
+    """anny's own COCO-WholeBody-style surface keypoint regressors (nose, eyes, ears, big/small
+    toes, heels, limbs): name -> (V,) float32 vertex weights summing to 1, for the default
+    ``anny`` topology."""
+    import anny.paths
+
+    model = load_anny_model()
+    data = torch.load(
+        anny.paths.get_anny_root_dir() / "data" / "keypoints" / "coco.pth", weights_only=True
+    )
+    base = model._anny.base_mesh_vertex_indices
+    return {k: v[base].to(DTYPE).numpy() for k, v in data.items()}
+
+
+def dominant_bone(model: AnnyBodyModel) -> np.ndarray:
+    """(V,) index of the bone with the largest skinning weight of each vertex."""
+    w = model.point_weights[: model.num_vertices]
+    idx = model.point_bone_indices[: model.num_vertices]
+    return idx[torch.arange(model.num_vertices), w.argmax(1)].numpy()
+
+
+DEFAULT_PHENOTYPE = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
