@@ -20,7 +20,7 @@ import functools
 
 import numpy as np
 
-from appliance.skeletons.landmarks import LandmarkRegressor
+from appliance.bodymodels.landmarks import LandmarkRegressor
 
 NUM_LANDMARKS = 68
 JOINT_NAMES: tuple[str, ...] = (

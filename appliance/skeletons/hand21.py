@@ -18,7 +18,7 @@ import functools
 
 import numpy as np
 
-from appliance.skeletons.landmarks import LandmarkRegressor
+from appliance.bodymodels.landmarks import LandmarkRegressor
 
 JOINT_NAMES: tuple[str, ...] = (
     "wrist",

@@ -19,7 +19,7 @@ import functools
 import numpy as np
 
 from appliance.skeletons import body25 as B25
-from appliance.skeletons.landmarks import LandmarkRegressor
+from appliance.bodymodels.landmarks import LandmarkRegressor
 
 _FINGERS = ("index", "middle", "pinky", "ring", "thumb")
 
