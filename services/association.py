@@ -62,6 +62,8 @@ class AssociationService(Service):
         self._calib_sig = None
         self._published = 0
         self._last_query = 0.0
+        self.step_seconds = 0.0  # total time in Associator.step
+        self._early: list[dict] = []  # replay: detections that overtook the calibration
 
     def setup(self):
         rig = self.rig
@@ -94,19 +96,36 @@ class AssociationService(Service):
         self.associator = self._associator_cls(self.cameras, config=self.assoc_config)
         self._calib_sig = sig
         self.log.info("calibration: %d cameras %s", len(self.cameras), self.cameras.names)
+        early, self._early = self._early, []
+        for det in early:
+            self._process(det)
 
     def on_detections(self, body, key):
         if self.associator is None:
+            if self.mode == "replay" and len(self._early) < 10000:
+                self._early.append(body)  # Zenoh orders per key only; calibration comes soon
+                return
             raise MessageError("body_detections", "", "no calibration received yet")
+        self._process(body)
+
+    def _process(self, body):
         names = [v["camera"] for v in body["views"]]
         if names != self.cameras.names:
             raise MessageError(
                 "body_detections", "views", f"cameras {names} do not match the calibration {self.cameras.names}"
             )
         frame = detections_from_body(body)
+        t0 = time.perf_counter()
         people = self.associator.step(frame)
+        self.step_seconds += time.perf_counter() - t0
         self.pub_skel.put(skeletons_body(body["frame"], body["timestamp_ns"], people))
         self._published += 1
+
+    def teardown(self):
+        if self._published:
+            self.log.info(
+                "%d frames, Associator.step %.1f ms/frame", self._published, 1000 * self.step_seconds / self._published
+            )
 
     def on_end_of_stream(self, body):
         if body["stream"] == keys.body_detections(self.rig):

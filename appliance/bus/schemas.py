@@ -121,7 +121,8 @@ class Array(Spec):
     def check(self, value, path):
         if not isinstance(value, np.ndarray):
             raise _Bad(path, f"expected array, got {type(value).__name__}")
-        if value.dtype not in self.dtypes:
+        dt = value.dtype if value.dtype.isnative else value.dtype.newbyteorder("=")
+        if dt not in self.dtypes:
             raise _Bad(path, f"dtype {value.dtype} not allowed (expected {'/'.join(str(d) for d in self.dtypes)})")
         if self.shapes and not any(_shape_ok(value.shape, s) for s in self.shapes):
             want = " or ".join(_fmt_shape(s) for s in self.shapes)

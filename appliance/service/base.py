@@ -131,7 +131,7 @@ class Service:
         self.session = None
         self._handled_by_key: dict[str, int] = {}
         self._eos: dict[str, dict] = {}
-        self._eos_complete_at: float | None = None
+        self._pending_eos: list[tuple[float, dict]] = []
         self.configure(s)
         s.finish()
 
@@ -147,7 +147,8 @@ class Service:
         return False
 
     def on_end_of_stream(self, body: dict) -> None:
-        """Called for every ``end_of_stream`` message (before the ``eos_from`` bookkeeping)."""
+        """Called for every ``end_of_stream`` message once all the messages it announces on its
+        stream were handled (or ``eos_grace_s`` passed), before the ``eos_from`` bookkeeping."""
 
     def on_streams_ended(self) -> None:
         """All ``eos_from`` streams ended and were handled: by default stop with exit code 0."""
@@ -261,29 +262,44 @@ class Service:
         if self.rejected <= 10 or self.rejected % 100 == 0:
             self.log.warning("rejected message #%d on %s: %s", self.rejected, key, exc)
 
+    def _subscribes_to(self, stream_key: str) -> bool:
+        import zenoh
+
+        try:
+            ke = zenoh.KeyExpr(stream_key)
+        except Exception:  # noqa: BLE001 - not a valid key: nothing to wait for
+            return False
+        return any(
+            s.type_name != "end_of_stream" and zenoh.KeyExpr(s.key).intersects(ke) for s in self._subs
+        )
+
     def _on_eos(self, body: dict, key: str) -> None:
-        self.on_end_of_stream(body)
-        if body["source"] in self.eos_from:
-            self._eos[body["source"]] = body
+        # Zenoh keeps order per key, not across keys: hold the end-of-stream until every
+        # announced message of its stream has been handled (or eos_grace_s has passed).
+        self._pending_eos.append((time.monotonic(), body))
+        self._eos_check()
 
     def _eos_check(self) -> None:
-        if not self.eos_from or set(self.eos_from) - set(self._eos):
-            return
-        missing = {
-            b["stream"]: (self._handled_by_key.get(b["stream"], 0), b["frames"])
-            for b in self._eos.values()
-            if self._handled_by_key.get(b["stream"], 0) < b["frames"]
-        }
         now = time.monotonic()
-        if missing:
-            if self._eos_complete_at is None:
-                self._eos_complete_at = now
-            if now - self._eos_complete_at < self.eos_grace_s:
-                return
-            self.log.warning("end of stream with messages missing (got, announced): %s", missing)
-        self._eos = {}
-        self.eos_from = []
-        self.on_streams_ended()
+        still = []
+        for t_recv, body in self._pending_eos:
+            handled = self._handled_by_key.get(body["stream"], 0)
+            waiting = self._subscribes_to(body["stream"]) and handled < body["frames"]
+            if waiting and now - t_recv < self.eos_grace_s:
+                still.append((t_recv, body))
+                continue
+            if waiting:
+                self.log.warning(
+                    "end of stream %s from %s: %d of %d messages arrived",
+                    body["stream"], body["source"], handled, body["frames"],
+                )
+            self.on_end_of_stream(body)
+            if body["source"] in self.eos_from:
+                self._eos[body["source"]] = body
+        self._pending_eos = still
+        if self.eos_from and not set(self.eos_from) - set(self._eos):
+            self.eos_from = []
+            self.on_streams_ended()
 
     def heartbeat_body(self) -> dict:
         now = time.monotonic()
@@ -366,6 +382,8 @@ class Service:
                 if self.state == "ready":
                     self.state = "running"
                 self._handle(*item)
+                if self._pending_eos:
+                    self._eos_check()
                 continue
             if self.tick():
                 continue
