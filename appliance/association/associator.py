@@ -80,6 +80,7 @@ class Associator:
         cfg = self.config
         self._w = np.array([cfg.w_epi, cfg.w_temp, cfg.w_paf, cfg.w_view, cfg.w_hier], np.float64)
         self._min_paf = cfg.min_paf ** cfg.paf_power if cfg.min_paf > 0 else 0.0
+        self._parents = np.asarray(body25.PARENTS, np.int64)
         self.tracker = Tracker(cfg)
         self._last = None
 
@@ -146,11 +147,16 @@ class Associator:
             paf_flat, paf_off, self._j2p_off, self._j2p_idx, epi, eoff, jloc, jn, temp, self._hier, self._w,
             cfg.view_count_welsch, cfg.min_check_count, cfg.min_assign_count)
         scores = np.ascontiguousarray(uv[:, 2])
-        X, conf, _ = triangulation.triangulate_persons(pn, alive, node_view, rays, self._centers, scores,
-                                                       cfg.min_views, cfg.triangulate_thresh)
-        report, person_id = self.tracker.update(X, conf, ptrk, alive)
+        X, conf, used = triangulation.triangulate_persons(pn, alive, node_view, rays, self._centers, scores,
+                                                          cfg.min_views, cfg.triangulate_thresh)
+        multi = used.sum(axis=2) >= 3  # joints trusted for bone-length statistics
+        if T and cfg.single_view_confidence > 0:
+            triangulation.complete_single_view(pn, alive, ptrk, X, conf, node_view, rays, self._centers, scores,
+                                               self._parents, self.tracker.bone, track_joints, track_valid,
+                                               cfg.single_view_confidence, cfg.bone_tolerance)
+        person_id = self.tracker.update(X, conf, multi, ptrk, alive)
         self._last = (owner, person_id, cnt, off)
-        return [Person3D(id=tr.id, joints=self.tracker.output_joints(tr)) for tr in report]
+        return [Person3D(id=i, joints=j) for i, j in self.tracker.reported()]
 
     @property
     def last_assignment(self) -> list[list[np.ndarray]]:

@@ -45,6 +45,13 @@ class AssociationConfig:
     #: Views whose ray passes farther than this (metres) from the triangulated joint are
     #: dropped one by one (worst first) while at least ``min_views`` remain.
     triangulate_thresh: float = 0.08
+    #: A tracked person's joint seen in one view only is placed on its ray at the track's
+    #: bone length from its (triangulated) parent; its confidence is the detection score
+    #: times this factor. 0 disables.
+    single_view_confidence: float = 0.5
+    #: A joint triangulated from two views only whose bone to its parent differs from the
+    #: track's bone length by more than this fraction is re-placed the same way.
+    bone_tolerance: float = 0.4
     # -- tracking -------------------------------------------------------------------------
     #: A new track needs at least this many triangulated joints in its first frame.
     birth_min_joints: int = 6
@@ -97,6 +104,8 @@ class AssociationConfig:
                     "death_frames", "hold_frames"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")
+        if not 0.0 <= self.single_view_confidence <= 1.0:
+            raise ConfigError(f"[association] single_view_confidence must be in [0, 1], got {self.single_view_confidence}")
         if not 0.0 <= self.hold_confidence <= 1.0:
             raise ConfigError(f"[association] hold_confidence must be in [0, 1], got {self.hold_confidence}")
 

@@ -7,137 +7,163 @@ person the solver attached to it. A new person becomes a track when it has at le
 ``birth_frames`` frames and dies after ``death_frames`` frames unseen. A joint that is not
 triangulated in a frame is carried for up to ``hold_frames`` frames, moved with the mean
 displacement of the person's triangulated joints, its confidence multiplied by
-``hold_confidence`` per frame.
+``hold_confidence`` per frame. Each track also keeps a running mean of its bone lengths
+(joint to kinematic parent, metres), used to place joints seen in one view only.
+
+All tracks live in arrays (T = number of tracks) so that a frame costs a handful of numpy
+calls plus one compiled kernel.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
+from numba import njit
 
 from appliance.association.config import AssociationConfig
+from appliance.skeletons import body25
 
-NUM_JOINTS = 25
+NUM_JOINTS = body25.NUM_JOINTS
 _NEVER = 1 << 30
+_PARENTS = np.asarray(body25.PARENTS, np.int64)
 
 
-@dataclass
-class Track:
-    """One tracked person.
-
-    Attributes:
-        id: stable track id (never reused within one Associator).
-        joints: (25, 3) latest estimate per joint, world metres (NaN = never seen).
-        conf: (25,) confidence in [0, 1] of ``joints``.
-        age: (25,) frames since the joint was last triangulated (0 = this frame).
-        hits: frames in which the person was seen.
-        missed: consecutive frames unseen.
-    """
-
-    id: int
-    joints: np.ndarray
-    conf: np.ndarray
-    age: np.ndarray = field(default_factory=lambda: np.full(NUM_JOINTS, _NEVER, np.int64))
-    hits: int = 0
-    missed: int = 0
+@njit(cache=True)
+def _absorb(joints, conf, age, hits, missed, bone, slot, X, C, multi, parents, hold_frames, hold_conf,
+            bone_rate):
+    """Update track ``slot`` with one person's joints X (25, 3) / confidences C (25,)."""
+    J = X.shape[0]
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    ns = 0
+    for j in range(J):
+        if np.isfinite(X[j, 0]) and age[slot, j] == 0 and np.isfinite(joints[slot, j, 0]):
+            sx += X[j, 0] - joints[slot, j, 0]
+            sy += X[j, 1] - joints[slot, j, 1]
+            sz += X[j, 2] - joints[slot, j, 2]
+            ns += 1
+    if ns > 0:
+        sx /= ns
+        sy /= ns
+        sz /= ns
+    for j in range(J):
+        if np.isfinite(X[j, 0]):
+            joints[slot, j, 0] = X[j, 0]
+            joints[slot, j, 1] = X[j, 1]
+            joints[slot, j, 2] = X[j, 2]
+            conf[slot, j] = C[j]
+            age[slot, j] = 0
+        else:
+            age[slot, j] += 1
+            if age[slot, j] <= hold_frames and np.isfinite(joints[slot, j, 0]):
+                joints[slot, j, 0] += sx
+                joints[slot, j, 1] += sy
+                joints[slot, j, 2] += sz
+                conf[slot, j] *= hold_conf
+            else:
+                joints[slot, j, :] = np.nan
+                conf[slot, j] = 0.0
+    for j in range(J):
+        p = parents[j]
+        if p < 0 or not (multi[j] and multi[p]):
+            continue
+        dx = X[j, 0] - X[p, 0]
+        dy = X[j, 1] - X[p, 1]
+        dz = X[j, 2] - X[p, 2]
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if np.isfinite(bone[slot, j]):
+            step = min(max(length - bone[slot, j], -0.05), 0.05)  # robust: bounded steps
+            bone[slot, j] += bone_rate * step
+        else:
+            bone[slot, j] = length
+    hits[slot] += 1
+    missed[slot] = 0
 
 
 class Tracker:
-    """Keeps the tracks of one Associator."""
+    """Keeps the tracks of one Associator (arrays indexed by track slot)."""
 
     def __init__(self, config: AssociationConfig):
         self.config = config
-        self.tracks: list[Track] = []
-        self.next_id = 0
+        self.reset()
 
     def reset(self) -> None:
-        self.tracks = []
+        J = NUM_JOINTS
+        self.ids = np.zeros(0, np.int64)
+        self.joints = np.zeros((0, J, 3))
+        self.conf = np.zeros((0, J))
+        self.age = np.zeros((0, J), np.int64)
+        self.hits = np.zeros(0, np.int64)
+        self.missed = np.zeros(0, np.int64)
+        self.bone = np.zeros((0, J))
         self.next_id = 0
 
-    def previous(self) -> tuple[np.ndarray, np.ndarray]:
-        """(T, 25, 3) joints and (T, 25) validity for the temporal edges."""
-        T = len(self.tracks)
-        joints = np.zeros((T, NUM_JOINTS, 3))
-        valid = np.zeros((T, NUM_JOINTS), np.bool_)
-        for i, tr in enumerate(self.tracks):
-            ok = (tr.age <= self.config.hold_frames) & np.isfinite(tr.joints[:, 0])
-            joints[i] = np.where(ok[:, None], tr.joints, 0.0)
-            valid[i] = ok
-        return joints, valid
+    def __len__(self) -> int:
+        return len(self.ids)
 
-    def update(self, X: np.ndarray, conf: np.ndarray, person_track: np.ndarray, alive: np.ndarray
-               ) -> tuple[list[Track], np.ndarray]:
-        """Feed one frame's triangulated persons.
+    def previous(self) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 25, 3) joints (metres) and (T, 25) validity for the temporal edges."""
+        valid = (self.age <= self.config.hold_frames) & np.isfinite(self.joints[..., 0])
+        return np.ascontiguousarray(np.where(valid[..., None], self.joints, 0.0)), valid
+
+    def update(self, X: np.ndarray, C: np.ndarray, multi: np.ndarray, person_track: np.ndarray,
+               alive: np.ndarray) -> np.ndarray:
+        """Feed one frame's persons; returns person -> track id (P,), -1 where none.
 
         Args:
-            X: (P, 25, 3) joints (NaN = not triangulated); conf: (P, 25).
-            person_track: (P,) track slot of each person (-1 = new); alive: (P,).
-
-        Returns:
-            (tracks to report this frame, person -> track id (P,), -1 where none).
+            X: (P, 25, 3) joints (NaN = none); C: (P, 25) confidences;
+            multi: (P, 25) joint triangulated from >= 2 views;
+            person_track: (P,) track slot (-1 = new person); alive: (P,).
         """
         cfg = self.config
-        T = len(self.tracks)
-        seen = np.zeros(T, np.bool_)
+        T = len(self.ids)
         person_id = np.full(len(X), -1, np.int64)
-        born: list[Track] = []
+        seen = np.zeros(T, np.bool_)
+        n_ok = np.isfinite(X[..., 0]).sum(axis=1) if len(X) else np.zeros(0, np.int64)
+        new = [q for q in range(len(X)) if alive[q] and person_track[q] < 0 and n_ok[q] >= cfg.birth_min_joints]
+        if new:
+            k = len(new)
+            J = NUM_JOINTS
+            self.ids = np.concatenate([self.ids, np.arange(self.next_id, self.next_id + k)])
+            self.next_id += k
+            self.joints = np.concatenate([self.joints, np.full((k, J, 3), np.nan)])
+            self.conf = np.concatenate([self.conf, np.zeros((k, J))])
+            self.age = np.concatenate([self.age, np.full((k, J), _NEVER, np.int64)])
+            self.hits = np.concatenate([self.hits, np.zeros(k, np.int64)])
+            self.missed = np.concatenate([self.missed, np.zeros(k, np.int64)])
+            self.bone = np.concatenate([self.bone, np.full((k, J), np.nan)])
+            seen = np.concatenate([seen, np.zeros(k, np.bool_)])
+        slots = np.asarray(person_track, np.int64).copy()
+        for i, q in enumerate(new):
+            slots[q] = T + i
         for q in range(len(X)):
-            if not alive[q]:
+            s = slots[q]
+            if not alive[q] or s < 0 or n_ok[q] == 0:
                 continue
-            ok = np.isfinite(X[q, :, 0])
-            n_ok = int(ok.sum())
-            slot = int(person_track[q])
-            if slot >= 0:
-                if n_ok == 0:
-                    continue
-                tr = self.tracks[slot]
-                self._absorb(tr, X[q], conf[q], ok)
-                seen[slot] = True
-                person_id[q] = tr.id
-            elif n_ok >= cfg.birth_min_joints:
-                tr = Track(id=self.next_id, joints=np.full((NUM_JOINTS, 3), np.nan), conf=np.zeros(NUM_JOINTS))
-                self.next_id += 1
-                self._absorb(tr, X[q], conf[q], ok)
-                born.append(tr)
-                person_id[q] = tr.id
-        kept: list[Track] = []
-        for slot, tr in enumerate(self.tracks):
-            if not seen[slot]:
-                tr.missed += 1
-                tr.age += 1
-                tr.conf = tr.conf * cfg.hold_confidence
-                if tr.missed > cfg.death_frames:
-                    continue
-            kept.append(tr)
-        self.tracks = kept + born
-        report = [tr for tr in self.tracks if tr.missed == 0 and tr.hits >= cfg.birth_frames]
-        return report, person_id
+            _absorb(self.joints, self.conf, self.age, self.hits, self.missed, self.bone, s, X[q], C[q],
+                    multi[q], _PARENTS, cfg.hold_frames, cfg.hold_confidence, 0.1)
+            seen[s] = True
+            person_id[q] = self.ids[s]
+        unseen = ~seen
+        if unseen.any():
+            self.missed[unseen] += 1
+            self.age[unseen] += 1
+            self.conf[unseen] *= cfg.hold_confidence
+            keep = self.missed <= cfg.death_frames
+            if not keep.all():
+                for name in ("ids", "joints", "conf", "age", "hits", "missed", "bone"):
+                    setattr(self, name, getattr(self, name)[keep])
+        return person_id
 
-    def _absorb(self, tr: Track, X: np.ndarray, conf: np.ndarray, ok: np.ndarray) -> None:
-        cfg = self.config
-        held = ~ok & (tr.age < cfg.hold_frames) & np.isfinite(tr.joints[:, 0])
-        if held.any():
-            common = ok & (tr.age == 0)
-            shift = (X[common] - tr.joints[common]).mean(axis=0) if common.any() else np.zeros(3)
-            tr.joints[held] += shift
-            tr.conf[held] *= cfg.hold_confidence
-        drop = ~ok & ~held
-        tr.joints[drop] = np.nan
-        tr.conf[drop] = 0.0
-        tr.joints[ok] = X[ok]
-        tr.conf[ok] = conf[ok]
-        tr.age[ok] = 0
-        tr.age[~ok] += 1
-        tr.hits += 1
-        tr.missed = 0
-
-    def output_joints(self, tr: Track) -> np.ndarray:
-        """(25, 4) x, y, z, confidence for a reported track (NaN xyz + conf 0 = missing)."""
-        out = np.empty((NUM_JOINTS, 4))
-        out[:, :3] = tr.joints
-        out[:, 3] = tr.conf
-        missing = ~np.isfinite(tr.joints[:, 0])
-        out[missing, :3] = np.nan
-        out[missing, 3] = 0.0
+    def reported(self) -> list[tuple[int, np.ndarray]]:
+        """(id, (25, 4) x, y, z, confidence) of the tracks seen this frame and old enough."""
+        out = []
+        for s in np.nonzero((self.missed == 0) & (self.hits >= self.config.birth_frames))[0]:
+            j = np.empty((NUM_JOINTS, 4))
+            j[:, :3] = self.joints[s]
+            j[:, 3] = self.conf[s]
+            missing = ~np.isfinite(j[:, 0])
+            j[missing, :3] = np.nan
+            j[missing, 3] = 0.0
+            out.append((int(self.ids[s]), j))
         return out

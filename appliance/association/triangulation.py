@@ -123,3 +123,106 @@ def triangulate_persons(pn, alive, node_view, rays, centers, scores, min_views, 
             c = s / m
             conf[q, j] = min(1.0, max(0.0, c))
     return X, conf, used
+
+
+@njit(cache=True)
+def complete_single_view(pn, alive, ptrk, X, conf, node_view, rays, centers, scores, parents, bone_len,
+                         prev_joints, prev_valid, conf_scale, bone_tolerance):
+    """Place joints seen in exactly one view using the track's bone length (in place).
+
+    Joints triangulated from exactly two views whose bone to the parent deviates from the
+    track's bone length by more than ``bone_tolerance`` (relative) are treated the same
+    way, from the view with the higher detection score (two nearly parallel rays give a
+    poorly determined depth).
+
+    For a tracked person, a joint ``j`` with one assigned candidate whose parent joint was
+    triangulated is put on the candidate's ray at the track's bone length ``bone_len[t, j]``
+    (metres) from the parent: of the two ray-sphere intersections the one nearer the
+    joint's previous position (else nearer the camera) is taken; without intersection,
+    the ray point closest to the parent. Parents are completed before children.
+    Confidence = detection score * ``conf_scale``.
+    """
+    P, J, V = pn.shape
+    # joints ordered so that parents come first
+    order = np.empty(J, np.int64)
+    depth = np.zeros(J, np.int64)
+    for j in range(J):
+        k = j
+        while parents[k] >= 0:
+            k = parents[k]
+            depth[j] += 1
+    m = 0
+    for dd in range(J):
+        for j in range(J):
+            if depth[j] == dd:
+                order[m] = j
+                m += 1
+    for q in range(P):
+        t = ptrk[q]
+        if not alive[q] or t < 0:
+            continue
+        for oi in range(J):
+            j = order[oi]
+            par = parents[j]
+            if par < 0 or not np.isfinite(X[q, par, 0]):
+                continue
+            L = bone_len[t, j]
+            if not (L > 0.0):
+                continue
+            n = -1
+            cntv = 0
+            for v in range(V):
+                if pn[q, j, v] >= 0:
+                    m2 = pn[q, j, v]
+                    if n < 0 or scores[m2] > scores[n]:
+                        n = m2
+                    cntv += 1
+            two_view = np.isfinite(X[q, j, 0])
+            if two_view:
+                if cntv != 2 or not prev_valid[t, j]:
+                    continue
+                bl = np.sqrt((X[q, j, 0] - X[q, par, 0]) ** 2 + (X[q, j, 1] - X[q, par, 1]) ** 2
+                             + (X[q, j, 2] - X[q, par, 2]) ** 2)
+                if abs(bl - L) <= max(bone_tolerance * L, 0.1):
+                    continue
+            elif cntv != 1:
+                continue
+            c = centers[node_view[n]]
+            d = rays[n]
+            wx = c[0] - X[q, par, 0]
+            wy = c[1] - X[q, par, 1]
+            wz = c[2] - X[q, par, 2]
+            bq = d[0] * wx + d[1] * wy + d[2] * wz
+            cq = wx * wx + wy * wy + wz * wz - L * L
+            disc = bq * bq - cq
+            if disc >= 0.0:
+                r = np.sqrt(disc)
+                s1 = -bq - r
+                s2 = -bq + r
+                s = s1
+                if s1 <= 0.0:
+                    s = s2
+                elif prev_valid[t, j]:
+                    e1 = 0.0
+                    e2 = 0.0
+                    for i in range(3):
+                        e1 += (c[i] + s1 * d[i] - prev_joints[t, j, i]) ** 2
+                        e2 += (c[i] + s2 * d[i] - prev_joints[t, j, i]) ** 2
+                    if e2 < e1:
+                        s = s2
+            else:
+                s = -bq
+            if s <= 0.0:
+                continue
+            if two_view:
+                # keep the two-view point unless the re-placed one is nearer the previous estimate
+                e_new = 0.0
+                e_old = 0.0
+                for i in range(3):
+                    e_new += (c[i] + s * d[i] - prev_joints[t, j, i]) ** 2
+                    e_old += (X[q, j, i] - prev_joints[t, j, i]) ** 2
+                if e_new >= e_old:
+                    continue
+            for i in range(3):
+                X[q, j, i] = c[i] + s * d[i]
+            conf[q, j] = min(1.0, scores[n] * conf_scale)
