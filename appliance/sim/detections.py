@@ -436,21 +436,9 @@ class FrameSimulator:
 
     def hand_rois(self, view: int, joints_body25: np.ndarray, person_ids: np.ndarray) -> list:
         """Coarse hand RoIs of one view from (ground-truth or tracked) BODY25 skeletons."""
-        from appliance.sim.hand_detections import HandRoi, roi_from_arm
+        from appliance.sim.hand_detections import hand_rois_for_view
 
-        cam = self.cameras[view]
-        rois = []
-        arms = ((B.JOINT_INDEX["l_elbow"], B.JOINT_INDEX["l_wrist"]), (B.JOINT_INDEX["r_elbow"], B.JOINT_INDEX["r_wrist"]))
-        for k, pid in enumerate(person_ids):
-            for side, (e, w) in enumerate(arms):
-                r = roi_from_arm(cam, joints_body25[k, e], joints_body25[k, w], self.cfg.hand.roi_radius_m)
-                if r is None:
-                    continue
-                c, rad = r
-                if c[0] + rad < 0 or c[1] + rad < 0 or c[0] - rad > cam.width - 1 or c[1] - rad > cam.height - 1:
-                    continue
-                rois.append(HandRoi(person=int(pid), side=side, center=c, radius=rad))
-        return rois
+        return hand_rois_for_view(self.cameras[view], joints_body25, person_ids, self.cfg.hand.roi_radius_m)
 
     def simulate(self, seq, t: int, hand_rois: list | None = None) -> FrameDetections:
         """All detector outputs of frame ``t``.

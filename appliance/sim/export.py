@@ -11,6 +11,9 @@ Layout of ``DIR`` (readable by :func:`appliance.datasets.fourda.load_dataset`, s
     groundtruth.npz           full ground truth: person_ids (P,), present (T,P), joints_body25
                               (T,P,25,3), hands (T,P,2,21,3) [left,right], face68 (T,P,68,3),
                               hand_pose (T,P,2,K); float32 metres / radians
+    visibility.npz            what the depth buffer showed: body (T,V,P,25), hands (T,V,P,2,21),
+                              face (T,V,P,68) bool (P = all people; False when absent), so the
+                              sim detector service can answer hand RoIs without the scene
     hands/<cam>.jsonl         one line per frame: the hand detector's answers to the coarse RoIs
                               of the ground-truth skeletons (see appliance.sim.hand_detections)
     faces/<cam>.jsonl         one line per frame: face boxes + 68 landmarks
@@ -130,6 +133,10 @@ def export_sequence(seq, cameras, out_dir: str | Path, cfg: SimConfig | None = N
     hand_lines = [[] for _ in range(V)]
     face_lines = [[] for _ in range(V)]
     gt_frames = []
+    P_all = int(np.asarray(seq.person_ids).shape[0])
+    vis_body = np.zeros((T, V, P_all, 25), bool)
+    vis_hands = np.zeros((T, V, P_all, 2, 21), bool)
+    vis_face = np.zeros((T, V, P_all, 68), bool)
     summary = ExportSummary(str(out), T, V, int(np.asarray(seq.person_ids).shape[0]), 0.0)
     renderer = None
     if images:
@@ -141,6 +148,10 @@ def export_sequence(seq, cameras, out_dir: str | Path, cfg: SimConfig | None = N
     t_img = 0.0
     for t in range(T):
         fd = sim.simulate(seq, t)
+        idx = np.flatnonzero(np.asarray(seq.present[t], dtype=bool))
+        vis_body[t][:, idx] = fd.visibility.body
+        vis_hands[t][:, idx] = fd.visibility.hands
+        vis_face[t][:, idx] = fd.visibility.face
         for v in range(V):
             body[v].append(fd.body[v])
             hand_lines[v].append(json.dumps(hands_record(fd, v), separators=(",", ":")))
@@ -162,6 +173,7 @@ def export_sequence(seq, cameras, out_dir: str | Path, cfg: SimConfig | None = N
     cameras.save(out / "calibration.json")
     write_skeleton_file(out / "gt.txt", 15, gt_frames)
     write_full_groundtruth(out / "groundtruth.npz", seq)
+    np.savez_compressed(out / "visibility.npz", body=vis_body, hands=vis_hands, face=vis_face)
     info = {"format_version": FORMAT_VERSION, "frames": T, "cameras": V, "seed": int(seed),
             "person_ids": [int(p) for p in np.asarray(seq.person_ids)], "images": bool(images),
             "sim": cfg.to_dict()}
@@ -311,3 +323,80 @@ def write_rrd(seq, cameras, path: str | Path, dataset_dir: str | Path | None = N
                     rec.log(f"world/cameras/{cam.name}/image", rr.EncodedImage(path=img))
     rec.flush()
     return path
+
+
+# -- reading a simulated dataset back (for the sim services) ---------------------------------
+
+@dataclass
+class SimDataset:
+    """A dataset written by :func:`export_sequence`, loaded for the sim services.
+
+    Attributes:
+        root: the folder; info: scene.json; cameras: the rig; body: per frame, one
+        ViewDetections per camera (pixels); faces: per frame, per camera, the face records
+        (JSON); hands: per frame, per camera, the ground-truth-RoI hand records (JSON);
+        groundtruth / visibility: the npz arrays (see the module docstring); cfg: the
+        SimConfig it was made with.
+    """
+
+    root: Path
+    info: dict
+    cameras: object
+    body: list
+    faces: list
+    hands: list
+    groundtruth: dict
+    visibility: dict
+    cfg: SimConfig
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.body)
+
+    def image_path(self, camera: str, frame: int) -> Path:
+        return self.root / "images" / camera / f"{frame:06d}.{IMAGE_EXT}"
+
+
+def load_sim_dataset(root: str | Path) -> SimDataset:
+    """Load a simulated dataset; raises DataFormatError/ApplianceError naming the bad file."""
+    from appliance.datasets.fourda import load_dataset
+    from appliance.errors import DataFormatError
+    from appliance.sim.config import sim_config_from_dict
+
+    root = Path(root)
+    ds = load_dataset(root)
+    info_path = root / "scene.json"
+    try:
+        info = json.loads(info_path.read_text())
+    except OSError as exc:
+        raise DataFormatError(f"{info_path}: cannot read ({exc.strerror}); not a simulated dataset?") from exc
+    except json.JSONDecodeError as exc:
+        raise DataFormatError(f"{info_path}: not valid JSON ({exc.msg})") from exc
+    sim_table = {k: v for k, v in info.get("sim", {}).items()}
+    cfg = sim_config_from_dict(sim_table, str(info_path))
+
+    def lines(sub: str) -> list:
+        per_cam = []
+        for cam in ds.cameras:
+            path = root / sub / f"{cam.name}.jsonl"
+            try:
+                recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+            except OSError as exc:
+                raise DataFormatError(f"{path}: cannot read ({exc.strerror})") from exc
+            except json.JSONDecodeError as exc:
+                raise DataFormatError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from exc
+            if len(recs) != ds.num_frames:
+                raise DataFormatError(f"{path}: {len(recs)} frames, the detections have {ds.num_frames}")
+            per_cam.append(recs)
+        return [[per_cam[v][t] for v in range(len(per_cam))] for t in range(ds.num_frames)]
+
+    def npz(name: str) -> dict:
+        path = root / name
+        try:
+            with np.load(path) as data:
+                return {k: data[k] for k in data.files}
+        except (OSError, ValueError) as exc:
+            raise DataFormatError(f"{path}: cannot read ({exc})") from exc
+
+    return SimDataset(root, info, ds.cameras, ds.frames, lines("faces"), lines("hands"), npz("groundtruth.npz"),
+                      npz("visibility.npz"), cfg)

@@ -105,6 +105,30 @@ def roi_from_arm(camera: Camera, elbow: np.ndarray, wrist: np.ndarray, radius_m:
     return uv[0], float(f_px * radius_m / z[0])
 
 
+def hand_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids, radius_m: float) -> list[HandRoi]:
+    """Coarse RoIs (left, then right, per person) of one view from BODY25 skeletons.
+
+    ``joints_body25``: (P, 25, >=3) world metres (NaN = missing); RoIs entirely outside
+    the image or from missing arm joints are left out.
+    """
+    rois = []
+    arms = ((6, 7), (3, 4))  # (elbow, wrist): left, right (BODY25)
+    for k, pid in enumerate(person_ids):
+        for side, (e, w) in enumerate(arms):
+            elbow = np.asarray(joints_body25[k, e, :3], float)
+            wrist = np.asarray(joints_body25[k, w, :3], float)
+            if not (np.isfinite(elbow).all() and np.isfinite(wrist).all()):
+                continue
+            r = roi_from_arm(camera, elbow, wrist, radius_m)
+            if r is None:
+                continue
+            c, rad = r
+            if c[0] + rad < 0 or c[1] + rad < 0 or c[0] - rad > camera.width - 1 or c[1] - rad > camera.height - 1:
+                continue
+            rois.append(HandRoi(person=int(pid), side=side, center=c, radius=rad))
+    return rois
+
+
 @dataclass
 class _HandDraw:
     """Per-view draws for one true hand."""

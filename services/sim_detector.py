@@ -1,0 +1,227 @@
+"""Sim detector: answers in place of the inference service, from a simulated dataset.
+
+Reads a dataset written by ``appliance sim`` (calibration, detections, ground truth and the
+depth-buffer visibility, see appliance.sim.export). For every complete set of camera frames
+(one ``camera_frame`` per camera with the same trigger ``seq``) it publishes that frame's
+simulated BODY25 detections and face landmarks -- the messages the inference service
+publishes for real images. Hands are answered the way the paper's bootstrapping asks for
+them: for every tracked skeleton (``skeletons``), coarse RoIs are projected around each
+hand and the simulated hand detector answers them (several boxes per RoI when hands are
+close; pose regressed for the RoI's chirality), so downstream cannot tell it from the real
+service. The scene frame of trigger ``seq`` is ``seq mod frames``.
+
+Inputs:
+    mocap/<rig>/cam/<camera>/frame    camera_frame, every camera of the dataset (one queue each)
+    mocap/<rig>/skeletons             skeletons (hand_rois = "skeletons")
+    mocap/<rig>/control/eos           end_of_stream of the grabbers (and association)
+Outputs:
+    mocap/<rig>/calibration           calibration (once at start, and as a queryable)
+    mocap/<rig>/detections/body       body_detections (frame = seq, timestamp_ns = t_trigger_ns)
+    mocap/<rig>/detections/face       face_detections
+    mocap/<rig>/detections/hands      hand_detections; each hand also carries
+                                      ``roi`` {person, side, center (2,) px, radius px}: the RoI it
+                                      answers (the pose regression ran for roi.side)
+    mocap/<rig>/control/eos           end_of_stream for each output stream
+Settings ([services.sim_detector]):
+    dataset = ""                 simulated dataset folder (required; ``appliance sim --out``)
+    hand_rois = "skeletons"      "skeletons": answer RoIs of tracked skeletons; "ground_truth":
+                                 publish the dataset's answers to ground-truth RoIs with the body
+    grabbers = []                grabber service sections: their end_of_stream ends the input
+                                 (eos_from defaults to grabbers, + "association" with skeletons)
+    publish_calibration = true   publish the dataset's calibration (no other service does in sim)
+    complete_timeout_s = 1.0     live: a frame set still incomplete after this is dropped
+    seed = -1                    hand noise seed (-1: the dataset's seed, so answers to
+                                 ground-truth RoIs reproduce the dataset's hands files)
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from appliance.bus import keys
+from appliance.bus.codec import encode
+from appliance.bus.convert import body_detections_body, calibration_body
+from appliance.errors import ConfigError
+from appliance.service.base import Service, main
+from appliance.sim.detections import STREAM_HAND, view_rng
+from appliance.sim.export import load_sim_dataset
+from appliance.sim.hand_detections import hand_rois_for_view, simulate_hand_view
+
+
+def _f(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
+
+
+def hands_view_body(camera: str, results) -> dict:
+    """One view of a ``hand_detections`` body from HandRoiResults (pixels)."""
+    hands = []
+    for res in results:
+        roi = {"person": int(res.roi.person), "side": "left" if res.roi.side == 0 else "right",
+               "center": _f(res.roi.center), "radius": float(res.roi.radius)}
+        for d in res.detections:
+            hands.append({"box": _f(d.box), "score": float(d.score), "keypoints": _f(d.keypoints),
+                          "chirality": "unknown", "chirality_score": 0.0,
+                          "pose": {"params": _f(d.pose), "joints_2d": _f(d.joints2d)}, "roi": roi})
+    return {"camera": camera, "hands": hands}
+
+
+def hands_view_body_from_record(camera: str, record: dict) -> dict:
+    """One view of a ``hand_detections`` body from a dataset's hands/<cam>.jsonl record."""
+    hands = []
+    for r in record["rois"]:
+        roi = {"person": int(r["person"]), "side": r["side"], "center": _f(r["center"]), "radius": float(r["radius"])}
+        for h in r["hands"]:
+            hands.append({"box": _f(h["box"]), "score": float(h["score"]), "keypoints": _f(h["keypoints"]).reshape(21, 3),
+                          "chirality": "unknown", "chirality_score": 0.0,
+                          "pose": {"params": _f(h["pose"]), "joints_2d": _f(h["joints_2d"]).reshape(21, 2)},
+                          "roi": roi})
+    return {"camera": camera, "hands": hands}
+
+
+def faces_view_body(camera: str, record: dict) -> dict:
+    return {"camera": camera, "faces": [{"box": _f(f["box"]), "score": float(f["score"]),
+                                         "keypoints": _f(f["keypoints"]).reshape(-1, 3)} for f in record["faces"]]}
+
+
+class SimDetector(Service):
+    """Publish simulated body/face detections per frame set and answer hand RoIs of skeletons."""
+
+    idle_wait_s = 0.005
+
+    def configure(self, s):
+        self.dataset_dir = s.get("dataset", "", str)
+        if not self.dataset_dir:
+            raise ConfigError(f"[services.{self.section}] dataset: required (a folder written by `appliance sim`)")
+        self.hand_mode = s.get("hand_rois", "skeletons", str)
+        if self.hand_mode not in ("skeletons", "ground_truth"):
+            raise ConfigError(f"[services.{self.section}] hand_rois = {self.hand_mode!r}: expected skeletons or ground_truth")
+        self.grabbers = list(s.get("grabbers", [], list))
+        self.publish_calibration = s.get("publish_calibration", True, bool)
+        self.complete_timeout_s = float(s.get("complete_timeout_s", 1.0, float))
+        seed = s.get("seed", -1, int)
+        if not self.eos_from and self.grabbers:
+            self.eos_from = self.grabbers + (["association"] if self.hand_mode == "skeletons" else [])
+        self.data = load_sim_dataset(self.dataset_dir)
+        self.seed = int(self.data.info.get("seed", 0)) if seed < 0 else int(seed)
+        self.names = self.data.cameras.names
+        self.T = self.data.num_frames
+        self._pending: dict[int, dict] = {}      # seq -> {camera: t_trigger_ns}
+        self._first_seen: dict[int, float] = {}
+        self._frames_of_seq: dict[int, tuple[int, int]] = {}   # frame field -> (scene frame, t_trigger)
+        self._ended: set[str] = set()
+        self._announced: dict[str, int] = {}
+        self._body_eos_sent = False
+        self.n_body = self.n_face = self.n_hand = 0
+        self.log.info("%s: %d frames, %d cameras, hands from %s", self.dataset_dir, self.T, len(self.names), self.hand_mode)
+
+    def setup(self):
+        rig = self.rig
+        self.pub_body = self.publisher(keys.body_detections(rig), "body_detections")
+        self.pub_face = self.publisher(keys.face_detections(rig), "face_detections")
+        self.pub_hand = self.publisher(keys.hand_detections(rig), "hand_detections")
+        self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
+        if self.publish_calibration:
+            calib_key = keys.calibration(rig)
+            self._calib_bytes = encode("calibration", calibration_body(self.data.cameras))
+            self._calib_q = self.session.declare_queryable(calib_key, lambda q: q.reply(calib_key, self._calib_bytes))
+            self.publisher(calib_key, "calibration", control=True).put(calibration_body(self.data.cameras))
+        for name in self.names:
+            self.subscribe(keys.camera_frame(rig, name), "camera_frame", self._on_frame)
+        if self.hand_mode == "skeletons":
+            self.subscribe(keys.skeletons(rig), "skeletons", self._on_skeletons)
+
+    # -- camera frames -> body + face (+ ground-truth hands) -----------------------------
+    def _on_frame(self, body: dict, key: str) -> None:
+        cam, seq = body["camera"], int(body["seq"])
+        if cam not in self.names:
+            raise ConfigError(f"camera_frame from unknown camera {cam!r} (rig has {self.names})")
+        entry = self._pending.setdefault(seq, {})
+        self._first_seen.setdefault(seq, time.monotonic())
+        entry[cam] = int(body["t_trigger_ns"])
+        if len(entry) == len(self.names):
+            self._publish_frame(seq, entry)
+            # older incomplete sets can never complete in order: drop them
+            for old in [s for s in self._pending if s < seq]:
+                self.dropped += 1
+                self._forget(old)
+
+    def _forget(self, seq: int) -> None:
+        self._pending.pop(seq, None)
+        self._first_seen.pop(seq, None)
+
+    def _publish_frame(self, seq: int, entry: dict) -> None:
+        t_trigger = min(entry.values())
+        k = seq % self.T
+        self._forget(seq)
+        self._frames_of_seq[seq] = (k, t_trigger)
+        if len(self._frames_of_seq) > 256:
+            self._frames_of_seq.pop(min(self._frames_of_seq))
+        self.pub_body.put(body_detections_body(seq, self.data.body[k], self.names, t_trigger, seq=seq))
+        self.n_body += 1
+        self.pub_face.put({"frame": seq, "seq": seq, "timestamp_ns": t_trigger,
+                           "views": [faces_view_body(n, self.data.faces[k][v]) for v, n in enumerate(self.names)]})
+        self.n_face += 1
+        if self.hand_mode == "ground_truth":
+            self.pub_hand.put({"frame": seq, "seq": seq, "timestamp_ns": t_trigger,
+                               "views": [hands_view_body_from_record(n, self.data.hands[k][v])
+                                         for v, n in enumerate(self.names)]})
+            self.n_hand += 1
+
+    # -- skeletons -> hand RoIs -> hands ----------------------------------------------------
+    def _on_skeletons(self, body: dict, key: str) -> None:
+        frame = int(body["frame"])
+        k, t_trigger = self._frames_of_seq.get(frame, (frame % self.T, int(body["timestamp_ns"])))
+        people = body["people"]
+        ids = np.array([int(p["id"]) for p in people], dtype=np.int64)
+        joints = np.stack([np.asarray(p["joints"], dtype=np.float64)[:, :3] for p in people]) if people else np.zeros((0, 25, 3))
+        if len(people):
+            conf = np.stack([np.asarray(p["joints"], dtype=np.float64)[:, 3] for p in people])
+            joints[conf <= 0] = np.nan
+        gt = self.data.groundtruth
+        present = np.asarray(gt["present"][k], dtype=bool)
+        hands_world = gt["hands"][k][present]
+        hand_pose = gt["hand_pose"][k][present]
+        views = []
+        for v, cam in enumerate(self.data.cameras):
+            rois = hand_rois_for_view(cam, joints, ids, self.data.cfg.hand.roi_radius_m)
+            vis = self.data.visibility["hands"][k, v][present]
+            results = simulate_hand_view(hands_world, hand_pose, vis, cam, rois, self.data.cfg.hand,
+                                         view_rng(self.seed, k, v, STREAM_HAND))
+            views.append(hands_view_body(cam.name, results))
+        self.pub_hand.put({"frame": frame, "seq": frame, "timestamp_ns": t_trigger, "views": views})
+        self.n_hand += 1
+
+    # -- end of stream ------------------------------------------------------------------------
+    def on_end_of_stream(self, body: dict) -> None:
+        if body["source"] in self.grabbers:
+            self._ended.add(body["source"])
+            self._announced[body["stream"]] = int(body["frames"])
+
+    def tick(self) -> bool:
+        now = time.monotonic()
+        if self.mode == "live":
+            for seq in [s for s, t0 in self._first_seen.items() if now - t0 > self.complete_timeout_s]:
+                self.dropped += 1
+                self._forget(seq)
+        if (not self._body_eos_sent and self.grabbers and set(self.grabbers) <= self._ended
+                and all(self._handled_by_key.get(k, 0) >= n for k, n in self._announced.items())):
+            self._body_eos_sent = True
+            for pub, n in ((self.pub_body, self.n_body), (self.pub_face, self.n_face)):
+                self.pub_eos.put({"source": self.section, "stream": pub.key, "frames": n})
+            if self.hand_mode == "ground_truth":
+                self.pub_eos.put({"source": self.section, "stream": self.pub_hand.key, "frames": self.n_hand})
+            self.log.info("end of stream after %d frame sets", self.n_body)
+            return True
+        return False
+
+    def on_streams_ended(self) -> None:
+        if self.hand_mode == "skeletons":
+            self.pub_eos.put({"source": self.section, "stream": self.pub_hand.key, "frames": self.n_hand})
+        self.stop(0)
+
+
+if __name__ == "__main__":
+    sys.exit(main(SimDetector))

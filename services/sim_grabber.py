@@ -1,0 +1,163 @@
+"""Sim grabber: one camera of a simulated rig, publishing frames as a real grabber does.
+
+Plays the rendered frames of one camera of a dataset written by ``appliance sim --images``
+(``images/<camera>/<frame>.jpg``) as ``camera_frame`` messages with a trigger sequence
+number and timestamps, exactly like a hardware-triggered grabber:
+
+- live mode: the trigger runs on the host clock's grid of period ``1/fps`` -- trigger k
+  fires at ``t_trigger_ns = k * period_ns``, its ``seq`` is k, so every camera process on
+  the host gives the same exposure the same ``seq`` without talking to the others; scene
+  frame ``seq mod frames`` is published, ``t_host_ns`` is the host time once the image is
+  "received" (read). A grabber that falls behind skips triggers (counted as dropped), as
+  a real one loses frames;
+- replay mode: frames 0..N-1 in order with ``seq`` = frame and ``t_trigger_ns`` = frame x
+  period (deterministic), as fast as the bus takes them (lossless), then end_of_stream.
+
+Inputs:
+    mocap/<rig>/service/*/heartbeat   only while waiting for ``wait_for`` services
+Outputs:
+    mocap/<rig>/cam/<camera>/frame    camera_frame (encoding rgb8, image (H, W, 3) uint8)
+    mocap/<rig>/control/eos           end_of_stream after the last frame (replay mode)
+Settings ([services.<name>], module = "sim_grabber"):
+    dataset = ""            simulated dataset folder (required)
+    camera = ""             camera name in its calibration (required)
+    fps = 30.0              trigger rate, frames per second
+    max_frames = 0          replay: publish at most this many frames (0: all)
+    blank_images = false    publish mid-grey frames when the dataset has no images (for runs
+                            that only need the timing, e.g. with the sim detector)
+    wait_for = []           service sections whose "ready" heartbeat must be seen first
+    wait_timeout_s = 60.0   give up (exit code 1) if they are not all ready by then
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from appliance.bus import keys
+from appliance.errors import ConfigError, DataFormatError
+from appliance.geometry import CameraGroup
+from appliance.service.base import Service, main
+
+IMAGE_EXT = "jpg"  # appliance.sim.export.IMAGE_EXT (not imported: keeps this process light)
+
+
+class SimGrabber(Service):
+    """Publish one simulated camera's frames with trigger sequence numbers and timestamps."""
+
+    idle_wait_s = 0.001
+
+    def configure(self, s):
+        self.dataset_dir = Path(s.get("dataset", "", str))
+        self.camera = s.get("camera", "", str)
+        if not str(self.dataset_dir) or not self.camera:
+            raise ConfigError(f"[services.{self.section}] dataset and camera are required")
+        keys.check_name(self.camera, "camera")
+        self.fps = float(s.get("fps", 30.0, float))
+        if self.fps <= 0:
+            raise ConfigError(f"[services.{self.section}] fps = {self.fps}: must be > 0")
+        self.period_ns = int(round(1e9 / self.fps))
+        max_frames = s.get("max_frames", 0, int)
+        self.blank = s.get("blank_images", False, bool)
+        self.wait_for = set(s.get("wait_for", [], list))
+        self.wait_timeout_s = float(s.get("wait_timeout_s", 60.0, float))
+        cams = CameraGroup.load(self.dataset_dir / "calibration.json")
+        if self.camera not in cams.names:
+            raise ConfigError(f"[services.{self.section}] camera {self.camera!r} is not in "
+                              f"{self.dataset_dir / 'calibration.json'} (has {cams.names})")
+        cam = cams[cams.names.index(self.camera)]
+        self.size = (cam.height, cam.width)
+        info_path = self.dataset_dir / "scene.json"
+        try:
+            self.num_frames = int(json.loads(info_path.read_text())["frames"])
+        except (OSError, ValueError, KeyError) as exc:
+            raise DataFormatError(f"{info_path}: cannot read the frame count ({exc})") from exc
+        if max_frames:
+            self.num_frames = min(self.num_frames, max_frames)
+        self.image_dir = self.dataset_dir / "images" / self.camera
+        if not self.image_dir.is_dir() and not self.blank:
+            raise ConfigError(f"{self.image_dir}: no images (write them with `appliance sim --images`, "
+                              f"or set blank_images = true)")
+        self._ready: set[str] = set()
+        self._phase = "waiting"
+        self._published = 0
+        self._next_seq = 0
+        self._last_tick = None
+
+    def setup(self):
+        self.pub = self.publisher(keys.camera_frame(self.rig, self.camera), "camera_frame", use_shm=True)
+        self.pub_eos = self.publisher(keys.end_of_stream(self.rig), "end_of_stream", control=True)
+        if self.wait_for:
+            self.subscribe(keys.heartbeats(self.rig), "heartbeat", self._on_heartbeat, lossless=True)
+        self._wait_start = time.monotonic()
+
+    def _on_heartbeat(self, body, key):
+        if body["state"] in ("ready", "running"):
+            self._ready.add(body["service"])
+
+    def load_image(self, frame: int) -> np.ndarray:
+        """RGB (H, W, 3) uint8 of scene frame ``frame``."""
+        path = self.image_dir / f"{frame:06d}.{IMAGE_EXT}"
+        if not path.exists():
+            if self.blank:
+                return np.full(self.size + (3,), 128, np.uint8)
+            raise DataFormatError(f"{path}: frame image missing")
+        import cv2
+
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None or img.shape[:2] != self.size:
+            raise DataFormatError(f"{path}: unreadable or not {self.size[1]}x{self.size[0]}")
+        return np.ascontiguousarray(img[..., ::-1])
+
+    def _publish(self, seq: int, frame: int, t_trigger_ns: int) -> None:
+        t0 = time.perf_counter()
+        image = self.load_image(frame)
+        self.pub.put({"camera": self.camera, "seq": int(seq), "t_trigger_ns": int(t_trigger_ns),
+                      "t_host_ns": time.time_ns(), "encoding": "rgb8", "image": image})
+        self._published += 1
+        lat = time.perf_counter() - t0
+        self._lat_sum += lat
+        self._lat_n += 1
+        self._lat_max = max(self._lat_max, lat)
+
+    def tick(self) -> bool:
+        if self._phase == "waiting":
+            missing = self.wait_for - self._ready
+            if missing:
+                if time.monotonic() - self._wait_start > self.wait_timeout_s:
+                    self.log.error("services never became ready: %s", sorted(missing))
+                    self.stop(1)
+                return False
+            self._phase = "publishing"
+            return True
+        if self._phase != "publishing":
+            return False
+        if self.mode == "replay":
+            k = self._next_seq
+            self._publish(k, k, k * self.period_ns)
+            self._next_seq += 1
+            if self._next_seq >= self.num_frames:
+                self.pub_eos.put({"source": self.section, "stream": self.pub.key, "frames": self._published})
+                self.log.info("end of stream after %d frames", self._published)
+                self._phase = "done"
+            return True
+        now = time.time_ns()
+        tick = now // self.period_ns
+        if self._last_tick is not None and tick <= self._last_tick:
+            wait_s = ((self._last_tick + 1) * self.period_ns - now) / 1e9
+            if wait_s > 0:
+                time.sleep(min(wait_s, 0.05))
+            return True
+        if self._last_tick is not None and tick > self._last_tick + 1:
+            self.dropped += int(tick - self._last_tick - 1)
+        self._last_tick = tick
+        self._publish(tick, int(tick % self.num_frames), tick * self.period_ns)
+        return True
+
+
+if __name__ == "__main__":
+    sys.exit(main(SimGrabber))
