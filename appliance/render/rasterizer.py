@@ -30,6 +30,9 @@ import numba as nb
 import numpy as np
 from numba import njit, prange
 
+#: LLVM fast-math flags: everything but "no NaNs / no infs" (NaN and inf are real data here:
+#: invalid vertices, empty depth).
+_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 #: Rows per stripe of the parallel rasterizer's interleaved row partition.
 STRIPE_ROWS = 8
 #: Fixed world light direction (unit vector, pointing *towards* the light) and weights.
@@ -38,7 +41,7 @@ AMBIENT = 0.38
 DIFFUSE = 0.62
 
 
-@njit(cache=True, fastmath=True, parallel=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, parallel=True)
 def project_vertices(verts, R, t, fx, fy, cx, cy, skew, dist, r2_limit, uv_out, cam_out, ok_out):
     """Project (n, 3) world points (metres) with distortion.
 
@@ -74,7 +77,7 @@ def project_vertices(verts, R, t, fx, fy, cx, cy, skew, dist, r2_limit, uv_out, 
             ok_out[i] = False
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _distort_to_pixel(xc, yc, zc, fx, fy, cx, cy, skew, dist, r2_limit):
     x = xc / zc
     y = yc / zc
@@ -86,7 +89,7 @@ def _distort_to_pixel(xc, yc, zc, fx, fy, cx, cy, skew, dist, r2_limit):
     return fx * xd + skew * yd + cx, fy * yd + cy, r2 <= r2_limit
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def shade_vertices(verts, faces, colors, light, ambient, diffuse, out):
     """Lambert-shaded vertex colours (n, 3) float32 in [0, 255] for one mesh.
 
@@ -129,7 +132,7 @@ def shade_vertices(verts, faces, colors, light, ambient, diffuse, out):
             out[v, ch] = val if val < 255.0 else 255.0
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _emit(x0, y0, x1, y1, x2, y2, w0, w1, w2, width, height, coef, wout, bbox, k):
     """Store one screen triangle in slot ``k`` as barycentric plane equations.
 
@@ -173,7 +176,7 @@ def _emit(x0, y0, x1, y1, x2, y2, w0, w1, w2, width, height, coef, wout, bbox, k
     return True
 
 
-@njit(cache=True, fastmath=True, parallel=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, parallel=True)
 def setup_triangles(faces, face_cull, uv, cam, ok, near, width, height, fx, fy, cx, cy, skew, dist, r2_limit,
                     coef, wout, bbox, attr_out, ident_out, parent_out):
     """Build the screen triangles of all F faces into 2 F slots; returns the slot count.
@@ -272,7 +275,7 @@ def setup_triangles(faces, face_cull, uv, cam, ok, near, width, height, fx, fy, 
     return 2 * nf
 
 
-@njit(cache=True, fastmath=True, parallel=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, parallel=True)
 def rasterize(ntri, coef, wv, bbox, attr, ident, parent, near, nthreads, depth, face_id, bary):
     """Z-buffer the first ``ntri`` setup triangles into ``depth`` / ``face_id`` / ``bary``.
 
@@ -333,7 +336,7 @@ def rasterize(ntri, coef, wv, bbox, attr, ident, parent, near, nthreads, depth, 
                     y += (nthreads - 1) * STRIPE_ROWS
 
 
-@njit(cache=True, fastmath=True, parallel=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, parallel=True)
 def resolve_shaded(face_id, bary, faces, shaded, face_instance, rect, rgb, instance):
     """Write instance ids and interpolated shaded colours where a face was drawn.
 
@@ -358,7 +361,7 @@ def resolve_shaded(face_id, bary, faces, shaded, face_instance, rect, rgb, insta
                 rgb[y, x, ch] = np.uint8(val)
 
 
-@njit(cache=True, fastmath=True, parallel=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, parallel=True)
 def resolve_instance(face_id, face_instance, rect, instance):
     """Write instance ids where a face was drawn (no shading), inside ``rect``."""
     for y in prange(rect[2], rect[3] + 1):
@@ -368,7 +371,7 @@ def resolve_instance(face_id, face_instance, rect, instance):
                 instance[y, x] = face_instance[f]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def covered_rect(ntri, bbox):
     """Union (x_lo, x_hi, y_lo, y_hi) of the non-empty slots' boxes; x_lo > x_hi if none."""
     x_lo, x_hi, y_lo, y_hi = 1 << 30, -1, 1 << 30, -1
@@ -387,7 +390,7 @@ def covered_rect(ntri, bbox):
     return out
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def signed_volume(verts, faces):
     """Signed volume (m^3) enclosed by a mesh; positive for outward winding."""
     vol = 0.0
@@ -400,7 +403,7 @@ def signed_volume(verts, faces):
     return vol / 6.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def is_closed_oriented(faces, num_vertices):
     """True if every directed edge occurs exactly once and so does its reverse.
 

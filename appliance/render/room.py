@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from appliance.render.rasterizer import AMBIENT, DIFFUSE, LIGHT_DIRECTION
+from appliance.render.rasterizer import _FAST, AMBIENT, DIFFUSE, LIGHT_DIRECTION
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class Room:
         return dims, floor, walls, bg
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _plane_hit(cz, dz, level):
     """Ray parameter where c + s d crosses coordinate ``level`` (inf if none ahead)."""
     if dz == 0.0:
@@ -66,7 +66,7 @@ def _plane_hit(cz, dz, level):
     return s if s > 1e-9 else np.inf
 
 
-@njit(cache=True, fastmath=True, parallel=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, parallel=True)
 def shade_room(width, height, K, dist, R, center, dims, floor_colors, wall_colors, background,
                light, ambient, diffuse, rgb, depth):
     """Fill ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) float32 (camera z, metres) with the room."""
