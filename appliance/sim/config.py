@@ -36,8 +36,6 @@ class VisibilitySimConfig:
     #: ... or the pixel shows the point's own person no nearer than its depth minus this
     #: (metres): joints lie inside their own body, but a hand behind its own torso is hidden.
     self_occlusion_m: float = 0.15
-    #: Pixels outside the image by more than this margin are not detected at all.
-    image_margin_px: float = 0.0
 
 
 @dataclass
@@ -134,11 +132,15 @@ class FaceSimConfig:
     min_facing_cos: float = 0.0
     #: ... and at least this fraction of the 68 landmarks is visible.
     min_visible_fraction: float = 0.4
+    #: Probability that a detectable face is missed.
     miss_rate: float = 0.03
+    #: Landmark noise (std, px) near the camera, its growth per metre beyond the reference
+    #: depth, and its multiplier for hidden landmarks (as for the body).
     noise_px: float = 1.0
     noise_per_metre: float = 0.25
     noise_ref_depth_m: float = 2.0
     occluded_noise_scale: float = 4.0
+    #: Landmark score ranges of visible and hidden landmarks.
     visible_score: tuple[float, float] = (0.7, 0.95)
     occluded_score: tuple[float, float] = (0.1, 0.4)
     #: Box margin around the landmarks, fraction of the box size.
