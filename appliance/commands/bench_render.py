@@ -37,6 +37,8 @@ def register(sub, groups) -> None:
     p.add_argument("--cameras", type=int, default=6, help="rig cameras cycled through (default 6)")
     p.add_argument("--threads", type=int, default=None, help="numba threads (default: all cores)")
     p.add_argument("--no-room", action="store_true", help="render without the room")
+    p.add_argument("--reuse-outputs", action="store_true",
+                   help="render into renderer-owned buffers (Renderer(reuse_outputs=True))")
     p.set_defaults(func=run)
 
 
@@ -67,7 +69,8 @@ def run(args) -> int:
     if args.cameras < 1:
         raise ConfigError(f"bench render: --cameras must be >= 1, got {args.cameras}")
     try:
-        renderer = Renderer(args.size, args.size, room=not args.no_room, threads=args.threads)
+        renderer = Renderer(args.size, args.size, room=not args.no_room, threads=args.threads,
+                            reuse_outputs=args.reuse_outputs)
     except ValueError as exc:
         raise ConfigError(f"bench render: {exc}") from exc
     cams = make_rig(num_cameras=args.cameras, width=args.size, height=args.size, seed=0)
@@ -106,6 +109,7 @@ def run(args) -> int:
         "views": args.views,
         "threads": renderer.threads if renderer.threads is not None else _numba_threads(),
         "room": not args.no_room,
+        "reuse_outputs": bool(args.reuse_outputs),
     }
     print_figures(figures, args.json, title="bench render (CPU numba rasterizer)")
     return 0

@@ -67,6 +67,9 @@ class Renderer:
             Open or inconsistently wound meshes are always drawn two-sided.
         threads: numba threads for the parallel kernels (None: numba's setting, i.e. all
             cores). Results do not depend on it; on a loaded machine 1 can be faster.
+        reuse_outputs: return views of renderer-owned output buffers instead of fresh
+            arrays (saves allocating ~9 MB per 1024^2 view); each call then overwrites the
+            previous call's result, so copy what you keep.
 
     The scratch buffers (face ids, barycentrics, per-vertex and per-triangle arrays) are
     kept between calls; each call returns fresh output arrays. The room image and depth
@@ -75,7 +78,7 @@ class Renderer:
     """
 
     def __init__(self, width: int, height: int, room: bool | Room | None = True, near: float = DEFAULT_NEAR,
-                 cull_backfaces: bool = True, threads: int | None = None):
+                 cull_backfaces: bool = True, threads: int | None = None, reuse_outputs: bool = False):
         if int(width) != width or int(height) != height or width < 1 or height < 1:
             raise ValueError(f"Renderer: width and height must be positive integers, got {width!r} x {height!r}")
         if not near > 0:
@@ -90,6 +93,8 @@ class Renderer:
             raise ValueError(f"Renderer: threads must be in [1, {numba.config.NUMBA_NUM_THREADS}], got {threads!r}")
         self.threads = None if threads is None else int(threads)
         self.cull_backfaces = bool(cull_backfaces)
+        self.reuse_outputs = bool(reuse_outputs)
+        self._outputs: tuple | None = None
         self._closed_cache: dict = {}
         self._face_id = np.full((self.height, self.width), -1, np.int32)  # kept all -1 between renders
         self._bary = np.empty((self.height, self.width, 2), np.float32)
@@ -106,6 +111,19 @@ class Renderer:
     def render_instance_depth(self, camera: Camera, meshes: list[Mesh]) -> RenderResult:
         """Instance mask and depth only (no shading): the fast path for feedback/visibility."""
         return self._render(camera, meshes, shaded=False)
+
+    def render_views(self, cameras, meshes: list[Mesh], shaded: bool = True) -> list[RenderResult]:
+        """Render the same meshes into every camera (e.g. a CameraGroup), in camera order.
+
+        With ``reuse_outputs`` the results would alias each other, so this always returns
+        fresh arrays.
+        """
+        reuse, self.reuse_outputs = self.reuse_outputs, False
+        try:
+            draw = self.render if shaded else self.render_instance_depth
+            return [draw(cam, meshes) for cam in cameras]
+        finally:
+            self.reuse_outputs = reuse
 
     def clear_cache(self) -> None:
         self._room_cache.clear()
@@ -193,14 +211,26 @@ class Renderer:
 
     def _render_impl(self, camera: Camera, meshes: list[Mesh], shaded: bool) -> RenderResult:
         H, W = self.height, self.width
-        instance = np.full((H, W), -1, np.int16)
+        if self.reuse_outputs:
+            if self._outputs is None:
+                self._outputs = (np.empty((H, W, 3), np.uint8), np.empty((H, W), np.int16),
+                                 np.empty((H, W), np.float32))
+            rgb, instance, depth = self._outputs
+            rgb = rgb if shaded else None
+        else:
+            rgb = np.empty((H, W, 3), np.uint8) if shaded else None
+            instance = np.empty((H, W), np.int16)
+            depth = np.empty((H, W), np.float32)
+        instance.fill(-1)
         if self.room is not None:
             room_rgb, room_depth = self._room_images(camera)
-            depth = room_depth.copy()
-            rgb = room_rgb.copy() if shaded else None
+            np.copyto(depth, room_depth)
+            if shaded:
+                np.copyto(rgb, room_rgb)
         else:
-            depth = np.full((H, W), np.inf, np.float32)
-            rgb = np.zeros((H, W, 3), np.uint8) if shaded else None
+            depth.fill(np.inf)
+            if shaded:
+                rgb.fill(0)
         meshes = [m for m in meshes if m.num_faces > 0]
         if not meshes:
             return RenderResult(rgb=rgb, instance=instance, depth=depth)
