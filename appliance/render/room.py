@@ -83,13 +83,18 @@ def shade_room(width, height, K, dist, R, center, dims, floor_colors, wall_color
             x = xd
             y = yd
             if has_dist:
-                for _ in range(10):
+                for _ in range(20):
                     r2 = x * x + y * y
                     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
                     dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
                     dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-                    x = (xd - dx) / radial
-                    y = (yd - dy) / radial
+                    x_new = (xd - dx) / radial
+                    y_new = (yd - dy) / radial
+                    step = abs(x_new - x) + abs(y_new - y)
+                    x = x_new
+                    y = y_new
+                    if step < 1e-12:
+                        break
             # world direction with camera-z component 1: d = R^T (x, y, 1); s is then camera z
             dwx = R[0, 0] * x + R[1, 0] * y + R[2, 0]
             dwy = R[0, 1] * x + R[1, 1] * y + R[2, 1]
