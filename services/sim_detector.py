@@ -218,9 +218,11 @@ class SimDetector(Service):
         return False
 
     def on_streams_ended(self) -> None:
+        """Everything answered: announce the end of the hand stream and idle (like a source, the
+        detector is stopped by the supervisor once the sinks are done)."""
         if self.hand_mode == "skeletons":
             self.pub_eos.put({"source": self.section, "stream": self.pub_hand.key, "frames": self.n_hand})
-        self.stop(0)
+            self.log.info("end of the hand stream after %d answers", self.n_hand)
 
 
 if __name__ == "__main__":

@@ -92,3 +92,57 @@ def run_sim(args) -> int:
     figures["seconds_total"] = round(time.perf_counter() - t0, 3)
     print_figures(figures, args.json, title=f"appliance sim: {args.scene} -> {args.out}")
     return 0
+
+
+# -- the simulated studio as a service pipeline ------------------------------------------------
+
+def sim_pipeline_config(dataset: str, out_jsonl: str, mode: str = "replay", fps: float = 30.0,
+                        rig: str = "studio", endpoint: str | None = None, hand_rois: str = "skeletons",
+                        blank_images: bool = False, max_frames: int = 0) -> dict:
+    """Config of the simulated studio: router, one sim_grabber per camera, sim_detector,
+    association, recorder (skeletons -> ``out_jsonl``). ``mode`` = "replay" (lossless, ends with
+    the stream; run with Supervisor.run_replay) or "live" (``appliance up``)."""
+    from pathlib import Path
+
+    from appliance.bus.session import free_local_port
+    from appliance.geometry import CameraGroup
+
+    names = CameraGroup.load(Path(dataset) / "calibration.json").names
+    grabbers = [f"grabber_{n}" for n in names]
+    services: dict = {"router": {"module": "router"}}
+    wait_for = ["sim_detector", "association", "recorder"]
+    for n, g in zip(names, grabbers):
+        services[g] = {"module": "sim_grabber", "dataset": str(dataset), "camera": n, "fps": float(fps),
+                       "blank_images": bool(blank_images), "max_frames": int(max_frames)}
+        if mode == "replay":
+            services[g]["wait_for"] = wait_for
+    services["sim_detector"] = {"dataset": str(dataset), "grabbers": grabbers, "hand_rois": hand_rois,
+                                "queue_size": 4}
+    services["association"] = {}
+    services["recorder"] = {"out": str(out_jsonl)}
+    if mode == "replay":
+        services["recorder"].update({"eos_from": ["association"], "sink": True})
+    return {
+        "mode": mode,
+        "bus": {"rig": rig, "endpoint": endpoint or f"tcp/127.0.0.1:{free_local_port()}", "shm": True},
+        "supervisor": {"status": mode == "live"},
+        "services": services,
+    }
+
+
+def run_sim_replay(dataset: str, out_jsonl: str, timeout_s: float = 600.0, **kwargs) -> int:
+    """Run the simulated studio losslessly over a dataset; returns the supervisor's exit code."""
+    import json as _json
+    from pathlib import Path
+
+    from appliance.service.supervisor import Supervisor
+
+    out = Path(out_jsonl)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cfg = sim_pipeline_config(dataset, str(out), mode="replay", **kwargs)
+    cfg_path = out.with_name(out.name + ".sim-config.json")
+    cfg_path.write_text(_json.dumps(cfg, indent=2))
+    try:
+        return Supervisor(cfg, cfg_path, replay=True).run_replay(timeout_s)
+    finally:
+        cfg_path.unlink(missing_ok=True)

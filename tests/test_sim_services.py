@@ -1,0 +1,112 @@
+"""Sim services: grabber frames, detector answers (schemas, reproducibility), and the whole
+simulated studio pipeline run losslessly (grabbers -> sim detector -> association -> recorder)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from appliance.bus.codec import decode, encode
+from appliance.sim.config import SimConfig
+from appliance.sim.export import export_sequence, load_sim_dataset
+from appliance.sim.rig import make_rig
+from test_sim_standin import StandInSequence, standin_gt_shelf
+
+T = 4
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("simds")
+    seq = StandInSequence([(-0.45, 0.0), (0.4, 0.25)], T=T, ids=[3, 7])
+    rig = make_rig(num_cameras=3, width=200, height=160, seed=4)
+    export_sequence(seq, rig, root, SimConfig(), seed=5, images=True, gt_frame=standin_gt_shelf)
+    return root, seq, rig
+
+
+class _Capture:
+    """Stands in for a Publisher: validates like the real one (encode) and keeps the bodies."""
+
+    def __init__(self, type_name):
+        self.type_name, self.bodies, self.key = type_name, [], f"test/{type_name}"
+
+    def put(self, body):
+        self.bodies.append(decode(encode(self.type_name, body), self.type_name))
+
+
+def _config(root, **detector):
+    return {"mode": "replay", "services": {
+        "sim_detector": {"dataset": str(root), "grabbers": ["g0", "g1", "g2"], **detector},
+        "g0": {"module": "sim_grabber", "dataset": str(root), "camera": "0"}}}
+
+
+def test_grabber_frames_are_camera_frame_messages(dataset):
+    from services.sim_grabber import SimGrabber
+
+    root, _, rig = dataset
+    g = SimGrabber(_config(root), "g0")
+    g.pub = _Capture("camera_frame")
+    g._publish(2, 2, 2 * g.period_ns)
+    body = g.pub.bodies[0]
+    assert body["camera"] == "0" and body["seq"] == 2 and body["encoding"] == "rgb8"
+    assert body["t_trigger_ns"] == 2 * round(1e9 / 30.0)
+    assert body["image"].shape == (160, 200, 3)
+    assert body["image"].std() > 5  # a rendered scene, not a blank frame
+
+
+def test_detector_answers_like_the_dataset(dataset):
+    from services.sim_detector import SimDetector
+
+    root, seq, rig = dataset
+    det = SimDetector(_config(root), "sim_detector")
+    det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
+        _Capture("hand_detections")
+    data = load_sim_dataset(root)
+    for seq_no in range(T):
+        for cam in rig:
+            det._on_frame({"camera": cam.name, "seq": seq_no, "t_trigger_ns": 1000 * seq_no}, "k")
+    assert [b["seq"] for b in det.pub_body.bodies] == list(range(T))
+    for t, b in enumerate(det.pub_body.bodies):
+        for v in range(len(rig)):
+            for j in range(25):
+                np.testing.assert_array_equal(b["views"][v]["joints"][j], data.body[t][v].joints[j])
+    assert len(det.pub_face.bodies) == T
+    # skeletons at the ground truth: the answers reproduce the dataset's ground-truth-RoI hands
+    for t in range(T):
+        people = [{"id": int(pid), "joints": np.c_[seq.joints_body25[t, p], np.ones(25)]}
+                  for p, pid in enumerate(seq.person_ids)]
+        det._on_skeletons({"frame": t, "timestamp_ns": 1000 * t, "people": people}, "k")
+    assert len(det.pub_hand.bodies) == T
+    n_boxes = 0
+    for t, body in enumerate(det.pub_hand.bodies):
+        for v, view in enumerate(body["views"]):
+            want = [(r["person"], r["side"], h) for r in data.hands[t][v]["rois"] for h in r["hands"]]
+            assert len(view["hands"]) == len(want)
+            for got, (pid, side, h) in zip(view["hands"], want):
+                assert got["roi"]["person"] == pid and got["roi"]["side"] == side
+                np.testing.assert_allclose(got["box"], h["box"], atol=0.006)
+                np.testing.assert_allclose(got["keypoints"], h["keypoints"], atol=6e-4)
+                np.testing.assert_allclose(got["pose"]["joints_2d"], h["joints_2d"], atol=6e-4)
+                n_boxes += 1
+    assert n_boxes > 0
+
+
+def test_simulated_studio_pipeline_tracks_the_people(dataset, tmp_path):
+    from appliance.commands.sim import run_sim_replay
+
+    root, seq, _ = dataset
+    out = tmp_path / "skeletons.jsonl"
+    assert run_sim_replay(str(root), str(out), timeout_s=300) == 0
+    lines = out.read_text().splitlines()
+    records = [json.loads(line) for line in lines[1:]]
+    assert [r["frame"] for r in records] == list(range(T))
+    # people are tracked by the last frame, each near a true pelvis (tiny 200 x 160 views)
+    last = records[-1]["people"]
+    assert 1 <= len(last) <= 2
+    truth = seq.joints_body25[T - 1, :, 8]
+    for person in last:
+        mid_hip = person["joints"][8]
+        assert mid_hip is not None
+        assert np.min(np.linalg.norm(truth - np.array(mid_hip[:3]), axis=1)) < 0.1
