@@ -225,3 +225,18 @@ def dominant_bone(model: AnnyBodyModel) -> np.ndarray:
 
 
 DEFAULT_PHENOTYPE = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
+
+
+@torch.no_grad()
+def rest_heights(model: AnnyBodyModel, phenotypes: torch.Tensor) -> torch.Tensor:
+    """(P,) standing height (top of head to sole, metres) of the rest meshes of (P, 6)
+    phenotypes, without building their rig (cheap; used to calibrate the height parameter)."""
+    m = model._anny
+    phen = torch.as_tensor(phenotypes, dtype=DTYPE).reshape(-1, len(model.phenotype_labels))
+    coeffs = m._get_phenotype_blendshape_coefficients(
+        phen,
+        torch.zeros((phen.shape[0], len(m.local_change_labels)), dtype=DTYPE),
+        torch.zeros((phen.shape[0], len(model.expression_labels)), dtype=DTYPE),
+    )
+    z = m.get_rest_vertices(coeffs)[..., 2]
+    return z.amax(dim=1) - z.amin(dim=1)

@@ -52,11 +52,12 @@ class LandmarkRegressor:
         point index of each row of ``points`` when only a subset of the points was posed."""
         idx = self.indices
         if point_ids is not None:
-            lookup = {int(p): i for i, p in enumerate(point_ids)}
-            try:
-                idx = np.vectorize(lambda p: lookup[int(p)])(np.where(self.weights > 0, idx, point_ids[0]))
-            except KeyError as err:
-                raise ValueError(f"point {err} needed by a landmark was not posed") from None
+            point_ids = np.asarray(point_ids, dtype=np.int64)
+            lookup = np.full(int(max(point_ids.max(), idx.max())) + 1, -1, dtype=np.int64)
+            lookup[point_ids] = np.arange(len(point_ids))
+            idx = np.where(self.weights > 0, lookup[idx], 0)
+            if (idx < 0).any():
+                raise ValueError("a point needed by a landmark was not posed")
         gathered = points[..., idx, :]  # (..., K, S, 3)
         return np.einsum("...ksd,ks->...kd", gathered, self.weights).astype(np.float32)
 
