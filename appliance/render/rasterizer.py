@@ -275,6 +275,27 @@ def setup_triangles(faces, face_cull, uv, cam, ok, near, width, height, fx, fy, 
     return 2 * nf
 
 
+#: Edge-function tolerance: pixel centres this close outside an edge count as inside,
+#: so shared edges leave no cracks.
+EDGE_EPS = 1e-7
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
+def _edge_span(A, inv_A, r, xs, xe):
+    """Clip the span [xs, xe] (floats) to ``A x + r >= 0`` (``inv_A`` = 1 / A); returns (xs, xe)."""
+    if A > 0.0:
+        bound = np.ceil(-r * inv_A)
+        if bound > xs:
+            xs = bound
+    elif A < 0.0:
+        bound = np.floor(-r * inv_A)
+        if bound < xe:
+            xe = bound
+    elif r < 0.0:
+        xe = xs - 1.0
+    return xs, xe
+
+
 @njit(cache=True, error_model="numpy", fastmath=_FAST, parallel=True)
 def rasterize(ntri, coef, wv, bbox, attr, ident, parent, near, nthreads, depth, face_id, bary):
     """Z-buffer the first ``ntri`` setup triangles into ``depth`` / ``face_id`` / ``bary``.
@@ -306,15 +327,26 @@ def rasterize(ntri, coef, wv, bbox, attr, ident, parent, near, nthreads, depth, 
             A1, B1, C1 = coef[tr, 3], coef[tr, 4], coef[tr, 5]
             A2, B2, C2 = coef[tr, 6], coef[tr, 7], coef[tr, 8]
             w0, w1, w2 = wv[tr, 0], wv[tr, 1], wv[tr, 2]
+            iA0 = 1.0 / A0 if A0 != 0.0 else 0.0
+            iA1 = 1.0 / A1 if A1 != 0.0 else 0.0
+            iA2 = 1.0 / A2 if A2 != 0.0 else 0.0
             is_ident = ident[tr]
             f = parent[tr]
             while y <= y_hi:
-                for x in range(x_lo, x_hi + 1):
-                    l0 = A0 * x + B0 * y + C0
-                    l1 = A1 * x + B1 * y + C1
-                    l2 = A2 * x + B2 * y + C2
-                    if l0 < -1e-7 or l1 < -1e-7 or l2 < -1e-7:
-                        continue
+                # the row's covered span, solved from the three edge functions (no per-pixel
+                # inside test): l_i(x) = A_i x + r_i >= -EDGE_EPS
+                r0 = B0 * y + C0
+                r1 = B1 * y + C1
+                r2 = B2 * y + C2
+                xs = float(x_lo)
+                xe = float(x_hi)
+                xs, xe = _edge_span(A0, iA0, r0 + EDGE_EPS, xs, xe)
+                xs, xe = _edge_span(A1, iA1, r1 + EDGE_EPS, xs, xe)
+                xs, xe = _edge_span(A2, iA2, r2 + EDGE_EPS, xs, xe)
+                for x in range(int(xs), int(xe) + 1):
+                    l0 = A0 * x + r0
+                    l1 = A1 * x + r1
+                    l2 = A2 * x + r2
                     w = l0 * w0 + l1 * w1 + l2 * w2
                     if not (w > 0.0):
                         continue
