@@ -72,9 +72,9 @@ class Renderer:
             previous call's result, so copy what you keep.
 
     The scratch buffers (face ids, barycentrics, per-vertex and per-triangle arrays) are
-    kept between calls; each call returns fresh output arrays. The room image and depth
-    are cached per camera (keyed by its calibration), so a fixed rig pays for the room
-    once per camera.
+    kept between calls; each call returns fresh output arrays unless ``reuse_outputs``.
+    The room image and depth are cached per camera (keyed by its calibration), so a fixed
+    rig pays for the room once per camera. A Renderer is not thread-safe: use one per thread.
     """
 
     def __init__(self, width: int, height: int, room: bool | Room | None = True, near: float = DEFAULT_NEAR,
@@ -88,6 +88,8 @@ class Renderer:
         self.near = float(near)
         if room is True:
             room = Room()
+        if room is not None and room is not False and not isinstance(room, Room):
+            raise TypeError(f"Renderer: room must be True, False, None or a Room, got {type(room).__name__}")
         self.room: Room | None = room or None
         if threads is not None and not 1 <= int(threads) <= numba.config.NUMBA_NUM_THREADS:
             raise ValueError(f"Renderer: threads must be in [1, {numba.config.NUMBA_NUM_THREADS}], got {threads!r}")
