@@ -35,7 +35,7 @@ def register(sub, groups) -> None:
     p.add_argument("--size", type=int, default=1024, help="image width = height in pixels (default 1024)")
     p.add_argument("--people", type=int, default=2, help="people in the scene (default 2)")
     p.add_argument("--cameras", type=int, default=6, help="rig cameras cycled through (default 6)")
-    p.add_argument("--threads", type=int, default=None, help="numba threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=1, help="numba threads (default 1, the Renderer default; 0: all cores)")
     p.add_argument("--no-room", action="store_true", help="render without the room")
     p.add_argument("--reuse-outputs", action="store_true",
                    help="render into renderer-owned buffers (Renderer(reuse_outputs=True))")
@@ -69,7 +69,7 @@ def run(args) -> int:
     if args.cameras < 1:
         raise ConfigError(f"bench render: --cameras must be >= 1, got {args.cameras}")
     try:
-        renderer = Renderer(args.size, args.size, room=not args.no_room, threads=args.threads,
+        renderer = Renderer(args.size, args.size, room=not args.no_room, threads=args.threads or None,
                             reuse_outputs=args.reuse_outputs)
     except ValueError as exc:
         raise ConfigError(f"bench render: {exc}") from exc

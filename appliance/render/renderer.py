@@ -65,8 +65,10 @@ class Renderer:
         cull_backfaces: skip back-facing triangles of meshes that are closed and
             consistently wound (checked once per faces array); identical images, less work.
             Open or inconsistently wound meshes are always drawn two-sided.
-        threads: numba threads for the parallel kernels (None: numba's setting, i.e. all
-            cores). Results do not depend on it; on a loaded machine 1 can be faster.
+        threads: numba threads for the parallel kernels (default 1; None: numba's setting,
+            i.e. all cores). Results do not depend on it. One thread is the default because
+            the renderer shares the machine with the other services: on the 2-core dev box
+            under load, 2 threads were 2-3x *slower* (OpenMP threads waiting on each other).
         reuse_outputs: return views of renderer-owned output buffers instead of fresh
             arrays (saves allocating ~9 MB per 1024^2 view); each call then overwrites the
             previous call's result, so copy what you keep.
@@ -78,7 +80,7 @@ class Renderer:
     """
 
     def __init__(self, width: int, height: int, room: bool | Room | None = True, near: float = DEFAULT_NEAR,
-                 cull_backfaces: bool = True, threads: int | None = None, reuse_outputs: bool = False):
+                 cull_backfaces: bool = True, threads: int | None = 1, reuse_outputs: bool = False):
         if int(width) != width or int(height) != height or width < 1 or height < 1:
             raise ValueError(f"Renderer: width and height must be positive integers, got {width!r} x {height!r}")
         if not near > 0:
