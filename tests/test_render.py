@@ -5,6 +5,7 @@ References are computed independently of the rasterizer: per-pixel viewing rays 
 boxes and planes.
 """
 
+import numba
 import numpy as np
 import pytest
 
@@ -241,7 +242,7 @@ def test_culling_and_thread_count_do_not_change_the_image(rigs):
               synthetic_person((0.6, 0.4), yaw=1.0, instance=1, detail=0.4, shirt=(200, 40, 40))]
     ref = Renderer(SIZE, SIZE, cull_backfaces=False, threads=1).render(cam, people)
     for kwargs in ({"cull_backfaces": True, "threads": 1}, {"cull_backfaces": True, "threads": None},
-                   {"cull_backfaces": False, "threads": 2}):
+                   {"cull_backfaces": False, "threads": numba.config.NUMBA_NUM_THREADS}):
         res = Renderer(SIZE, SIZE, **kwargs).render(cam, people)
         assert np.array_equal(res.instance, ref.instance)
         assert np.array_equal(res.depth, ref.depth)
