@@ -30,6 +30,10 @@ class VisibilitySimConfig:
 
     #: Render the instance/depth buffer at this fraction of the camera resolution (speed).
     depth_scale: float = 0.25
+    #: Render a vertex-clustered copy of each body with cubes of this size (metres) for the
+    #: visibility buffer (0: the full mesh). 0.02 m keeps limbs and the hand's shape at a
+    #: fraction of the triangles.
+    mesh_cell_m: float = 0.02
     #: A point counts as visible when the depth buffer at its (nearest, reduced-resolution)
     #: pixel is no nearer than the point's depth minus this tolerance (metres) ...
     depth_tolerance_m: float = 0.06

@@ -342,6 +342,32 @@ def head_facing(joints_body25: np.ndarray) -> np.ndarray:
     return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
 
 
+def cluster_decimation(vertices: np.ndarray, faces: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex-clustering decimation of a mesh, for fast visibility renders.
+
+    Vertices (V, 3) metres are binned into cubes of ``cell_m``; each cube is represented by
+    its first vertex (an actual mesh vertex, so a posed mesh's vertices can be reused), and
+    faces are re-indexed to the representatives, dropping the collapsed ones.
+
+    Returns:
+        (R,) int64 indices of the kept vertices, (F', 3) int32 faces indexing into them.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    cells = np.floor((v - v.min(0)) / cell_m).astype(np.int64)
+    _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    order = np.argsort(first, kind="stable")            # keep representatives in vertex order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    keep = first[order]
+    f = rank[inverse[np.asarray(faces, dtype=np.int64)]]
+    ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    f = f[ok]
+    # drop duplicate triangles (same vertex set)
+    _, uniq = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    return keep.astype(np.int64), np.ascontiguousarray(f[np.sort(uniq)], dtype=np.int32)
+
+
 @dataclass
 class FrameVisibility:
     """Depth-buffer visibility of one frame, per view, for the people present.
@@ -398,6 +424,7 @@ class FrameSimulator:
         self.vis_cameras = [scaled_camera(c, scale) for c in self.cameras]
         self._renderers: dict[tuple[int, int], object] = {}
         self._Renderer = _renderer_mod.Renderer
+        self._decimated = None   # (kept vertex ids, faces) of the visibility mesh
 
     def _renderer(self, cam: Camera):
         key = (cam.width, cam.height)
@@ -417,8 +444,16 @@ class FrameSimulator:
         face = np.zeros((V, P, 68), bool)
         if P == 0:
             return FrameVisibility(body, hands, face)
-        verts = seq.vertices(t)
-        meshes = [Mesh(verts[p], seq.faces, seq.vertex_colors[p], instance=k) for k, p in enumerate(idx)]
+        verts = self._frame_vertices(seq, t)
+        cell = float(self.cfg.visibility.mesh_cell_m)
+        if cell > 0:
+            if self._decimated is None:   # from frame 0, person 0: independent of the frame order
+                self._decimated = cluster_decimation(self._frame_vertices(seq, 0)[0], seq.faces, cell)
+            keep, faces = self._decimated
+            grey = np.full((len(keep), 3), 128, np.uint8)
+            meshes = [Mesh(verts[p][keep], faces, grey, instance=k) for k, p in enumerate(idx)]
+        else:
+            meshes = [Mesh(verts[p], seq.faces, seq.vertex_colors[p], instance=k) for k, p in enumerate(idx)]
         pts_body = np.asarray(seq.joints_body25[t])[idx].reshape(-1, 3)
         pts_hand = np.asarray(seq.hands[t])[idx].reshape(-1, 3)
         pts_face = np.asarray(seq.face68[t])[idx].reshape(-1, 3)
@@ -433,6 +468,17 @@ class FrameSimulator:
             hands[v] = vis[nb_:nb_ + nh_].reshape(P, 2, 21)
             face[v] = vis[nb_ + nh_:].reshape(P, 68)
         return FrameVisibility(body, hands, face)
+
+    def _frame_vertices(self, seq, t: int) -> np.ndarray:
+        """Posed vertices of frame ``t``, skinned in batches of frames when the sequence allows."""
+        batch = getattr(seq, "vertices_range", None)
+        if batch is None:
+            return seq.vertices(t)
+        cache = getattr(self, "_vert_batch", None)
+        if cache is None or not cache[0] <= t < cache[0] + len(cache[1]):
+            t1 = min(t + 16, int(np.asarray(seq.present).shape[0]))
+            self._vert_batch = cache = (t, seq.vertices_range(t, t1))
+        return cache[1][t - cache[0]]
 
     def hand_rois(self, view: int, joints_body25: np.ndarray, person_ids: np.ndarray) -> list:
         """Coarse hand RoIs of one view from (ground-truth or tracked) BODY25 skeletons."""
