@@ -6,7 +6,8 @@ from appliance.cli import main
 
 
 def test_bench_render_json_last_line(capsys):
-    rc = main(["bench", "render", "--json", "--views", "2", "--size", "64", "--people", "1", "--cameras", "2"])
+    rc = main(["bench", "render", "--json", "--views", "2", "--size", "64", "--people", "1", "--cameras", "2",
+               "--mesh", "synthetic"])
     assert rc == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     figures = json.loads(last)

@@ -1,11 +1,19 @@
 """``appliance bench render``: CPU renderer throughput on the synthetic studio rig.
 
-Renders two (``--people``) human-sized meshes of body-model size (~14k vertices / ~28k
-triangles each, :func:`appliance.render.primitives.synthetic_person`) plus the room into
-the views of the default synthetic rig (:func:`appliance.sim.rig.make_rig`, 6 cameras,
+Renders two (``--people``) people plus the room into the views of the default synthetic rig (:func:`appliance.sim.rig.make_rig`, 6 cameras,
 distortion on) and reports the steady-state speed: warm-up renders every camera once
 (numba compilation is loaded from cache, the per-camera room image is built), then
-``--views`` timed renders cycle through the cameras. Figures:
+``--views`` timed renders cycle through the cameras. People (``--mesh``):
+
+- ``scene``: the anny people of :func:`appliance.sim.scenes.build_scene` (``studio`` for 2
+  people, ``solo`` for 1, ``crowd`` for >= 5; 13718 vertices / 27420 triangles each), the
+  first ``--frames`` frames cycled through;
+- ``synthetic``: ellipsoid stand-ins of the same size
+  (:func:`appliance.render.primitives.synthetic_person`, ~14k vertices / ~28k triangles);
+- ``auto`` (default): ``scene`` when anny's model cache is built and the people count has
+  a scene, else ``synthetic`` (building anny the first time takes minutes and ~1.8 GB).
+
+Figures:
 
 - ``views_per_second``: timed views / total wall time of the timed renders (RGB + mask + depth).
 - ``ms_per_view_median``: median wall time of one full render, milliseconds.
@@ -37,6 +45,9 @@ def register(sub, groups) -> None:
     p.add_argument("--cameras", type=int, default=6, help="rig cameras cycled through (default 6)")
     p.add_argument("--threads", type=int, default=1, help="numba threads (default 1, the Renderer default; 0: all cores)")
     p.add_argument("--no-room", action="store_true", help="render without the room")
+    p.add_argument("--mesh", choices=("auto", "scene", "synthetic"), default="auto",
+                   help="people: anny scene or ellipsoid stand-ins (default auto)")
+    p.add_argument("--frames", type=int, default=4, help="scene frames cycled through (default 4)")
     p.add_argument("--reuse-outputs", action="store_true",
                    help="render into renderer-owned buffers (Renderer(reuse_outputs=True))")
     p.set_defaults(func=run)
@@ -56,6 +67,43 @@ def bench_meshes(people: int):
     return meshes
 
 
+def _scene_name(people: int) -> str | None:
+    if people == 1:
+        return "solo"
+    if people == 2:
+        return "studio"
+    if people >= 5:
+        return "crowd"
+    return None
+
+
+def _anny_cache_ready() -> bool:
+    try:
+        from appliance.bodymodels.anny_model import anny_cache_dir
+        import appliance.sim.scenes  # noqa: F401
+    except Exception:  # noqa: BLE001 - any import problem means: no scene
+        return False
+    cache = anny_cache_dir()
+    return cache.is_dir() and any(cache.iterdir())
+
+
+def scene_frames(people: int, frames: int):
+    """Per frame, the people of the matching anny scene as :class:`appliance.render.Mesh` lists."""
+    from appliance.render import Mesh
+    from appliance.sim.scenes import build_scene
+
+    name = _scene_name(people)
+    if name is None:
+        raise ConfigError(f"bench render: no scene has {people} people (scenes: 1, 2 or >= 5); use --mesh synthetic")
+    seq = build_scene(name, num_frames=frames, seed=0, num_people=people)
+    out = []
+    for t in range(frames):
+        verts = seq.vertices(t)
+        out.append([Mesh(verts[p], seq.faces, seq.vertex_colors[p], instance=p)
+                    for p in range(people) if seq.present[t, p]])
+    return name, out
+
+
 def run(args) -> int:
     from appliance.render import Renderer
     from appliance.sim.rig import make_rig
@@ -68,13 +116,22 @@ def run(args) -> int:
         raise ConfigError(f"bench render: --people must be >= 0, got {args.people}")
     if args.cameras < 1:
         raise ConfigError(f"bench render: --cameras must be >= 1, got {args.cameras}")
+    if args.frames < 1:
+        raise ConfigError(f"bench render: --frames must be >= 1, got {args.frames}")
+    source = args.mesh
+    if source == "auto":
+        source = "scene" if args.people > 0 and _scene_name(args.people) and _anny_cache_ready() else "synthetic"
     try:
         renderer = Renderer(args.size, args.size, room=not args.no_room, threads=args.threads or None,
                             reuse_outputs=args.reuse_outputs)
     except ValueError as exc:
         raise ConfigError(f"bench render: {exc}") from exc
     cams = make_rig(num_cameras=args.cameras, width=args.size, height=args.size, seed=0)
-    meshes = bench_meshes(args.people)
+    if source == "scene":
+        scene_name, frames = scene_frames(args.people, args.frames)
+    else:
+        scene_name, frames = None, [bench_meshes(args.people)]
+    meshes = frames[0]
 
     renderer.render(cams[0], meshes)  # load compiled kernels
     renderer.clear_cache()
@@ -89,12 +146,12 @@ def run(args) -> int:
     wall0 = time.perf_counter()
     for i in range(args.views):
         t = time.perf_counter()
-        renderer.render(cams[i % len(cams)], meshes)
+        renderer.render(cams[i % len(cams)], frames[(i // len(cams)) % len(frames)])
         full.append(time.perf_counter() - t)
     wall = time.perf_counter() - wall0
     for i in range(args.views):
         t = time.perf_counter()
-        renderer.render_instance_depth(cams[i % len(cams)], meshes)
+        renderer.render_instance_depth(cams[i % len(cams)], frames[(i // len(cams)) % len(frames)])
         fast.append(time.perf_counter() - t)
 
     figures = {
@@ -106,6 +163,7 @@ def run(args) -> int:
         "people": args.people,
         "triangles_per_person": int(meshes[0].num_faces) if meshes else 0,
         "vertices_per_person": int(meshes[0].num_vertices) if meshes else 0,
+        "mesh_source": source if scene_name is None else f"scene:{scene_name}",
         "views": args.views,
         "threads": renderer.threads if renderer.threads is not None else _numba_threads(),
         "room": not args.no_room,
