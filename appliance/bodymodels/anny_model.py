@@ -22,6 +22,7 @@ All tensors are float32 on the CPU.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 import os
 import threading
 from pathlib import Path
@@ -62,6 +63,52 @@ def load_anny_model() -> "AnnyBodyModel":
             skinning_method="lbs",
         )
         return AnnyBodyModel(model.to(DTYPE))
+
+
+def local_ref_fk(chain, rest_bone_poses, rotations, root_translation, reference_orientations):
+    """Forward kinematics of anny's ``local-ref`` parameterization with batched matmuls.
+
+    Same maths as ``anny.utils.kinematics.forward_kinematic(..., "local-ref", U)`` (the
+    posed pose of bone c is W_c = W_p K_c with K_c = [U_p^T D_c U_c | U_p^T (q_c - q_p)],
+    q the reference heads, W_0 = [U_0^T D_0 U_0 | U_0^T d_0]), written with torch.matmul
+    (several times faster on a CPU). Returns (transforms = W P^-1, poses = W), (B, J, 4, 4).
+    """
+    levels, (local, order, inverse, parent) = chain
+    R = rest_bone_poses[..., :3, :3]
+    h = rest_bone_poses[..., :3, 3]
+    U = reference_orientations
+    b = rotations.shape[0]
+    if R.shape[0] != b:
+        R = R.expand(b, -1, -1, -1)
+        h = h.expand(b, -1, -1)
+    # reference head offsets q_c - q_p = A_p (h_c - h_p), A_p = U_p R_p^T (A_0 = I)
+    h_off = h - h[:, parent]
+    A = U[None, 1:] @ R[:, 1:].transpose(-1, -2)
+    A = torch.cat([torch.eye(3, dtype=R.dtype).expand(b, 1, 3, 3), A], 1)
+    q_off = (A[:, parent] @ h_off[..., None])[..., 0]
+    Upt = U[parent].transpose(-1, -2)  # (J, 3, 3)
+    K_rot = Upt[None] @ rotations @ U[None]
+    K_t = (Upt[None] @ q_off[..., None])[..., 0]
+    K = torch.zeros((b, R.shape[1], 4, 4), dtype=R.dtype)
+    K[..., :3, :3] = K_rot
+    K[..., :3, 3] = K_t
+    K[..., 3, 3] = 1.0
+    W0 = torch.zeros((b, 4, 4), dtype=R.dtype)
+    U0t = U[0].transpose(-1, -2)
+    W0[:, :3, :3] = U0t @ rotations[:, 0] @ U[0]
+    W0[:, :3, 3] = root_translation @ U[0]
+    W0[:, 3, 3] = 1.0
+    Ko = K[:, order]
+    chain_w = [W0[:, None]]
+    for first, last in levels[1:]:
+        chain_w.append(chain_w[-1][:, local[first:last]] @ Ko[:, first:last])
+    W = torch.cat(chain_w, 1)[:, inverse]
+    T_rot = W[..., :3, :3] @ R.transpose(-1, -2)
+    T = torch.zeros_like(W)
+    T[..., :3, :3] = T_rot
+    T[..., :3, 3] = W[..., :3, 3] - (T_rot @ h[..., None])[..., 0]
+    T[..., 3, 3] = 1.0
+    return T, W
 
 
 class AnnyBodyModel(BodyModel):
@@ -165,13 +212,8 @@ class AnnyBodyModel(BodyModel):
         module docstring); ``root_translation`` (B, 3) the posed root-head position (metres,
         canonical frame).
         """
-        b = rotations.shape[0]
-        delta = torch.zeros((b, self.num_bones, 4, 4), dtype=DTYPE)
-        delta[..., :3, :3] = rotations
-        delta[..., 3, 3] = 1.0
-        delta[:, 0, :3, 3] = root_translation
-        return self._kinematics.forward_kinematic(
-            self._chain, rest_bone_poses, delta, "local-ref", self.reference_orientations
+        return local_ref_fk(
+            self._chain, rest_bone_poses, rotations, root_translation, self.reference_orientations
         )
 
     @staticmethod
@@ -240,3 +282,75 @@ def rest_heights(model: AnnyBodyModel, phenotypes: torch.Tensor) -> torch.Tensor
     )
     z = m.get_rest_vertices(coeffs)[..., 2]
     return z.amax(dim=1) - z.amin(dim=1)
+
+
+@dataclass
+class LandmarkBasis:
+    """Landmarks of P people collapsed onto the bones (exact for linear blend skinning).
+
+    A landmark l = sum_i c_li v_i (posed points v_i = sum_k w_ik T_k [v_i^rest; 1]) equals
+    sum_k T_k a_lk with a_lk = sum_i c_li w_ik [v_i^rest; 1]; expression offsets are added in
+    rest space and turned by the landmark's blended bone rotation sum_k omega_lk R_k
+    (exact for single-vertex landmarks such as the face68 points).
+    """
+
+    #: (P, J*4, K) collapsed rest coefficients a_lk, laid out for one matmul.
+    coeffs: torch.Tensor
+    #: (K, E, 3) expression offsets of each landmark (rest frame).
+    expression: torch.Tensor
+    #: (J, K) blend weights omega_lk of each landmark (columns sum to 1).
+    blend: torch.Tensor
+    #: indices of the landmarks that move with expressions.
+    expressive: torch.Tensor
+
+
+def landmark_basis(model: AnnyBodyModel, rest: RestBody, indices: np.ndarray, weights: np.ndarray) -> LandmarkBasis:
+    """Collapse a (K, S) landmark regressor (point indices/weights over vertices + bone
+    heads, see :mod:`appliance.bodymodels.landmarks`) for the people of ``rest``."""
+    K, S = indices.shape
+    J = model.num_bones
+    P = rest.vertices.shape[0]
+    idx = torch.as_tensor(indices)
+    c = torch.as_tensor(weights, dtype=DTYPE)  # (K, S)
+    kk, ss = torch.nonzero(c > 0, as_tuple=True)  # drop the padding
+    pid = idx[kk, ss]
+    pts = rest.points()[:, pid]  # (P, n, 3)
+    pts_h = torch.cat([pts, torch.ones_like(pts[..., :1])], -1)  # (P, n, 4)
+    cw = c[kk, ss][:, None] * model.point_weights[pid]  # (n, k)
+    flat = (kk[:, None] * J + model.point_bone_indices[pid]).reshape(-1)  # (n*k,)
+    contrib = (cw[None, :, :, None] * pts_h[:, :, None, :]).reshape(P, -1, 4)
+    coeff = torch.zeros((P, K * J, 4), dtype=DTYPE)
+    coeff.index_add_(1, flat, contrib)
+    coeff = coeff.view(P, K, J, 4)
+    blend = torch.zeros((K * J,), dtype=DTYPE).index_add_(0, flat, cw.reshape(-1)).reshape(K, J)
+    # expression offsets of each landmark
+    slots = model._expression_slot[pid]  # (n,)
+    E = len(model.expression_labels)
+    expr = torch.zeros((K, E, 3), dtype=DTYPE)
+    sel = slots >= 0
+    if bool(sel.any()):
+        d = model._expression_bs[:, slots[sel]]  # (E, m, 3)
+        expr.index_add_(0, kk[sel], (c[kk[sel], ss[sel]][None, :, None] * d).permute(1, 0, 2))
+    expressive = torch.nonzero(expr.abs().amax(dim=(1, 2)) > 0).flatten()
+    return LandmarkBasis(
+        coeffs=coeff.permute(0, 2, 3, 1).reshape(P, J * 4, K).contiguous(),
+        expression=expr, blend=blend.T.contiguous(), expressive=expressive,
+    )
+
+
+def pose_landmarks(basis: LandmarkBasis, transforms: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+    """(T, P, K, 3) posed landmarks from (T*P, J, 4, 4) transforms and (T*P, E) weights."""
+    P = basis.coeffs.shape[0]
+    B, J = transforms.shape[:2]
+    T = B // P
+    t34 = transforms[:, :, :3, :].reshape(T, P, J, 3, 4).permute(1, 0, 3, 2, 4).reshape(P, T * 3, J * 4)
+    out = torch.bmm(t34, basis.coeffs)  # (P, T*3, K)
+    out = out.reshape(P, T, 3, -1).permute(1, 0, 3, 2).contiguous()  # (T, P, K, 3)
+    ex = basis.expressive
+    if len(ex):
+        w = expression.reshape(T, P, -1)
+        off = torch.einsum("tpe,ked->tpkd", w, basis.expression[ex])  # (T, P, k, 3)
+        rot = transforms[:, :, :3, :3].reshape(T, P, J, 9)
+        rb = torch.einsum("tpjn,jk->tpkn", rot, basis.blend[:, ex]).reshape(T, P, len(ex), 3, 3)
+        out[:, :, ex] += (rb @ off[..., None])[..., 0]
+    return out

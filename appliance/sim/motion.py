@@ -67,9 +67,21 @@ def _frame(a: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 def rotmat_to_rotvec(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (..., 3) rotation vectors (radians)."""
-    import roma
+    from scipy.spatial.transform import Rotation
 
-    return roma.rotmat_to_rotvec(torch.as_tensor(R, dtype=torch.float64)).numpy()
+    R = np.asarray(R, dtype=np.float64)
+    flat = R.reshape(-1, 3, 3)
+    cos = np.clip((np.trace(flat, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    skew = np.stack([flat[:, 2, 1] - flat[:, 1, 2], flat[:, 0, 2] - flat[:, 2, 0],
+                     flat[:, 1, 0] - flat[:, 0, 1]], -1)
+    sin = np.sin(angle)
+    scale = np.where(angle < 1e-6, 0.5, angle / np.maximum(2.0 * sin, 1e-12))
+    out = skew * scale[:, None]
+    near_pi = angle > np.pi - 1e-3
+    if near_pi.any():
+        out[near_pi] = Rotation.from_matrix(flat[near_pi]).as_rotvec()
+    return out.reshape(R.shape[:-1])
 
 
 # ----------------------------------------------------------------------------- limits
@@ -130,6 +142,8 @@ class Controls:
     palm_world: np.ndarray = None
     #: (T, 2, 3) optional desired palm normal, world frame (NaN = keep the natural roll).
     palm_normal: np.ndarray = None
+    #: (T, 2, 3) optional desired finger direction (wrist -> knuckles), world (NaN = free).
+    palm_dir: np.ndarray = None
     #: (T, 2) wrist flexion, degrees (palm side +).
     wrist_flex: np.ndarray = None
     #: (T, 2, 5) finger curls in [0, 1]: thumb, index, middle, ring, pinky.
@@ -151,6 +165,8 @@ class Controls:
             self.palm_world = np.full((t, 2, 3), np.nan)
         if self.palm_normal is None:
             self.palm_normal = np.full((t, 2, 3), np.nan)
+        if self.palm_dir is None:
+            self.palm_dir = np.full((t, 2, 3), np.nan)
         if self.wrist_flex is None:
             self.wrist_flex = np.zeros((t, 2))
         if self.finger_curl is None:
@@ -554,8 +570,11 @@ def pose_controls(model, rest, controls: list[Controls], fps: float, sole_ids: n
     sole_rest = rest.vertices[:, torch.as_tensor(sole_ids)]  # (P, S, 3)
     sole_rest_b = sole_rest[None].expand(T, P, -1, -1).reshape(T * P, -1, 3)
     soles = model.skin(sole_rest_b, torch.as_tensor(sole_ids), tr).numpy().reshape(T, P, -1, 3)
-    root_t[..., 2] -= soles[..., 2].min(axis=2)
-    _, _, tr, bp = run_fk(R, root_t)
+    lift = -soles[..., 2].min(axis=2)  # (T, P): put the lower sole on the floor
+    root_t[..., 2] += lift
+    shift = torch.as_tensor(lift.reshape(T * P), dtype=torch.float32)
+    tr[:, :, 2, 3] += shift[:, None]
+    bp[:, :, 2, 3] += shift[:, None]
     bpn = bp.numpy().reshape(T, P, J, 4, 4).astype(np.float64)
 
     # arms: IK in the chest frame (chest rotation relative to reference = G_spine01 W U^T)
@@ -577,53 +596,39 @@ def pose_controls(model, rest, controls: list[Controls], fps: float, sole_ids: n
                 tgt[use, p] = local[use]
         _arm_deltas(R, model, rig, tgt, s_i, side, sgn, controls, angles, A, T, P)
 
-    _, _, tr, bp = run_fk(R, root_t)
-    # contact refinement: move palm centres onto their world targets and roll the forearm
+    rot, trans, tr, bp = run_fk(R, root_t)
+    # contact refinement: put palm centres on their world targets and orient the hands
     need = any((~np.isnan(c.palm_world)).any() for c in controls)
-    for _ in range(3 if need else 0):
+    wrist_rot = {}
+    for _ in range(4 if need else 0):
         bpn = bp.numpy().reshape(T, P, J, 4, 4).astype(np.float64)
         for s_i, (side, sgn) in enumerate((("L", 1.0), ("R", -1.0))):
+            users = [p for p, c in enumerate(controls) if (~np.isnan(c.palm_world[:, s_i])).any()]
+            if not users:
+                continue
             rig = arm_rig(model, rest, side)
             sh = bpn[:, :, bi[f"upperarm01.{side}"], :3, 3]
             G = bpn[:, :, bi["spine01"], :3, :3] @ U[bi["spine01"]].T
             wrist = bpn[:, :, bi[f"wrist.{side}"], :3, 3]
-            mcp = bpn[:, :, bi[f"finger3-1.{side}"], :3, 3]
-            palm = 0.5 * (wrist + mcp)
-            for p, c in enumerate(controls):
+            palm = 0.5 * (wrist + bpn[:, :, bi[f"finger3-1.{side}"], :3, 3])
+            tgt = _current_targets(R, model, rig, s_i, side, bpn, U, T, P)
+            for p in users:
+                c = controls[p]
                 pw = c.palm_world[:, s_i]
                 use = ~np.isnan(pw).any(-1)
-                if not use.any():
-                    continue
                 want_wrist = wrist[:, p] + (pw - palm[:, p])
                 local = np.einsum("tji,tj->ti", G[:, p], want_wrist - sh[:, p])
-                c.wrist_target[use, s_i] = local[use]
-                c.palm_world_used = True  # type: ignore[attr-defined]
-                nrm = c.palm_normal[:, s_i]
-                if (~np.isnan(nrm).any(-1) & use).any():
-                    idx_ = bpn[:, p, bi[f"finger2-1.{side}"], :3, 3]
-                    pky = bpn[:, p, bi[f"finger5-1.{side}"], :3, 3]
-                    fwd = _normalize(mcp[:, p] - wrist[:, p])
-                    across = pky - idx_
-                    # palm normal: left hand s x f, right hand f x s (see hand21 notes)
-                    cur_n = _normalize(np.cross(across, fwd) if side == "L" else np.cross(fwd, across))
-                    want_n = _normalize(np.nan_to_num(nrm) - (np.nan_to_num(nrm) * fwd).sum(-1, keepdims=True) * fwd)
-                    ang = np.arctan2((np.cross(cur_n, want_n) * fwd).sum(-1), (cur_n * want_n).sum(-1))
-                    ok = use & ~np.isnan(nrm).any(-1)
-                    prev = getattr(c, "_twist", np.zeros((T, 2)))
-                    prev[ok, s_i] += np.degrees(ang[ok])
-                    c._twist = prev  # type: ignore[attr-defined]
-            tgt = np.stack([c.wrist_target[:, s_i] if (~np.isnan(c.palm_world[:, s_i])).any()
-                            else np.full((T, 3), np.nan) for c in controls], 1)
-            keep = np.isnan(tgt).any(-1)
-            if keep.all():
-                continue
-            # recompute IK only for the people/frames with contact targets
-            full = _current_targets(R, model, rig, s_i, side, bpn, U, T, P)
-            tgt = np.where(keep[..., None], full, tgt)
-            _arm_deltas(R, model, rig, tgt, s_i, side, sgn, controls, angles, A, T, P)
-        _, _, tr, bp = run_fk(R, root_t)
-
-    rot, trans, tr, bp = run_fk(R, root_t)
+                # keep IK targets of the frames without a contact target as they were
+                prev = c.wrist_target[:, s_i]
+                base = np.where(np.isnan(prev).any(-1, keepdims=True), tgt[:, p], prev)
+                c.wrist_target[:, s_i] = np.where(use[:, None], local, prev)
+                tgt[:, p] = np.where(use[:, None], local, base)
+                orient = use & ~np.isnan(c.palm_normal[:, s_i]).any(-1) & ~np.isnan(c.palm_dir[:, s_i]).any(-1)
+                if orient.any():
+                    wrist_rot[(p, s_i)] = (orient, _hand_orientation(model, rest, p, side, bpn[:, p], U, c, s_i))
+            _arm_deltas(R, model, rig, tgt, s_i, side, sgn, controls, angles, A, T, P,
+                        only=users, wrist_rot=wrist_rot)
+        rot, trans, tr, bp = run_fk(R, root_t)
     return PosedMotion(rot, trans, tr, bp, angles.astype(np.float32), curls_all.astype(np.float32))
 
 
@@ -636,10 +641,13 @@ def _current_targets(R, model, rig, s_i, side, bpn, U, T, P):
     return np.einsum("tpji,tpj->tpi", G, wrist - sh)
 
 
-def _arm_deltas(R, model, rig: ArmRig, tgt, s_i, side, sgn, controls, angles, A, T, P):
+def _arm_deltas(R, model, rig: ArmRig, tgt, s_i, side, sgn, controls, angles, A, T, P,
+                only=None, wrist_rot=None):
     """Write the upper-arm, elbow, forearm-roll and wrist rotations of one side."""
     bi = model.bone_index
     for p, c in enumerate(controls):
+        if only is not None and p not in only:
+            continue
         # the elbow points down, out and slightly back
         pole = np.broadcast_to(np.array([sgn * 0.5, 0.35, -1.0]), (T, 3))
         a, n, e = two_bone_ik(tgt[:, p], pole, rig.upper_len[p], rig.fore_len[p])
@@ -649,12 +657,53 @@ def _arm_deltas(R, model, rig: ArmRig, tgt, s_i, side, sgn, controls, angles, A,
         R[:, p, bi[f"upperarm01.{side}"]] = _frame(a, n) @ ref.T
         n_ref = ref[:, 1]
         R[:, p, bi[f"lowerarm01.{side}"]] = _axis_angle(n_ref, e - rig.ref_elbow[p])
-        twist = getattr(c, "_twist", np.zeros((T, 2)))[:, s_i]
-        twist = _clip("forearm_twist", twist)
-        R[:, p, bi[f"lowerarm02.{side}"]] = _axis_angle(rig.fore_dir[p], np.radians(twist))
+        twist = np.zeros(T)
+        R[:, p, bi[f"lowerarm02.{side}"]] = np.eye(3)
         wf = _clip("wrist_flex", c.wrist_flex[:, s_i])
         R[:, p, bi[f"wrist.{side}"]] = _axis_angle(n_ref, np.radians(wf))
+        if wrist_rot and (p, s_i) in wrist_rot:
+            mask, (tw_deg, swing) = wrist_rot[(p, s_i)]
+            twist = np.where(mask, tw_deg, 0.0)
+            R[mask, p, bi[f"lowerarm02.{side}"]] = _axis_angle(rig.fore_dir[p], np.radians(twist[mask]))
+            R[mask, p, bi[f"wrist.{side}"]] = swing[mask]
         angles[:, p, A[f"elbow_flex_{side}"]] = e_deg
         angles[:, p, A[f"forearm_twist_{side}"]] = twist
         angles[:, p, A[f"shoulder_elev_{side}"]] = _clip(
             "shoulder_elev", np.degrees(np.arccos(np.clip(-a[:, 2], -1, 1))))
+
+
+def _hand_orientation(model, rest, p, side, bpn_p, U, c: Controls, s_i):
+    """Forearm twist (degrees) and wrist rotation giving the hand the world palm normal and
+    finger direction of the controls, given the current forearm pose. The twist about the
+    forearm goes to the forearm roll bone (clamped to the forearm-twist limit), the rest of
+    the rotation to the wrist (clamped to 75 degrees)."""
+    bi = model.bone_index
+    heads = rest.bone_heads[p].numpy().astype(np.float64)
+    w0 = heads[bi[f"wrist.{side}"]]
+    f0 = _normalize(heads[bi[f"finger3-1.{side}"]] - w0)
+    across = heads[bi[f"finger5-1.{side}"]] - heads[bi[f"finger2-1.{side}"]]
+    n0 = _normalize(np.cross(across, f0) if side == "L" else np.cross(f0, across))
+    n0 = _normalize(n0 - (n0 @ f0) * f0)
+    F_ref = _frame(f0, n0)
+    n_want = _normalize(c.palm_normal[:, s_i])
+    f_want = c.palm_dir[:, s_i]
+    f_want = _normalize(f_want - (f_want * n_want).sum(-1, keepdims=True) * n_want)
+    F_want = _frame(np.nan_to_num(f_want), np.nan_to_num(n_want))
+    la2 = bi[f"lowerarm02.{side}"]
+    # the forearm's world rotation relative to reference, without its own roll
+    G_la1 = bpn_p[:, bi[f"lowerarm01.{side}"], :3, :3] @ U[bi[f"lowerarm01.{side}"]].T
+    D_total = np.swapaxes(G_la1, -1, -2) @ F_want @ F_ref.T  # = D_la2 @ D_wrist
+    axis = _normalize(heads[bi[f"wrist.{side}"]] - heads[bi[f"lowerarm01.{side}"]])
+    rv = rotmat_to_rotvec(D_total)
+    ang = np.linalg.norm(rv, axis=-1)
+    q_w = np.cos(ang / 2)
+    q_v = rv / np.maximum(ang, 1e-12)[:, None] * np.sin(ang / 2)[:, None]
+    tw = 2 * np.arctan2(q_v @ axis, q_w)
+    tw = (tw + np.pi) % (2 * np.pi) - np.pi
+    tw_deg = _clip("forearm_twist", np.degrees(tw))
+    Tw = _axis_angle(axis, np.radians(tw_deg))
+    swing = np.swapaxes(Tw, -1, -2) @ D_total
+    srv = rotmat_to_rotvec(swing)
+    sa = np.linalg.norm(srv, axis=-1)
+    srv = srv * (np.minimum(sa, np.radians(75.0)) / np.maximum(sa, 1e-12))[:, None]
+    return tw_deg, _axis_angle(_normalize(srv + 1e-15), np.linalg.norm(srv, axis=-1))

@@ -212,6 +212,7 @@ def _duo_scene(rng, T, fps, people, heads, bi, labels):
     yaw = np.zeros((T, 2))
     hand_world = np.full((T, 2, 2, 3), np.nan)  # (T, person, side, 3)
     normal_world = np.full((T, 2, 2, 3), np.nan)
+    dir_world = np.full((T, 2, 2, 3), np.nan)
     curls = np.full((T, 2, 2, 5), 0.25)
     while t < T:
         act = actions[k % len(actions)]
@@ -244,23 +245,28 @@ def _duo_scene(rng, T, fps, people, heads, bi, labels):
             hmean = float(H.mean())
             if act == "handshake":
                 c = np.array([mid[0], mid[1] - 0.08, 0.56 * hmean + 0.02 * np.sin(2 * np.pi * 2.2 * tl)])
-                gap = 0.03
-                targets = {(0, 1): (c + [0, -gap, 0], [0, 1.0, 0]), (1, 1): (c + [0, gap, 0], [0, -1.0, 0])}
-                curl = 0.3
+                gap = 0.034
+                targets = {(0, 1): (c + [0, -gap, 0], [0, 1.0, 0], [1.0, 0, -0.25]),
+                           (1, 1): (c + [0, gap, 0], [0, -1.0, 0], [-1.0, 0, -0.25])}
+                curl = 0.12
             elif act == "high_five":
                 c = np.array([mid[0], mid[1] - 0.22, 0.98 * hmean])
                 gap = 0.03 + 0.25 * (1 - _smooth_step(np.clip((tl - 0.35) / 0.6, 0, 1))) \
                     + 0.25 * _smooth_step(np.clip((tl - 1.25) / 0.5, 0, 1))
-                targets = {(0, 1): (c + [-gap, 0, 0], [1.0, 0, 0]), (1, 0): (c + [gap, 0, 0], [-1.0, 0, 0])}
-                curl = 0.05
-            else:  # pass_object: giver's palm down above, taker's palm up below
-                c = np.array([mid[0], mid[1] - 0.1, 0.6 * hmean])
-                targets = {(0, 1): (c + [0, 0, 0.06], [0, 0, -1.0]), (1, 1): (c + [0, 0, -0.06], [0, 0, 1.0])}
-                curl = 0.35
-            for (pp, sd), (pt, nrm) in targets.items():
+                targets = {(0, 1): (c + [-gap, 0, 0], [1.0, 0, 0], [0.2, 0, 1.0]),
+                           (1, 0): (c + [gap, 0, 0], [-1.0, 0, 0], [-0.2, 0, 1.0])}
+                curl = 0.0
+            else:  # pass_object: a box held between the two right palms
+                c = np.array([mid[0], mid[1] - 0.08, 0.6 * hmean])
+                gap = 0.05
+                targets = {(0, 1): (c + [0, -gap, 0], [0, 1.0, 0], [1.0, 0, 0]),
+                           (1, 1): (c + [0, gap, 0], [0, -1.0, 0], [-1.0, 0, 0])}
+                curl = 0.3
+            for (pp, sd), (pt, nrm, fdir) in targets.items():
                 rest_hand = _hang_world(pos[f, pp], yaw[f, pp], heads[pp], bi, sd)
                 hand_world[f, pp, sd] = rest_hand + (pt - rest_hand) * reach
                 normal_world[f, pp, sd] = nrm
+                dir_world[f, pp, sd] = fdir
                 curls[f, pp, sd] = 0.25 + (curl - 0.25) * reach
             if reach > 0.99 and act in ("handshake", "high_five"):
                 if act == "handshake" or gap <= 0.03 + 1e-6:
@@ -272,6 +278,7 @@ def _duo_scene(rng, T, fps, people, heads, bi, labels):
         c.yaw = yaw[:, p]
         c.palm_world = hand_world[:, p]
         c.palm_normal = normal_world[:, p]
+        c.palm_dir = dir_world[:, p]
         c.finger_curl = curls[:, p]
         c.gait_scale = np.full(T, 0.8)
     return ctrls, contact
@@ -337,14 +344,12 @@ def build_scene(name: str, num_frames: int, seed: int, num_people: int | None = 
 
     # landmarks: skin only the points they read, with expressions
     reg, sizes = _regressors(model)
-    pids = reg.point_indices
-    pids_t = torch.as_tensor(pids)
-    rest_pts = rest.points()[:, pids_t]  # (P, S, 3)
+    from appliance.bodymodels.anny_model import landmark_basis, pose_landmarks
+
     expr = np.stack([c.expression for c in ctrls], 1).astype(np.float32)  # (T, P, 52)
     expr_t = torch.as_tensor(expr.reshape(T * P, -1))
-    pts_rest = rest_pts[None].expand(T, P, -1, -1).reshape(T * P, -1, 3) + model.expression_offsets(expr_t, pids_t)
-    pts = model.skin(pts_rest, pids_t, posed.transforms).numpy().reshape(T, P, -1, 3)
-    lm = reg.apply(pts, pids)
+    basis = landmark_basis(model, rest, reg.indices, reg.weights)
+    lm = pose_landmarks(basis, posed.transforms, expr_t).numpy()
     o = np.cumsum([0] + sizes)
     smplx = lm[:, :, o[0]:o[1]]
     body25 = lm[:, :, o[1]:o[2]]
@@ -352,7 +357,7 @@ def build_scene(name: str, num_frames: int, seed: int, num_people: int | None = 
     face = lm[:, :, o[4]:o[5]]
     head_top = lm[:, :, o[5]]
 
-    rotvec = M.rotmat_to_rotvec(posed.rotations.numpy().astype(np.float64)).astype(np.float32)
+    rotvec = M.rotmat_to_rotvec(posed.rotations.numpy()).astype(np.float32)
     rotvec = rotvec.reshape(T, P, model.num_bones, 3)
     from appliance.skeletons.hand21 import HAND_POSE_BONES
 
