@@ -25,14 +25,59 @@ def register(sub, groups) -> None:
     p.add_argument("--max-frames", type=int, default=0, help="replay at most N frames (0: all)")
     p.add_argument("--config", default=None, help="optional TOML with [association] / [services.association]")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    p.add_argument("--verbose", action="store_true", help="show the services' INFO messages")
     p.set_defaults(func=run)
+
+    b = groups["bench"].add_parser(
+        "replay",
+        help="wall time of `appliance replay` (start-up included) over a dataset, median of N runs",
+    )
+    b.add_argument("--dataset", required=True, help="dataset folder (e.g. ../shared/datasets/shelf)")
+    b.add_argument("--rrd", action="store_true", help="include the rerun logger (.rrd in a temp folder)")
+    b.add_argument("--repeat", type=int, default=3, help="runs (default 3)")
+    b.add_argument("--max-frames", type=int, default=0)
+    b.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    b.set_defaults(func=bench)
+
+
+def bench(args) -> int:
+    import statistics
+    import tempfile
+    from pathlib import Path
+
+    from appliance.commands._common import print_figures
+    from appliance.service.pipeline import run_replay
+
+    walls, frames = [], 0
+    with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
+        for i in range(max(1, args.repeat)):
+            out = Path(tmp) / f"run{i}.jsonl"
+            rrd = Path(tmp) / f"run{i}.rrd" if args.rrd else None
+            res = run_replay(args.dataset, out, rrd, args.max_frames)
+            if res.exit_code != 0:
+                raise ApplianceError(f"replay run {i} failed with exit code {res.exit_code}")
+            walls.append(res.wall_s)
+            frames = res.frames_written
+    med = statistics.median(walls)
+    figures = {
+        "dataset": str(args.dataset),
+        "frames": frames,
+        "rrd": bool(args.rrd),
+        "runs": len(walls),
+        "wall_s_median": med,
+        "wall_s_all": [round(w, 3) for w in walls],
+        "fps_including_startup": frames / med if med > 0 else 0.0,
+    }
+    print_figures(figures, args.json, title="bench replay (multi-process pipeline, start-up included)")
+    return 0
 
 
 def run(args) -> int:
     from appliance.service.pipeline import run_replay
 
     base = load_config(args.config) if args.config else None
-    res = run_replay(args.dataset, args.out, args.rrd, args.max_frames, base, args.timeout)
+    level = "INFO" if args.verbose else "WARNING"
+    res = run_replay(args.dataset, args.out, args.rrd, args.max_frames, base, args.timeout, log_level=level)
     if res.exit_code != 0:
         print(f"appliance: replay failed (exit code {res.exit_code}); see the messages above", file=sys.stderr)
         return res.exit_code if res.exit_code > 0 else 1

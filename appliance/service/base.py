@@ -67,25 +67,41 @@ class _Subscription:
 
 
 class Publisher:
-    """Encodes and publishes one message type on one key; counts messages out."""
+    """Encodes and publishes one message type on one key.
 
-    def __init__(self, service: "Service", key: str, type_name: str, zpub, use_shm: bool):
-        self.service, self.key, self.type_name, self._pub = service, key, type_name, zpub
+    Payloads of at least ``SHM_MIN_BYTES`` go through a Zenoh shared-memory buffer when
+    ``use_shm`` and SHM is available (receivers on the host map it instead of copying it
+    through TCP); otherwise, or when the SHM pool is exhausted, they go as plain bytes.
+    Usable on its own: ``Publisher(session.declare_publisher(key), key, "camera_frame")``.
+    """
+
+    def __init__(self, zpub, key: str, type_name: str, use_shm: bool = False, on_put: Callable[[], None] | None = None):
+        self.key, self.type_name, self._pub = key, type_name, zpub
         self._shm = shm_provider() if use_shm else None
+        self._on_put = on_put
+        self.shm_puts = 0
+        self.tcp_puts = 0
 
     def put(self, body: dict) -> None:
-        data = encode(self.type_name, body)
+        self.put_bytes(encode(self.type_name, body))
+
+    def put_bytes(self, data: bytes) -> None:
+        """Publish an already encoded message."""
+        sent = False
         if self._shm is not None and len(data) >= SHM_MIN_BYTES:
             try:
                 buf = self._shm.alloc(len(data))
                 buf[0 : len(data)] = data
                 self._pub.put(buf)
-                self.service.msgs_out += 1
-                return
+                self.shm_puts += 1
+                sent = True
             except Exception:  # noqa: BLE001 - pool exhausted / no SHM: TCP fallback
-                pass
-        self._pub.put(data)
-        self.service.msgs_out += 1
+                sent = False
+        if not sent:
+            self._pub.put(data)
+            self.tcp_puts += 1
+        if self._on_put is not None:
+            self._on_put()
 
 
 class Service:
@@ -189,7 +205,10 @@ class Service:
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             reliability=zenoh.Reliability.RELIABLE,
         )
-        return Publisher(self, key, type_name, zpub, use_shm and self.bus.shm)
+        return Publisher(zpub, key, type_name, use_shm and self.bus.shm, on_put=self._count_out)
+
+    def _count_out(self) -> None:
+        self.msgs_out += 1
 
     def stop(self, code: int = 0) -> None:
         """Ask the main loop to finish; the process exits with ``code``."""

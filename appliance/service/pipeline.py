@@ -33,6 +33,7 @@ def replay_config(
     max_frames: int = 0,
     base: dict | None = None,
     rig: str = "replay",
+    log_level: str = "WARNING",
 ) -> dict:
     """Config of a replay run. ``base`` (e.g. configs/replay.toml) may add an ``[association]``
     table and extra settings for ``[services.association]`` (module override etc.)."""
@@ -47,6 +48,8 @@ def replay_config(
     }
     if rrd:
         services["rerun_logger"] = {"rrd": str(rrd), "eos_from": ["replay_source", "association"], "sink": True}
+    for sec in services.values():
+        sec.setdefault("log_level", log_level)
     cfg = {
         "mode": "replay",
         "bus": {"rig": rig, "endpoint": f"tcp/127.0.0.1:{free_local_port()}", "shm": True},
@@ -66,14 +69,15 @@ def run_replay(
     max_frames: int = 0,
     base: dict | None = None,
     timeout_s: float = 600.0,
+    log_level: str = "WARNING",
 ) -> ReplayResult:
-    """Run the replay pipeline; the services' messages go to stderr."""
+    """Run the replay pipeline; the services' messages (``log_level`` and up) go to stderr."""
     t0 = time.perf_counter()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists():
         out.unlink()
-    cfg = replay_config(dataset, out, rrd, max_frames, base)
+    cfg = replay_config(dataset, out, rrd, max_frames, base, log_level=log_level)
     cfg_path = out.with_name(out.name + ".replay-config.json")
     cfg_path.write_text(json.dumps(cfg, indent=2))
     try:

@@ -151,12 +151,12 @@ class Supervisor:
         return exited
 
     def stop_all(self) -> None:
-        """SIGTERM every service (router last), then SIGKILL after stop_timeout_s."""
+        """SIGTERM every service (live: the router after the others), then SIGKILL after stop_timeout_s."""
         self._stop.set()
         procs = [m for m in self.services if m.proc is not None]
         order = [m for m in procs if m.module != "router"] + [m for m in procs if m.module == "router"]
         for m in order:
-            if m.module == "router":
+            if m.module == "router" and not self.replay:
                 # let the others close their sessions first
                 t_end = time.monotonic() + self.settings["stop_timeout_s"]
                 while time.monotonic() < t_end and any(o.proc.poll() is None for o in order if o is not m):

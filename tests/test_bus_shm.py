@@ -1,0 +1,38 @@
+"""Big payloads (camera frames) go through Zenoh shared memory where available, plain bytes otherwise."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from appliance.bus import keys
+from appliance.bus.codec import decode
+from appliance.bus.session import BusSettings, free_local_port, open_session, shm_provider
+from appliance.service.base import SHM_MIN_BYTES, Publisher
+from appliance.service.testing import BusProbe
+
+
+def frame_msg(h: int, w: int, seq: int) -> dict:
+    img = (np.arange(h * w * 3, dtype=np.uint32) % 251).astype(np.uint8).reshape(h, w, 3)
+    return {"camera": "cam0", "seq": seq, "t_trigger_ns": 10 * seq, "t_host_ns": 10 * seq + 1, "encoding": "rgb8", "image": img}
+
+
+def test_camera_frames_over_shm_and_tcp():
+    settings = BusSettings(rig="shm", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    key = keys.camera_frame("shm", "cam0")
+    with BusProbe(settings) as probe, open_session(settings, "client") as client:
+        probe.collect(key)
+        zpub = client.declare_publisher(key)
+        pub = Publisher(zpub, key, "camera_frame", use_shm=True)
+        big, small = frame_msg(776, 1032, 1), frame_msg(8, 8, 2)
+        assert big["image"].nbytes >= SHM_MIN_BYTES > small["image"].nbytes
+        probe.wait(lambda: zpub.matching_status, 30, "the probe's subscription to reach the publisher")
+        pub.put(big)
+        pub.put(small)
+        got = [decode(b, "camera_frame") for b in probe.wait_messages(key, 2, timeout=30)]
+    assert [g["seq"] for g in got] == [1, 2]
+    np.testing.assert_array_equal(got[0]["image"], big["image"])
+    np.testing.assert_array_equal(got[1]["image"], small["image"])
+    if shm_provider() is not None:
+        assert pub.shm_puts == 1 and pub.tcp_puts == 1
+    else:
+        assert pub.tcp_puts == 2
