@@ -15,6 +15,9 @@ Outputs: the file only (and the heartbeat).
 Settings ([services.recorder]):
     out = "out/skeletons.jsonl"       output file (folders are created)
     flush_every = 30                  flush the file every N frames
+    stats_out = ""                    at exit write JSON figures here: frames, fps (first to last
+                                      frame received), end-to-end latency (ms, detections
+                                      timestamp -> written; same-host clock)
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +55,11 @@ class Recorder(Service):
     def configure(self, s):
         self.out_path = Path(s.get("out", "out/skeletons.jsonl", str))
         self.flush_every = s.get("flush_every", 30, int)
+        self.stats_out = s.get("stats_out", "", str)
         self.frames_written = 0
         self._file = None
+        self._t_first = self._t_last = None
+        self._lat_ms: list[float] = []
 
     def setup(self):
         self.out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -63,15 +70,32 @@ class Recorder(Service):
 
     def on_skeletons(self, body, key):
         self._file.write(json.dumps(frame_record(body), separators=(",", ":")) + "\n")
+        now = time.time_ns()
+        self._t_first = self._t_first or now
+        self._t_last = now
+        self._lat_ms.append((now - body["timestamp_ns"]) / 1e6)
         self.frames_written += 1
         self.msgs_out += 1
         if self.frames_written % self.flush_every == 0:
             self._file.flush()
 
+    def stats(self) -> dict:
+        n = self.frames_written
+        span = (self._t_last - self._t_first) / 1e9 if n > 1 else 0.0
+        return {
+            "frames": n,
+            "fps": (n - 1) / span if span > 0 else 0.0,
+            "latency_ms_mean": float(np.mean(self._lat_ms)) if n else 0.0,
+            "latency_ms_max": float(np.max(self._lat_ms)) if n else 0.0,
+        }
+
     def teardown(self):
         if self._file is not None:
             self._file.close()
-            self.log.info("%s: %d frames", self.out_path, self.frames_written)
+            st = self.stats()
+            self.log.info("%s: %d frames, %.1f fps, latency %.1f ms mean", self.out_path, st["frames"], st["fps"], st["latency_ms_mean"])
+            if self.stats_out:
+                Path(self.stats_out).write_text(json.dumps(st))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ number of cameras and image size) with appliance.datasets.fourda.load_dataset. A
 truncated file stops the process at start-up with a message naming the file (exit code 2).
 
 Inputs:
-    mocap/<rig>/service/*/heartbeat   only while waiting for ``wait_for`` services
+    mocap/<rig>/service/*/heartbeat   only while waiting for ``wait_for`` services (replay
+                                      starts once all are ready and detections have a subscriber)
 Outputs:
     mocap/<rig>/calibration           calibration (published once before frame 0; also served
                                       as a queryable for services that start later)
@@ -81,9 +82,10 @@ class ReplaySource(Service):
     def tick(self) -> bool:
         if self._phase == "waiting":
             missing = self.wait_for - self._ready
-            if missing:
+            # ready heartbeats seen, and (belt and braces) the detections publisher matched
+            if missing or not self.pub_det.matching:
                 if time.monotonic() - self._wait_start > self.wait_timeout_s:
-                    self.log.error("services never became ready: %s", sorted(missing))
+                    self.log.error("services never became ready: %s", sorted(missing) or "(no detection subscriber)")
                     self.stop(1)
                 return False
             self.pub_calib.put(self.calibration_message())

@@ -184,3 +184,17 @@ def test_replay_shelf_30_frames_with_rerun_recording(tmp_path, shelf_dir):
     assert rrd.stat().st_size > 10_000
     verify = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_demo_writes_jsonl_rrd_and_summary(tmp_path, shelf_dir):
+    res = subprocess.run(
+        [sys.executable, "-m", "appliance.cli", "demo", "--out", str(tmp_path), "--max-frames", "20", "--json"],
+        cwd=REPO, capture_output=True, text=True, timeout=240,
+    )
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["scene"] == "shelf" and summary["frames"] == 20
+    assert (tmp_path / "shelf.jsonl").exists() and (tmp_path / "shelf.rrd").stat().st_size > 0
+    assert summary["people_per_frame"]["max"] >= 2 and summary["num_tracks"] >= 2
+    assert summary["track_ids"] == sorted(summary["track_ids"])
+    assert 0 < summary["pcp"]["average"] <= 100

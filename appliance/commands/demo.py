@@ -97,6 +97,7 @@ def run(args) -> int:
     frames = _read_output(jsonl)
     figures = {"scene": name, "dataset": str(dataset), "jsonl": str(jsonl), "rrd": str(rrd) if rrd else None}
     figures.update(summarize(frames, res.wall_s))
+    figures["pipeline_fps"] = res.stats.get("fps", 0.0)
     gt_path = dataset / "gt.txt"
     if gt_path.exists():
         figures["pcp"] = _pcp(frames, gt_path)

@@ -48,7 +48,7 @@ def bench(args) -> int:
     from appliance.commands._common import print_figures
     from appliance.service.pipeline import run_replay
 
-    walls, frames = [], 0
+    walls, fps, frames = [], [], 0
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
         for i in range(max(1, args.repeat)):
             out = Path(tmp) / f"run{i}.jsonl"
@@ -57,6 +57,7 @@ def bench(args) -> int:
             if res.exit_code != 0:
                 raise ApplianceError(f"replay run {i} failed with exit code {res.exit_code}")
             walls.append(res.wall_s)
+            fps.append(res.stats.get("fps", 0.0))
             frames = res.frames_written
     med = statistics.median(walls)
     figures = {
@@ -67,6 +68,7 @@ def bench(args) -> int:
         "wall_s_median": med,
         "wall_s_all": [round(w, 3) for w in walls],
         "fps_including_startup": frames / med if med > 0 else 0.0,
+        "pipeline_fps_median": statistics.median(fps),
     }
     print_figures(figures, args.json, title="bench replay (multi-process pipeline, start-up included)")
     return 0
@@ -82,5 +84,9 @@ def run(args) -> int:
         print(f"appliance: replay failed (exit code {res.exit_code}); see the messages above", file=sys.stderr)
         return res.exit_code if res.exit_code > 0 else 1
     extra = f" and {res.rrd}" if res.rrd else ""
-    print(f"replay: {res.frames_written} frames -> {res.out}{extra} in {res.wall_s:.2f} s wall")
+    st = res.stats
+    print(
+        f"replay: {res.frames_written} frames -> {res.out}{extra} in {res.wall_s:.2f} s wall "
+        f"(start-up included; pipeline {st.get('fps', 0.0):.1f} fps first to last frame)"
+    )
     return 0

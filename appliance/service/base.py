@@ -82,6 +82,14 @@ class Publisher:
         self.shm_puts = 0
         self.tcp_puts = 0
 
+    @property
+    def matching(self) -> bool:
+        """Whether any subscriber matches this publisher's key right now."""
+        try:
+            return bool(self._pub.matching_status)
+        except Exception:  # noqa: BLE001 - not supported: assume yes
+            return True
+
     def put(self, body: dict) -> None:
         self.put_bytes(encode(self.type_name, body))
 

@@ -24,6 +24,8 @@ class ReplayResult:
     out: Path
     rrd: Path | None
     frames_written: int
+    #: the recorder's figures: frames, fps (first to last frame), latency_ms_mean / _max
+    stats: dict
 
 
 def replay_config(
@@ -79,13 +81,19 @@ def run_replay(
         out.unlink()
     cfg = replay_config(dataset, out, rrd, max_frames, base, log_level=log_level)
     cfg_path = out.with_name(out.name + ".replay-config.json")
+    stats_path = out.with_name(out.name + ".replay-stats.json")
+    cfg["services"]["recorder"]["stats_out"] = str(stats_path)
     cfg_path.write_text(json.dumps(cfg, indent=2))
+    stats: dict = {}
     try:
         code = Supervisor(cfg, cfg_path, replay=True).run_replay(timeout_s)
+        if stats_path.exists():
+            stats = json.loads(stats_path.read_text())
     finally:
         cfg_path.unlink(missing_ok=True)
+        stats_path.unlink(missing_ok=True)
     frames = 0
     if out.exists():
         with out.open() as f:
             frames = max(0, sum(1 for _ in f) - 1)
-    return ReplayResult(code, time.perf_counter() - t0, out, Path(rrd) if rrd else None, frames)
+    return ReplayResult(code, time.perf_counter() - t0, out, Path(rrd) if rrd else None, frames, stats)
