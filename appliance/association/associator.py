@@ -145,7 +145,7 @@ class Associator:
         pn, ptrk, alive, owner = solver.solve_bundles(
             self.V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_paf, self._paf_a, self._paf_b,
             paf_flat, paf_off, self._j2p_off, self._j2p_idx, epi, eoff, jloc, jn, temp, self._hier, self._w,
-            cfg.view_count_welsch, cfg.min_check_count, cfg.min_assign_count)
+            cfg.view_count_welsch, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles))
         scores = np.ascontiguousarray(uv[:, 2])
         X, conf, used = triangulation.triangulate_persons(pn, alive, node_view, rays, self._centers, scores,
                                                           cfg.min_views, cfg.triangulate_thresh)

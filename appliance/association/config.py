@@ -33,6 +33,9 @@ class AssociationConfig:
     w_hier: float = 0.5
     #: View-count term = 1 - exp(-0.5 (k / view_count_welsch)^2) for a bundle seen in k views.
     view_count_welsch: float = 1.5
+    #: 1: propose only maximal bundles (sub-bundles come back when a view conflicts; much
+    #: faster); 0: propose every sub-bundle as well, as the public C++ release does.
+    maximal_bundles: int = 1
     # -- assignment --------------------------------------------------------------------
     #: A bundle touching no assigned node joins an existing person only with at least this
     #: many consistent parsing / cross-view edges to that person (else a new person starts).

@@ -98,8 +98,13 @@ def clique_score(p, t, picks, V, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eo
 
 @njit(cache=True)
 def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eoff, jloc, jn, temp,
-                      hier, w, view_welsch):
-    """All bundles of all PAF pairs: returns (paf, track, picks (K, V), score)."""
+                      hier, w, view_welsch, maximal_only, min_bones=0):
+    """Bundles of all PAF pairs: returns (paf, track, picks (K, V), score).
+
+    With ``maximal_only`` only bundles to which no further view can be added are kept
+    (their sub-bundles are re-proposed by the solver when a view conflicts). Pairs with
+    fewer than ``min_bones`` limb candidates are skipped.
+    """
     P = paf_a.shape[0]
     cap = 1024
     cq_p = np.empty(cap, np.int64)
@@ -112,11 +117,7 @@ def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, e
     for p in range(P):
         a = paf_a[p]
         b = paf_b[p]
-        nonempty = 0
-        for v in range(V):
-            if boff[p, v + 1] > boff[p, v]:
-                nonempty += 1
-        if nonempty == 0:
+        if boff[p, V] - boff[p, 0] == 0 or boff[p, V] - boff[p, 0] < min_bones:
             continue
         for t in range(-1, T):
             d = 0
@@ -150,6 +151,24 @@ def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, e
                         if picks[u] >= 0:
                             anyp = True
                             break
+                    if anyp and maximal_only:
+                        # keep only maximal bundles: no unpicked view could join
+                        for u in range(V):
+                            if picks[u] >= 0 or not anyp:
+                                continue
+                            for ku in range(boff[p, u], boff[p, u + 1]):
+                                okk = True
+                                if t >= 0 and _bone_temp(temp, t, bone_a, bone_b, ku) < 0.0:
+                                    okk = False
+                                if okk:
+                                    for u2 in range(V):
+                                        if picks[u2] >= 0 and _bone_epi(epi, eoff, jloc, jn, a, b, bone_a, bone_b,
+                                                                        picks[u2], ku) < 0.0:
+                                            okk = False
+                                            break
+                                if okk:
+                                    anyp = False
+                                    break
                     if anyp:
                         if K == cap:
                             cap *= 2
@@ -171,6 +190,134 @@ def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, e
                     continue
                 d += 1
                 it[d] = -2
+    return cq_p[:K], cq_t[:K], cq_pick[:K], cq_s[:K]
+
+
+@njit(cache=True, inline="always")
+def _popcount(x):
+    c = 0
+    while x:
+        x &= x - 1
+        c += 1
+    return c
+
+
+@njit(cache=True)
+def enumerate_maximal_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, paf_a, paf_b, epi, eoff, jloc,
+                              jn, temp, hier, w, view_welsch):
+    """Maximal bundles of every PAF pair by Bron-Kerbosch with pivoting on bitsets.
+
+    Limb candidates of one pair are the vertices (at most 63 per pair, else that pair is
+    handled by the exhaustive depth-first enumeration); two candidates of different views
+    are adjacent when both joints have cross-view edges. Returns the same arrays as
+    :func:`enumerate_cliques` (with ``maximal_only``).
+    """
+    P = paf_a.shape[0]
+    cap = 512
+    cq_p = np.empty(cap, np.int64)
+    cq_t = np.empty(cap, np.int64)
+    cq_pick = np.empty((cap, V), np.int64)
+    cq_s = np.empty(cap)
+    K = 0
+    adj = np.zeros(64, np.int64)
+    picks = np.full(V, -1, np.int64)
+    sR = np.zeros(V + 2, np.int64)
+    sP = np.zeros(V + 2, np.int64)
+    sX = np.zeros(V + 2, np.int64)
+    sC = np.zeros(V + 2, np.int64)
+    for p in range(P):
+        b0 = boff[p, 0]
+        nb = boff[p, V] - b0
+        if nb == 0:
+            continue
+        if nb > 63:
+            # rare crowded case: fall back to the exhaustive enumeration for this pair only
+            continue
+        a = paf_a[p]
+        b = paf_b[p]
+        for i in range(nb):
+            m = 0
+            vi = node_view[bone_a[b0 + i]]
+            for k in range(nb):
+                if k != i and node_view[bone_a[b0 + k]] != vi:
+                    if _bone_epi(epi, eoff, jloc, jn, a, b, bone_a, bone_b, b0 + i, b0 + k) >= 0.0:
+                        m |= 1 << k
+            adj[i] = m
+        for t in range(-1, T):
+            allowed = 0
+            for i in range(nb):
+                if t < 0 or _bone_temp(temp, t, bone_a, bone_b, b0 + i) >= 0.0:
+                    allowed |= 1 << i
+            if allowed == 0:
+                continue
+            lvl = 0
+            sR[0] = 0
+            sP[0] = allowed
+            sX[0] = 0
+            # pivot: vertex of P | X with most neighbours in P
+            ux = sP[0] | sX[0]
+            best_u = -1
+            best_c = -1
+            for u in range(nb):
+                if (ux >> u) & 1:
+                    c = _popcount(sP[0] & adj[u])
+                    if c > best_c:
+                        best_c = c
+                        best_u = u
+            sC[0] = sP[0] & ~adj[best_u]
+            while lvl >= 0:
+                if sC[lvl] == 0:
+                    lvl -= 1
+                    continue
+                low = sC[lvl] & -sC[lvl]
+                sC[lvl] &= ~low
+                vtx = 0
+                while (low >> vtx) != 1:
+                    vtx += 1
+                nR = sR[lvl] | low
+                nP = sP[lvl] & adj[vtx]
+                nX = sX[lvl] & adj[vtx]
+                sP[lvl] &= ~low
+                sX[lvl] |= low
+                if nP == 0:
+                    if nX == 0:
+                        for v in range(V):
+                            picks[v] = -1
+                        for u in range(nb):
+                            if (nR >> u) & 1:
+                                picks[node_view[bone_a[b0 + u]]] = b0 + u
+                        if K == cap:
+                            cap *= 2
+                            n_p = np.empty(cap, np.int64)
+                            n_t = np.empty(cap, np.int64)
+                            n_pick = np.empty((cap, V), np.int64)
+                            n_s = np.empty(cap)
+                            n_p[:K] = cq_p[:K]
+                            n_t[:K] = cq_t[:K]
+                            n_pick[:K] = cq_pick[:K]
+                            n_s[:K] = cq_s[:K]
+                            cq_p, cq_t, cq_pick, cq_s = n_p, n_t, n_pick, n_s
+                        cq_p[K] = p
+                        cq_t[K] = t
+                        cq_pick[K, :] = picks
+                        cq_s[K] = clique_score(p, t, picks, V, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eoff,
+                                               jloc, jn, temp, hier, w, view_welsch)
+                        K += 1
+                    continue
+                lvl += 1
+                sR[lvl] = nR
+                sP[lvl] = nP
+                sX[lvl] = nX
+                ux = nP | nX
+                best_u = -1
+                best_c = -1
+                for u in range(nb):
+                    if (ux >> u) & 1:
+                        c = _popcount(nP & adj[u])
+                        if c > best_c:
+                            best_c = c
+                            best_u = u
+                sC[lvl] = nP & ~adj[best_u]
     return cq_p[:K], cq_t[:K], cq_pick[:K], cq_s[:K]
 
 
@@ -331,7 +478,7 @@ def _heap_pop(heap, keys, size):
     return top, size
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _is_in(arr, n, x):
     for e in range(n):
         if arr[e] == x:
@@ -395,16 +542,36 @@ def _votes(picks, V, bone_a, bone_b, owner, exclude0, n_ex0, exclude1, n_ex1, ou
 # --------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
 def solve_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
                   paf_flat, paf_off, j2p_off, j2p_idx, epi, eoff, jloc, jn, temp, hier, w, view_welsch,
-                  min_check_count, min_assign_count):
-    """Assign 2D nodes to persons. Returns (person_nodes (P, J, V) flat node or -1,
-    person_track (P,) track slot or -1, alive (P,) bool, owner (N,) person or -1)."""
-    cq_p, cq_t, cq_pick, cq_s = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
-                                                  epi, eoff, jloc, jn, temp, hier, w, view_welsch)
+                  min_check_count, min_assign_count, maximal_only):
+    """Enumerate bundles and assign 2D nodes to persons (see :func:`assign_bundles`)."""
+    if maximal_only:
+        cq_p, cq_t, cq_pick, cq_s = enumerate_maximal_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, paf_a,
+                                                              paf_b, epi, eoff, jloc, jn, temp, hier, w, view_welsch)
+        if len(boff) and (boff[:, V] - boff[:, 0]).max() > 63:
+            extra = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eoff, jloc, jn, temp,
+                                      hier, w, view_welsch, True, 64)
+            cq_p, cq_t, cq_pick, cq_s = (np.concatenate([x, y]) for x, y in zip((cq_p, cq_t, cq_pick, cq_s), extra))
+    else:
+        cq_p, cq_t, cq_pick, cq_s = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
+                                                      epi, eoff, jloc, jn, temp, hier, w, view_welsch, False, 0)
+    order = np.argsort(-cq_s, kind="stable")  # numpy's sort is much faster than numba's
+    return assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
+                          paf_flat, paf_off, j2p_off, j2p_idx, epi, eoff, jloc, jn, temp, hier, w, view_welsch,
+                          min_check_count, min_assign_count, cq_p, cq_t, cq_pick, cq_s, order)
+
+
+@njit(cache=True)
+def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
+                   paf_flat, paf_off, j2p_off, j2p_idx, epi, eoff, jloc, jn, temp, hier, w, view_welsch,
+                   min_check_count, min_assign_count, cq_p, cq_t, cq_pick, cq_s, order):
+    """Assign 2D nodes to persons, taking bundles in ``order`` (best first).
+
+    Returns (person_nodes (P, J, V) flat node or -1, person_track (P,) track slot or -1,
+    alive (P,) bool, owner (N,) person or -1).
+    """
     K = cq_p.shape[0]
-    order = np.argsort(-cq_s, kind="mergesort")
     # storage for re-proposed bundles
     rcap = 4 * K + 64 * V + 64
     r_p = np.empty(rcap, np.int64)
@@ -431,6 +598,9 @@ def solve_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_pa
     ex0 = np.empty(Pcap, np.int64)
     ex1 = np.empty(Pcap, np.int64)
     conflict = np.empty(V, np.bool_)
+    mark = np.zeros(Pcap, np.int64)
+    cand = np.empty(Pcap, np.int64)
+    stamp = 0
     ptr = 0
     while ptr < K or hsize > 0:
         # pop the best of the sorted proposals and the re-proposed heap
@@ -454,6 +624,22 @@ def solve_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_pa
             if picks[v] >= 0:
                 n_picked += 1
         if n_picked == 0:
+            continue
+        # fast path: every node already belongs to one person (and to the bundle's track
+        # person, if any) -> nothing to do
+        first = owner[bone_a[picks[0]]] if picks[0] >= 0 else -2
+        same_owner = True
+        for v in range(V):
+            k = picks[v]
+            if k < 0:
+                continue
+            oa = owner[bone_a[k]]
+            if first == -2:
+                first = oa
+            if oa < 0 or oa != first or owner[bone_b[k]] != first:
+                same_owner = False
+                break
+        if same_owner and (t < 0 or first == t):
             continue
         for v in range(V):
             reduced[v] = -1
@@ -502,7 +688,36 @@ def solve_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_pa
                     # case 1: nothing assigned yet -> join a compatible person or start one
                     best_p = -1
                     best_c = -1
-                    for P in range(n_persons):
+                    # only persons owning a neighbour node (same joint in another view, or a
+                    # PAF-adjacent joint in the same view) can have a supporting edge
+                    stamp += 1
+                    n_cand = 0
+                    for v in range(V):
+                        k = picks[v]
+                        if k < 0:
+                            continue
+                        for side in range(2):
+                            jj = a if side == 0 else b
+                            for u in range(V):
+                                if u == v:
+                                    continue
+                                for c in range(cnt[u, jj]):
+                                    o = owner[off[u, jj] + c]
+                                    if o >= 0 and mark[o] != stamp:
+                                        mark[o] = stamp
+                                        cand[n_cand] = o
+                                        n_cand += 1
+                            for qq in range(j2p_off[jj], j2p_off[jj + 1]):
+                                pq = j2p_idx[qq]
+                                oj = paf_a[pq] + paf_b[pq] - jj
+                                for c in range(cnt[v, oj]):
+                                    o = owner[off[v, oj] + c]
+                                    if o >= 0 and mark[o] != stamp:
+                                        mark[o] = stamp
+                                        cand[n_cand] = o
+                                        n_cand += 1
+                    for ci2 in range(n_cand):
+                        P = cand[ci2]
                         if not alive[P]:
                             continue
                         c_tot = 0
