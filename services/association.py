@@ -14,6 +14,7 @@ Outputs:
     mocap/<rig>/control/eos           end_of_stream (stream = skeletons key)
 Settings ([services.association]):
     associator = "appliance.association"  module providing Associator and AssociationConfig
+                                          ("module:Class" picks another class of the module)
     association_config = ""               optional TOML file whose [association] table (or whole
                                           content) configures the Associator
   and the top-level ``[association]`` table of the config (overrides the file's values).
@@ -40,13 +41,14 @@ class AssociationService(Service):
     """Run 4D association on multi-view BODY25 detections; publish tracked 3D skeletons."""
 
     def configure(self, s):
-        module_name = s.get("associator", "appliance.association", str)
+        spec = s.get("associator", "appliance.association", str)
+        module_name, _, class_name = spec.partition(":")
         try:
             mod = importlib.import_module(module_name)
-            self._associator_cls = getattr(mod, "Associator")
+            self._associator_cls = getattr(mod, class_name or "Associator")
         except (ImportError, AttributeError) as exc:
             raise ConfigError(
-                f"[services.{self.section}] associator = {module_name!r}: cannot load Associator ({exc})"
+                f"[services.{self.section}] associator = {spec!r}: cannot load the Associator ({exc})"
             ) from None
         self._config_cls = getattr(mod, "AssociationConfig", None)
         table: dict = {}

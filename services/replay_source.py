@@ -19,7 +19,7 @@ Settings ([services.replay_source]):
                             replay mode always goes as fast as downstream takes them (lossless)
     loop = true             live mode: start again after the last frame
     wait_for = []           service sections whose "ready" heartbeat must be seen first
-    wait_timeout_s = 60.0   give up (exit code 1) if they are not all ready by then
+    wait_timeout_s = 120.0  give up (exit code 1) if they are not all ready by then
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ class ReplaySource(Service):
         self.fps = float(s.get("fps", 30.0, float))
         self.loop = s.get("loop", True, bool) and self.mode == "live"
         self.wait_for = set(s.get("wait_for", [], list))
-        self.wait_timeout_s = float(s.get("wait_timeout_s", 60.0, float))
+        self.wait_timeout_s = float(s.get("wait_timeout_s", 120.0, float))
         self.dataset = load_dataset(self.dataset_dir, max_frames=max_frames or None)
         self.camera_names = self.dataset.cameras.names
         self.log.info(

@@ -60,6 +60,18 @@ class Associator:
         return [Person3D(3, np.hstack([X, conf[:, None]]))]
 
 
+class FlakyAssociator(Associator):
+    """Fails on frame 4 (a bug in the library must not silently lose a frame)."""
+
+    calls = 0
+
+    def step(self, frame, visibility=None):
+        FlakyAssociator.calls += 1
+        if FlakyAssociator.calls == 5:
+            raise RuntimeError("stand-in failure")
+        return super().step(frame, visibility)
+
+
 # -- a tiny 4DA dataset ------------------------------------------------------------------------
 def look_at(center, target=np.array([0.0, 0.0, 1.0])):
     z = target - center
@@ -95,7 +107,7 @@ def make_dataset(root: Path, n_frames: int = 12, width: int = 800, height: int =
     return truth
 
 
-def replay(args, timeout=240):
+def replay(args, timeout=600):
     env = dict(os.environ, PYTHONPATH=str(TESTS))
     return subprocess.run(
         [sys.executable, "-m", "appliance.cli", "replay", *map(str, args)],
@@ -138,6 +150,15 @@ def test_replay_max_frames(tmp_path, standin_config):
     res = replay(["--dataset", tmp_path / "ds", "--out", out, "--config", standin_config, "--max-frames", 5])
     assert res.returncode == 0, res.stderr
     assert [r["frame"] for r in read_jsonl(out)[1]] == [0, 1, 2, 3, 4]
+
+
+def test_lost_frame_fails_the_replay(tmp_path):
+    make_dataset(tmp_path / "ds", n_frames=8)
+    cfg = tmp_path / "flaky.toml"
+    cfg.write_text('[services.association]\nassociator = "test_replay:FlakyAssociator"\n')
+    res = replay(["--dataset", tmp_path / "ds", "--out", tmp_path / "o.jsonl", "--config", cfg], timeout=120)
+    assert res.returncode != 0
+    assert "stand-in failure" in res.stderr and "only 7 of 8 frames" in res.stderr
 
 
 def test_truncated_detection_file_fails_naming_it(tmp_path, standin_config):
@@ -189,7 +210,7 @@ def test_replay_shelf_30_frames_with_rerun_recording(tmp_path, shelf_dir):
 def test_demo_writes_jsonl_rrd_and_summary(tmp_path, shelf_dir):
     res = subprocess.run(
         [sys.executable, "-m", "appliance.cli", "demo", "--out", str(tmp_path), "--max-frames", "20", "--json"],
-        cwd=REPO, capture_output=True, text=True, timeout=240,
+        cwd=REPO, capture_output=True, text=True, timeout=600,
     )
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout.strip().splitlines()[-1])

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,17 @@ class ReplayResult:
     frames_written: int
     #: the recorder's figures: frames, fps (first to last frame), latency_ms_mean / _max
     stats: dict
+
+
+def expected_frames(dataset: str | Path, max_frames: int = 0) -> int | None:
+    """Frame count from the header of the dataset's first detection file (None if unreadable)."""
+    files = sorted((Path(dataset) / "detection").glob("*.txt"))
+    try:
+        with files[0].open() as f:
+            n = int(f.readline().split()[1])
+    except (IndexError, ValueError, OSError):
+        return None
+    return min(n, max_frames) if max_frames else n
 
 
 def replay_config(
@@ -93,7 +105,14 @@ def run_replay(
         cfg_path.unlink(missing_ok=True)
         stats_path.unlink(missing_ok=True)
     frames = 0
-    if out.exists():
+    if code == 0 and out.exists():
+        expected = expected_frames(dataset, max_frames)
+        with out.open() as f:
+            frames = max(0, sum(1 for _ in f) - 1)
+        if expected is not None and frames != expected:
+            print(f"replay: only {frames} of {expected} frames came out (see the errors above)", file=sys.stderr)
+            code = 1
+    elif out.exists():
         with out.open() as f:
             frames = max(0, sum(1 for _ in f) - 1)
     return ReplayResult(code, time.perf_counter() - t0, out, Path(rrd) if rrd else None, frames, stats)
