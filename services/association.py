@@ -11,12 +11,15 @@ Inputs:
     mocap/<rig>/control/eos           end_of_stream of detections/body -> forwarded for skeletons
 Outputs:
     mocap/<rig>/skeletons             skeletons: per person id + (25, 4) x y z metres, confidence
+                                      (+ per-candidate person ids, see publish_assignment)
     mocap/<rig>/control/eos           end_of_stream (stream = skeletons key)
 Settings ([services.association]):
     associator = "appliance.association"  module providing Associator and AssociationConfig
                                           ("module:Class" picks another class of the module)
     association_config = ""               optional TOML file whose [association] table (or whole
                                           content) configures the Associator
+    publish_assignment = true             add Associator.last_assignment (person id of every 2D
+                                          candidate) to the skeletons message
   and the top-level ``[association]`` table of the config (overrides the file's values).
 A detection message whose views do not match the calibration is rejected (counted).
 """
@@ -64,6 +67,7 @@ class AssociationService(Service):
         self._calib_sig = None
         self._published = 0
         self._last_query = 0.0
+        self.publish_assignment = s.get("publish_assignment", True, bool)
         self.step_seconds = 0.0  # total time in Associator.step
         self._early: list[dict] = []  # replay: detections that overtook the calibration
 
@@ -120,7 +124,8 @@ class AssociationService(Service):
         t0 = time.perf_counter()
         people = self.associator.step(frame)
         self.step_seconds += time.perf_counter() - t0
-        self.pub_skel.put(skeletons_body(body["frame"], body["timestamp_ns"], people))
+        assignment = getattr(self.associator, "last_assignment", None) if self.publish_assignment else None
+        self.pub_skel.put(skeletons_body(body["frame"], body["timestamp_ns"], people, assignment))
         self._published += 1
 
     def teardown(self):

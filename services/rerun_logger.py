@@ -6,7 +6,7 @@ BODY25 candidates in image space per camera, skeletons coloured per track id.
 Inputs:
     mocap/<rig>/calibration           calibration (logged once, static)
     mocap/<rig>/detections/body       body_detections (if log_detections)
-    mocap/<rig>/skeletons             skeletons
+    mocap/<rig>/skeletons             skeletons (with ``assignment``: 2D candidates coloured per person)
     mocap/<rig>/control/eos           with eos_from = [...]: flush and exit 0 at the end
 Outputs: an .rrd file or a viewer (and the heartbeat).
 Settings ([services.rerun_logger]):
@@ -40,6 +40,7 @@ class RerunLogger(Service):
             raise ConfigError(f"[services.{self.section}]: set rrd, connect or spawn = true")
         self.viz = None
         self._rig_logged = None
+        self._recent: dict[int, list] = {}  # frame -> [(camera, ViewDetections)], the last few
 
     def setup(self):
         from pathlib import Path
@@ -64,12 +65,22 @@ class RerunLogger(Service):
 
     def on_detections(self, body, key):
         self.viz.set_frame(body["frame"])
-        for view, det in zip(body["views"], detections_from_body(body)):
-            self.viz.log_detections(view["camera"], det)
+        views = [(view["camera"], det) for view, det in zip(body["views"], detections_from_body(body))]
+        for camera, det in views:
+            self.viz.log_detections(camera, det)
+        self._recent[body["frame"]] = views
+        while len(self._recent) > 64:
+            del self._recent[next(iter(self._recent))]
 
     def on_skeletons(self, body, key):
         self.viz.set_frame(body["frame"])
         self.viz.log_skeletons([(p["id"], p["joints"]) for p in body["people"]])
+        views = self._recent.pop(body["frame"], None)
+        if views is not None and "assignment" in body:
+            if len(body["assignment"]) != len(views):
+                raise ValueError(f"frame {body['frame']}: assignment for {len(body['assignment'])} views, detections have {len(views)}")
+            for (camera, det), ids in zip(views, body["assignment"]):
+                self.viz.log_assigned_detections(camera, det, ids)
         self.msgs_out += 1
 
     def teardown(self):

@@ -28,7 +28,13 @@ def body_detections_msg(n_views: int = 2, n_cand: int = 2, dtype=np.float64) -> 
 def skeletons_msg() -> dict:
     j = RNG.random((25, 4))
     j[3] = [np.nan, np.nan, np.nan, 0.0]
-    return {"frame": 3, "timestamp_ns": 9, "people": [{"id": 4, "joints": j}, {"id": 5, "joints": j.astype(np.float32)}]}
+    assignment = [[np.array([4, -1, 5], np.int32)[: v + 1] for _ in range(25)] for v in range(2)]
+    return {
+        "frame": 3,
+        "timestamp_ns": 9,
+        "people": [{"id": 4, "joints": j}, {"id": 5, "joints": j.astype(np.float32)}],
+        "assignment": assignment,
+    }
 
 
 SAMPLES = {

@@ -70,13 +70,17 @@ def detections_from_body(body: dict) -> MultiViewDetections:
     return out
 
 
-def skeletons_body(frame: int, timestamp_ns: int, people) -> dict:
+def skeletons_body(frame: int, timestamp_ns: int, people, assignment=None) -> dict:
     """Association output (objects with ``id`` and ``joints`` (25,4)) -> ``skeletons`` body.
 
     Joints are x y z metres (world) + confidence; missing joints NaN xyz, confidence 0.
+    ``assignment`` (optional): per view, per joint, person id of each 2D candidate (-1: none).
     """
-    return {
+    body = {
         "frame": int(frame),
         "timestamp_ns": int(timestamp_ns),
         "people": [{"id": int(p.id), "joints": np.asarray(p.joints, dtype=np.float64).reshape(25, 4)} for p in people],
     }
+    if assignment:
+        body["assignment"] = [[np.asarray(a, dtype=np.int32).reshape(-1) for a in view] for view in assignment]
+    return body

@@ -28,7 +28,8 @@ Message types, version 1 (fields; ``?`` = optional):
 - ``face_detections``: as hands with ``faces``: list of {``box``, ``score``, ``keypoints`` (68,3)}.
 - ``skeletons``: ``frame``, ``timestamp_ns``, ``people``: list of {``id`` int track id,
   ``joints`` (25,4) f4/f8: x y z metres + confidence in BODY25 order; a missing joint is NaN
-  xyz and confidence 0}.
+  xyz and confidence 0}; ``assignment``? per view (rig order), per joint, an int array with the
+  person id of each 2D candidate of that frame's body_detections (-1: unassigned).
 - ``smplx``: ``frame``, ``timestamp_ns``, ``people``: list of {``id``, ``betas`` (B,),
   ``global_orient`` (3,) axis-angle rad, ``transl`` (3,) metres, ``body_pose`` (21,3),
   ``left_hand_pose`` (15,3), ``right_hand_pose`` (15,3), ``jaw_pose`` (3,), ``expression``
@@ -363,7 +364,10 @@ register(
     MessageType(
         "skeletons",
         1,
-        Struct({**_TIMED, "people": List(Struct({"id": Int(), "joints": Array(F, (25, 4))}))}),
+        Struct(
+            {**_TIMED, "people": List(Struct({"id": Int(), "joints": Array(F, (25, 4))}))},
+            optional={"assignment": List(List(Array(("int32", "int64"), (None,)), length=25))},
+        ),
         "tracked 3D BODY25 skeletons, metres, world frame, per-joint confidence",
     )
 )

@@ -7,6 +7,9 @@ Entity layout (world frame: metres, right-handed, z up; the ``frame`` sequence t
                                        Pinhole (K, image size, RDF = OpenCV axes) (static)
     world/cams/<camera>/detections     Points2D: every BODY25 candidate of the view, pixels,
                                        keypoint ids = joint index (labels from the annotation)
+    world/cams/<camera>/people         Points2D: candidates the association gave to a person,
+                                       coloured per track id
+    world/cams/<camera>/bones          LineStrips2D: those people's 2D bones, per track colour
     world/skeletons/joints             Points3D: joints of all people, coloured per track
     world/skeletons/bones              LineStrips3D: one strip per bone, coloured per track
     world/skeletons/ids                Points3D at each neck/root with the label "id N"
@@ -105,6 +108,37 @@ class RerunLog:
             f"world/cams/{camera_name}/detections",
             self.rr.Points2D(positions, class_ids=np.zeros(len(ids), dtype=int), keypoint_ids=ids, radii=3.0),
         )
+
+    def log_assigned_detections(self, camera_name: str, view, person_ids) -> None:
+        """One view's candidates coloured by the person the association gave them to.
+
+        ``person_ids``: per joint, (n_j,) ints (-1: unassigned), aligned with ``view.joints``.
+        """
+        rr = self.rr
+        pts, cols, labels = [], [], []
+        per_person: dict[int, dict[int, np.ndarray]] = {}
+        for j, (cand, ids) in enumerate(zip(view.joints, person_ids)):
+            cand = np.asarray(cand)
+            ids = np.asarray(ids).reshape(-1)
+            if len(ids) != len(cand):
+                raise ValueError(f"camera {camera_name} joint {j}: {len(ids)} ids for {len(cand)} candidates")
+            for i in np.flatnonzero(ids >= 0):
+                pid = int(ids[i])
+                pts.append(cand[i, :2])
+                cols.append(track_color(pid))
+                labels.append(str(pid))
+                per_person.setdefault(pid, {}).setdefault(j, cand[i, :2])
+        strips, strip_cols = [], []
+        for pid, joints in per_person.items():
+            for a, b in BONES:
+                if a in joints and b in joints:
+                    strips.append(np.stack([joints[a], joints[b]]))
+                    strip_cols.append(track_color(pid))
+        self.rec.log(
+            f"world/cams/{camera_name}/people",
+            rr.Points2D(np.array(pts).reshape(-1, 2), colors=cols or None, radii=4.0),
+        )
+        self.rec.log(f"world/cams/{camera_name}/bones", rr.LineStrips2D(strips, colors=strip_cols or None, radii=1.5))
 
     def log_skeletons(self, people) -> None:
         """People as (id, joints (25, 4) metres + confidence) pairs, coloured per track id."""
