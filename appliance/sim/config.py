@@ -38,8 +38,9 @@ class VisibilitySimConfig:
     #: pixel is no nearer than the point's depth minus this tolerance (metres) ...
     depth_tolerance_m: float = 0.06
     #: ... or the pixel shows the point's own person no nearer than its depth minus this
-    #: (metres): joints lie inside their own body, but a hand behind its own torso is hidden.
-    self_occlusion_m: float = 0.15
+    #: (metres): joints lie inside their own body (the hip centre is ~0.17 m deep seen from the
+    #: side), but the far arm or a hand behind the torso is hidden.
+    self_occlusion_m: float = 0.25
 
 
 @dataclass
@@ -75,6 +76,9 @@ class BodySimConfig:
     false_positive_score: tuple[float, float] = (0.15, 0.4)
     #: PAF: limb half-width in metres (projected to pixels at the limb's depth).
     paf_limb_halfwidth_m: float = 0.05
+    #: PAF: field strength of a limb whose two endpoints are hidden in the depth buffer
+    #: (1 for a limb with at least one endpoint seen): such limbs score low, not zero.
+    paf_hidden_weight: float = 0.4
     #: PAF: sample points along a candidate segment (OpenPose uses 10).
     paf_samples: int = 10
     #: PAF: fraction of samples that must agree, else the score is 0 (OpenPose: 0.8).

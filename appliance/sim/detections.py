@@ -19,7 +19,9 @@ Model (settings in :class:`appliance.sim.config.BodySimConfig`):
   near the people in the image, with low scores.
 - PAF scores follow OpenPose's line integral: the field of limb (a, b) is the unit
   direction of every perceived person's projected limb, inside a band of half-width
-  ``paf_limb_halfwidth_m`` (projected at the limb's depth); overlapping limbs average.
+  ``paf_limb_halfwidth_m`` (projected at the limb's depth); overlapping limbs average; a limb
+  whose two endpoints are both hidden in the depth buffer has a weaker field
+  (``paf_hidden_weight``), so it scores low but not zero.
   A candidate pair scores the mean of field . direction over ``paf_samples`` points on
   its segment plus OpenPose's length prior, or 0 when fewer than
   ``paf_min_inlier_fraction`` samples agree. True limbs score about 1, wrong pairs 0,
@@ -179,14 +181,19 @@ def simulate_body_view(
     # -- PAF fields from the perceived skeletons ---------------------------------------------
     f_px = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
     a_idx, b_idx = _PAIRS[:, 0], _PAIRS[:, 1]
-    limb_ok = (p_inside[:, a_idx] | p_inside[:, b_idx]) & (p_visible[:, a_idx] | p_visible[:, b_idx]) & np.isfinite(p_uv[:, a_idx]).all(-1) & np.isfinite(p_uv[:, b_idx]).all(-1)
+    limb_ok = ((p_inside[:, a_idx] | p_inside[:, b_idx])
+               & np.isfinite(p_uv[:, a_idx]).all(-1) & np.isfinite(p_uv[:, b_idx]).all(-1))
+    limb_seen = p_visible[:, a_idx] | p_visible[:, b_idx]
+    weight = np.where(limb_seen, 1.0, cfg.paf_hidden_weight)                             # (P, 26)
+    limb_ok &= weight > 0
     mid_depth = np.maximum(0.5 * (np.nan_to_num(p_depth[:, a_idx]) + np.nan_to_num(p_depth[:, b_idx])), 0.1)
     halfwidth = np.where(limb_ok, cfg.paf_limb_halfwidth_m * f_px / mid_depth, -1.0)   # (P, 26); -1: no field
     seg_a = np.nan_to_num(p_uv[:, a_idx]).transpose(1, 0, 2)                             # (26, P, 2)
     seg_b = np.nan_to_num(p_uv[:, b_idx]).transpose(1, 0, 2)
     flat = _paf_all_kernel(np.ascontiguousarray(all_xy, dtype=np.float64), offsets.astype(np.int64), _PAIRS,
                            np.ascontiguousarray(seg_a), np.ascontiguousarray(seg_b),
-                           np.ascontiguousarray(halfwidth.T), float(camera.height), int(cfg.paf_samples),
+                           np.ascontiguousarray(halfwidth.T), np.ascontiguousarray(weight.T),
+                           float(camera.height), int(cfg.paf_samples),
                            float(cfg.paf_min_inlier_fraction))
     gains = 1.0 + cfg.paf_gain_std * rng.standard_normal(B.NUM_PAFS)
     sizes = counts[a_idx] * counts[b_idx]
@@ -207,11 +214,12 @@ def simulate_body_view(
 
 
 @numba.njit(cache=True)
-def _paf_all_kernel(xy, offsets, pairs, seg_a, seg_b, halfwidth, image_height, samples, min_inlier):  # pragma: no cover
+def _paf_all_kernel(xy, offsets, pairs, seg_a, seg_b, halfwidth, weight, image_height, samples, min_inlier):  # pragma: no cover
     """All 26 PAF matrices of a view, flattened in pair order (row-major each).
 
     xy: (N, 2) candidates sorted by joint, offsets: (26,) start of each joint's block;
-    seg_a, seg_b: (26, P, 2) perceived limb endpoints; halfwidth: (26, P), < 0 = no field.
+    seg_a, seg_b: (26, P, 2) perceived limb endpoints; halfwidth: (26, P), < 0 = no field;
+    weight: (26, P) field strength of each limb (1 seen, less when both endpoints are hidden).
     """
     total_size = 0
     for p in range(pairs.shape[0]):
@@ -224,13 +232,13 @@ def _paf_all_kernel(xy, offsets, pairs, seg_a, seg_b, halfwidth, image_height, s
         for i in range(offsets[a], offsets[a + 1]):
             for j in range(offsets[b], offsets[b + 1]):
                 out[k] = _pair_score(xy[i, 0], xy[i, 1], xy[j, 0], xy[j, 1], seg_a[p], seg_b[p], halfwidth[p],
-                                     image_height, samples, min_inlier)
+                                     weight[p], image_height, samples, min_inlier)
                 k += 1
     return out
 
 
 @numba.njit(cache=True)
-def _pair_score(ax, ay, bx, by, seg_a, seg_b, halfwidth, image_height, samples, min_inlier):  # pragma: no cover
+def _pair_score(ax, ay, bx, by, seg_a, seg_b, halfwidth, weight, image_height, samples, min_inlier):  # pragma: no cover
     dx = bx - ax
     dy = by - ay
     length = np.sqrt(dx * dx + dy * dy)
@@ -261,8 +269,8 @@ def _pair_score(ax, ay, bx, by, seg_a, seg_b, halfwidth, image_height, samples, 
             along = rx * lx + ry * ly
             across = abs(rx * ly - ry * lx)
             if along >= 0.0 and along <= ll and across <= halfwidth[q]:
-                fx += lx
-                fy += ly
+                fx += weight[q] * lx
+                fy += weight[q] * ly
                 count += 1
         if count > 0:
             dot = (fx * ux + fy * uy) / count
