@@ -36,3 +36,14 @@ def test_camera_frames_over_shm_and_tcp():
         assert pub.shm_puts == 1 and pub.tcp_puts == 1
     else:
         assert pub.tcp_puts == 2
+
+
+def test_router_endpoint_in_use_is_a_clear_error():
+    import pytest
+
+    from appliance.bus.session import BusError
+
+    settings = BusSettings(rig="shm", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    with open_session(settings, "router"):
+        with pytest.raises(BusError, match=r"cannot open a router session to listen on tcp/127\.0\.0\.1:\d+"):
+            open_session(settings, "router")

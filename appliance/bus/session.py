@@ -27,7 +27,11 @@ import json
 import socket
 from dataclasses import dataclass
 
-from appliance.errors import ConfigError
+from appliance.errors import ApplianceError, ConfigError
+
+
+class BusError(ApplianceError):
+    """The bus could not be opened (endpoint in use, bad config)."""
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
@@ -108,7 +112,11 @@ def open_session(settings: BusSettings, mode: str = "client"):
     """
     import zenoh
 
-    return zenoh.open(zenoh_config(settings, mode))
+    try:
+        return zenoh.open(zenoh_config(settings, mode))
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError and friends: say what failed
+        verb = "listen on" if mode == "router" else "connect to"
+        raise BusError(f"zenoh: cannot open a {mode} session to {verb} {settings.endpoint}: {exc}") from None
 
 
 _SHM_PROVIDERS: dict[int, object] = {}
