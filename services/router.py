@@ -1,7 +1,7 @@
 """Router: the Zenoh router every other service connects to (a Python session in router mode).
 
 Inputs: none. Outputs: mocap/<rig>/service/<section>/heartbeat.
-Settings ([services.router]): only the common ones (see appliance.service.base). The endpoint
+Settings ([services.router], optional): only the common ones (see appliance.service.base). The endpoint
 it listens on is ``[bus] endpoint`` (default tcp/127.0.0.1:7447, loopback only).
 
 Run: ``python -m services.router --config FILE [--section router]``.
@@ -19,6 +19,7 @@ class RouterService(Service):
 
     session_mode = "router"
     idle_wait_s = 0.5
+    allow_missing_section = True  # the supervisor adds an implicit router
 
 
 if __name__ == "__main__":

@@ -39,9 +39,6 @@ endpoint = "{endpoint}"
 restart_backoff_s = 0.2
 status_interval_s = 0.5
 
-[services.router]
-module = "router"
-
 [services.recorder]
 out = "{tmp_path / 'skeletons.jsonl'}"
 heartbeat_s = 0.2
@@ -74,8 +71,12 @@ heartbeat_s = 0.2
 
 
 def test_supervisor_config_errors(tmp_path):
+    sup = Supervisor({"services": {"recorder": {}}}, "x.toml")  # an implicit router comes first
+    assert [m.module for m in sup.services] == ["router", "recorder"]
+    sup = Supervisor({"supervisor": {"router": False}, "services": {"recorder": {}}}, "x.toml")
+    assert [m.module for m in sup.services] == ["recorder"]
     with pytest.raises(ConfigError, match="router"):
-        Supervisor({"services": {"recorder": {}}}, "x.toml")
+        Supervisor({"services": {"router": {"module": "recorder"}}}, "x.toml")
     with pytest.raises(ConfigError, match="no services/nope.py"):
         Supervisor({"services": {"router": {}, "a": {"module": "nope"}}}, "x.toml")
     with pytest.raises(ConfigError, match="unknown setting"):

@@ -121,13 +121,19 @@ class Service:
     idle_wait_s = 0.05
     #: seconds to wait for announced messages after all end-of-stream messages arrived
     eos_grace_s = 5.0
+    #: run with default settings when the config has no [services.<section>] table
+    allow_missing_section = False
 
     def __init__(self, config: dict, section: str, config_path: str | Path = "config"):
         self.config = config
         self.section = section
         self.config_path = str(config_path)
         keys.check_name(section, "service section")
-        self.settings = Settings(service_section(config, section, config_path), f"services.{section}")
+        if self.allow_missing_section and section not in config.get("services", {}):
+            table = {}
+        else:
+            table = service_section(config, section, config_path)
+        self.settings = Settings(table, f"services.{section}")
         self.bus = BusSettings.from_dict(config.get("bus"))
         self.rig = self.bus.rig
         s = self.settings

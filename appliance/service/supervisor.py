@@ -1,8 +1,8 @@
 """Supervisor: starts the configured services as OS processes and keeps them running.
 
 ``appliance up --config configs/<name>.toml`` runs :meth:`Supervisor.run_live`: a router
-(services/router.py; added first unless ``[supervisor] router = false`` or the config has a
-service with ``module = "router"``), then every ``[services.<name>]`` in file order, each as
+(services/router.py: the config's ``module = "router"`` service, or else an implicit one
+named ``router``; none with ``[supervisor] router = false``, for an external router), then every ``[services.<name>]`` in file order, each as
 ``python -m services.<module> --config FILE --section <name>``. A service that dies is
 restarted after a backoff (``restart_backoff_s`` doubling up to ``restart_backoff_max_s``;
 reset once it has run ``stable_after_s``), and counted. Ctrl-C / SIGTERM stops all (SIGTERM,
@@ -84,10 +84,10 @@ class Supervisor:
         self.services: list[Managed] = []
         has_router = any(sec.get("module", name) == "router" for name, sec in services.items())
         if sup["router"] and not has_router:
-            raise ConfigError(
-                f"{config_path}: add a [services.router] table (module = \"router\"), "
-                "or set [supervisor] router = false to use an external router"
-            )
+            if "router" in services:
+                raise ConfigError(f"{config_path}: [services.router] must have module = \"router\"")
+            # an implicit router (services/router.py with default settings)
+            self.services.append(Managed("router", "router", not replay, False))
         for name, sec in services.items():
             keys.check_name(name, "service name")
             module = sec.get("module", name)
