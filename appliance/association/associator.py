@@ -68,17 +68,25 @@ class Associator:
         self.V = len(cameras)
         self._R = np.ascontiguousarray(np.stack([c.R for c in cameras]))
         self._centers = np.ascontiguousarray(np.stack([c.center for c in cameras]))
+        # pixels -> normalized coordinates: Camera.pixels_to_normalized for cameras with lens
+        # distortion; the (identical) inverse-K map, compiled, for those without
+        self._Kinv = np.ascontiguousarray(np.stack([np.linalg.inv(c.K) for c in cameras]))
+        self._distorted = np.array([c.has_distortion for c in cameras], np.bool_)
+        self._any_distorted = bool(self._distorted.any())
+        self._empty_xy = np.zeros((1, 2))
         pairs = body25.paf_pairs_array()
         self._paf_a = np.ascontiguousarray(pairs[:, 0])
         self._paf_b = np.ascontiguousarray(pairs[:, 1])
         j2p = [[p for p in range(len(pairs)) if j in pairs[p]] for j in range(J)]
         self._j2p_off = np.cumsum([0] + [len(x) for x in j2p]).astype(np.int64)
-        self._j2p_idx = np.asarray([p for x in j2p for p in x], np.int64)
+        self._j2o = np.asarray([pairs[p, 0] + pairs[p, 1] - j for j, x in enumerate(j2p) for p in x], np.int64)
+        self._pairs = np.ascontiguousarray(pairs.astype(np.int64))
         depth = _joint_depths()
         hier = np.minimum(depth[self._paf_a], depth[self._paf_b]).astype(np.float64)
         self._hier = 1.0 - (hier / max(hier.max(), 1.0)) ** 4
         cfg = self.config
-        self._w = np.array([cfg.w_epi, cfg.w_temp, cfg.w_paf, cfg.w_view, cfg.w_hier], np.float64)
+        self._params = np.concatenate([[cfg.w_epi, cfg.w_temp, cfg.w_paf, cfg.w_view, cfg.w_hier,
+                                        cfg.view_count_welsch], self._hier]).astype(np.float64)
         self._min_paf = cfg.min_paf ** cfg.paf_power if cfg.min_paf > 0 else 0.0
         self._parents = np.asarray(body25.PARENTS, np.int64)
         self.tracker = Tracker(cfg)
@@ -91,37 +99,41 @@ class Associator:
 
     # ------------------------------------------------------------------------------
     def _pack(self, frame: MultiViewDetections):
+        """Flatten one frame (see :mod:`appliance.association.edges` for the node layout)."""
         V = self.V
         if len(frame) != V:
             raise DataFormatError(f"detections: got {len(frame)} views, the rig has {V} cameras")
-        cnt = np.empty((V, J), np.int64)
-        uv_views, xy_views, paf_views, paf_sizes = [], [], [], []
-        for v, vd in enumerate(frame):
-            if len(vd.joints) != J or len(vd.pafs) != body25.NUM_PAFS:
-                raise DataFormatError(f"detections view {v}: expected 25 joints and 26 PAFs")
-            for j in range(J):
-                cnt[v, j] = len(vd.joints[j])
-            uv = np.concatenate(vd.joints) if cnt[v].sum() else np.zeros((0, 3))
-            uv_views.append(uv)
-            xy_views.append(self.cameras[v].pixels_to_normalized(uv[:, :2]))
-            paf_views.extend(p.ravel() for p in vd.pafs)
-        sizes = (cnt[:, self._paf_a] * cnt[:, self._paf_b]).ravel()
-        paf_flat = np.concatenate(paf_views) if paf_views else np.zeros(0)
-        if paf_flat.size != sizes.sum() or any(x.size != s for x, s in zip(paf_views, sizes)):
-            bad = next(i for i, (x, s) in enumerate(zip(paf_views, sizes)) if x.size != s)
+        joints = [x for vd in frame for x in vd.joints]
+        pafs = [x for vd in frame for x in vd.pafs]
+        if len(joints) != V * J or len(pafs) != V * body25.NUM_PAFS:
+            for v, vd in enumerate(frame):
+                vd.validate(f"detections view {v}")
+        cnt = np.fromiter(map(len, joints), np.int64, V * J).reshape(V, J)
+        uv = np.concatenate(joints) if len(joints) else np.zeros((0, 3))
+        if uv.ndim != 2 or uv.shape[1] != 3:
+            for v, vd in enumerate(frame):
+                vd.validate(f"detections view {v}")
+        paf_sizes = np.fromiter((x.size for x in pafs), np.int64, len(pafs))
+        expected = (cnt[:, self._paf_a] * cnt[:, self._paf_b]).ravel()
+        if not np.array_equal(paf_sizes, expected):
+            bad = int(np.nonzero(paf_sizes != expected)[0][0])
             raise DataFormatError(
                 f"detections view {bad // body25.NUM_PAFS}: PAF {bad % body25.NUM_PAFS} has "
-                f"{paf_views[bad].size} values, expected {sizes[bad]}")
-        paf_off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).reshape(V, body25.NUM_PAFS).astype(np.int64)
-        paf_flat = np.power(np.maximum(paf_flat, 0.0), self.config.paf_power)
-        off = np.concatenate([[0], np.cumsum(cnt.ravel())[:-1]]).reshape(V, J).astype(np.int64)
-        uv = np.concatenate(uv_views)
-        xy = np.ascontiguousarray(np.concatenate(xy_views))
-        node_view = np.repeat(np.arange(V, dtype=np.int64), cnt.sum(axis=1))
-        node_joint = np.tile(np.arange(J, dtype=np.int64), V).repeat(cnt.ravel())
-        if not np.all(np.isfinite(uv)):
-            raise DataFormatError("detections: non-finite joint coordinates")
-        return cnt, off, uv, xy, node_view, node_joint, paf_flat, paf_off
+                f"{paf_sizes[bad]} values, expected {expected[bad]}")
+        paf_raw = np.concatenate([x.ravel() for x in pafs]).astype(np.float64, copy=False)
+        uv = np.ascontiguousarray(uv, dtype=np.float64)
+        if not np.isfinite(uv).all():
+            raise DataFormatError("detections: non-finite joint coordinates or scores")
+        xy_dist = self._empty_xy
+        if self._any_distorted:
+            xy_dist = np.zeros((len(uv), 2))
+            starts = np.concatenate([[0], np.cumsum(cnt.sum(axis=1))])
+            for v in np.nonzero(self._distorted)[0]:
+                s0, s1 = starts[v], starts[v + 1]
+                xy_dist[s0:s1] = self.cameras[v].pixels_to_normalized(uv[s0:s1, :2])
+        off, node_view, node_joint, rays, paf_flat, paf_off = edges.prepare_nodes(
+            uv, cnt, paf_raw, paf_sizes, self.config.paf_power, self._Kinv, self._R, self._distorted, xy_dist)
+        return cnt, off, uv, rays, node_view, node_joint, paf_flat, paf_off
 
     def step(self, frame: MultiViewDetections, visibility=None) -> list[Person3D]:
         """Associate one frame and return the reported tracks.
@@ -132,20 +144,17 @@ class Associator:
                 currently unused).
         """
         cfg = self.config
-        cnt, off, uv, xy, node_view, node_joint, paf_flat, paf_off = self._pack(frame)
-        N = uv.shape[0]
-        rays = edges.world_rays(xy, node_view, self._R)
+        cnt, off, uv, rays, node_view, node_joint, paf_flat, paf_off = self._pack(frame)
         track_joints, track_valid = self.tracker.previous()
         T = track_joints.shape[0]
-        epi, eoff, jloc, jn = edges.epipolar_edges(off, cnt, rays, self._centers, cfg.max_epi_dist)
+        E = edges.edge_matrix(off, cnt, rays, self._centers, cfg.max_epi_dist, paf_flat, paf_off, self._pairs)
         temp = edges.temporal_edges(node_view, node_joint, rays, self._centers, track_joints, track_valid,
                                     cfg.max_temp_dist)
         bone_a, bone_b, bone_paf, boff = edges.limb_nodes(off, cnt, paf_flat, paf_off, self._paf_a,
                                                           self._paf_b, self._min_paf)
         pn, ptrk, alive, owner = solver.solve_bundles(
-            self.V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_paf, self._paf_a, self._paf_b,
-            paf_flat, paf_off, self._j2p_off, self._j2p_idx, epi, eoff, jloc, jn, temp, self._hier, self._w,
-            cfg.view_count_welsch, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles))
+            T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, self._pairs, self._j2p_off, self._j2o, E, temp,
+            self._params, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles))
         scores = np.ascontiguousarray(uv[:, 2])
         X, conf, used = triangulation.triangulate_persons(pn, alive, node_view, rays, self._centers, scores,
                                                           cfg.min_views, cfg.triangulate_thresh)

@@ -14,14 +14,73 @@ Edge weights (all in [0, 1], -1 = no edge):
   with ``d`` the point-to-ray distance;
 - parsing edge: the PAF score raised to ``paf_power`` (kept in the flat PAF buffer).
 
-Cross-view edges are stored per joint in a square block over that joint's candidates of
-all views: ``epi[eoff[j] + jloc[n1] * jn[j] + jloc[n2]]``.
+Cross-view and parsing edges share one dense (N, N) matrix ``E`` (see
+:func:`edge_matrix`); 0 = no edge.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+
+@njit(cache=True)
+def prepare_nodes(uv, cnt, paf_raw, paf_sizes, paf_power, Kinv, R, distorted, xy_distorted):
+    """Flat node layout, normalized coordinates, world rays and powered PAF scores.
+
+    Args:
+        uv: (N, 3) pixels + score of all candidates, view-major then joint.
+        cnt: (V, J) candidate counts. paf_raw: all PAF matrices raveled back to back
+        (view-major, pair order); paf_sizes: (V * P,) their sizes.
+        Kinv: (V, 3, 3) inverse intrinsics; R: (V, 3, 3) rotations.
+        distorted: (V,) bool; xy_distorted: (N, 2) undistorted normalized coordinates
+        computed by the Camera API for the candidates of distorted views (ignored elsewhere).
+
+    Returns:
+        off (V, J), node_view (N,), node_joint (N,), rays (N, 3) unit world directions,
+        paf_flat (raw ** paf_power, negatives clipped to 0), paf_off (V, P).
+    """
+    V, J = cnt.shape
+    N = uv.shape[0]
+    off = np.empty((V, J), np.int64)
+    node_view = np.empty(N, np.int64)
+    node_joint = np.empty(N, np.int64)
+    k = 0
+    for v in range(V):
+        for j in range(J):
+            off[v, j] = k
+            for c in range(cnt[v, j]):
+                node_view[k] = v
+                node_joint[k] = j
+                k += 1
+    rays = np.empty((N, 3))
+    for i in range(N):
+        v = node_view[i]
+        if distorted[v]:
+            x = xy_distorted[i, 0]
+            y = xy_distorted[i, 1]
+        else:
+            x = Kinv[v, 0, 0] * uv[i, 0] + Kinv[v, 0, 1] * uv[i, 1] + Kinv[v, 0, 2]
+            y = Kinv[v, 1, 0] * uv[i, 0] + Kinv[v, 1, 1] * uv[i, 1] + Kinv[v, 1, 2]
+        dx = R[v, 0, 0] * x + R[v, 1, 0] * y + R[v, 2, 0]
+        dy = R[v, 0, 1] * x + R[v, 1, 1] * y + R[v, 2, 1]
+        dz = R[v, 0, 2] * x + R[v, 1, 2] * y + R[v, 2, 2]
+        sc = 1.0 / np.sqrt(dx * dx + dy * dy + dz * dz)
+        rays[i, 0] = dx * sc
+        rays[i, 1] = dy * sc
+        rays[i, 2] = dz * sc
+    P = paf_sizes.shape[0] // V
+    paf_off = np.empty((V, P), np.int64)
+    k = 0
+    for v in range(V):
+        for p in range(P):
+            paf_off[v, p] = k
+            k += paf_sizes[v * P + p]
+    paf_flat = np.empty(paf_raw.shape[0])
+    for i in range(paf_raw.shape[0]):
+        x = paf_raw[i]
+        paf_flat[i] = x ** paf_power if x > 0.0 else 0.0
+    return off, node_view, node_joint, rays, paf_flat, paf_off
 
 
 @njit(cache=True)
@@ -60,6 +119,43 @@ def _line_line_dist(c1, d1, c2, d2):
         pz = wx * d1[1] - wy * d1[0]
         return np.sqrt(px * px + py * py + pz * pz)
     return abs(wx * nx + wy * ny + wz * nz) / nn
+
+
+@njit(cache=True)
+def edge_matrix(off, cnt, rays, centers, max_epi_dist, paf_flat, paf_off, pairs):
+    """Dense node-to-node edges (N, N).
+
+    ``E[n1, n2]`` is the cross-view weight between candidates of the same joint in two
+    views, the PAF score (already raised to ``paf_power``) between candidates of the two
+    joints of a PAF pair in the same view, and 0 otherwise.
+    """
+    V, J = cnt.shape
+    N = rays.shape[0]
+    E = np.zeros((N, N))
+    for j in range(J):
+        for v1 in range(V):
+            for c1 in range(cnt[v1, j]):
+                n1 = off[v1, j] + c1
+                for v2 in range(v1 + 1, V):
+                    for c2 in range(cnt[v2, j]):
+                        n2 = off[v2, j] + c2
+                        d = _line_line_dist(centers[v1], rays[n1], centers[v2], rays[n2])
+                        if d < max_epi_dist:
+                            w = 1.0 - d / max_epi_dist
+                            E[n1, n2] = w
+                            E[n2, n1] = w
+    for v in range(V):
+        for p in range(pairs.shape[0]):
+            a = pairs[p, 0]
+            b = pairs[p, 1]
+            nb = cnt[v, b]
+            base = paf_off[v, p]
+            for i in range(cnt[v, a]):
+                for k in range(nb):
+                    s = paf_flat[base + i * nb + k]
+                    E[off[v, a] + i, off[v, b] + k] = s
+                    E[off[v, b] + k, off[v, a] + i] = s
+    return E
 
 
 @njit(cache=True)

@@ -12,11 +12,15 @@ weighted mean of
 - view-count term: ``1 - exp(-0.5 (k / c)^2)`` for k picked views,
 - hierarchy term: ``1 - (depth / max depth)^4`` of the limb in the kinematic tree.
 
-Bundles are enumerated exhaustively (depth-first over views, pruned by the edge
-constraints), sorted, and taken best first. A bundle joins the person that already owns
-its nodes (merging persons when its nodes belong to two compatible persons); conflicting
-views are split off and re-proposed as smaller bundles, as in Zhang et al. (CVPR 2020).
-Persons ``0 .. T-1`` are the tracks of the previous frame, in order.
+Maximal bundles are enumerated per pair and track (Bron-Kerbosch with pivoting on
+bitsets), sorted, and taken best first. A bundle joins the person that already owns its
+nodes (merging persons when its nodes belong to two compatible persons); conflicting
+views are split off and re-proposed as smaller bundles, in the spirit of Zhang et al.
+(CVPR 2020). Persons ``0 .. T-1`` are the tracks of the previous frame, in order.
+
+All node-to-node edges are read from one dense matrix ``E`` (N, N) (see
+:func:`appliance.association.edges.edge_matrix`): cross-view weights between candidates
+of the same joint, PAF scores between candidates of a PAF pair in the same view, 0 = none.
 """
 
 from __future__ import annotations
@@ -24,21 +28,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-# --------------------------------------------------------------------------------------
-# small helpers on the graph
-# --------------------------------------------------------------------------------------
-
 
 @njit(cache=True, inline="always")
-def _epi(epi, eoff, jloc, jn, j, n1, n2):
-    return epi[eoff[j] + jloc[n1] * jn[j] + jloc[n2]]
-
-
-@njit(cache=True, inline="always")
-def _bone_epi(epi, eoff, jloc, jn, a, b, bone_a, bone_b, k1, k2):
-    ea = _epi(epi, eoff, jloc, jn, a, bone_a[k1], bone_a[k2])
-    eb = _epi(epi, eoff, jloc, jn, b, bone_b[k1], bone_b[k2])
-    if ea < 0.0 or eb < 0.0:
+def _bone_epi(E, bone_a, bone_b, k1, k2):
+    ea = E[bone_a[k1], bone_a[k2]]
+    eb = E[bone_b[k1], bone_b[k2]]
+    if ea <= 0.0 or eb <= 0.0:
         return -1.0
     return 0.5 * (ea + eb)
 
@@ -52,20 +47,10 @@ def _bone_temp(temp, t, bone_a, bone_b, k):
     return 0.5 * (ta + tb)
 
 
-@njit(cache=True, inline="always")
-def _paf(paf_flat, paf_off, off, cnt, paf_a, paf_b, v, p, na, nb):
-    """Parsing edge between node na (joint paf_a[p]) and nb (joint paf_b[p]) in view v."""
-    ia = na - off[v, paf_a[p]]
-    ib = nb - off[v, paf_b[p]]
-    return paf_flat[paf_off[v, p] + ia * cnt[v, paf_b[p]] + ib]
-
-
 @njit(cache=True)
-def clique_score(p, t, picks, V, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eoff, jloc, jn, temp,
-                 hier, w, view_welsch):
-    """Score of one bundle (see module doc); ``w`` = (w_epi, w_temp, w_paf, w_view, w_hier)."""
-    a = paf_a[p]
-    b = paf_b[p]
+def clique_score(p, t, picks, bone_a, bone_b, bone_paf, E, temp, params):
+    """Score of one bundle; ``params`` = (w_epi, w_temp, w_paf, w_view, w_hier, welsch, hier[0..P-1])."""
+    V = picks.shape[0]
     s_epi = 0.0
     n_epi = 0
     s_temp = 0.0
@@ -83,144 +68,46 @@ def clique_score(p, t, picks, V, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eo
             k2 = picks[v2]
             if k2 < 0:
                 continue
-            s_epi += _bone_epi(epi, eoff, jloc, jn, a, b, bone_a, bone_b, k1, k2)
+            s_epi += _bone_epi(E, bone_a, bone_b, k1, k2)
             n_epi += 1
     if k == 0:
         return -1.0
     e_epi = s_epi / n_epi if n_epi > 0 else 1.0
     e_temp = s_temp / k if t >= 0 else 0.0
     e_paf = s_paf / k
-    x = k / view_welsch
+    x = k / params[5]
     e_view = 1.0 - np.exp(-0.5 * x * x)
-    wsum = w[0] + w[1] + w[2] + w[3] + w[4]
-    return (w[0] * e_epi + w[1] * e_temp + w[2] * e_paf + w[3] * e_view + w[4] * hier[p]) / wsum
+    wsum = params[0] + params[1] + params[2] + params[3] + params[4]
+    return (params[0] * e_epi + params[1] * e_temp + params[2] * e_paf + params[3] * e_view
+            + params[4] * params[6 + p]) / wsum
 
 
 @njit(cache=True)
-def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eoff, jloc, jn, temp,
-                      hier, w, view_welsch, maximal_only, min_bones=0):
-    """Bundles of all PAF pairs: returns (paf, track, picks (K, V), score).
-
-    With ``maximal_only`` only bundles to which no further view can be added are kept
-    (their sub-bundles are re-proposed by the solver when a view conflicts). Pairs with
-    fewer than ``min_bones`` limb candidates are skipped.
-    """
-    P = paf_a.shape[0]
-    cap = 1024
-    cq_p = np.empty(cap, np.int64)
-    cq_t = np.empty(cap, np.int64)
-    cq_pick = np.empty((cap, V), np.int64)
-    cq_s = np.empty(cap)
-    K = 0
-    picks = np.full(V, -1, np.int64)
-    it = np.empty(V, np.int64)
-    for p in range(P):
-        a = paf_a[p]
-        b = paf_b[p]
-        if boff[p, V] - boff[p, 0] == 0 or boff[p, V] - boff[p, 0] < min_bones:
-            continue
-        for t in range(-1, T):
-            d = 0
-            it[0] = -2
-            while d >= 0:
-                it[d] += 1
-                nb_d = boff[p, d + 1] - boff[p, d]
-                if it[d] >= nb_d:
-                    picks[d] = -1
-                    d -= 1
-                    continue
-                if it[d] >= 0:
-                    kk = boff[p, d] + it[d]
-                    ok = True
-                    if t >= 0 and _bone_temp(temp, t, bone_a, bone_b, kk) < 0.0:
-                        ok = False
-                    if ok:
-                        for u in range(d):
-                            if picks[u] >= 0 and _bone_epi(epi, eoff, jloc, jn, a, b, bone_a, bone_b,
-                                                           picks[u], kk) < 0.0:
-                                ok = False
-                                break
-                    if not ok:
-                        continue
-                    picks[d] = kk
-                else:
-                    picks[d] = -1
-                if d == V - 1:
-                    anyp = False
-                    for u in range(V):
-                        if picks[u] >= 0:
-                            anyp = True
-                            break
-                    if anyp and maximal_only:
-                        # keep only maximal bundles: no unpicked view could join
-                        for u in range(V):
-                            if picks[u] >= 0 or not anyp:
-                                continue
-                            for ku in range(boff[p, u], boff[p, u + 1]):
-                                okk = True
-                                if t >= 0 and _bone_temp(temp, t, bone_a, bone_b, ku) < 0.0:
-                                    okk = False
-                                if okk:
-                                    for u2 in range(V):
-                                        if picks[u2] >= 0 and _bone_epi(epi, eoff, jloc, jn, a, b, bone_a, bone_b,
-                                                                        picks[u2], ku) < 0.0:
-                                            okk = False
-                                            break
-                                if okk:
-                                    anyp = False
-                                    break
-                    if anyp:
-                        if K == cap:
-                            cap *= 2
-                            n_p = np.empty(cap, np.int64)
-                            n_t = np.empty(cap, np.int64)
-                            n_pick = np.empty((cap, V), np.int64)
-                            n_s = np.empty(cap)
-                            n_p[:K] = cq_p[:K]
-                            n_t[:K] = cq_t[:K]
-                            n_pick[:K] = cq_pick[:K]
-                            n_s[:K] = cq_s[:K]
-                            cq_p, cq_t, cq_pick, cq_s = n_p, n_t, n_pick, n_s
-                        cq_p[K] = p
-                        cq_t[K] = t
-                        cq_pick[K, :] = picks
-                        cq_s[K] = clique_score(p, t, picks, V, bone_a, bone_b, bone_paf, paf_a, paf_b, epi,
-                                               eoff, jloc, jn, temp, hier, w, view_welsch)
-                        K += 1
-                    continue
-                d += 1
-                it[d] = -2
-    return cq_p[:K], cq_t[:K], cq_pick[:K], cq_s[:K]
-
-
-@njit(cache=True, inline="always")
-def _popcount(x):
-    c = 0
-    while x:
-        x &= x - 1
-        c += 1
-    return c
+def _grow(cq, cap, V):
+    new = np.empty((2 * cap, V + 2), np.int64)
+    new[:cap] = cq
+    return new
 
 
 @njit(cache=True)
-def enumerate_maximal_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, paf_a, paf_b, epi, eoff, jloc,
-                              jn, temp, hier, w, view_welsch):
-    """Maximal bundles of every PAF pair by Bron-Kerbosch with pivoting on bitsets.
+def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params, maximal_only):
+    """Bundles of every PAF pair.
 
-    Limb candidates of one pair are the vertices (at most 63 per pair, else that pair is
-    handled by the exhaustive depth-first enumeration); two candidates of different views
-    are adjacent when both joints have cross-view edges. Returns the same arrays as
-    :func:`enumerate_cliques` (with ``maximal_only``).
+    Returns ``(cq, score)``: ``cq`` (K, V + 2) int rows ``[pair, track, pick_0 .. pick_{V-1}]``
+    (pick = global limb-candidate index or -1) and ``score`` (K,).
+
+    With ``maximal_only`` only maximal bundles are listed (Bron-Kerbosch with pivoting on
+    bitsets over the <= 63 limb candidates of a pair; pairs with more candidates use an
+    exhaustive depth-first search with a maximality test). Otherwise every bundle is listed
+    (exhaustive depth-first search), as the public C++ release does.
     """
-    P = paf_a.shape[0]
+    P = boff.shape[0]
     cap = 512
-    cq_p = np.empty(cap, np.int64)
-    cq_t = np.empty(cap, np.int64)
-    cq_pick = np.empty((cap, V), np.int64)
-    cq_s = np.empty(cap)
+    cq = np.empty((cap, V + 2), np.int64)
     K = 0
     adj = np.zeros(64, np.int64)
     picks = np.full(V, -1, np.int64)
+    it = np.empty(V, np.int64)
     sR = np.zeros(V + 2, np.int64)
     sP = np.zeros(V + 2, np.int64)
     sX = np.zeros(V + 2, np.int64)
@@ -230,95 +117,139 @@ def enumerate_maximal_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, p
         nb = boff[p, V] - b0
         if nb == 0:
             continue
-        if nb > 63:
-            # rare crowded case: fall back to the exhaustive enumeration for this pair only
-            continue
-        a = paf_a[p]
-        b = paf_b[p]
-        for i in range(nb):
-            m = 0
-            vi = node_view[bone_a[b0 + i]]
-            for k in range(nb):
-                if k != i and node_view[bone_a[b0 + k]] != vi:
-                    if _bone_epi(epi, eoff, jloc, jn, a, b, bone_a, bone_b, b0 + i, b0 + k) >= 0.0:
-                        m |= 1 << k
-            adj[i] = m
-        for t in range(-1, T):
-            allowed = 0
+        use_bk = maximal_only and nb <= 63
+        if use_bk:
             for i in range(nb):
-                if t < 0 or _bone_temp(temp, t, bone_a, bone_b, b0 + i) >= 0.0:
-                    allowed |= 1 << i
-            if allowed == 0:
-                continue
-            lvl = 0
-            sR[0] = 0
-            sP[0] = allowed
-            sX[0] = 0
-            # pivot: vertex of P | X with most neighbours in P
-            ux = sP[0] | sX[0]
-            best_u = -1
-            best_c = -1
-            for u in range(nb):
-                if (ux >> u) & 1:
-                    c = _popcount(sP[0] & adj[u])
-                    if c > best_c:
-                        best_c = c
-                        best_u = u
-            sC[0] = sP[0] & ~adj[best_u]
-            while lvl >= 0:
-                if sC[lvl] == 0:
-                    lvl -= 1
+                m = 0
+                vi = node_view[bone_a[b0 + i]]
+                for k in range(nb):
+                    if k != i and node_view[bone_a[b0 + k]] != vi:
+                        if _bone_epi(E, bone_a, bone_b, b0 + i, b0 + k) >= 0.0:
+                            m |= 1 << k
+                adj[i] = m
+        for t in range(-1, T):
+            if use_bk:
+                allowed = 0
+                for i in range(nb):
+                    if t < 0 or _bone_temp(temp, t, bone_a, bone_b, b0 + i) >= 0.0:
+                        allowed |= 1 << i
+                if allowed == 0:
                     continue
-                low = sC[lvl] & -sC[lvl]
-                sC[lvl] &= ~low
-                vtx = 0
-                while (low >> vtx) != 1:
-                    vtx += 1
-                nR = sR[lvl] | low
-                nP = sP[lvl] & adj[vtx]
-                nX = sX[lvl] & adj[vtx]
-                sP[lvl] &= ~low
-                sX[lvl] |= low
-                if nP == 0:
-                    if nX == 0:
-                        for v in range(V):
-                            picks[v] = -1
+                lvl = 0
+                sR[0] = 0
+                sP[0] = allowed
+                sX[0] = 0
+                new_level = True
+                while lvl >= 0:
+                    if new_level:
+                        # pivot: vertex of P | X with most neighbours in P
+                        ux = sP[lvl] | sX[lvl]
+                        best_u = 0
+                        best_c = -1
                         for u in range(nb):
-                            if (nR >> u) & 1:
-                                picks[node_view[bone_a[b0 + u]]] = b0 + u
-                        if K == cap:
-                            cap *= 2
-                            n_p = np.empty(cap, np.int64)
-                            n_t = np.empty(cap, np.int64)
-                            n_pick = np.empty((cap, V), np.int64)
-                            n_s = np.empty(cap)
-                            n_p[:K] = cq_p[:K]
-                            n_t[:K] = cq_t[:K]
-                            n_pick[:K] = cq_pick[:K]
-                            n_s[:K] = cq_s[:K]
-                            cq_p, cq_t, cq_pick, cq_s = n_p, n_t, n_pick, n_s
-                        cq_p[K] = p
-                        cq_t[K] = t
-                        cq_pick[K, :] = picks
-                        cq_s[K] = clique_score(p, t, picks, V, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eoff,
-                                               jloc, jn, temp, hier, w, view_welsch)
-                        K += 1
+                            if (ux >> u) & 1:
+                                x = sP[lvl] & adj[u]
+                                c = 0
+                                while x:
+                                    x &= x - 1
+                                    c += 1
+                                if c > best_c:
+                                    best_c = c
+                                    best_u = u
+                        sC[lvl] = sP[lvl] & ~adj[best_u]
+                        new_level = False
+                    if sC[lvl] == 0:
+                        lvl -= 1
+                        continue
+                    low = sC[lvl] & -sC[lvl]
+                    sC[lvl] &= ~low
+                    vtx = 0
+                    while (low >> vtx) != 1:
+                        vtx += 1
+                    nR = sR[lvl] | low
+                    nP = sP[lvl] & adj[vtx]
+                    nX = sX[lvl] & adj[vtx]
+                    sP[lvl] &= ~low
+                    sX[lvl] |= low
+                    if nP == 0:
+                        if nX == 0:
+                            for v in range(V):
+                                picks[v] = -1
+                            for u in range(nb):
+                                if (nR >> u) & 1:
+                                    picks[node_view[bone_a[b0 + u]]] = b0 + u
+                            if K == cap:
+                                cq = _grow(cq, cap, V)
+                                cap *= 2
+                            cq[K, 0] = p
+                            cq[K, 1] = t
+                            cq[K, 2:] = picks
+                            K += 1
+                        continue
+                    lvl += 1
+                    sR[lvl] = nR
+                    sP[lvl] = nP
+                    sX[lvl] = nX
+                    new_level = True
+                continue
+            # exhaustive depth-first search over views
+            d = 0
+            it[0] = -2
+            while d >= 0:
+                it[d] += 1
+                if it[d] >= boff[p, d + 1] - boff[p, d]:
+                    picks[d] = -1
+                    d -= 1
                     continue
-                lvl += 1
-                sR[lvl] = nR
-                sP[lvl] = nP
-                sX[lvl] = nX
-                ux = nP | nX
-                best_u = -1
-                best_c = -1
-                for u in range(nb):
-                    if (ux >> u) & 1:
-                        c = _popcount(nP & adj[u])
-                        if c > best_c:
-                            best_c = c
-                            best_u = u
-                sC[lvl] = nP & ~adj[best_u]
-    return cq_p[:K], cq_t[:K], cq_pick[:K], cq_s[:K]
+                if it[d] >= 0:
+                    kk = boff[p, d] + it[d]
+                    ok = t < 0 or _bone_temp(temp, t, bone_a, bone_b, kk) >= 0.0
+                    if ok:
+                        for u in range(d):
+                            if picks[u] >= 0 and _bone_epi(E, bone_a, bone_b, picks[u], kk) < 0.0:
+                                ok = False
+                                break
+                    if not ok:
+                        continue
+                    picks[d] = kk
+                else:
+                    picks[d] = -1
+                if d < V - 1:
+                    d += 1
+                    it[d] = -2
+                    continue
+                anyp = False
+                for u in range(V):
+                    if picks[u] >= 0:
+                        anyp = True
+                        break
+                if anyp and maximal_only:
+                    for u in range(V):
+                        if picks[u] >= 0 or not anyp:
+                            continue
+                        for ku in range(boff[p, u], boff[p, u + 1]):
+                            okk = t < 0 or _bone_temp(temp, t, bone_a, bone_b, ku) >= 0.0
+                            if okk:
+                                for u2 in range(V):
+                                    if picks[u2] >= 0 and _bone_epi(E, bone_a, bone_b, picks[u2], ku) < 0.0:
+                                        okk = False
+                                        break
+                            if okk:
+                                anyp = False
+                                break
+                if anyp:
+                    if K == cap:
+                        cq = _grow(cq, cap, V)
+                        cap *= 2
+                    cq[K, 0] = p
+                    cq[K, 1] = t
+                    cq[K, 2:] = picks
+                    K += 1
+    cq = cq[:K]
+    score = np.empty(K)
+    for i in range(K):
+        score[i] = clique_score(cq[i, 0], cq[i, 1], cq[i, 2:], bone_a, bone_b, bone_paf, E, temp, params)
+    return cq, score
 
 
 # --------------------------------------------------------------------------------------
@@ -327,34 +258,27 @@ def enumerate_maximal_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, p
 
 
 @njit(cache=True)
-def _joint_compat(pn, P, v, j, n, V, j2p_off, j2p_idx, paf_a, paf_b, paf_flat, paf_off, off, cnt,
-                  epi, eoff, jloc, jn):
+def _joint_compat(pn, P, v, j, n, j2p_off, j2o, E):
     """-1 if node n (joint j, view v) conflicts with person P, else the number of supporting edges."""
     cur = pn[P, j, v]
     if cur != -1 and cur != n:
         return -1
     count = 0
     for q in range(j2p_off[j], j2p_off[j + 1]):
-        p = j2p_idx[q]
-        other = paf_a[p] + paf_b[p] - j
-        m = pn[P, other, v]
+        m = pn[P, j2o[q], v]
         if m == -1:
             continue
-        if j == paf_a[p]:
-            s = _paf(paf_flat, paf_off, off, cnt, paf_a, paf_b, v, p, n, m)
-        else:
-            s = _paf(paf_flat, paf_off, off, cnt, paf_a, paf_b, v, p, m, n)
-        if s > 0.0:
+        if E[n, m] > 0.0:
             count += 1
         else:
             return -1
-    for u in range(V):
+    for u in range(pn.shape[2]):
         if u == v:
             continue
         m = pn[P, j, u]
         if m == -1:
             continue
-        if _epi(epi, eoff, jloc, jn, j, n, m) > 0.0:
+        if E[n, m] > 0.0:
             count += 1
         else:
             return -1
@@ -362,10 +286,11 @@ def _joint_compat(pn, P, v, j, n, V, j2p_off, j2p_idx, paf_a, paf_b, paf_flat, p
 
 
 @njit(cache=True)
-def _person_compat_view(pn, ptrk, M, S, v, T, J, paf_a, paf_b, paf_flat, paf_off, off, cnt, temp):
+def _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp):
     """-1 if persons M < S cannot be merged in view v, else the number of supporting edges."""
     if S < T:  # two tracked persons never merge
         return -1
+    J = pn.shape[1]
     count = 0
     for j in range(J):
         if pn[M, j, v] != -1 and pn[S, j, v] != -1 and pn[M, j, v] != pn[S, j, v]:
@@ -378,9 +303,9 @@ def _person_compat_view(pn, ptrk, M, S, v, T, J, paf_a, paf_b, paf_flat, paf_off
                     count += 1
                 else:
                     return -1
-    for p in range(paf_a.shape[0]):
-        a = paf_a[p]
-        b = paf_b[p]
+    for p in range(pairs.shape[0]):
+        a = pairs[p, 0]
+        b = pairs[p, 1]
         for side in range(2):
             if side == 0:
                 na = pn[M, a, v]
@@ -389,7 +314,7 @@ def _person_compat_view(pn, ptrk, M, S, v, T, J, paf_a, paf_b, paf_flat, paf_off
                 na = pn[S, a, v]
                 nb = pn[M, b, v]
             if na >= 0 and nb >= 0:
-                if _paf(paf_flat, paf_off, off, cnt, paf_a, paf_b, v, p, na, nb) > 0.0:
+                if E[na, nb] > 0.0:
                     count += 1
                 else:
                     return -1
@@ -397,11 +322,12 @@ def _person_compat_view(pn, ptrk, M, S, v, T, J, paf_a, paf_b, paf_flat, paf_off
 
 
 @njit(cache=True)
-def _person_compat(pn, ptrk, M, S, V, T, J, paf_a, paf_b, paf_flat, paf_off, off, cnt, temp,
-                   epi, eoff, jloc, jn):
+def _person_compat(pn, ptrk, M, S, T, pairs, E, temp):
+    J = pn.shape[1]
+    V = pn.shape[2]
     count = 0
     for v in range(V):
-        c = _person_compat_view(pn, ptrk, M, S, v, T, J, paf_a, paf_b, paf_flat, paf_off, off, cnt, temp)
+        c = _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp)
         if c < 0:
             return -1
         count += c
@@ -416,7 +342,7 @@ def _person_compat(pn, ptrk, M, S, V, T, J, paf_a, paf_b, paf_flat, paf_off, off
                 n2 = pn[S, j, v2]
                 if n2 == -1:
                     continue
-                if _epi(epi, eoff, jloc, jn, j, n1, n2) > 0.0:
+                if E[n1, n2] > 0.0:
                     count += 1
                 else:
                     return -1
@@ -424,15 +350,23 @@ def _person_compat(pn, ptrk, M, S, V, T, J, paf_a, paf_b, paf_flat, paf_off, off
 
 
 @njit(cache=True)
-def _merge(pn, owner, alive, M, S, V, J):
-    for j in range(J):
-        for v in range(V):
+def _merge(pn, owner, alive, M, S):
+    for j in range(pn.shape[1]):
+        for v in range(pn.shape[2]):
             n = pn[S, j, v]
             if n != -1:
                 pn[M, j, v] = n
                 owner[n] = M
                 pn[S, j, v] = -1
     alive[S] = False
+
+
+@njit(cache=True)
+def _assign(pn, owner, P, v, a, b, na, nb):
+    pn[P, a, v] = na
+    pn[P, b, v] = nb
+    owner[na] = P
+    owner[nb] = P
 
 
 # --------------------------------------------------------------------------------------
@@ -478,7 +412,7 @@ def _heap_pop(heap, keys, size):
     return top, size
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _is_in(arr, n, x):
     for e in range(n):
         if arr[e] == x:
@@ -487,13 +421,14 @@ def _is_in(arr, n, x):
 
 
 @njit(cache=True)
-def _votes(picks, V, bone_a, bone_b, owner, exclude0, n_ex0, exclude1, n_ex1, out):
+def _votes(picks, bone_a, bone_b, owner, exclude0, n_ex0, exclude1, n_ex1, out):
     """Owner votes of the bundle's joint-a and joint-b nodes.
 
     ``out`` (8,) receives fst_a, fst_b, fstcnt_a, fstcnt_b, sec_a, sec_b, seccnt_a, seccnt_b
     (-1 / 0 when none): the persons owning most and second-most of the bundle's nodes of
     each joint. Persons listed in ``exclude*`` are not counted as second.
     """
+    V = picks.shape[0]
     for i in range(2):
         best = -1
         best_c = 0
@@ -542,41 +477,31 @@ def _votes(picks, V, bone_a, bone_b, owner, exclude0, n_ex0, exclude1, n_ex1, ou
 # --------------------------------------------------------------------------------------
 
 
-def solve_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
-                  paf_flat, paf_off, j2p_off, j2p_idx, epi, eoff, jloc, jn, temp, hier, w, view_welsch,
+def solve_bundles(T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, pairs, j2p_off, j2o, E, temp, params,
                   min_check_count, min_assign_count, maximal_only):
     """Enumerate bundles and assign 2D nodes to persons (see :func:`assign_bundles`)."""
-    if maximal_only:
-        cq_p, cq_t, cq_pick, cq_s = enumerate_maximal_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, paf_a,
-                                                              paf_b, epi, eoff, jloc, jn, temp, hier, w, view_welsch)
-        if len(boff) and (boff[:, V] - boff[:, 0]).max() > 63:
-            extra = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eoff, jloc, jn, temp,
-                                      hier, w, view_welsch, True, 64)
-            cq_p, cq_t, cq_pick, cq_s = (np.concatenate([x, y]) for x, y in zip((cq_p, cq_t, cq_pick, cq_s), extra))
-    else:
-        cq_p, cq_t, cq_pick, cq_s = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
-                                                      epi, eoff, jloc, jn, temp, hier, w, view_welsch, False, 0)
-    order = np.argsort(-cq_s, kind="stable")  # numpy's sort is much faster than numba's
-    return assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
-                          paf_flat, paf_off, j2p_off, j2p_idx, epi, eoff, jloc, jn, temp, hier, w, view_welsch,
-                          min_check_count, min_assign_count, cq_p, cq_t, cq_pick, cq_s, order)
+    V = boff.shape[1] - 1
+    cq, score = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params, maximal_only)
+    order = np.argsort(-score, kind="stable")  # numpy's sort is much faster than numba's
+    return assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E, temp, params,
+                          min_check_count, min_assign_count, cq, score, order)
 
 
 @njit(cache=True)
-def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_paf, paf_a, paf_b,
-                   paf_flat, paf_off, j2p_off, j2p_idx, epi, eoff, jloc, jn, temp, hier, w, view_welsch,
-                   min_check_count, min_assign_count, cq_p, cq_t, cq_pick, cq_s, order):
+def assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E, temp, params,
+                   min_check_count, min_assign_count, cq, cq_s, order):
     """Assign 2D nodes to persons, taking bundles in ``order`` (best first).
 
     Returns (person_nodes (P, J, V) flat node or -1, person_track (P,) track slot or -1,
     alive (P,) bool, owner (N,) person or -1).
     """
-    K = cq_p.shape[0]
-    # storage for re-proposed bundles
+    V = cnt.shape[0]
+    J = cnt.shape[1]
+    N = E.shape[0]
+    K = cq.shape[0]
+    # storage for re-proposed bundles (bounded; extra proposals are dropped)
     rcap = 4 * K + 64 * V + 64
-    r_p = np.empty(rcap, np.int64)
-    r_pick = np.empty((rcap, V), np.int64)
-    r_s = np.empty(rcap)
+    r_cq = np.empty((rcap, V + 2), np.int64)
     heap = np.empty(rcap, np.int64)
     hkeys = np.empty(rcap)
     hsize = 0
@@ -606,19 +531,19 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
         # pop the best of the sorted proposals and the re-proposed heap
         if hsize > 0 and (ptr >= K or hkeys[0] > cq_s[order[ptr]]):
             ridx, hsize = _heap_pop(heap, hkeys, hsize)
-            p = r_p[ridx]
+            p = r_cq[ridx, 0]
             t = -1
             for v in range(V):
-                picks[v] = r_pick[ridx, v]
+                picks[v] = r_cq[ridx, 2 + v]
         else:
             ci = order[ptr]
             ptr += 1
-            p = cq_p[ci]
-            t = cq_t[ci]
+            p = cq[ci, 0]
+            t = cq[ci, 1]
             for v in range(V):
-                picks[v] = cq_pick[ci, v]
-        a = paf_a[p]
-        b = paf_b[p]
+                picks[v] = cq[ci, 2 + v]
+        a = pairs[p, 0]
+        b = pairs[p, 1]
         n_picked = 0
         for v in range(V):
             if picks[v] >= 0:
@@ -627,7 +552,7 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
             continue
         # fast path: every node already belongs to one person (and to the bundle's track
         # person, if any) -> nothing to do
-        first = owner[bone_a[picks[0]]] if picks[0] >= 0 else -2
+        first = -2
         same_owner = True
         for v in range(V):
             k = picks[v]
@@ -652,10 +577,8 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                 k = picks[v]
                 if k < 0:
                     continue
-                if (_joint_compat(pn, P, v, a, bone_a[k], V, j2p_off, j2p_idx, paf_a, paf_b, paf_flat, paf_off,
-                                  off, cnt, epi, eoff, jloc, jn) < 0
-                        or _joint_compat(pn, P, v, b, bone_b[k], V, j2p_off, j2p_idx, paf_a, paf_b, paf_flat,
-                                         paf_off, off, cnt, epi, eoff, jloc, jn) < 0):
+                if (_joint_compat(pn, P, v, a, bone_a[k], j2p_off, j2o, E) < 0
+                        or _joint_compat(pn, P, v, b, bone_b[k], j2p_off, j2o, E) < 0):
                     ok = False
                     break
             if ok:
@@ -666,10 +589,7 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                     oa = owner[bone_a[k]]
                     ob = owner[bone_b[k]]
                     if (oa == -1 or oa == P) and (ob == -1 or ob == P):
-                        pn[P, a, v] = bone_a[k]
-                        pn[P, b, v] = bone_b[k]
-                        owner[bone_a[k]] = P
-                        owner[bone_b[k]] = P
+                        _assign(pn, owner, P, v, a, b, bone_a[k], bone_b[k])
                     else:
                         reduced[v] = k
                         push = True
@@ -681,15 +601,15 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
             n_ex0 = 0
             n_ex1 = 0
             while True:
-                _votes(picks, V, bone_a, bone_b, owner, ex0, n_ex0, ex1, n_ex1, votes)
+                _votes(picks, bone_a, bone_b, owner, ex0, n_ex0, ex1, n_ex1, votes)
                 fst0, fst1, fc0, fc1 = votes[0], votes[1], votes[2], votes[3]
                 sec0, sec1, sc0, sc1 = votes[4], votes[5], votes[6], votes[7]
                 if fc0 == 0 and fc1 == 0:
-                    # case 1: nothing assigned yet -> join a compatible person or start one
+                    # case 1: nothing assigned yet -> join a compatible person or start one.
+                    # Only persons owning a neighbour node (same joint in another view, or a
+                    # PAF-adjacent joint in the same view) can have a supporting edge.
                     best_p = -1
                     best_c = -1
-                    # only persons owning a neighbour node (same joint in another view, or a
-                    # PAF-adjacent joint in the same view) can have a supporting edge
                     stamp += 1
                     n_cand = 0
                     for v in range(V):
@@ -698,21 +618,23 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                             continue
                         for side in range(2):
                             jj = a if side == 0 else b
-                            for u in range(V):
+                            n0 = bone_a[k] if side == 0 else bone_b[k]
+                            for u in range(V):  # same joint, other views
                                 if u == v:
                                     continue
                                 for c in range(cnt[u, jj]):
-                                    o = owner[off[u, jj] + c]
-                                    if o >= 0 and mark[o] != stamp:
+                                    m = off[u, jj] + c
+                                    o = owner[m]
+                                    if o >= 0 and mark[o] != stamp and E[n0, m] > 0.0:
                                         mark[o] = stamp
                                         cand[n_cand] = o
                                         n_cand += 1
-                            for qq in range(j2p_off[jj], j2p_off[jj + 1]):
-                                pq = j2p_idx[qq]
-                                oj = paf_a[pq] + paf_b[pq] - jj
+                            for qq in range(j2p_off[jj], j2p_off[jj + 1]):  # PAF neighbours, same view
+                                oj = j2o[qq]
                                 for c in range(cnt[v, oj]):
-                                    o = owner[off[v, oj] + c]
-                                    if o >= 0 and mark[o] != stamp:
+                                    m = off[v, oj] + c
+                                    o = owner[m]
+                                    if o >= 0 and mark[o] != stamp and E[n0, m] > 0.0:
                                         mark[o] = stamp
                                         cand[n_cand] = o
                                         n_cand += 1
@@ -725,13 +647,11 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                             k = picks[v]
                             if k < 0:
                                 continue
-                            c1 = _joint_compat(pn, P, v, a, bone_a[k], V, j2p_off, j2p_idx, paf_a, paf_b,
-                                               paf_flat, paf_off, off, cnt, epi, eoff, jloc, jn)
+                            c1 = _joint_compat(pn, P, v, a, bone_a[k], j2p_off, j2o, E)
                             if c1 < 0:
                                 c_tot = -1
                                 break
-                            c2 = _joint_compat(pn, P, v, b, bone_b[k], V, j2p_off, j2p_idx, paf_a, paf_b,
-                                               paf_flat, paf_off, off, cnt, epi, eoff, jloc, jn)
+                            c2 = _joint_compat(pn, P, v, b, bone_b[k], j2p_off, j2o, E)
                             if c2 < 0:
                                 c_tot = -1
                                 break
@@ -745,12 +665,8 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                         alive[best_p] = True
                     for v in range(V):
                         k = picks[v]
-                        if k < 0:
-                            continue
-                        pn[best_p, a, v] = bone_a[k]
-                        pn[best_p, b, v] = bone_b[k]
-                        owner[bone_a[k]] = best_p
-                        owner[bone_b[k]] = best_p
+                        if k >= 0:
+                            _assign(pn, owner, best_p, v, a, b, bone_a[k], bone_b[k])
                     break
                 elif fc0 == 0 or fc1 == 0:
                     # case 2: one joint's nodes are assigned -> extend that person
@@ -768,22 +684,15 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                         nu = bone_b[k] if valid == 0 else bone_a[k]
                         assigned = owner[nv]
                         if assigned == M:
-                            if pn[M, ju, v] == -1 and _joint_compat(pn, M, v, ju, nu, V, j2p_off, j2p_idx, paf_a,
-                                                                    paf_b, paf_flat, paf_off, off, cnt, epi, eoff,
-                                                                    jloc, jn) >= 0:
+                            if pn[M, ju, v] == -1 and _joint_compat(pn, M, v, ju, nu, j2p_off, j2o, E) >= 0:
                                 pn[M, ju, v] = nu
                                 owner[nu] = M
                         elif (assigned == -1 and fcv >= 2 and scv == 0
                               and (pn[M, jv, v] == -1 or pn[M, jv, v] == nv)
                               and (pn[M, ju, v] == -1 or pn[M, ju, v] == nu)
-                              and _joint_compat(pn, M, v, a, bone_a[k], V, j2p_off, j2p_idx, paf_a, paf_b,
-                                                paf_flat, paf_off, off, cnt, epi, eoff, jloc, jn) >= 0
-                              and _joint_compat(pn, M, v, b, bone_b[k], V, j2p_off, j2p_idx, paf_a, paf_b,
-                                                paf_flat, paf_off, off, cnt, epi, eoff, jloc, jn) >= 0):
-                            pn[M, a, v] = bone_a[k]
-                            pn[M, b, v] = bone_b[k]
-                            owner[bone_a[k]] = M
-                            owner[bone_b[k]] = M
+                              and _joint_compat(pn, M, v, a, bone_a[k], j2p_off, j2o, E) >= 0
+                              and _joint_compat(pn, M, v, b, bone_b[k], j2p_off, j2o, E) >= 0):
+                            _assign(pn, owner, M, v, a, b, bone_a[k], bone_b[k])
                         else:
                             reduced[v] = k
                             push = True
@@ -801,10 +710,8 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                         ob = owner[nb]
                         if oa == M and ob == M:
                             continue
-                        if (_joint_compat(pn, M, v, a, na, V, j2p_off, j2p_idx, paf_a, paf_b, paf_flat, paf_off,
-                                          off, cnt, epi, eoff, jloc, jn) < 0
-                                or _joint_compat(pn, M, v, b, nb, V, j2p_off, j2p_idx, paf_a, paf_b, paf_flat,
-                                                 paf_off, off, cnt, epi, eoff, jloc, jn) < 0):
+                        if (_joint_compat(pn, M, v, a, na, j2p_off, j2o, E) < 0
+                                or _joint_compat(pn, M, v, b, nb, j2p_off, j2o, E) < 0):
                             reduced[v] = k
                             push = True
                         elif (oa == M and ob == -1) or (oa == -1 and ob == M):
@@ -819,10 +726,7 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                         elif (oa == -1 and ob == -1 and sc0 + sc1 == 0
                               and (pn[M, a, v] == -1 or pn[M, a, v] == na)
                               and (pn[M, b, v] == -1 or pn[M, b, v] == nb)):
-                            pn[M, a, v] = na
-                            pn[M, b, v] = nb
-                            owner[na] = M
-                            owner[nb] = M
+                            _assign(pn, owner, M, v, a, b, na, nb)
                         else:
                             reduced[v] = k
                             push = True
@@ -836,16 +740,14 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                         if sec_i >= 0:
                             M = min(fst_i, sec_i)
                             S = max(fst_i, sec_i)
-                            if _person_compat(pn, ptrk, M, S, V, T, J, paf_a, paf_b, paf_flat, paf_off, off, cnt,
-                                              temp, epi, eoff, jloc, jn) >= 0:
-                                _merge(pn, owner, alive, M, S, V, J)
+                            if _person_compat(pn, ptrk, M, S, T, pairs, E, temp) >= 0:
+                                _merge(pn, owner, alive, M, S)
+                            elif i == 0:
+                                ex0[n_ex0] = sec_i
+                                n_ex0 += 1
                             else:
-                                if i == 0:
-                                    ex0[n_ex0] = sec_i
-                                    n_ex0 += 1
-                                else:
-                                    ex1[n_ex1] = sec_i
-                                    n_ex1 += 1
+                                ex1[n_ex1] = sec_i
+                                n_ex1 += 1
                             merged = True
                             break
                     if merged:
@@ -855,13 +757,11 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                     S = max(fst0, fst1)
                     n_conf = 0
                     for v in range(V):
-                        conflict[v] = _person_compat_view(pn, ptrk, M, S, v, T, J, paf_a, paf_b, paf_flat, paf_off,
-                                                          off, cnt, temp) < 0
+                        conflict[v] = _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp) < 0
                         if conflict[v]:
                             n_conf += 1
-                    if n_conf == 0 and _person_compat(pn, ptrk, M, S, V, T, J, paf_a, paf_b, paf_flat, paf_off,
-                                                      off, cnt, temp, epi, eoff, jloc, jn) >= 0:
-                        _merge(pn, owner, alive, M, S, V, J)
+                    if n_conf == 0 and _person_compat(pn, ptrk, M, S, T, pairs, E, temp) >= 0:
+                        _merge(pn, owner, alive, M, S)
                         continue  # now case 3 for the rest of the bundle
                     # split the bundle into conflicting / non-conflicting views
                     n_c = 0
@@ -873,32 +773,29 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                             else:
                                 n_nc += 1
                     if n_c > 0 and n_nc > 0:
-                        for v in range(V):
-                            reduced[v] = picks[v] if (picks[v] >= 0 and conflict[v]) else -1
                         if R < rcap:
-                            r_p[R] = p
-                            r_pick[R, :] = reduced
-                            r_s[R] = clique_score(p, -1, reduced, V, bone_a, bone_b, bone_paf, paf_a, paf_b, epi,
-                                                  eoff, jloc, jn, temp, hier, w, view_welsch)
-                            hsize = _heap_push(heap, hkeys, hsize, R, r_s[R])
+                            r_cq[R, 0] = p
+                            r_cq[R, 1] = -1
+                            for v in range(V):
+                                r_cq[R, 2 + v] = picks[v] if (picks[v] >= 0 and conflict[v]) else -1
+                            s = clique_score(p, -1, r_cq[R, 2:], bone_a, bone_b, bone_paf, E, temp, params)
+                            hsize = _heap_push(heap, hkeys, hsize, R, s)
                             R += 1
                         for v in range(V):
                             reduced[v] = picks[v] if (picks[v] >= 0 and not conflict[v]) else -1
                         push = True
                     elif n_picked > 1:
                         for v in range(V):
-                            if picks[v] < 0:
+                            if picks[v] < 0 or R >= rcap:
                                 continue
+                            r_cq[R, 0] = p
+                            r_cq[R, 1] = -1
                             for u in range(V):
-                                reduced[u] = -1
-                            reduced[v] = picks[v]
-                            if R < rcap:
-                                r_p[R] = p
-                                r_pick[R, :] = reduced
-                                r_s[R] = clique_score(p, -1, reduced, V, bone_a, bone_b, bone_paf, paf_a, paf_b,
-                                                      epi, eoff, jloc, jn, temp, hier, w, view_welsch)
-                                hsize = _heap_push(heap, hkeys, hsize, R, r_s[R])
-                                R += 1
+                                r_cq[R, 2 + u] = -1
+                            r_cq[R, 2 + v] = picks[v]
+                            s = clique_score(p, -1, r_cq[R, 2:], bone_a, bone_b, bone_paf, E, temp, params)
+                            hsize = _heap_push(heap, hkeys, hsize, R, s)
+                            R += 1
                         push = False
                     break
         if push and R < rcap:
@@ -915,11 +812,11 @@ def assign_bundles(V, J, T, N, off, cnt, node_view, boff, bone_a, bone_b, bone_p
                         has = True
                         break
                 if has:
-                    r_p[R] = p
-                    r_pick[R, :] = reduced
-                    r_s[R] = clique_score(p, -1, reduced, V, bone_a, bone_b, bone_paf, paf_a, paf_b, epi, eoff,
-                                          jloc, jn, temp, hier, w, view_welsch)
-                    hsize = _heap_push(heap, hkeys, hsize, R, r_s[R])
+                    r_cq[R, 0] = p
+                    r_cq[R, 1] = -1
+                    r_cq[R, 2:] = reduced
+                    s = clique_score(p, -1, reduced, bone_a, bone_b, bone_paf, E, temp, params)
+                    hsize = _heap_push(heap, hkeys, hsize, R, s)
                     R += 1
 
     # drop new persons with too few nodes
