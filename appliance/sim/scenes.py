@@ -95,7 +95,7 @@ class SceneSequence:
             raise IndexError(f"frame {t} outside 0..{self.num_frames - 1}")
         hit = self._cache.get(t)
         if hit is None:
-            hit = self.vertices_range(t, t + 1)[0]
+            hit = self._pose_frame(t)
             if len(self._cache) >= 8:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[t] = hit
@@ -105,15 +105,18 @@ class SceneSequence:
         """(t1 - t0, P, V, 3) float32 posed vertices of frames t0..t1-1."""
         if not (0 <= t0 < t1 <= self.num_frames):
             raise IndexError(f"frame range {t0}..{t1} outside 0..{self.num_frames}")
+        return np.stack([self._pose_frame(t) for t in range(t0, t1)])
+
+    def _pose_frame(self, t: int) -> np.ndarray:
+        # one frame at a time, so a frame's vertices never depend on how it was requested
         m = self._model
         P = self.num_people
-        n = t1 - t0
-        rest = self._rest_vertices[None].expand(n, P, -1, -1).reshape(n * P, -1, 3).clone()
+        rest = self._rest_vertices.clone()
         fv = m.expression_vertex_ids
-        expr = self._expression[t0 * P:t1 * P]
+        expr = self._expression[t * P:(t + 1) * P]
         rest[:, fv] += torch.einsum("be,evd->bvd", expr, m._expression_bs)
-        tr = self._transforms[t0 * P:t1 * P]
-        out = m.skin_all_vertices(rest, tr).numpy().reshape(n, P, -1, 3)
+        tr = self._transforms[t * P:(t + 1) * P]
+        out = m.skin_all_vertices(rest, tr).numpy()
         return np.ascontiguousarray(out, dtype=np.float32)
 
 
