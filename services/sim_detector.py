@@ -15,7 +15,8 @@ Inputs:
     mocap/<rig>/skeletons             skeletons (hand_rois = "skeletons")
     mocap/<rig>/control/eos           end_of_stream of the grabbers (and association)
 Outputs:
-    mocap/<rig>/calibration           calibration (once at start, and as a queryable)
+    mocap/<rig>/calibration           calibration (at start, before the first detections, every
+                                      2 s in live mode, and as a queryable)
     mocap/<rig>/detections/body       body_detections (frame = seq, timestamp_ns = t_trigger_ns)
     mocap/<rig>/detections/face       face_detections
     mocap/<rig>/detections/hands      hand_detections; each hand also carries
@@ -127,7 +128,10 @@ class SimDetector(Service):
             calib_key = keys.calibration(rig)
             self._calib_bytes = encode("calibration", calibration_body(self.data.cameras))
             self._calib_q = self.session.declare_queryable(calib_key, lambda q: q.reply(calib_key, self._calib_bytes))
-            self.publisher(calib_key, "calibration", control=True).put(calibration_body(self.data.cameras))
+            self.pub_calib = self.publisher(calib_key, "calibration", control=True)
+            self.pub_calib.put(calibration_body(self.data.cameras))
+        self._calib_sent_at = time.monotonic()
+        self._calib_before_first = self.publish_calibration
         for name in self.names:
             self.subscribe(keys.camera_frame(rig, name), "camera_frame", self._on_frame)
         if self.hand_mode == "skeletons":
@@ -153,6 +157,11 @@ class SimDetector(Service):
         self._first_seen.pop(seq, None)
 
     def _publish_frame(self, seq: int, entry: dict) -> None:
+        if self._calib_before_first:
+            # again right before the first detections: services that subscribed after start-up
+            # (and missed the queryable) get the rig before they get detections
+            self._calib_before_first = False
+            self.pub_calib.put(calibration_body(self.data.cameras))
         t_trigger = min(entry.values())
         k = seq % self.T
         self._forget(seq)
@@ -202,6 +211,9 @@ class SimDetector(Service):
 
     def tick(self) -> bool:
         now = time.monotonic()
+        if self.mode == "live" and self.publish_calibration and now - self._calib_sent_at > 2.0:
+            self._calib_sent_at = now
+            self.pub_calib.put(calibration_body(self.data.cameras))
         if self.mode == "live":
             for seq in [s for s, t0 in self._first_seen.items() if now - t0 > self.complete_timeout_s]:
                 self.dropped += 1

@@ -63,11 +63,14 @@ def test_detector_answers_like_the_dataset(dataset):
     det = SimDetector(_config(root), "sim_detector")
     det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
         _Capture("hand_detections")
+    det.pub_calib = _Capture("calibration")
+    det._calib_before_first = True
     data = load_sim_dataset(root)
     for seq_no in range(T):
         for cam in rig:
             det._on_frame({"camera": cam.name, "seq": seq_no, "t_trigger_ns": 1000 * seq_no}, "k")
     assert [b["seq"] for b in det.pub_body.bodies] == list(range(T))
+    assert len(det.pub_calib.bodies) == 1 and len(det.pub_calib.bodies[0]["cameras"]) == len(rig)
     for t, b in enumerate(det.pub_body.bodies):
         for v in range(len(rig)):
             for j in range(25):
@@ -102,11 +105,14 @@ def test_simulated_studio_pipeline_tracks_the_people(dataset, tmp_path):
     lines = out.read_text().splitlines()
     records = [json.loads(line) for line in lines[1:]]
     assert [r["frame"] for r in records] == list(range(T))
-    # people are tracked by the last frame, each near a true pelvis (tiny 200 x 160 views)
+    # people are tracked by the last frame, each close to a true person (tiny 200 x 160 views)
     last = records[-1]["people"]
     assert 1 <= len(last) <= 2
-    truth = seq.joints_body25[T - 1, :, 8]
+    truth = seq.joints_body25[T - 1]
     for person in last:
-        mid_hip = person["joints"][8]
-        assert mid_hip is not None
-        assert np.min(np.linalg.norm(truth - np.array(mid_hip[:3]), axis=1)) < 0.1
+        found = [(j, xyz) for j, xyz in enumerate(person["joints"]) if xyz is not None]
+        assert len(found) >= 8
+        idx = [j for j, _ in found]
+        pts = np.array([xyz[:3] for _, xyz in found])
+        err = min(np.median(np.linalg.norm(truth[p, idx] - pts, axis=1)) for p in range(len(truth)))
+        assert err < 0.1

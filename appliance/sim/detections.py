@@ -104,6 +104,7 @@ def simulate_body_view(
     cfg: BodySimConfig,
     rng: np.random.Generator,
     with_truth: bool = False,
+    projected: tuple[np.ndarray, np.ndarray] | None = None,
 ):
     """Simulate one view's BODY25 detections.
 
@@ -113,6 +114,7 @@ def simulate_body_view(
         visible: (P, 25) bool, joint visible in this view's depth buffer.
         cfg: body settings; rng: this view's generator.
         with_truth: also return a :class:`BodyViewTruth`.
+        projected: optional (uv (P, 25, 2), depth (P, 25)) = ``camera.project(joints_world)``.
 
     Returns:
         ViewDetections (pixels), and the BodyViewTruth when ``with_truth``.
@@ -120,7 +122,7 @@ def simulate_body_view(
     joints_world = np.asarray(joints_world, dtype=np.float64).reshape(-1, B.NUM_JOINTS, 3)
     P = joints_world.shape[0]
     visible = np.asarray(visible, dtype=bool).reshape(P, B.NUM_JOINTS)
-    uv, depth = camera.project(joints_world, return_depth=True)
+    uv, depth = projected if projected is not None else camera.project(joints_world, return_depth=True)
     inside = in_image(uv, depth, camera)
 
     labels = perceived_labels(P, cfg, rng)
@@ -513,16 +515,24 @@ class FrameSimulator:
         hand_pose = np.asarray(seq.hand_pose[t], dtype=np.float64)[idx]
         facing = head_facing(j25)
         body_out, body_truth, hand_out, face_out, face_truth = [], [], [], [], []
+        P = len(idx)
+        all_pts = np.concatenate([j25.reshape(-1, 3), hands.reshape(-1, 3), face.reshape(-1, 3)])
+        nb_, nh_ = P * 25, P * 42
         for v, cam in enumerate(self.cameras):
+            uv_all, z_all = cam.project(all_pts, return_depth=True)
+            proj_body = (uv_all[:nb_].reshape(P, 25, 2), z_all[:nb_].reshape(P, 25))
+            proj_hand = (uv_all[nb_:nb_ + nh_].reshape(P, 2, 21, 2), z_all[nb_:nb_ + nh_].reshape(P, 2, 21))
+            proj_face = (uv_all[nb_ + nh_:].reshape(P, 68, 2), z_all[nb_ + nh_:].reshape(P, 68))
             det, truth = simulate_body_view(j25, cam, vis.body[v], self.cfg.body,
-                                            view_rng(self.seed, t, v, STREAM_BODY), with_truth=True)
+                                            view_rng(self.seed, t, v, STREAM_BODY), with_truth=True,
+                                            projected=proj_body)
             body_out.append(det)
             body_truth.append(truth)
             rois = hand_rois[v] if hand_rois is not None else self.hand_rois(v, j25, person_ids)
             hand_out.append(simulate_hand_view(hands, hand_pose, vis.hands[v], cam, rois, self.cfg.hand,
-                                               view_rng(self.seed, t, v, STREAM_HAND)))
+                                               view_rng(self.seed, t, v, STREAM_HAND), projected=proj_hand))
             faces, owners = simulate_face_view(face, facing, vis.face[v], cam, self.cfg.face,
-                                               view_rng(self.seed, t, v, STREAM_FACE))
+                                               view_rng(self.seed, t, v, STREAM_FACE), projected=proj_face)
             face_out.append(faces)
             face_truth.append(owners)
         return FrameDetections(t, person_ids, body_out, hand_out, face_out, body_truth, face_truth, vis)

@@ -44,6 +44,7 @@ def simulate_face_view(
     camera: Camera,
     cfg: FaceSimConfig,
     rng: np.random.Generator,
+    projected: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[list[FaceDetection], list[int]]:
     """Detect faces in one view.
 
@@ -52,6 +53,7 @@ def simulate_face_view(
         facing: (P, 3) unit facing direction of each head (world).
         visible: (P, 68) bool, landmark visible in the depth buffer.
         camera: the view's camera; cfg: face settings; rng: this view's generator.
+        projected: optional (uv (P, 68, 2), depth (P, 68)) = ``camera.project(face_world)``.
 
     Returns:
         (detections sorted by decreasing score, index of the person each came from).
@@ -60,8 +62,9 @@ def simulate_face_view(
     P = face_world.shape[0]
     visible = np.asarray(visible, dtype=bool).reshape(P, NUM_FACE_LANDMARKS)
     found: list[tuple[FaceDetection, int]] = []
+    uv_all, depth_all = projected if projected is not None else camera.project(face_world, return_depth=True)
     for p in range(P):
-        uv, depth = camera.project(face_world[p], return_depth=True)
+        uv, depth = uv_all[p], depth_all[p]
         noise = rng.standard_normal((NUM_FACE_LANDMARKS, 2))
         u_score = rng.random(NUM_FACE_LANDMARKS)
         u_miss = rng.random()

@@ -109,23 +109,27 @@ def hand_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids, ra
     """Coarse RoIs (left, then right, per person) of one view from BODY25 skeletons.
 
     ``joints_body25``: (P, 25, >=3) world metres (NaN = missing); RoIs entirely outside
-    the image or from missing arm joints are left out.
+    the image or from missing arm joints are left out. Same result as :func:`roi_from_arm`
+    per arm.
     """
+    j = np.asarray(joints_body25, dtype=np.float64)
+    if len(j) == 0:
+        return []
+    elbows = j[:, [6, 3], :3]   # (P, 2, 3): left, right (BODY25)
+    wrists = j[:, [7, 4], :3]
+    centers = wrists + ROI_FOREARM_EXTENSION * (wrists - elbows)
+    uv, z = camera.project(centers, return_depth=True)
+    f_px = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
     rois = []
-    arms = ((6, 7), (3, 4))  # (elbow, wrist): left, right (BODY25)
     for k, pid in enumerate(person_ids):
-        for side, (e, w) in enumerate(arms):
-            elbow = np.asarray(joints_body25[k, e, :3], float)
-            wrist = np.asarray(joints_body25[k, w, :3], float)
-            if not (np.isfinite(elbow).all() and np.isfinite(wrist).all()):
+        for side in (LEFT, RIGHT):
+            c = uv[k, side]
+            if not (np.isfinite(centers[k, side]).all() and np.isfinite(c).all()) or z[k, side] <= 1e-3:
                 continue
-            r = roi_from_arm(camera, elbow, wrist, radius_m)
-            if r is None:
-                continue
-            c, rad = r
+            rad = float(f_px * radius_m / z[k, side])
             if c[0] + rad < 0 or c[1] + rad < 0 or c[0] - rad > camera.width - 1 or c[1] - rad > camera.height - 1:
                 continue
-            rois.append(HandRoi(person=int(pid), side=side, center=c, radius=rad))
+            rois.append(HandRoi(person=int(pid), side=side, center=c.copy(), radius=rad))
     return rois
 
 
@@ -211,6 +215,7 @@ def simulate_hand_view(
     rois: list[HandRoi],
     cfg: HandSimConfig,
     rng: np.random.Generator,
+    projected: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> list[HandRoiResult]:
     """Answer hand RoIs in one view.
 
@@ -220,6 +225,7 @@ def simulate_hand_view(
         visible: (P, 2, 21) bool, hand joint visible in the depth buffer.
         camera: the view's camera; rois: the coarse RoIs to answer, in order.
         cfg: hand settings; rng: this view's generator.
+        projected: optional (uv (P, 2, 21, 2), depth (P, 2, 21)) = ``camera.project(hands_world)``.
 
     Returns:
         One :class:`HandRoiResult` per RoI, in the order given.
@@ -228,7 +234,7 @@ def simulate_hand_view(
     P = hands_world.shape[0]
     hand_pose = np.asarray(hand_pose, dtype=np.float64).reshape(P, 2, -1)
     visible = np.asarray(visible, dtype=bool).reshape(P, 2, NUM_HAND_JOINTS)
-    uv, depth = camera.project(hands_world, return_depth=True)
+    uv, depth = projected if projected is not None else camera.project(hands_world, return_depth=True)
     draws = [[_draw_hand(uv[p, s], depth[p, s], hand_pose[p, s], visible[p, s], camera, cfg, rng) for s in (LEFT, RIGHT)]
              for p in range(P)]
     K = hand_pose.shape[-1]
