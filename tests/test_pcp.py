@@ -1,0 +1,62 @@
+"""Shelf PCP: reproduce the scores of the public C++ output, and the protocol rules."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.datasets.groundtruth import read_skeleton_file
+from appliance.evaluation.shelf_pcp import (body25_to_shelf, evaluate_pcp, evaluate_pcp_shelf15,
+                                            skel19_to_shelf)
+from appliance.skeletons import body25 as B
+
+
+def test_reproduces_public_cpp_scores(shelf_dir):
+    _, gt = read_skeleton_file(shelf_dir / "gt.txt")
+    _, skel = read_skeleton_file(shelf_dir / "skel_linux_branch.txt")
+    preds = [[skel19_to_shelf(p) for _, p in sorted(fr.items())] for fr in skel]
+    res = evaluate_pcp_shelf15(preds, gt)
+    got = {k: round(v, 1) for k, v in res["pcp"].items()}
+    assert got == {"actor1": 99.6, "actor2": 96.2, "actor3": 97.9, "average": 97.9}
+    # every GT person gets a prediction here, so strict == lenient
+    assert res["pcp_strict"] == res["pcp"]
+    _, skel2 = read_skeleton_file(shelf_dir / "skel.txt")
+    res2 = evaluate_pcp_shelf15([[skel19_to_shelf(p) for _, p in sorted(fr.items())] for fr in skel2], gt)
+    assert {k: round(v, 1) for k, v in res2["pcp"].items()} == {"actor1": 99.7, "actor2": 91.4, "actor3": 97.7,
+                                                                "average": 96.3}
+
+
+def _gt_person(offset=(0.0, 0.0, 0.0)):
+    """A Shelf-layout GT person (15, 4) and a matching BODY25 prediction (25, 4)."""
+    from _synthetic_scene import TEMPLATE
+
+    b25 = TEMPLATE + np.asarray(offset)
+    shelf = body25_to_shelf(b25)
+    gt = np.concatenate([shelf, np.ones((15, 1))], axis=1)
+    pred = np.concatenate([b25, np.ones((25, 1))], axis=1)
+    return gt, pred
+
+
+def test_lenient_vs_strict_and_wrong_parts():
+    gt0, pred0 = _gt_person()
+    gt1, pred1 = _gt_person((2.0, 0.0, 0.0))
+    bad = pred0.copy()
+    bad[B.JOINT_INDEX["r_wrist"], :3] += [0.0, 0.0, 0.5]  # right lower arm wrong
+    frames_gt = [{0: gt0, 1: gt1}, {0: gt0, 1: gt1}]
+    frames_pred = [{7: bad, 9: pred1}, {7: pred0}]  # actor 2 missed in frame 1
+    res = evaluate_pcp(frames_pred, frames_gt)
+    assert res["pcp"]["actor1"] == pytest.approx(95.0)      # 19 of 20 parts
+    assert res["pcp"]["actor2"] == pytest.approx(100.0)     # lenient: missed frame drops out
+    assert res["pcp_strict"]["actor2"] == pytest.approx(50.0)
+    assert res["pcp_parts"]["actor1"]["r_lower_arm"] == pytest.approx(50.0)
+
+
+def test_missing_ears_fall_back_and_missing_limb_is_wrong():
+    gt0, pred0 = _gt_person()
+    p = pred0.copy()
+    p[[B.JOINT_INDEX["r_ear"], B.JOINT_INDEX["l_ear"]], :3] = np.nan
+    p[B.JOINT_INDEX["l_knee"], :3] = np.nan
+    res = evaluate_pcp([{0: p}], [{0: gt0}])
+    parts = res["pcp_parts"]["actor1"]
+    assert parts["head"] == 100.0 and parts["torso"] == 100.0   # eye centre stands in for the ears
+    assert parts["l_upper_leg"] == 0.0 and parts["l_lower_leg"] == 0.0
