@@ -234,8 +234,21 @@ class AnnyBodyModel(BodyModel):
         return torch.einsum("bsij,bsj->bsi", blended[..., :3], rest_points) + blended[..., 3]
 
     def skin_all_vertices(self, rest_vertices: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
-        """(B, V, 3) posed mesh vertices for (B, V, 3) rest vertices."""
-        return self.skin(rest_vertices, torch.arange(self.num_vertices), transforms)
+        """(B, V, 3) posed mesh vertices for (B, V, 3) rest vertices (dense (V, J) weight
+        matrix times the (J, 12) transforms: one BLAS product per body)."""
+        if not hasattr(self, "_dense_weights"):
+            w = torch.zeros((self.num_vertices, self.num_bones), dtype=DTYPE)
+            w.scatter_add_(1, self.point_bone_indices[: self.num_vertices],
+                           self.point_weights[: self.num_vertices])
+            self._dense_weights = w
+        b = transforms.shape[0]
+        t12 = transforms[:, :, :3, :].reshape(b, self.num_bones, 12)
+        blended = torch.matmul(self._dense_weights, t12).reshape(b, -1, 3, 4)  # (B, V, 3, 4)
+        out = blended[..., 3].clone()
+        out += blended[..., 0] * rest_vertices[..., 0:1]
+        out += blended[..., 1] * rest_vertices[..., 1:2]
+        out += blended[..., 2] * rest_vertices[..., 2:3]
+        return out
 
 
 def bone_heads_numpy(model: AnnyBodyModel, rest: RestBody) -> dict[str, np.ndarray]:

@@ -6,7 +6,7 @@ proportions; anny's [0, 1] values, gender 0 = male, 1 = female) whose rest mesh 
 
 Body parts (:data:`PART_NAMES`, one label per vertex, shared by everyone because the
 topology is shared): 0 skin, 1 upper cloth (a T-shirt: trunk and upper arms), 2 lower
-cloth (trousers: pelvis and legs down to the ankles), 3 hair (top and back of the skull),
+cloth (trousers: below a waist line 7 cm above the hip joints, down to the ankles), 3 hair (top and back of the skull),
 4 shoes (feet and toes), 5 eyes (eyeballs). Labels come from the dominant skinning bone of
 each vertex plus a few geometric cuts on the default rest mesh (canonical frame).
 """
@@ -33,7 +33,7 @@ _HAIR = np.array([[30, 22, 18], [60, 40, 25], [110, 75, 40], [180, 150, 95], [90
 # Distinct, saturated garment colours (upper, lower drawn without repeats inside a scene).
 _GARMENTS = np.array([
     [200, 40, 40], [40, 90, 200], [40, 160, 70], [230, 180, 30], [140, 60, 170], [240, 120, 30],
-    [30, 170, 170], [220, 220, 220], [50, 50, 60], [170, 100, 60], [230, 90, 150], [110, 140, 40],
+    [30, 170, 170], [220, 220, 220], [50, 50, 60], [120, 200, 240], [230, 90, 150], [110, 140, 40],
 ], dtype=np.float64)
 _SHOES = np.array([[25, 25, 25], [240, 240, 240], [90, 60, 40], [60, 60, 110]], dtype=np.float64)
 
@@ -126,9 +126,12 @@ def vertex_parts(model) -> np.ndarray:
     ankle_z = heads[model.bone_index["foot.L"], 2]
     low = (parts == PART_INDEX["lower_cloth"]) & (v[:, 2] < ankle_z + 0.02)
     parts[low] = PART_INDEX["shoes"]
+    # one horizontal waist line between shirt and trousers (trunk and thigh vertices)
     hip_z = heads[model.bone_index["upperleg01.L"], 2]
-    shirt = (parts == PART_INDEX["lower_cloth"]) & (v[:, 2] > hip_z + 0.04)
-    parts[shirt] = PART_INDEX["upper_cloth"]
+    waist_z = hip_z + 0.07
+    trunk = np.array([n.startswith(("spine", "root", "pelvis", "upperleg")) for n in names])
+    parts[trunk & (v[:, 2] > waist_z)] = PART_INDEX["upper_cloth"]
+    parts[trunk & (v[:, 2] <= waist_z)] = PART_INDEX["lower_cloth"]
     # Hair: the skull above the brows, except the face; the back of the head down to the ears.
     head = model.bone_index["head"]
     hb = heads[head]

@@ -53,7 +53,7 @@ SCENES: dict[str, dict] = {
                   "num_people": 2, "num_cameras": 6},
     "crowd": {"description": "five or more people walking and gesturing, keeping >= 1 m apart",
               "num_people": 6, "num_cameras": 6},
-    "studio": {"description": "the default: two people walking, gesturing, meeting for a handshake",
+    "studio": {"description": "the default: two people walking paths with turns and stopping for gestures (wave, point, reach, count, fist), keeping >= 1 m apart",
                "num_people": 2, "num_cameras": 6},
 }
 
