@@ -13,7 +13,10 @@ Settings ([services.rerun_logger]):
     rrd = ""                 write this .rrd file ("" = no file)
     spawn = false            open a local viewer (needs a display) when rrd and connect are empty
     connect = ""             stream to a running viewer, e.g. "rerun+http://127.0.0.1:9876/proxy"
-    log_detections = true    log the 2D detections
+    log_detections = true    log the 2D detections (once skeletons carry the association's
+                             assignment, each frame's candidates are logged with its skeletons,
+                             coloured per person; frames without skeletons plainly)
+    max_pending_frames = 30  detection frames kept waiting for their skeletons
     application_id = "mocap_appliance"
 """
 
@@ -40,7 +43,9 @@ class RerunLogger(Service):
             raise ConfigError(f"[services.{self.section}]: set rrd, connect or spawn = true")
         self.viz = None
         self._rig_logged = None
-        self._recent: dict[int, list] = {}  # frame -> [(camera, ViewDetections)], the last few
+        self._recent: dict[int, list] = {}  # frame -> [(camera, ViewDetections)] awaiting skeletons
+        self._expect_assignment = False  # set once skeletons carry an assignment
+        self.max_pending_frames = s.get("max_pending_frames", 30, int)
 
     def setup(self):
         from pathlib import Path
@@ -64,27 +69,39 @@ class RerunLogger(Service):
         self._rig_logged = names
 
     def on_detections(self, body, key):
-        self.viz.set_frame(body["frame"])
         views = [(view["camera"], det) for view, det in zip(body["views"], detections_from_body(body))]
-        for camera, det in views:
-            self.viz.log_detections(camera, det)
+        if not self._expect_assignment:
+            self._log_views(body["frame"], views, None)
+            return
+        # wait for the frame's skeletons (their assignment colours the candidates per person)
         self._recent[body["frame"]] = views
-        while len(self._recent) > 64:
-            del self._recent[next(iter(self._recent))]
+        while len(self._recent) > self.max_pending_frames:
+            old = next(iter(self._recent))
+            self._log_views(old, self._recent.pop(old), None)
+
+    def _log_views(self, frame, views, assignment) -> None:
+        self.viz.set_frame(frame)
+        if assignment is not None and len(assignment) != len(views):
+            self.log.warning("frame %s: assignment for %d views, detections have %d", frame, len(assignment), len(views))
+            assignment = None
+        for i, (camera, det) in enumerate(views):
+            self.viz.log_detections(camera, det, None if assignment is None else assignment[i])
 
     def on_skeletons(self, body, key):
-        self.viz.set_frame(body["frame"])
+        frame = body["frame"]
+        if "assignment" in body and self.log_detections:
+            self._expect_assignment = True
+        views = self._recent.pop(frame, None)
+        if views is not None:
+            self._log_views(frame, views, body.get("assignment"))
+        self.viz.set_frame(frame)
         self.viz.log_skeletons([(p["id"], p["joints"]) for p in body["people"]])
-        views = self._recent.pop(body["frame"], None)
-        if views is not None and "assignment" in body:
-            if len(body["assignment"]) != len(views):
-                raise ValueError(f"frame {body['frame']}: assignment for {len(body['assignment'])} views, detections have {len(views)}")
-            for (camera, det), ids in zip(views, body["assignment"]):
-                self.viz.log_assigned_detections(camera, det, ids)
         self.msgs_out += 1
 
     def teardown(self):
         if self.viz is not None:
+            for frame in list(self._recent):
+                self._log_views(frame, self._recent.pop(frame), None)
             self.viz.close()
 
 

@@ -29,8 +29,10 @@ def test_rrd_file_verifies_and_has_rig_detections_and_skeletons(tmp_path):
         for cam in cams:
             view = ViewDetections([rng.random((2, 3)) * [640, 480, 1] for _ in range(25)],
                                   [rng.random((2, 2)) for _ in range(26)])
-            log.log_detections(cam.name, view)
-            log.log_assigned_detections(cam.name, view, [np.array([1, -1]) if j % 2 else np.array([4, 1]) for j in range(25)])
+            if cam.name == "0":
+                log.log_detections(cam.name, view)
+            else:
+                log.log_detections(cam.name, view, [np.array([1, -1]) if j % 2 else np.array([4, 1]) for j in range(25)])
         joints = np.hstack([rng.random((25, 3)), np.ones((25, 1))])
         joints[5] = [np.nan, np.nan, np.nan, 0.0]
         log.log_skeletons([(1, joints), (4, joints + [1, 0, 0, 0])])
@@ -43,8 +45,8 @@ def test_rrd_file_verifies_and_has_rig_detections_and_skeletons(tmp_path):
         ("/world/cams/0", "Pinhole"),
         ("/world/cams/1", "Transform3D"),
         ("/world/cams/1/detections", "Points2D"),
-        ("/world/cams/1/people", "Points2D"),
-        ("/world/cams/0/bones", "LineStrips2D"),
+        ("/world/cams/0/detections", "Points2D"),
+        ("/world/cams/1/bones", "LineStrips2D"),
         ("/world/skeletons/joints", "Points3D"),
         ("/world/skeletons/bones", "LineStrips3D"),
         ("/world", "AnnotationContext"),

@@ -19,6 +19,7 @@ shape) and any schema violation. Services count those as *rejected* and keep run
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -52,20 +53,23 @@ class _BadArray(Exception):
     pass
 
 
+_DTYPES = {d: np.dtype(d) for d in ALLOWED_DTYPES}
+
+
 def _object_hook(obj: dict):
     if ND_KEY in obj:
         spec = obj[ND_KEY]
-        if len(obj) != 1 or not isinstance(spec, list) or len(spec) != 3:
+        if len(obj) != 1 or type(spec) is not list or len(spec) != 3:
             raise _BadArray("array header must be [dtype, shape, data]")
         dtype, shape, data = spec
-        if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
+        dt = _DTYPES.get(dtype) if type(dtype) is str else None
+        if dt is None:
             raise _BadArray(f"array dtype {dtype!r} not allowed")
-        if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+        if type(shape) is not list or not all(type(s) is int and s >= 0 for s in shape):
             raise _BadArray(f"array shape {shape!r} is not a list of non-negative ints")
-        if not isinstance(data, bytes):
+        if type(data) is not bytes:
             raise _BadArray("array data is not bytes")
-        dt = np.dtype(dtype)
-        want = dt.itemsize * int(np.prod(shape, dtype=np.int64))
+        want = dt.itemsize * math.prod(shape)
         if len(data) != want:
             raise _BadArray(f"array of {dtype} {tuple(shape)} needs {want} bytes, got {len(data)}")
         return np.frombuffer(data, dtype=dt).reshape(shape)

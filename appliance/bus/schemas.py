@@ -71,6 +71,17 @@ class _Bad(Exception):
     def __init__(self, path: str, reason: str):
         self.path, self.reason = path, reason
 
+    def under(self, path: str, name: str | int) -> "_Bad":
+        """Prefix this failure's (relative) path with ``path`` + ``name``; returns self."""
+        head = _join(path, name)
+        if not self.path:
+            self.path = head
+        elif self.path.startswith("["):
+            self.path = head + self.path
+        else:
+            self.path = f"{head}.{self.path}"
+        return self
+
 
 class Spec:
     def check(self, value: Any, path: str) -> None:  # pragma: no cover - interface
@@ -117,15 +128,22 @@ class Array(Spec):
 
     def __init__(self, dtypes: str | tuple[str, ...], *shapes: tuple):
         self.dtypes = tuple(np.dtype(d) for d in ((dtypes,) if isinstance(dtypes, str) else dtypes))
+        self._dtype_strs = frozenset(d.str for d in self.dtypes)
         self.shapes = shapes
 
     def check(self, value, path):
-        if not isinstance(value, np.ndarray):
+        if type(value) is not np.ndarray and not isinstance(value, np.ndarray):
             raise _Bad(path, f"expected array, got {type(value).__name__}")
-        dt = value.dtype if value.dtype.isnative else value.dtype.newbyteorder("=")
-        if dt not in self.dtypes:
-            raise _Bad(path, f"dtype {value.dtype} not allowed (expected {'/'.join(str(d) for d in self.dtypes)})")
-        if self.shapes and not any(_shape_ok(value.shape, s) for s in self.shapes):
+        dt = value.dtype
+        if dt.str not in self._dtype_strs:
+            native = dt if dt.isnative else dt.newbyteorder("=")
+            if native.str not in self._dtype_strs:
+                raise _Bad(path, f"dtype {value.dtype} not allowed (expected {'/'.join(str(d) for d in self.dtypes)})")
+        if self.shapes:
+            shape = value.shape
+            for pattern in self.shapes:
+                if len(shape) == len(pattern) and all(p is None or p == s for s, p in zip(shape, pattern)):
+                    return
             want = " or ".join(_fmt_shape(s) for s in self.shapes)
             raise _Bad(path, f"shape {value.shape} does not match {want}")
 
@@ -149,8 +167,12 @@ class List(Spec):
             raise _Bad(path, f"expected {self.length} items, got {len(value)}")
         if len(value) < self.min_length:
             raise _Bad(path, f"expected at least {self.min_length} items, got {len(value)}")
+        item = self.item
         for i, v in enumerate(value):
-            self.item.check(v, _join(path, i))
+            try:
+                item.check(v, "")
+            except _Bad as bad:  # build the path only on failure (validation is per message)
+                raise bad.under(path, i)
 
 
 class Nullable(Spec):
@@ -175,10 +197,16 @@ class Struct(Spec):
         for name, spec in self.fields.items():
             if name not in value:
                 raise _Bad(_join(path, name), "missing required field")
-            spec.check(value[name], _join(path, name))
+            try:
+                spec.check(value[name], "")
+            except _Bad as bad:
+                raise bad.under(path, name)
         for name, spec in self.optional.items():
             if name in value:
-                spec.check(value[name], _join(path, name))
+                try:
+                    spec.check(value[name], "")
+                except _Bad as bad:
+                    raise bad.under(path, name)
 
 
 @dataclass

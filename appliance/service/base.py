@@ -401,6 +401,11 @@ class Service:
                     self.teardown()
                 finally:
                     self._send_heartbeat()
+                    import resource
+
+                    ru = resource.getrusage(resource.RUSAGE_SELF)
+                    self.log.info("exiting: cpu %.2f s user + %.2f s system, in %d out %d rejected %d errors %d",
+                                  ru.ru_utime, ru.ru_stime, self.msgs_in, self.msgs_out, self.rejected, self.errors)
                     for sub in self._subs:
                         try:
                             sub.zenoh_sub.undeclare()

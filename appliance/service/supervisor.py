@@ -150,8 +150,24 @@ class Supervisor:
                 self._spawn(m)
         return exited
 
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time (user + system, seconds) used so far by each running service (Linux /proc)."""
+        out = {}
+        tick = os.sysconf("SC_CLK_TCK")
+        for m in self.services:
+            if m.proc is None:
+                continue
+            try:
+                fields = Path(f"/proc/{m.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                out[m.name] = (int(fields[11]) + int(fields[12])) / tick
+            except (OSError, IndexError, ValueError):
+                pass
+        return out
+
     def stop_all(self) -> None:
         """SIGTERM every service (live: the router after the others), then SIGKILL after stop_timeout_s."""
+        if os.environ.get("APPLIANCE_CPU_REPORT"):
+            self._print("supervisor: CPU s per running service: " + ", ".join(f"{k} {v:.2f}" for k, v in self.cpu_seconds().items()))
         self._stop.set()
         procs = [m for m in self.services if m.proc is not None]
         order = [m for m in procs if m.module != "router"] + [m for m in procs if m.module == "router"]

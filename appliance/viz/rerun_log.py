@@ -6,10 +6,10 @@ Entity layout (world frame: metres, right-handed, z up; the ``frame`` sequence t
     world/cams/<camera>                Transform3D camera-from-world (x_cam = R X + t) +
                                        Pinhole (K, image size, RDF = OpenCV axes) (static)
     world/cams/<camera>/detections     Points2D: every BODY25 candidate of the view, pixels,
-                                       keypoint ids = joint index (labels from the annotation)
-    world/cams/<camera>/people         Points2D: candidates the association gave to a person,
-                                       coloured per track id
-    world/cams/<camera>/bones          LineStrips2D: those people's 2D bones, per track colour
+                                       keypoint ids = joint index (labels from the annotation);
+                                       with the association's assignment: coloured per track
+                                       id (unassigned: small, grey)
+    world/cams/<camera>/bones          LineStrips2D: each person's 2D bones, per track colour
     world/skeletons/joints             Points3D: joints of all people, coloured per track
     world/skeletons/bones              LineStrips3D: one strip per bone, coloured per track
     world/skeletons/ids                Points3D at each neck/root with the label "id N"
@@ -95,50 +95,51 @@ class RerunLog:
                 static=True,
             )
 
-    def log_detections(self, camera_name: str, view) -> None:
-        """One view's BODY25 candidates (ViewDetections, pixels) in image space."""
-        pts, kp = [], []
-        for j, cand in enumerate(view.joints):
-            if len(cand):
-                pts.append(np.asarray(cand)[:, :2])
-                kp.append(np.full(len(cand), j))
-        positions = np.concatenate(pts) if pts else np.zeros((0, 2))
-        ids = np.concatenate(kp) if kp else np.zeros(0, dtype=int)
-        self.rec.log(
-            f"world/cams/{camera_name}/detections",
-            self.rr.Points2D(positions, class_ids=np.zeros(len(ids), dtype=int), keypoint_ids=ids, radii=3.0),
-        )
+    def log_detections(self, camera_name: str, view, person_ids=None) -> None:
+        """One view's BODY25 candidates (ViewDetections, pixels) in image space.
 
-    def log_assigned_detections(self, camera_name: str, view, person_ids) -> None:
-        """One view's candidates coloured by the person the association gave them to.
-
-        ``person_ids``: per joint, (n_j,) ints (-1: unassigned), aligned with ``view.joints``.
+        With ``person_ids`` (per joint, (n_j,) ints aligned with ``view.joints``; -1 = none,
+        e.g. the association's ``last_assignment``) candidates get their person's track colour
+        (unassigned ones grey) and each person's 2D bones are drawn; otherwise the annotation
+        context colours them per joint.
         """
         rr = self.rr
-        pts, cols, labels = [], [], []
-        per_person: dict[int, dict[int, np.ndarray]] = {}
-        for j, (cand, ids) in enumerate(zip(view.joints, person_ids)):
-            cand = np.asarray(cand)
-            ids = np.asarray(ids).reshape(-1)
-            if len(ids) != len(cand):
-                raise ValueError(f"camera {camera_name} joint {j}: {len(ids)} ids for {len(cand)} candidates")
-            for i in np.flatnonzero(ids >= 0):
-                pid = int(ids[i])
-                pts.append(cand[i, :2])
-                cols.append(track_color(pid))
-                labels.append(str(pid))
-                per_person.setdefault(pid, {}).setdefault(j, cand[i, :2])
-        strips, strip_cols = [], []
-        for pid, joints in per_person.items():
-            for a, b in BONES:
-                if a in joints and b in joints:
-                    strips.append(np.stack([joints[a], joints[b]]))
-                    strip_cols.append(track_color(pid))
+        joints = [np.asarray(c) for c in view.joints]
+        counts = [len(c) for c in joints]
+        n = sum(counts)
+        positions = np.concatenate([c[:, :2] for c in joints if len(c)]) if n else np.zeros((0, 2))
+        kp = np.repeat(np.arange(len(joints)), counts)
+        path = f"world/cams/{camera_name}"
+        if person_ids is None:
+            self.rec.log(
+                f"{path}/detections",
+                rr.Points2D(positions, class_ids=np.zeros(n, dtype=np.int64), keypoint_ids=kp, radii=3.0),
+            )
+            return
+        ids = [np.asarray(a).reshape(-1) for a in person_ids]
+        if [len(a) for a in ids] != counts:
+            raise ValueError(f"camera {camera_name}: person ids {[len(a) for a in ids]} do not match candidates {counts}")
+        owner = np.concatenate(ids) if n else np.zeros(0, dtype=np.int64)
+        colors = np.array([track_color(int(o)) if o >= 0 else (128, 128, 128) for o in owner], dtype=np.uint8).reshape(-1, 3)
+        radii = np.where(owner >= 0, 4.0, 2.0).astype(np.float32)
         self.rec.log(
-            f"world/cams/{camera_name}/people",
-            rr.Points2D(np.array(pts).reshape(-1, 2), colors=cols or None, radii=4.0),
+            f"{path}/detections",
+            rr.Points2D(positions, colors=colors, radii=radii, class_ids=np.zeros(n, dtype=np.int64), keypoint_ids=kp),
         )
-        self.rec.log(f"world/cams/{camera_name}/bones", rr.LineStrips2D(strips, colors=strip_cols or None, radii=1.5))
+        # 2D bones: per person, the first candidate it owns of each joint
+        first: dict[tuple[int, int], int] = {}
+        for i in np.flatnonzero(owner >= 0):
+            first.setdefault((int(owner[i]), int(kp[i])), int(i))
+        strips, strip_cols = [], []
+        for pid in sorted({p for p, _ in first}):
+            for a, b in BONES:
+                ia, ib = first.get((pid, a)), first.get((pid, b))
+                if ia is not None and ib is not None:
+                    strips.append(positions[[ia, ib]])
+                    strip_cols.append(track_color(pid))
+        # one (n, 2, 2) array: rerun converts a list of small arrays ~6x slower
+        strips_arr = np.array(strips, dtype=np.float32).reshape(-1, 2, 2)
+        self.rec.log(f"{path}/bones", rr.LineStrips2D(strips_arr, colors=strip_cols or None, radii=1.5))
 
     def log_skeletons(self, people) -> None:
         """People as (id, joints (25, 4) metres + confidence) pairs, coloured per track id."""
@@ -161,7 +162,8 @@ class RerunLog:
                 id_cols.append(col)
         pts = np.concatenate(joint_pts) if joint_pts else np.zeros((0, 3))
         self.rec.log("world/skeletons/joints", rr.Points3D(pts, colors=joint_cols or None, radii=0.02))
-        self.rec.log("world/skeletons/bones", rr.LineStrips3D(strips, colors=strip_cols or None, radii=0.01))
+        strips_arr = np.array(strips, dtype=np.float32).reshape(-1, 2, 3)
+        self.rec.log("world/skeletons/bones", rr.LineStrips3D(strips_arr, colors=strip_cols or None, radii=0.01))
         self.rec.log(
             "world/skeletons/ids",
             rr.Points3D(np.array(id_pts).reshape(-1, 3), labels=id_labels or None, colors=id_cols or None, radii=0.001),
