@@ -168,7 +168,12 @@ class AnnyBodyModel(BodyModel):
             key = row.numpy().tobytes()
             hit = self._rest_cache.get(key)
             if hit is None:
-                hit = self._rest_one(row[None])
+                before = torch.get_num_threads()
+                torch.set_num_threads(1)  # cached results must not depend on the thread count
+                try:
+                    hit = self._rest_one(row[None])
+                finally:
+                    torch.set_num_threads(before)
                 self._rest_cache[key] = hit
             out_v.append(hit.vertices)
             out_p.append(hit.bone_poses)

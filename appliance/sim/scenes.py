@@ -33,6 +33,7 @@ fps) -> the same arrays, byte for byte.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import zlib
 from dataclasses import dataclass, field
@@ -109,6 +110,10 @@ class SceneSequence:
 
     def _pose_frame(self, t: int) -> np.ndarray:
         # one frame at a time, so a frame's vertices never depend on how it was requested
+        with one_torch_thread():
+            return self._pose_frame_1(t)
+
+    def _pose_frame_1(self, t: int) -> np.ndarray:
         m = self._model
         P = self.num_people
         rest = self._rest_vertices.clone()
@@ -121,6 +126,18 @@ class SceneSequence:
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+@contextlib.contextmanager
+def one_torch_thread():
+    """Run torch on one thread: parallel reductions would make the float32 results depend
+    on the machine's thread count, and scenes must be byte-for-byte reproducible."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _rng(name: str, seed: int) -> np.random.Generator:
@@ -304,6 +321,11 @@ def _hang_world(pos2, yaw, heads_p, bi, side_index):
 def build_scene(name: str, num_frames: int, seed: int, num_people: int | None = None,
                 fps: float = 30.0) -> SceneSequence:
     """Build scene ``name`` (see :data:`SCENES`) with ``num_frames`` frames at ``fps``."""
+    with one_torch_thread():
+        return _build_scene(name, num_frames, seed, num_people, fps)
+
+
+def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
     from appliance.bodymodels.anny_model import load_anny_model
 
     if name not in SCENES:
@@ -320,7 +342,6 @@ def build_scene(name: str, num_frames: int, seed: int, num_people: int | None = 
     if name == "crowd" and P < 5:
         raise ConfigError(f"scene 'crowd' needs >= 5 people, got num_people={P}")
     T = int(num_frames)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     model = load_anny_model()
     rng = _rng(name, seed)
     people: list[Person] = make_people(model, P, rng)
