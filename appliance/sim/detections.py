@@ -378,6 +378,44 @@ def cluster_decimation(vertices: np.ndarray, faces: np.ndarray, cell_m: float) -
     return keep.astype(np.int64), np.ascontiguousarray(f[np.sort(uniq)], dtype=np.int32)
 
 
+_SKIN_CACHE: dict = {}
+
+
+def _skin_subset(seq, t: int, keep: np.ndarray | None):
+    """(P, R, 3) posed positions of the ``keep`` vertices of frame ``t`` of an anny scene
+    sequence, by linear blend skinning of only those vertices (expression blendshapes left out: sub-centimetre, face only); None when the
+    sequence does not expose its skinning (the caller then uses ``seq.vertices``).
+
+    Uses the scene's skinning state (``_model.point_weights/point_bone_indices``,
+    ``_rest_vertices``, ``_transforms``); a public ``vertices(t, vertex_ids)`` in
+    appliance.sim.scenes would replace it.
+    """
+    if keep is None:
+        return None
+    model = getattr(seq, "_model", None)
+    rest = getattr(seq, "_rest_vertices", None)
+    transforms = getattr(seq, "_transforms", None)
+    if model is None or rest is None or transforms is None or not hasattr(model, "point_weights"):
+        return None
+    key = (id(seq), id(keep))
+    hit = _SKIN_CACHE.get(key)
+    if hit is None:
+        w = np.asarray(model.point_weights[keep], dtype=np.float32)          # (R, K)
+        bones = np.asarray(model.point_bone_indices[keep], dtype=np.int64)   # (R, K)
+        rest_np = np.asarray(rest[:, keep], dtype=np.float32)                # (P, R, 3)
+        _SKIN_CACHE.clear()
+        _SKIN_CACHE[key] = hit = (w, bones, rest_np)
+    w, bones, rest_np = hit
+    P = rest_np.shape[0]
+    tr = np.asarray(transforms[t * P:(t + 1) * P, :, :3, :], dtype=np.float32)  # (P, J, 3, 4)
+    out = np.empty_like(rest_np)
+    for p in range(P):
+        flat = np.ascontiguousarray(tr[p]).reshape(tr.shape[1], 12)
+        m = np.einsum("rk,rkc->rc", w, flat[bones]).reshape(-1, 3, 4)           # (R, 3, 4)
+        out[p] = np.einsum("rij,rj->ri", m[:, :, :3], rest_np[p]) + m[:, :, 3]
+    return out
+
+
 @dataclass
 class FrameVisibility:
     """Depth-buffer visibility of one frame, per view, for the people present.
@@ -454,15 +492,16 @@ class FrameSimulator:
         face = np.zeros((V, P, 68), bool)
         if P == 0:
             return FrameVisibility(body, hands, face)
-        verts = self._frame_vertices(seq, t)
         cell = float(self.cfg.visibility.mesh_cell_m)
         if cell > 0:
             if self._decimated is None:   # from frame 0, person 0: independent of the frame order
-                self._decimated = cluster_decimation(self._frame_vertices(seq, 0)[0], seq.faces, cell)
+                self._decimated = cluster_decimation(seq.vertices(0)[0], seq.faces, cell)
             keep, faces = self._decimated
+            verts = self._frame_vertices(seq, t, keep)
             grey = np.full((len(keep), 3), 128, np.uint8)
-            meshes = [Mesh(verts[p][keep], faces, grey, instance=k) for k, p in enumerate(idx)]
+            meshes = [Mesh(verts[p], faces, grey, instance=k) for k, p in enumerate(idx)]
         else:
+            verts = self._frame_vertices(seq, t)
             meshes = [Mesh(verts[p], seq.faces, seq.vertex_colors[p], instance=k) for k, p in enumerate(idx)]
         pts_body = np.asarray(seq.joints_body25[t])[idx].reshape(-1, 3)
         pts_hand = np.asarray(seq.hands[t])[idx].reshape(-1, 3)
@@ -479,16 +518,17 @@ class FrameSimulator:
             face[v] = vis[nb_ + nh_:].reshape(P, 68)
         return FrameVisibility(body, hands, face)
 
-    def _frame_vertices(self, seq, t: int) -> np.ndarray:
-        """Posed vertices of frame ``t``, skinned in batches of frames when the sequence allows."""
-        batch = getattr(seq, "vertices_range", None)
-        if batch is None:
-            return seq.vertices(t)
-        cache = getattr(self, "_vert_batch", None)
-        if cache is None or not cache[0] <= t < cache[0] + len(cache[1]):
-            t1 = min(t + 16, int(np.asarray(seq.present).shape[0]))
-            self._vert_batch = cache = (t, seq.vertices_range(t, t1))
-        return cache[1][t - cache[0]]
+    def _frame_vertices(self, seq, t: int, keep: np.ndarray | None = None) -> np.ndarray:
+        """Posed vertices of frame ``t`` (P, V, 3), or only the ``keep`` ones (P, R, 3).
+
+        One frame at a time (never batched), so the result does not depend on the order
+        frames are asked for."""
+        verts = _skin_subset(seq, t, keep)
+        if verts is None:
+            verts = seq.vertices(t)
+            if keep is not None:
+                verts = verts[:, keep]
+        return verts
 
     def hand_rois(self, view: int, joints_body25: np.ndarray, person_ids: np.ndarray) -> list:
         """Coarse hand RoIs of one view from (ground-truth or tracked) BODY25 skeletons."""
