@@ -191,3 +191,18 @@ def test_bad_input_is_rejected():
         build_scene("crowd", 10, 0, num_people=3)
     with pytest.raises(ConfigError, match="num_frames"):
         build_scene("studio", 0, 0)
+
+
+def test_bytes_do_not_depend_on_torch_threads():
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        a = build_scene("solo", 8, 4)
+        torch.set_num_threads(2)
+        b = build_scene("solo", 8, 4)
+    finally:
+        torch.set_num_threads(before)
+    assert a.joints_smplx.tobytes() == b.joints_smplx.tobytes()
+    assert a.vertices(5).tobytes() == b.vertices(5).tobytes()

@@ -105,6 +105,7 @@ ANGLE_NAMES: tuple[str, ...] = (
     "ankle_dorsi_L", "ankle_dorsi_R", "spine_flex", "spine_lat", "spine_twist",
     "neck_flex", "neck_lat", "neck_twist", "elbow_flex_L", "elbow_flex_R",
     "forearm_twist_L", "forearm_twist_R", "shoulder_elev_L", "shoulder_elev_R",
+    "wrist_flex_L", "wrist_flex_R",
 )
 
 
@@ -661,11 +662,14 @@ def _arm_deltas(R, model, rig: ArmRig, tgt, s_i, side, sgn, controls, angles, A,
         R[:, p, bi[f"lowerarm02.{side}"]] = np.eye(3)
         wf = _clip("wrist_flex", c.wrist_flex[:, s_i])
         R[:, p, bi[f"wrist.{side}"]] = _axis_angle(n_ref, np.radians(wf))
+        wrist_deg = wf.copy()
         if wrist_rot and (p, s_i) in wrist_rot:
-            mask, (tw_deg, swing) = wrist_rot[(p, s_i)]
+            mask, (tw_deg, swing, swing_deg) = wrist_rot[(p, s_i)]
             twist = np.where(mask, tw_deg, 0.0)
             R[mask, p, bi[f"lowerarm02.{side}"]] = _axis_angle(rig.fore_dir[p], np.radians(twist[mask]))
             R[mask, p, bi[f"wrist.{side}"]] = swing[mask]
+            wrist_deg[mask] = swing_deg[mask]
+        angles[:, p, A[f"wrist_flex_{side}"]] = wrist_deg
         angles[:, p, A[f"elbow_flex_{side}"]] = e_deg
         angles[:, p, A[f"forearm_twist_{side}"]] = twist
         angles[:, p, A[f"shoulder_elev_{side}"]] = _clip(
@@ -676,7 +680,7 @@ def _hand_orientation(model, rest, p, side, bpn_p, U, c: Controls, s_i):
     """Forearm twist (degrees) and wrist rotation giving the hand the world palm normal and
     finger direction of the controls, given the current forearm pose. The twist about the
     forearm goes to the forearm roll bone (clamped to the forearm-twist limit), the rest of
-    the rotation to the wrist (clamped to 75 degrees)."""
+    the rotation to the wrist (its angle clamped to the wrist-flexion limit, 60 degrees)."""
     bi = model.bone_index
     heads = rest.bone_heads[p].numpy().astype(np.float64)
     w0 = heads[bi[f"wrist.{side}"]]
@@ -705,5 +709,7 @@ def _hand_orientation(model, rest, p, side, bpn_p, U, c: Controls, s_i):
     swing = np.swapaxes(Tw, -1, -2) @ D_total
     srv = rotmat_to_rotvec(swing)
     sa = np.linalg.norm(srv, axis=-1)
-    srv = srv * (np.minimum(sa, np.radians(75.0)) / np.maximum(sa, 1e-12))[:, None]
-    return tw_deg, _axis_angle(_normalize(srv + 1e-15), np.linalg.norm(srv, axis=-1))
+    max_wrist = np.radians(JOINT_LIMITS_DEG["wrist_flex"][1])
+    srv = srv * (np.minimum(sa, max_wrist) / np.maximum(sa, 1e-12))[:, None]
+    sa = np.linalg.norm(srv, axis=-1)
+    return tw_deg, _axis_angle(_normalize(srv + 1e-15), sa), np.degrees(sa)

@@ -26,7 +26,7 @@ fps) -> the same arrays, byte for byte.
   (``bone_labels`` in ``seq.bone_labels``), ``root_translation`` (3) metres world (the anny
   root head, near the pelvis), ``root_yaw`` () facing direction radians (from +x towards
   +y), ``finger_curl`` (2, 5) in [0, 1] (thumb..pinky), ``expression`` (52) weights in
-  [0, 1] (names ``seq.expression_labels``, ARKit blendshapes), ``joint_angles`` (20) degrees
+  [0, 1] (names ``seq.expression_labels``, ARKit blendshapes), ``joint_angles`` (22) degrees
   (names :data:`appliance.sim.motion.ANGLE_NAMES`), ``gait_speed`` () m/s.
 - ``contact`` (T,) bool: frames where two people's hands are meant to touch (duo scenes).
 """
