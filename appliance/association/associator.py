@@ -154,7 +154,8 @@ class Associator:
                                                           self._paf_b, self._min_paf)
         pn, ptrk, alive, owner = solver.solve_bundles(
             T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, self._pairs, self._j2p_off, self._j2o, E, temp,
-            self._params, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles))
+            self._params, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles), track_valid,
+            cfg.fragment_max_joints)
         scores = np.ascontiguousarray(uv[:, 2])
         X, conf, used = triangulation.triangulate_persons(pn, alive, node_view, rays, self._centers, scores,
                                                           cfg.min_views, cfg.triangulate_thresh)

@@ -42,6 +42,9 @@ class AssociationConfig:
     min_check_count: int = 1
     #: A new (untracked) person needs at least this many assigned 2D nodes to survive.
     min_assign_count: int = 5
+    #: Two tracked persons may merge (when all their edges agree) if one track is a
+    #: fragment with at most this many valid joints; -1: tracked persons never merge.
+    fragment_max_joints: int = 12
     # -- triangulation -------------------------------------------------------------------
     #: A joint is triangulated from at least this many views (>= 2).
     min_views: int = 2
@@ -103,6 +106,8 @@ class AssociationConfig:
             raise ConfigError("[association] weights w_* must be >= 0 and not all 0")
         if self.min_views < 2:
             raise ConfigError(f"[association] min_views must be >= 2, got {self.min_views}")
+        if self.fragment_max_joints < -1:
+            raise ConfigError(f"[association] fragment_max_joints must be >= -1, got {self.fragment_max_joints}")
         for key in ("min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
                     "death_frames", "hold_frames"):
             if getattr(self, key) < 0:

@@ -286,20 +286,28 @@ def _joint_compat(pn, P, v, j, n, j2p_off, j2o, E):
 
 
 @njit(cache=True)
-def _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp):
-    """-1 if persons M < S cannot be merged in view v, else the number of supporting edges."""
-    if S < T:  # two tracked persons never merge
+def _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fragment_max):
+    """-1 if persons M < S cannot be merged in view v, else the number of supporting edges.
+
+    Two tracked persons merge only when one of their tracks is a fragment (at most
+    ``fragment_max`` valid joints); tracked joints must keep their temporal edges.
+    """
+    if S < T and min(tsize[ptrk[M]] if ptrk[M] >= 0 else 0, tsize[ptrk[S]] if ptrk[S] >= 0 else 0) > fragment_max:
         return -1
     J = pn.shape[1]
     count = 0
     for j in range(J):
         if pn[M, j, v] != -1 and pn[S, j, v] != -1 and pn[M, j, v] != pn[S, j, v]:
             return -1
-    if ptrk[M] >= 0:
+    for side in range(2):
+        tr = ptrk[M] if side == 0 else ptrk[S]
+        other = S if side == 0 else M
+        if tr < 0:
+            continue
         for j in range(J):
-            n = pn[S, j, v]
-            if n != -1:
-                if temp[ptrk[M], n] > 0.0:
+            n = pn[other, j, v]
+            if n != -1 and tvalid[tr, j]:
+                if temp[tr, n] > 0.0:
                     count += 1
                 else:
                     return -1
@@ -322,12 +330,12 @@ def _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp):
 
 
 @njit(cache=True)
-def _person_compat(pn, ptrk, M, S, T, pairs, E, temp):
+def _person_compat(pn, ptrk, M, S, T, pairs, E, temp, tvalid, tsize, fragment_max):
     J = pn.shape[1]
     V = pn.shape[2]
     count = 0
     for v in range(V):
-        c = _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp)
+        c = _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fragment_max)
         if c < 0:
             return -1
         count += c
@@ -350,7 +358,8 @@ def _person_compat(pn, ptrk, M, S, T, pairs, E, temp):
 
 
 @njit(cache=True)
-def _merge(pn, owner, alive, M, S):
+def _merge(pn, owner, alive, ptrk, tsize, tperson, M, S):
+    """Move person S into M; M keeps the larger of the two tracks (the other goes unseen)."""
     for j in range(pn.shape[1]):
         for v in range(pn.shape[2]):
             n = pn[S, j, v]
@@ -358,6 +367,15 @@ def _merge(pn, owner, alive, M, S):
                 pn[M, j, v] = n
                 owner[n] = M
                 pn[S, j, v] = -1
+    if ptrk[S] >= 0:
+        if ptrk[M] < 0 or tsize[ptrk[S]] > tsize[ptrk[M]]:
+            if ptrk[M] >= 0:
+                tperson[ptrk[M]] = -1
+            ptrk[M] = ptrk[S]
+            tperson[ptrk[S]] = M
+        else:
+            tperson[ptrk[S]] = -1
+    ptrk[S] = -1
     alive[S] = False
 
 
@@ -478,18 +496,19 @@ def _votes(picks, bone_a, bone_b, owner, exclude0, n_ex0, exclude1, n_ex1, out):
 
 
 def solve_bundles(T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, pairs, j2p_off, j2o, E, temp, params,
-                  min_check_count, min_assign_count, maximal_only):
+                  min_check_count, min_assign_count, maximal_only, tvalid, fragment_max):
     """Enumerate bundles and assign 2D nodes to persons (see :func:`assign_bundles`)."""
     V = boff.shape[1] - 1
     cq, score = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params, maximal_only)
     order = np.argsort(-score, kind="stable")  # numpy's sort is much faster than numba's
+    tsize = tvalid.sum(axis=1).astype(np.int64) if T else np.zeros(0, np.int64)
     return assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E, temp, params,
-                          min_check_count, min_assign_count, cq, score, order)
+                          min_check_count, min_assign_count, cq, score, order, tvalid, tsize, fragment_max)
 
 
 @njit(cache=True)
 def assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E, temp, params,
-                   min_check_count, min_assign_count, cq, cq_s, order):
+                   min_check_count, min_assign_count, cq, cq_s, order, tvalid, tsize, fragment_max):
     """Assign 2D nodes to persons, taking bundles in ``order`` (best first).
 
     Returns (person_nodes (P, J, V) flat node or -1, person_track (P,) track slot or -1,
@@ -511,6 +530,7 @@ def assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E
     pn = np.full((Pcap, J, V), -1, np.int64)
     ptrk = np.full(Pcap, -1, np.int64)
     alive = np.zeros(Pcap, np.bool_)
+    tperson = np.arange(T)  # person holding each track (-1 once merged away)
     for t in range(T):
         ptrk[t] = t
         alive[t] = True
@@ -564,14 +584,16 @@ def assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E
             if oa < 0 or oa != first or owner[bone_b[k]] != first:
                 same_owner = False
                 break
-        if same_owner and (t < 0 or first == t):
+        if t >= 0 and tperson[t] < 0:
+            t = -1  # that track was merged into another person: plain bundle
+        if same_owner and (t < 0 or first == tperson[t]):
             continue
         for v in range(V):
             reduced[v] = -1
         push = False
 
         if t >= 0:
-            P = t
+            P = tperson[t]
             ok = True
             for v in range(V):
                 k = picks[v]
@@ -740,8 +762,8 @@ def assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E
                         if sec_i >= 0:
                             M = min(fst_i, sec_i)
                             S = max(fst_i, sec_i)
-                            if _person_compat(pn, ptrk, M, S, T, pairs, E, temp) >= 0:
-                                _merge(pn, owner, alive, M, S)
+                            if _person_compat(pn, ptrk, M, S, T, pairs, E, temp, tvalid, tsize, fragment_max) >= 0:
+                                _merge(pn, owner, alive, ptrk, tsize, tperson, M, S)
                             elif i == 0:
                                 ex0[n_ex0] = sec_i
                                 n_ex0 += 1
@@ -757,11 +779,12 @@ def assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E
                     S = max(fst0, fst1)
                     n_conf = 0
                     for v in range(V):
-                        conflict[v] = _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp) < 0
+                        conflict[v] = _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize,
+                                                          fragment_max) < 0
                         if conflict[v]:
                             n_conf += 1
-                    if n_conf == 0 and _person_compat(pn, ptrk, M, S, T, pairs, E, temp) >= 0:
-                        _merge(pn, owner, alive, M, S)
+                    if n_conf == 0 and _person_compat(pn, ptrk, M, S, T, pairs, E, temp, tvalid, tsize, fragment_max) >= 0:
+                        _merge(pn, owner, alive, ptrk, tsize, tperson, M, S)
                         continue  # now case 3 for the rest of the bundle
                     # split the bundle into conflicting / non-conflicting views
                     n_c = 0

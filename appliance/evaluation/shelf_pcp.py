@@ -7,7 +7,7 @@ All positions are metres in the Shelf world frame (z up). See
   converted to the 15-joint Shelf layout by :func:`body25_to_shelf`. The SKEL19 output of
   the public C++ release converts with :func:`skel19_to_shelf`.
 - Matching: per frame, one Hungarian assignment between all predictions and all GT people
-  present, cost = sum of the 15 per-joint distances.
+  present, cost = sum of the 15 per-joint distances (a missing predicted joint counts 1 m).
 - A part is correct when ``|pa - ga| + |pb - gb| < |ga - gb|`` (averaged-endpoint PCP).
 - ``protocol="4da"`` (lenient): a GT person left without a prediction drops out of the
   denominator. ``pcp_strict``: such a GT person scores 0 on all 10 parts of that frame.
@@ -29,8 +29,10 @@ from appliance.skeletons import shelf as S
 #: SKEL19 joint for Shelf joints 0-11 (limbs) and the SKEL19 pelvis / neck / shoulders / ears.
 _SKEL19_LIMBS = (13, 7, 2, 3, 8, 14, 15, 11, 5, 6, 12, 16)
 _UP = np.array([0.0, 0.0, 1.0])
-#: Distance (metres) used in the matching cost for a predicted joint that is missing (NaN).
-_MISSING_COST = 10.0
+#: Distance (metres) counted in the matching cost for a predicted joint that is missing
+#: (NaN). The C++ outputs never miss joints; 1 m keeps a prediction with a few missing
+#: joints preferred over a wrong person and over a fragment with most joints missing.
+_MISSING_COST = 1.0
 
 
 def _head_joints(shoulder_r, shoulder_l, ear_c, neck, pelvis):
