@@ -29,6 +29,7 @@ from __future__ import annotations
 import importlib
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -38,6 +39,9 @@ from appliance.bus.schemas import MessageError
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import load_config
+
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 class AssociationService(Service):
@@ -57,7 +61,10 @@ class AssociationService(Service):
         table: dict = {}
         path = s.get("association_config", "", str)
         if path:
-            file_cfg = load_config(path)
+            p = Path(path)
+            if not p.is_absolute() and not p.exists() and (REPO / p).exists():
+                p = REPO / p  # relative to the repo root when not found from the current folder
+            file_cfg = load_config(p)
             table.update(file_cfg.get("association", file_cfg))
         table.update(self.config.get("association", {}))
         self.association_table = table

@@ -50,8 +50,19 @@ def test_replay_matches_in_process_association(replay_output, shelf_dir):
     from appliance.association import AssociationConfig, Associator
     from appliance.datasets.fourda import load_dataset
 
+    from appliance.commands.replay import base_config
+    from appliance.service.config import load_config
+
+    # the association settings `appliance replay` uses (configs/replay.toml -> association_config)
+    base = base_config() or {}
+    table = {}
+    path = base.get("services", {}).get("association", {}).get("association_config", "")
+    if path:
+        file_cfg = load_config(REPO / path)
+        table.update(file_cfg.get("association", file_cfg))
+    table.update(base.get("association", {}))
     ds = load_dataset(shelf_dir)
-    assoc = Associator(ds.cameras, config=AssociationConfig.from_dict({}))
+    assoc = Associator(ds.cameras, config=AssociationConfig.from_dict(table))
     assert len(replay_output) == ds.num_frames
     for k, (frame, got) in enumerate(zip(ds.frames, replay_output)):
         want = {p.id: np.asarray(p.joints) for p in assoc.step(frame)}

@@ -41,6 +41,7 @@ def register(sub, groups) -> None:
     p.add_argument("--dataset", default=None, help="use this 4DA dataset folder instead of the scene's")
     p.add_argument("--max-frames", type=int, default=0, help="replay at most N frames (0: all)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
+    p.add_argument("--config", default=None, help="base config (default configs/replay.toml)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -82,6 +83,7 @@ def _read_output(path: Path) -> list[dict]:
 
 
 def run(args) -> int:
+    from appliance.commands.replay import base_config
     from appliance.service.pipeline import run_replay
 
     out_dir = Path(args.out)
@@ -90,7 +92,7 @@ def run(args) -> int:
     name = args.scene if not args.dataset else dataset.name
     jsonl = out_dir / f"{name}.jsonl"
     rrd = None if args.no_rrd else out_dir / f"{name}.rrd"
-    res = run_replay(dataset, jsonl, rrd, args.max_frames)
+    res = run_replay(dataset, jsonl, rrd, args.max_frames, base_config(args.config))
     if res.exit_code != 0:
         print(f"appliance: demo replay failed (exit code {res.exit_code}); see the messages above", file=sys.stderr)
         return res.exit_code if res.exit_code > 0 else 1

@@ -8,6 +8,20 @@ from appliance.errors import ApplianceError
 from appliance.service.config import load_config
 
 
+def default_config():
+    """configs/replay.toml of the repository, if present."""
+    from pathlib import Path
+
+    p = Path(__file__).resolve().parents[2] / "configs" / "replay.toml"
+    return p if p.exists() else None
+
+
+def base_config(path=None) -> dict | None:
+    """The replay base config: ``path``, else configs/replay.toml, else None (built-in defaults)."""
+    path = path or default_config()
+    return load_config(path) if path else None
+
+
 def register(sub, groups) -> None:
     p = sub.add_parser(
         "replay",
@@ -23,7 +37,11 @@ def register(sub, groups) -> None:
     p.add_argument("--out", required=True, help="output JSON lines file")
     p.add_argument("--rrd", default=None, help="also write a rerun recording here")
     p.add_argument("--max-frames", type=int, default=0, help="replay at most N frames (0: all)")
-    p.add_argument("--config", default=None, help="optional TOML with [association] / [services.association]")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="TOML with [association] / [services.association] settings (default: configs/replay.toml of the repo)",
+    )
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
     p.add_argument("--verbose", action="store_true", help="show the services' INFO messages")
     p.set_defaults(func=run)
@@ -36,6 +54,7 @@ def register(sub, groups) -> None:
     b.add_argument("--rrd", action="store_true", help="include the rerun logger (.rrd in a temp folder)")
     b.add_argument("--repeat", type=int, default=3, help="runs (default 3)")
     b.add_argument("--max-frames", type=int, default=0)
+    b.add_argument("--config", default=None, help="base config (default configs/replay.toml)")
     b.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     b.set_defaults(func=bench)
 
@@ -53,7 +72,7 @@ def bench(args) -> int:
         for i in range(max(1, args.repeat)):
             out = Path(tmp) / f"run{i}.jsonl"
             rrd = Path(tmp) / f"run{i}.rrd" if args.rrd else None
-            res = run_replay(args.dataset, out, rrd, args.max_frames)
+            res = run_replay(args.dataset, out, rrd, args.max_frames, base_config(args.config))
             if res.exit_code != 0:
                 raise ApplianceError(f"replay run {i} failed with exit code {res.exit_code}")
             walls.append(res.wall_s)
@@ -77,7 +96,7 @@ def bench(args) -> int:
 def run(args) -> int:
     from appliance.service.pipeline import run_replay
 
-    base = load_config(args.config) if args.config else None
+    base = base_config(args.config)
     level = "INFO" if args.verbose else "WARNING"
     res = run_replay(args.dataset, args.out, args.rrd, args.max_frames, base, args.timeout, log_level=level)
     if res.exit_code != 0:
