@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import resource
 import signal
 import sys
 import threading
@@ -401,8 +402,6 @@ class Service:
                     self.teardown()
                 finally:
                     self._send_heartbeat()
-                    import resource
-
                     ru = resource.getrusage(resource.RUSAGE_SELF)
                     self.log.info("exiting: cpu %.2f s user + %.2f s system, in %d out %d rejected %d errors %d",
                                   ru.ru_utime, ru.ru_stime, self.msgs_in, self.msgs_out, self.rejected, self.errors)
@@ -423,7 +422,12 @@ class Service:
                 if self._pending_eos:
                     self._eos_check()
                 continue
-            if self.tick():
+            try:
+                busy = self.tick()
+            except Exception as exc:  # noqa: BLE001 - periodic work failing must not kill the service
+                self.record_error("tick failed", exc)
+                busy = False
+            if busy:
                 continue
             self._eos_check()
             if self._stop.is_set():
