@@ -86,3 +86,16 @@ def test_settings_are_checked():
         Service({"services": {"svc": {"queue_sise": 3}}}, "svc")
     with pytest.raises(ConfigError, match="no \\[services.other\\]"):
         Service({"services": {"svc": {}}}, "other")
+
+
+def test_service_modules_default_to_their_own_section():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    for name in ("router", "replay_source", "association", "recorder", "rerun_logger"):
+        res = subprocess.run([sys.executable, "-m", f"services.{name}", "--help"], cwd=repo,
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        assert f"(default {name})" in res.stdout

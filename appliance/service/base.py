@@ -454,7 +454,11 @@ def _die_with_supervisor() -> None:
 
 def main(service_cls: type[Service], argv: list[str] | None = None, default_section: str | None = None) -> int:
     """Command-line entry of a service module: ``--config FILE [--section NAME]``."""
-    name = default_section or service_cls.__module__.rsplit(".", 1)[-1]
+    module = service_cls.__module__
+    if module == "__main__":  # run as `python -m services.<name>`
+        spec = getattr(sys.modules["__main__"], "__spec__", None)
+        module = spec.name if spec is not None else Path(sys.argv[0]).stem
+    name = default_section or module.rsplit(".", 1)[-1]
     parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=(service_cls.__doc__ or "").split("\n")[0])
     parser.add_argument("--config", required=True, help="appliance config (.toml or .json)")
     parser.add_argument("--section", default=name, help=f"service table [services.NAME] (default {name})")
