@@ -30,7 +30,17 @@ def _shelf(out_dir: Path) -> Path:
 
 
 #: scene name -> function(out_dir) -> dataset folder (4D Association layout)
-SCENES: dict[str, Callable[[Path], Path]] = {"shelf": _shelf}
+def _studio(out_dir: Path) -> Path:
+    """The synthetic studio (``appliance sim --scene studio --frames 300 --seed 0``), made once."""
+    root = out_dir / "studio_dataset"
+    if not (root / "scene.json").exists():
+        from appliance.commands.sim import generate
+
+        generate("studio", str(root))
+    return root
+
+
+SCENES: dict[str, Callable[[Path], Path]] = {"shelf": _shelf, "studio": _studio}
 DEFAULT_SCENE = "shelf"
 
 

@@ -146,3 +146,21 @@ def run_sim_replay(dataset: str, out_jsonl: str, timeout_s: float = 600.0, **kwa
         return Supervisor(cfg, cfg_path, replay=True).run_replay(timeout_s)
     finally:
         cfg_path.unlink(missing_ok=True)
+
+
+def generate(scene: str, out: str, frames: int = 300, seed: int = 0, images: bool = False,
+             cameras: int | None = None, people: int | None = None) -> str:
+    """Write a simulated dataset (what ``appliance sim`` does, without printing); returns ``out``.
+
+    For other commands (e.g. ``appliance demo --scene studio``)."""
+    import argparse
+
+    from appliance.sim.config import SimConfig
+    from appliance.sim.export import export_sequence
+
+    args = argparse.Namespace(scene=scene, frames=frames, seed=seed, cameras=cameras, people=people,
+                              fps=30.0, width=1024, height=1024)
+    seq, rig = build(args)
+    meta = {"scene": scene, "people": int(len(seq.person_ids)), "fps": 30.0, "width": 1024, "height": 1024}
+    export_sequence(seq, rig, out, SimConfig(), seed=seed, images=images, meta=meta)
+    return str(out)
