@@ -164,6 +164,9 @@ class Associator:
             triangulation.complete_single_view(pn, alive, ptrk, X, conf, node_view, rays, self._centers, scores,
                                                self._parents, self.tracker.bone, track_joints, track_valid,
                                                cfg.single_view_confidence, cfg.bone_tolerance)
+        if T and cfg.bone_clamp > 0:
+            # the clamped bones also feed the running bone lengths: a slowly adapting shape prior
+            triangulation.clamp_bones(X, alive, ptrk, self._parents, self.tracker.bone, cfg.bone_clamp)
         person_id = self.tracker.update(X, conf, multi, ptrk, alive)
         self._last = (owner, person_id, cnt, off)
         return [Person3D(id=i, joints=j) for i, j in self.tracker.reported()]

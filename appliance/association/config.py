@@ -58,6 +58,9 @@ class AssociationConfig:
     #: A joint triangulated from two views only whose bone to its parent differs from the
     #: track's bone length by more than this fraction is re-placed the same way.
     bone_tolerance: float = 0.4
+    #: Bones of tracked persons are limited to (1 +- bone_clamp) x the track's running bone
+    #: length (the child joint moves along the bone); 0 disables.
+    bone_clamp: float = 0.05
     # -- tracking -------------------------------------------------------------------------
     #: A new track needs at least this many triangulated joints in its first frame.
     birth_min_joints: int = 6

@@ -28,7 +28,7 @@ _PARENTS = np.asarray(body25.PARENTS, np.int64)
 
 
 @njit(cache=True)
-def _absorb(joints, conf, age, hits, missed, bone, slot, X, C, multi, parents, hold_frames, hold_conf,
+def _absorb(joints, conf, age, hits, missed, bone, slot, X, C, multi, Xb, parents, hold_frames, hold_conf,
             bone_rate):
     """Update track ``slot`` with one person's joints X (25, 3) / confidences C (25,)."""
     J = X.shape[0]
@@ -67,9 +67,9 @@ def _absorb(joints, conf, age, hits, missed, bone, slot, X, C, multi, parents, h
         p = parents[j]
         if p < 0 or not (multi[j] and multi[p]):
             continue
-        dx = X[j, 0] - X[p, 0]
-        dy = X[j, 1] - X[p, 1]
-        dz = X[j, 2] - X[p, 2]
+        dx = Xb[j, 0] - Xb[p, 0]
+        dy = Xb[j, 1] - Xb[p, 1]
+        dz = Xb[j, 2] - Xb[p, 2]
         length = np.sqrt(dx * dx + dy * dy + dz * dz)
         if np.isfinite(bone[slot, j]):
             step = min(max(length - bone[slot, j], -0.05), 0.05)  # robust: bounded steps
@@ -107,15 +107,18 @@ class Tracker:
         return np.ascontiguousarray(np.where(valid[..., None], self.joints, 0.0)), valid
 
     def update(self, X: np.ndarray, C: np.ndarray, multi: np.ndarray, person_track: np.ndarray,
-               alive: np.ndarray) -> np.ndarray:
+               alive: np.ndarray, X_bones: np.ndarray | None = None) -> np.ndarray:
         """Feed one frame's persons; returns person -> track id (P,), -1 where none.
 
         Args:
             X: (P, 25, 3) joints (NaN = none); C: (P, 25) confidences;
-            multi: (P, 25) joint triangulated from >= 2 views;
-            person_track: (P,) track slot (-1 = new person); alive: (P,).
+            multi: (P, 25) joint trusted for bone-length statistics;
+            person_track: (P,) track slot (-1 = new person); alive: (P,);
+            X_bones: joints for the bone-length statistics (default X).
         """
         cfg = self.config
+        if X_bones is None:
+            X_bones = X
         T = len(self.ids)
         person_id = np.full(len(X), -1, np.int64)
         seen = np.zeros(T, np.bool_)
@@ -141,7 +144,7 @@ class Tracker:
             if not alive[q] or s < 0 or n_ok[q] == 0:
                 continue
             _absorb(self.joints, self.conf, self.age, self.hits, self.missed, self.bone, s, X[q], C[q],
-                    multi[q], _PARENTS, cfg.hold_frames, cfg.hold_confidence, 0.1)
+                    multi[q], X_bones[q], _PARENTS, cfg.hold_frames, cfg.hold_confidence, 0.1)
             seen[s] = True
             person_id[q] = self.ids[s]
         unseen = ~seen

@@ -226,3 +226,43 @@ def complete_single_view(pn, alive, ptrk, X, conf, node_view, rays, centers, sco
             for i in range(3):
                 X[q, j, i] = c[i] + s * d[i]
             conf[q, j] = min(1.0, scores[n] * conf_scale)
+
+
+@njit(cache=True)
+def clamp_bones(X, alive, ptrk, parents, bone_len, tolerance):
+    """Limit each bone to ``(1 +- tolerance)`` x the track's bone length (in place).
+
+    Joints are visited parents first; a child too far from (or too near to) its parent
+    is moved along the bone. Only tracked persons with a known bone length are changed.
+    """
+    P, J, _ = X.shape
+    depth = np.zeros(J, np.int64)
+    for j in range(J):
+        k = j
+        while parents[k] >= 0:
+            k = parents[k]
+            depth[j] += 1
+    for q in range(P):
+        t = ptrk[q]
+        if not alive[q] or t < 0:
+            continue
+        for dd in range(1, J):
+            for j in range(J):
+                if depth[j] != dd:
+                    continue
+                par = parents[j]
+                L = bone_len[t, j]
+                if not (L > 0.0) or not np.isfinite(X[q, j, 0]) or not np.isfinite(X[q, par, 0]):
+                    continue
+                dx = X[q, j, 0] - X[q, par, 0]
+                dy = X[q, j, 1] - X[q, par, 1]
+                dz = X[q, j, 2] - X[q, par, 2]
+                length = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if length < 1e-9:
+                    continue
+                target = min(max(length, L * (1.0 - tolerance)), L * (1.0 + tolerance))
+                if target != length:
+                    sc = target / length
+                    X[q, j, 0] = X[q, par, 0] + dx * sc
+                    X[q, j, 1] = X[q, par, 1] + dy * sc
+                    X[q, j, 2] = X[q, par, 2] + dz * sc
