@@ -271,8 +271,8 @@ def _duo_scene(rng, T, fps, people, heads, bi, labels):
                 curl = 0.12
             elif act == "high_five":
                 c = np.array([mid[0], mid[1] - 0.22, 0.98 * hmean])
-                gap = 0.03 + 0.25 * (1 - _smooth_step(np.clip((tl - 0.35) / 0.6, 0, 1))) \
-                    + 0.25 * _smooth_step(np.clip((tl - 1.25) / 0.5, 0, 1))
+                gap = 0.036 + 0.12 * (1 - _smooth_step(np.clip((tl - 0.35) / 0.6, 0, 1))) \
+                    + 0.12 * _smooth_step(np.clip((tl - 1.25) / 0.5, 0, 1))
                 targets = {(0, 1): (c + [-gap, 0, 0], [1.0, 0, 0], [0.2, 0, 1.0]),
                            (1, 0): (c + [gap, 0, 0], [-1.0, 0, 0], [-0.2, 0, 1.0])}
                 curl = 0.0
@@ -284,12 +284,15 @@ def _duo_scene(rng, T, fps, people, heads, bi, labels):
                 curl = 0.3
             for (pp, sd), (pt, nrm, fdir) in targets.items():
                 rest_hand = _hang_world(pos[f, pp], yaw[f, pp], heads[pp], bi, sd)
-                hand_world[f, pp, sd] = rest_hand + (pt - rest_hand) * reach
+                left = np.array([-np.sin(yaw[f, pp]), np.cos(yaw[f, pp]), 0.0])
+                out = (1.0 if sd == 0 else -1.0) * left
+                # the hand travels on an arc out to its own side, not through the shoulder
+                hand_world[f, pp, sd] = rest_hand + (pt - rest_hand) * reach + 0.15 * np.sin(np.pi * reach) * out
                 normal_world[f, pp, sd] = nrm
                 dir_world[f, pp, sd] = fdir
                 curls[f, pp, sd] = 0.25 + (curl - 0.25) * reach
             if reach > 0.99 and act in ("handshake", "high_five"):
-                if act == "handshake" or gap <= 0.03 + 1e-6:
+                if act == "handshake" or gap <= 0.036 + 1e-6:
                     contact[f] = True
         t += len(seg)
         prev = goal
