@@ -105,3 +105,32 @@ def test_configs_sim_toml_lists_the_defaults():
 
     path = Path(__file__).resolve().parents[1] / "configs" / "sim.toml"
     assert load_sim_config(path) == SimConfig()
+
+
+@pytest.mark.slow
+def test_appliance_sim_command_on_a_real_scene_is_deterministic(tmp_path):
+    """`appliance sim` on an anny scene: same arguments, same bytes; the dataset loads back."""
+    from appliance.cli import main
+
+    outs = []
+    for name in ("one", "two"):
+        out = tmp_path / name
+        argv = ["sim", "--scene", "duo_close", "--frames", "3", "--cameras", "3", "--seed", "2",
+                "--width", "256", "--height", "256", "--out", str(out), "--json"]
+        assert main(argv) == 0
+        outs.append(out)
+    files = sorted(p.relative_to(outs[0]) for p in outs[0].rglob("*") if p.is_file())
+    assert len(files) >= 13
+    for f in files:
+        assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
+    data = load_sim_dataset(outs[0])
+    assert data.num_frames == 3 and len(data.cameras) == 3
+    J, gt = read_skeleton_file(outs[0] / "gt.txt")
+    assert J == 15 and sorted(gt[0]) == sorted(int(i) for i in data.groundtruth["person_ids"])
+    # some body joints are seen and the candidates lie near the projected ground truth
+    b25 = data.groundtruth["joints_body25"][0]
+    cam = data.cameras[0]
+    uv = cam.project(b25.reshape(-1, 3)).reshape(b25.shape[0], 25, 2)
+    det = data.body[0][0]
+    near = [np.min(np.linalg.norm(uv[:, j] - c[:2], axis=1)) for j in range(25) for c in det.joints[j]]
+    assert len(near) > 20 and np.median(near) < 3.0
