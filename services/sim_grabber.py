@@ -8,8 +8,9 @@ number and timestamps, exactly like a hardware-triggered grabber:
   fires at ``t_trigger_ns = k * period_ns``, its ``seq`` is k, so every camera process on
   the host gives the same exposure the same ``seq`` without talking to the others; scene
   frame ``seq mod frames`` is published, ``t_host_ns`` is the host time once the image is
-  "received" (read). A grabber that falls behind skips triggers (counted as dropped), as
-  a real one loses frames;
+  "received" (read). A grabber slower than the trigger keeps every stride-th trigger only
+  (stride: the power of two that its publish time needs; the others are counted as
+  dropped), so slow grabbers on one host still deliver the same ``seq`` values;
 - replay mode: frames 0..N-1 in order with ``seq`` = frame and ``t_trigger_ns`` = frame x
   period (deterministic), as fast as the bus takes them (lossless), then end_of_stream.
 
@@ -87,6 +88,7 @@ class SimGrabber(Service):
         self._published = 0
         self._next_seq = 0
         self._last_tick = None
+        self._ema_publish_s = 0.0
 
     def setup(self):
         self.pub = self.publisher(keys.camera_frame(self.rig, self.camera), "camera_frame", use_shm=True)
@@ -152,12 +154,24 @@ class SimGrabber(Service):
             if wait_s > 0:
                 time.sleep(min(wait_s, 0.05))
             return True
+        # a grabber slower than the trigger keeps only every stride-th trigger, with the stride a
+        # power of two from its own publish time: grabbers of similar speed keep the same
+        # triggers, and any two keep all multiples of the larger stride, so frame sets complete
+        stride = 1
+        while stride < 64 and self._ema_publish_s > 0.9 * stride * self.period_ns / 1e9:
+            stride *= 2
+        target = -(-tick // stride) * stride
+        if target > tick:
+            time.sleep(min((target * self.period_ns - now) / 1e9, 0.05))
+            return True
         if self._last_tick is not None and tick > self._last_tick + 1:
             self.dropped += int(tick - self._last_tick - 1)
         self._last_tick = tick
+        t0 = time.perf_counter()
         self._publish(tick, int(tick % self.num_frames), tick * self.period_ns)
+        dt = time.perf_counter() - t0
+        self._ema_publish_s = dt if self._ema_publish_s == 0 else 0.8 * self._ema_publish_s + 0.2 * dt
         return True
-
 
 if __name__ == "__main__":
     sys.exit(main(SimGrabber))
