@@ -2,7 +2,7 @@
 
     appliance sim --scene studio --cameras 6 --people 2 --frames 300 --seed 0 --out out/studio
                   [--images] [--rrd FILE] [--contact-sheet FILE.png [--contact-frame K]]
-                  [--config configs/sim.toml] [--width 1024 --height 1024] [--json]
+                  [--config configs/sim.toml] [--width 1024 --height 1024] [--pipeline FILE.jsonl] [--json]
 
 The dataset is read by ``appliance replay`` and ``appliance eval shelf --data DIR``. Same
 arguments, same files (byte for byte; the .rrd holds recording ids and is not).
@@ -39,6 +39,10 @@ def register(sub, groups) -> None:
     p.add_argument("--contact-sheet", default=None, metavar="FILE.png",
                    help="also write one frame set (all views, ground-truth skeletons drawn) as a PNG")
     p.add_argument("--contact-frame", type=int, default=None, help="frame of the contact sheet (default: the middle)")
+    p.add_argument("--pipeline", default=None, metavar="FILE.jsonl",
+                   help="then run the simulated studio services losslessly over the dataset (sim grabbers -> "
+                        "sim detector -> association -> recorder) and write the tracked skeletons to FILE.jsonl "
+                        "(grey frames unless --images)")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON line")
     p.set_defaults(func=run_sim)
 
@@ -89,6 +93,15 @@ def run_sim(args) -> int:
         figures["contact_sheet"] = str(contact_sheet(seq, rig, frame, args.contact_sheet))
     if args.rrd:
         figures["rrd"] = str(write_rrd(seq, rig, args.rrd, dataset_dir=args.out, fps=args.fps))
+    if args.pipeline:
+        t1 = time.perf_counter()
+        code = run_sim_replay(str(args.out), args.pipeline, blank_images=not args.images)
+        if code != 0:
+            raise ApplianceError(f"the simulated studio pipeline failed (exit code {code}); see the messages above")
+        with open(args.pipeline) as f:
+            figures["pipeline_frames"] = max(0, sum(1 for _ in f) - 1)
+        figures["pipeline"] = str(args.pipeline)
+        figures["seconds_pipeline"] = round(time.perf_counter() - t1, 3)
     figures["seconds_total"] = round(time.perf_counter() - t0, 3)
     print_figures(figures, args.json, title=f"appliance sim: {args.scene} -> {args.out}")
     return 0
