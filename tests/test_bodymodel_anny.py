@@ -52,13 +52,11 @@ def test_fk_matches_anny_reference(model, rest):
 
 def test_collapsed_landmarks_equal_full_skinning(model, rest):
     """Landmarks from the bone-collapsed basis equal skinning every vertex, expressions included."""
-    import roma
-
     from appliance.sim.scenes import _regressors
 
     reg, _ = _regressors(model)
     g = torch.Generator().manual_seed(1)
-    rot = roma.rotvec_to_rotmat(0.3 * torch.randn(1, model.num_bones, 3, generator=g))
+    rot = model.rotvec_to_matrix(0.3 * torch.randn(1, model.num_bones, 3, generator=g))
     tr, _ = model.forward_kinematics(rest.bone_poses, rot, torch.zeros(1, 3))
     expr = torch.zeros(1, 52)
     expr[0, model.expression_labels.index("jawOpen")] = 0.8
@@ -71,6 +69,17 @@ def test_collapsed_landmarks_equal_full_skinning(model, rest):
     full = model.skin(rest_pts, all_ids, tr)[0].numpy()
     slow = reg.apply(full)
     assert np.abs(fast - slow).max() < 1e-4
+
+
+def test_cached_rest_equals_fresh_anny(model):
+    """The disk-cached rest shapes (used without importing anny) equal anny's own."""
+    phen = torch.tensor([[0.2, 0.7, 0.4, 0.6, 0.55, 0.45]])
+    cached = model.rest(phen)  # memory/disk cache (filled on first use)
+    fresh = model._rest_one(phen)
+    assert torch.equal(cached.vertices, fresh.vertices)
+    assert torch.equal(cached.bone_poses, fresh.bone_poses)
+    rot = model.rotvec_to_matrix(torch.tensor([[0.0, 0.0, np.pi / 2]]))
+    assert torch.allclose(rot[0] @ torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 1, 0]), atol=1e-6)
 
 
 def test_height_parameter_calibration(model):

@@ -28,7 +28,6 @@ import threading
 from pathlib import Path
 
 import numpy as np
-import roma
 import torch
 
 from appliance.bodymodels.base import BodyModel, RestBody
@@ -45,9 +44,23 @@ def anny_cache_dir() -> Path:
     return Path(os.environ.get("ANNY_CACHE_DIR") or DEFAULT_CACHE_DIR)
 
 
+STATE_VERSION = 1
+
+
+def _appliance_cache() -> Path:
+    return anny_cache_dir() / "appliance"
+
+
+def _atomic_save(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
 @functools.lru_cache(maxsize=1)
-def load_anny_model() -> "AnnyBodyModel":
-    """The process-wide :class:`AnnyBodyModel` (built once, then cached on disk by anny)."""
+def _build_anny():
+    """The ``anny.Anny`` model itself (imports anny; built once and cached by anny)."""
     with _LOCK:
         cache = anny_cache_dir()
         cache.mkdir(parents=True, exist_ok=True)
@@ -62,7 +75,57 @@ def load_anny_model() -> "AnnyBodyModel":
             facial_actions="all",
             skinning_method="lbs",
         )
-        return AnnyBodyModel(model.to(DTYPE))
+        return model.to(DTYPE)
+
+
+def _state_from_anny(m) -> dict:
+    """Everything :class:`AnnyBodyModel` needs, as plain tensors and lists."""
+    import anny.paths
+
+    labels = list(m.blendshape_labels)
+    rows = [labels.index(f"facial_action:{e}") for e in m.facial_action_labels]
+    coco = torch.load(anny.paths.get_anny_root_dir() / "data" / "keypoints" / "coco.pth", weights_only=True)
+    base = m.base_mesh_vertex_indices
+    levels, indices = m.kinematic_chain_levels, m.kinematic_chain_indices
+    return {
+        "version": STATE_VERSION,
+        "faces": m.faces.to(torch.int64),
+        "template_vertices": m.template_vertices.to(DTYPE),
+        "bone_labels": list(m.bone_labels),
+        "bone_parents": [int(p) for p in m.bone_parents],
+        "phenotype_labels": list(m.phenotype_labels),
+        "expression_labels": list(m.facial_action_labels),
+        "reference_orientations": m.reference_bone_orientations.to(DTYPE),
+        "chain_levels": [[int(a), int(b)] for a, b in levels],
+        "chain_indices": indices.to(torch.int64),
+        "vertex_bone_weights": m.vertex_bone_weights.to(DTYPE),
+        "vertex_bone_indices": m.vertex_bone_indices.to(torch.int64),
+        "expression_blendshapes": m.blendshapes[rows].to(DTYPE),
+        "coco_names": list(coco.keys()),
+        "coco_weights": torch.stack([coco[k][base].to(DTYPE) for k in coco]),
+    }
+
+
+@functools.lru_cache(maxsize=1)
+def load_anny_model() -> "AnnyBodyModel":
+    """The process-wide :class:`AnnyBodyModel`.
+
+    The first call ever builds anny's model data (~1-2 min, cached by anny) and saves what
+    this module needs to ``<ANNY_CACHE_DIR>/appliance/``; later processes load that file
+    without importing anny (fast). anny itself is imported again only for a phenotype whose
+    rest shape is not cached on disk yet (see :meth:`AnnyBodyModel.rest`).
+    """
+    path = _appliance_cache() / f"state_v{STATE_VERSION}.pt"
+    state = None
+    if path.exists():
+        try:
+            state = torch.load(path, weights_only=True)
+        except Exception:  # a corrupt/partial cache file: rebuild it
+            state = None
+    if state is None or state.get("version") != STATE_VERSION:
+        state = _state_from_anny(_build_anny())
+        _atomic_save(state, path)
+    return AnnyBodyModel(state)
 
 
 def local_ref_fk(chain, rest_bone_poses, rotations, root_translation, reference_orientations):
@@ -116,26 +179,22 @@ class AnnyBodyModel(BodyModel):
 
     name = "anny"
 
-    def __init__(self, anny_model) -> None:
-        import anny.utils.kinematics as kinematics
-
-        self._anny = anny_model
-        self._kinematics = kinematics
-        m = anny_model
-        self.faces = m.faces.to(torch.int64)
-        self.num_vertices = int(m.template_vertices.shape[0])
-        self.bone_labels = list(m.bone_labels)
-        self.bone_parents = [int(p) for p in m.bone_parents]
+    def __init__(self, state: dict) -> None:
+        self.faces = state["faces"]
+        self.num_vertices = int(state["template_vertices"].shape[0])
+        self.bone_labels = list(state["bone_labels"])
+        self.bone_parents = [int(p) for p in state["bone_parents"]]
         self.num_bones = len(self.bone_labels)
         self.bone_index = {name: i for i, name in enumerate(self.bone_labels)}
-        self.phenotype_labels = list(m.phenotype_labels)
-        self.expression_labels = list(m.facial_action_labels)
-        self.reference_orientations = m.reference_bone_orientations.to(DTYPE)
-        self._chain = (m.kinematic_chain_levels, m.kinematic_chain_indices)
+        self.phenotype_labels = list(state["phenotype_labels"])
+        self.expression_labels = list(state["expression_labels"])
+        self.reference_orientations = state["reference_orientations"]
+        self._chain = ([tuple(x) for x in state["chain_levels"]], state["chain_indices"])
+        self.coco_weights = {n: state["coco_weights"][i].numpy() for i, n in enumerate(state["coco_names"])}
 
         # Skinning weights of the points: vertices, then one point per bone head.
-        w = m.vertex_bone_weights.to(DTYPE)
-        idx = m.vertex_bone_indices.to(torch.int64)
+        w = state["vertex_bone_weights"]
+        idx = state["vertex_bone_indices"]
         k = w.shape[1]
         head_w = torch.zeros((self.num_bones, k), dtype=DTYPE)
         head_w[:, 0] = 1.0
@@ -146,9 +205,7 @@ class AnnyBodyModel(BodyModel):
         self.num_points = self.num_vertices + self.num_bones
 
         # Facial expression blendshapes, restricted to the vertices they move.
-        labels = list(m.blendshape_labels)
-        rows = [labels.index(f"facial_action:{e}") for e in self.expression_labels]
-        face_bs = m.blendshapes[rows].to(DTYPE)  # (E, V, 3)
+        face_bs = state["expression_blendshapes"]  # (E, V, 3)
         moved = face_bs.abs().amax(dim=(0, 2)) > 1e-7
         self.expression_vertex_ids = torch.nonzero(moved).flatten()
         self._expression_bs = face_bs[:, self.expression_vertex_ids].contiguous()  # (E, Vf, 3)
@@ -156,6 +213,11 @@ class AnnyBodyModel(BodyModel):
         slot[self.expression_vertex_ids] = torch.arange(len(self.expression_vertex_ids))
         self._expression_slot = slot
         self._rest_cache: dict[bytes, RestBody] = {}
+
+    @property
+    def anny(self):
+        """The underlying ``anny.Anny`` (imported and loaded on first use only)."""
+        return _build_anny()
 
     # ------------------------------------------------------------------ rest shapes
     @torch.no_grad()
@@ -168,19 +230,44 @@ class AnnyBodyModel(BodyModel):
             key = row.numpy().tobytes()
             hit = self._rest_cache.get(key)
             if hit is None:
-                before = torch.get_num_threads()
-                torch.set_num_threads(1)  # cached results must not depend on the thread count
-                try:
-                    hit = self._rest_one(row[None])
-                finally:
-                    torch.set_num_threads(before)
-                self._rest_cache[key] = hit
+                hit = self._rest_from_disk(key)
+            if hit is None:
+                hit = self._rest_one(row[None])
+                _atomic_save({"vertices": hit.vertices, "bone_poses": hit.bone_poses,
+                              "phenotype": hit.phenotypes}, self._rest_path(key))
+            self._rest_cache[key] = hit
             out_v.append(hit.vertices)
             out_p.append(hit.bone_poses)
         return RestBody(torch.cat(out_v), torch.cat(out_p), phen.clone())
 
+    @staticmethod
+    def _rest_path(key: bytes) -> Path:
+        import hashlib
+
+        return _appliance_cache() / "rest" / f"{hashlib.sha1(key).hexdigest()}.pt"
+
+    def _rest_from_disk(self, key: bytes) -> RestBody | None:
+        path = self._rest_path(key)
+        if not path.exists():
+            return None
+        try:
+            d = torch.load(path, weights_only=True)
+            return RestBody(d["vertices"], d["bone_poses"], d["phenotype"])
+        except Exception:
+            return None
+
     def _rest_one(self, phen: torch.Tensor) -> RestBody:
-        m = self._anny
+        """Rest body of one phenotype computed by anny, on one thread (cached results must
+        not depend on the thread count)."""
+        before = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._rest_one_anny(phen)
+        finally:
+            torch.set_num_threads(before)
+
+    def _rest_one_anny(self, phen: torch.Tensor) -> RestBody:
+        m = self.anny
         coeffs = m._get_phenotype_blendshape_coefficients(
             phen,
             torch.zeros((1, len(m.local_change_labels)), dtype=DTYPE),
@@ -224,7 +311,18 @@ class AnnyBodyModel(BodyModel):
     @staticmethod
     def rotvec_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
         """(..., 3) rotation vectors (radians) -> (..., 3, 3) matrices."""
-        return roma.rotvec_to_rotmat(torch.as_tensor(rotvec, dtype=DTYPE))
+        r = torch.as_tensor(rotvec, dtype=torch.float64)
+        angle = torch.linalg.norm(r, dim=-1, keepdim=True)
+        axis = r / angle.clamp_min(1e-12)
+        x, y, z = axis.unbind(-1)
+        c, s_ = torch.cos(angle[..., 0]), torch.sin(angle[..., 0])
+        C = 1 - c
+        m = torch.stack([
+            torch.stack([c + x * x * C, x * y * C - z * s_, x * z * C + y * s_], -1),
+            torch.stack([y * x * C + z * s_, c + y * y * C, y * z * C - x * s_], -1),
+            torch.stack([z * x * C - y * s_, z * y * C + x * s_, c + z * z * C], -1),
+        ], -2)
+        return m.to(DTYPE)
 
     # ------------------------------------------------------------------ skinning
     def skin(
@@ -262,19 +360,11 @@ def bone_heads_numpy(model: AnnyBodyModel, rest: RestBody) -> dict[str, np.ndarr
     return {name: heads[:, i] for i, name in enumerate(model.bone_labels)}
 
 
-@functools.lru_cache(maxsize=1)
 def coco_keypoint_weights() -> dict[str, np.ndarray]:
     """anny's own COCO-WholeBody-style surface keypoint regressors (nose, eyes, ears, big/small
     toes, heels, limbs): name -> (V,) float32 vertex weights summing to 1, for the default
     ``anny`` topology."""
-    import anny.paths
-
-    model = load_anny_model()
-    data = torch.load(
-        anny.paths.get_anny_root_dir() / "data" / "keypoints" / "coco.pth", weights_only=True
-    )
-    base = model._anny.base_mesh_vertex_indices
-    return {k: v[base].to(DTYPE).numpy() for k, v in data.items()}
+    return load_anny_model().coco_weights
 
 
 def dominant_bone(model: AnnyBodyModel) -> np.ndarray:
@@ -290,16 +380,33 @@ DEFAULT_PHENOTYPE = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
 @torch.no_grad()
 def rest_heights(model: AnnyBodyModel, phenotypes: torch.Tensor) -> torch.Tensor:
     """(P,) standing height (top of head to sole, metres) of the rest meshes of (P, 6)
-    phenotypes, without building their rig (cheap; used to calibrate the height parameter)."""
-    m = model._anny
+    phenotypes, without building their rig (cheap; used to calibrate the height parameter).
+    Cached on disk per phenotype set."""
+    import hashlib
+
     phen = torch.as_tensor(phenotypes, dtype=DTYPE).reshape(-1, len(model.phenotype_labels))
-    coeffs = m._get_phenotype_blendshape_coefficients(
-        phen,
-        torch.zeros((phen.shape[0], len(m.local_change_labels)), dtype=DTYPE),
-        torch.zeros((phen.shape[0], len(model.expression_labels)), dtype=DTYPE),
-    )
-    z = m.get_rest_vertices(coeffs)[..., 2]
-    return z.amax(dim=1) - z.amin(dim=1)
+    key = phen.numpy().tobytes()
+    path = _appliance_cache() / "heights" / f"{hashlib.sha1(key).hexdigest()}.pt"
+    if path.exists():
+        try:
+            return torch.load(path, weights_only=True)
+        except Exception:
+            pass
+    m = model.anny
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        coeffs = m._get_phenotype_blendshape_coefficients(
+            phen,
+            torch.zeros((phen.shape[0], len(m.local_change_labels)), dtype=DTYPE),
+            torch.zeros((phen.shape[0], len(model.expression_labels)), dtype=DTYPE),
+        )
+        z = m.get_rest_vertices(coeffs)[..., 2]
+        out = (z.amax(dim=1) - z.amin(dim=1)).contiguous()
+    finally:
+        torch.set_num_threads(before)
+    _atomic_save(out, path)
+    return out
 
 
 @dataclass
