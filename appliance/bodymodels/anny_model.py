@@ -48,7 +48,14 @@ STATE_VERSION = 1
 
 
 def _appliance_cache() -> Path:
-    return anny_cache_dir() / "appliance"
+    """Where this module caches its own anny-derived data (per anny version)."""
+    import importlib.metadata
+
+    try:
+        version = importlib.metadata.version("anny")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover
+        version = "unknown"
+    return anny_cache_dir() / f"appliance-anny{version}"
 
 
 def _atomic_save(obj, path: Path) -> None:
@@ -111,7 +118,7 @@ def load_anny_model() -> "AnnyBodyModel":
     """The process-wide :class:`AnnyBodyModel`.
 
     The first call ever builds anny's model data (~1-2 min, cached by anny) and saves what
-    this module needs to ``<ANNY_CACHE_DIR>/appliance/``; later processes load that file
+    this module needs to ``<ANNY_CACHE_DIR>/appliance-anny<version>/``; later processes load that file
     without importing anny (fast). anny itself is imported again only for a phenotype whose
     rest shape is not cached on disk yet (see :meth:`AnnyBodyModel.rest`).
     """
