@@ -298,7 +298,7 @@ class WalkPlan:
 def plan_walks(rng: np.random.Generator, num_frames: int, fps: float, starts: np.ndarray,
                half_extent: float = 1.6, clearance_m: float = 1.0, pause_s=(1.6, 3.0),
                speed_range=(0.8, 1.25), gestures=("wave", "point", "reach", "count", "fist", "idle"),
-               walk_prob: float = 0.6) -> WalkPlan:
+               walk_prob: float = 0.6, start_yaw: np.ndarray | None = None) -> WalkPlan:
     """Walk/pause plans for P people starting at ``starts`` (P, 2) inside a square of
     half-side ``half_extent`` (m). Walkers steer to random waypoints at a random speed and
     turn at a bounded rate; at each waypoint they stop and perform a gesture. A walker whose
@@ -310,6 +310,8 @@ def plan_walks(rng: np.random.Generator, num_frames: int, fps: float, starts: np
     yaw = np.zeros((num_frames, p_count))
     cur = np.asarray(starts, dtype=np.float64).copy()
     head = rng.uniform(-np.pi, np.pi, p_count)
+    if start_yaw is not None:
+        head = np.asarray(start_yaw, dtype=np.float64).copy()
     speed = rng.uniform(*speed_range, p_count)
     mode = np.array(["walk" if rng.random() < walk_prob else "pause" for _ in range(p_count)], dtype=object)
     timer = rng.uniform(*pause_s, p_count) * fps

@@ -54,7 +54,7 @@ SCENES: dict[str, dict] = {
                   "num_people": 2, "num_cameras": 6},
     "crowd": {"description": "five or more people walking and gesturing, keeping >= 1 m apart",
               "num_people": 6, "num_cameras": 6},
-    "studio": {"description": "the default: two people walking paths with turns and stopping for gestures (wave, point, reach, count, fist), keeping >= 1 m apart",
+    "studio": {"description": "the default: two people walking with turns and gesturing (wave, point, reach, count, fist) >= 1 m apart, then walking up to each other for a handshake, then parting",
                "num_people": 2, "num_cameras": 6},
 }
 
@@ -261,39 +261,12 @@ def _duo_scene(rng, T, fps, people, heads, bi, labels):
             reach = _smooth_step(tl / 0.7) * _smooth_step((dur - tl) / 0.6)
             if act == "shoulder" or reach <= 0:
                 continue
-            mid = 0.5 * (pos[f, 0] + pos[f, 1])
-            hmean = float(H.mean())
-            if act == "handshake":
-                c = np.array([mid[0], mid[1] - 0.08, 0.56 * hmean + 0.02 * np.sin(2 * np.pi * 2.2 * tl)])
-                gap = 0.034
-                targets = {(0, 1): (c + [0, -gap, 0], [0, 1.0, 0], [1.0, 0, -0.25]),
-                           (1, 1): (c + [0, gap, 0], [0, -1.0, 0], [-1.0, 0, -0.25])}
-                curl = 0.12
-            elif act == "high_five":
-                c = np.array([mid[0], mid[1] - 0.22, 0.98 * hmean])
-                gap = 0.036 + 0.12 * (1 - _smooth_step(np.clip((tl - 0.35) / 0.6, 0, 1))) \
-                    + 0.12 * _smooth_step(np.clip((tl - 1.25) / 0.5, 0, 1))
-                targets = {(0, 1): (c + [-gap, 0, 0], [1.0, 0, 0], [0.2, 0, 1.0]),
-                           (1, 0): (c + [gap, 0, 0], [-1.0, 0, 0], [-0.2, 0, 1.0])}
-                curl = 0.0
-            else:  # pass_object: a box held between the two right palms
-                c = np.array([mid[0], mid[1] - 0.08, 0.6 * hmean])
-                gap = 0.05
-                targets = {(0, 1): (c + [0, -gap, 0], [0, 1.0, 0], [1.0, 0, 0]),
-                           (1, 1): (c + [0, gap, 0], [0, -1.0, 0], [-1.0, 0, 0])}
-                curl = 0.3
-            for (pp, sd), (pt, nrm, fdir) in targets.items():
-                rest_hand = _hang_world(pos[f, pp], yaw[f, pp], heads[pp], bi, sd)
-                left = np.array([-np.sin(yaw[f, pp]), np.cos(yaw[f, pp]), 0.0])
-                out = (1.0 if sd == 0 else -1.0) * left
-                # the hand travels on an arc out to its own side, not through the shoulder
-                hand_world[f, pp, sd] = rest_hand + (pt - rest_hand) * reach + 0.15 * np.sin(np.pi * reach) * out
+            for pp, sd, hw, nrm, fdir, cv in _contact_targets(act, tl, pos[f], yaw[f], H, heads, bi, reach):
+                hand_world[f, pp, sd] = hw
                 normal_world[f, pp, sd] = nrm
                 dir_world[f, pp, sd] = fdir
-                curls[f, pp, sd] = 0.25 + (curl - 0.25) * reach
-            if reach > 0.99 and act in ("handshake", "high_five"):
-                if act == "handshake" or gap <= 0.036 + 1e-6:
-                    contact[f] = True
+                curls[f, pp, sd] = cv
+            contact[f] = _is_contact(act, tl, reach)
         t += len(seg)
         prev = goal
     for p, c in enumerate(ctrls):
@@ -304,6 +277,127 @@ def _duo_scene(rng, T, fps, people, heads, bi, labels):
         c.palm_dir = dir_world[:, p]
         c.finger_curl = curls[:, p]
         c.gait_scale = np.full(T, 0.8)
+    return ctrls, contact
+
+
+def _high_five_gap(tl: float) -> float:
+    return 0.036 + 0.12 * (1 - _smooth_step(np.clip((tl - 0.35) / 0.6, 0, 1))) \
+        + 0.12 * _smooth_step(np.clip((tl - 1.25) / 0.5, 0, 1))
+
+
+def _is_contact(act: str, tl: float, reach: float) -> bool:
+    """Frames where the two hands touch (handshake hold, high five at its closest)."""
+    if reach <= 0.99:
+        return False
+    return act == "handshake" or (act == "high_five" and _high_five_gap(tl) <= 0.036 + 1e-6)
+
+
+def _contact_targets(act, tl, pos_f, yaw_f, H, heads, bi, reach):
+    """Palm targets of a two-person action at time ``tl`` (s) into it: a list of
+    (person, side, palm world position, palm normal, finger direction, finger curl).
+    Offsets are in person 0's frame (forward, left, up); person 1 faces person 0."""
+    fwd = np.array([np.cos(yaw_f[0]), np.sin(yaw_f[0]), 0.0])
+    lft = np.array([-np.sin(yaw_f[0]), np.cos(yaw_f[0]), 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+
+    def v(a, b, c):
+        return a * fwd + b * lft + c * up
+
+    mid = np.append(0.5 * (pos_f[0] + pos_f[1]), 0.0)
+    hmean = float(np.mean(H))
+    if act == "handshake":
+        c = mid + v(0, -0.08, 0.56 * hmean + 0.02 * np.sin(2 * np.pi * 2.2 * tl))
+        gap = 0.034
+        targets = {(0, 1): (c + v(0, -gap, 0), v(0, 1.0, 0), v(1.0, 0, -0.25)),
+                   (1, 1): (c + v(0, gap, 0), v(0, -1.0, 0), v(-1.0, 0, -0.25))}
+        curl = 0.12
+    elif act == "high_five":
+        c = mid + v(0, -0.22, 0.98 * hmean)
+        gap = _high_five_gap(tl)
+        targets = {(0, 1): (c + v(-gap, 0, 0), v(1.0, 0, 0), v(0.2, 0, 1.0)),
+                   (1, 0): (c + v(gap, 0, 0), v(-1.0, 0, 0), v(-0.2, 0, 1.0))}
+        curl = 0.0
+    else:  # pass_object: a box held between the two right palms
+        c = mid + v(0, -0.08, 0.6 * hmean)
+        gap = 0.05
+        targets = {(0, 1): (c + v(0, -gap, 0), v(0, 1.0, 0), v(1.0, 0, 0)),
+                   (1, 1): (c + v(0, gap, 0), v(0, -1.0, 0), v(-1.0, 0, 0))}
+        curl = 0.3
+    out = []
+    for (pp, sd), (pt, nrm, fdir) in targets.items():
+        rest_hand = _hang_world(pos_f[pp], yaw_f[pp], heads[pp], bi, sd)
+        left = np.array([-np.sin(yaw_f[pp]), np.cos(yaw_f[pp]), 0.0])
+        outward = (1.0 if sd == 0 else -1.0) * left
+        # the hand travels on an arc out to its own side, not through the shoulder
+        hw = rest_hand + (pt - rest_hand) * reach + 0.15 * np.sin(np.pi * reach) * outward
+        out.append((pp, sd, hw, nrm, fdir, 0.25 + (curl - 0.25) * reach))
+    return out
+
+
+def _studio_scene(rng, T, fps, people, heads, bi, labels):
+    """Two people walk and gesture apart (>= 1 m), walk up to each other and shake hands,
+    then walk and gesture again."""
+    H = np.array([pp.height_m for pp in people])
+    t_walk = min(T, int(4.0 * fps))
+    starts = _spread_starts(rng, 2, 1.6)
+    plan1 = M.plan_walks(rng, t_walk, fps, starts, half_extent=HALF_EXTENT_M, clearance_m=1.0, walk_prob=0.8)
+    pos = np.zeros((T, 2, 2))
+    yaw = np.zeros((T, 2))
+    pos[:t_walk] = plan1.position
+    yaw[:t_walk] = plan1.yaw
+    activities = [[(s, e, lab) for s, e, lab, _ in plan1.activity[p]] for p in range(2)]
+    hand_world = np.full((T, 2, 2, 3), np.nan)
+    normal_world = np.full((T, 2, 2, 3), np.nan)
+    dir_world = np.full((T, 2, 2, 3), np.nan)
+    curls = np.full((T, 2, 2, 5), 0.25)
+    contact = np.zeros(T, dtype=bool)
+    t = t_walk
+    if t < T:  # walk up to each other
+        p0, y0 = pos[t - 1].copy(), yaw[t - 1].copy()
+        d = p0[1] - p0[0]
+        u = d / np.linalg.norm(d) if np.linalg.norm(d) > 1e-6 else np.array([1.0, 0.0])
+        m = np.clip(0.5 * (p0[0] + p0[1]), -1.1, 1.1)
+        goal = np.stack([m - 0.36 * u, m + 0.36 * u])
+        face = np.array([np.arctan2(u[1], u[0]), np.arctan2(-u[1], -u[0])])
+        turn = (face - y0 + np.pi) % (2 * np.pi) - np.pi
+        n = int(np.clip(np.linalg.norm(goal - p0, axis=1).max() / 0.9, 1.0, 3.0) * fps)
+        for i in range(min(n, T - t)):
+            s = _smooth_step((i + 1) / n)
+            pos[t + i] = p0 + (goal - p0) * s
+            yaw[t + i] = y0 + turn * s
+        t += min(n, T - t)
+        n = int(3.0 * fps)
+        for i in range(min(n, T - t)):
+            f = t + i
+            pos[f], yaw[f] = goal, y0 + turn
+            tl, dur = i / fps, n / fps
+            reach = _smooth_step(tl / 0.7) * _smooth_step((dur - tl) / 0.6)
+            if reach > 0:
+                for pp, sd, hw, nrm, fdir, cv in _contact_targets("handshake", tl, pos[f], yaw[f], H, heads, bi, reach):
+                    hand_world[f, pp, sd], normal_world[f, pp, sd], dir_world[f, pp, sd] = hw, nrm, fdir
+                    curls[f, pp, sd] = cv
+            contact[f] = _is_contact("handshake", tl, reach)
+        t += min(n, T - t)
+    if t < T:  # part and walk on
+        plan2 = M.plan_walks(rng, T - t, fps, pos[t - 1], half_extent=HALF_EXTENT_M, clearance_m=1.0,
+                             walk_prob=1.0, start_yaw=yaw[t - 1])
+        pos[t:] = plan2.position
+        yaw[t:] = plan2.yaw
+        for p in range(2):
+            activities[p] += [(s + t, e + t, lab) for s, e, lab, _ in plan2.activity[p]]
+    ctrls = []
+    for p in range(2):
+        c = M.Controls(T, pos[:, p].copy(), yaw[:, p].copy())
+        c.expression = M.expression_track(rng, T, fps, labels)
+        c.palm_world = hand_world[:, p]
+        c.palm_normal = normal_world[:, p]
+        c.palm_dir = dir_world[:, p]
+        c.finger_curl = curls[:, p].copy()
+        l_arm = _arm_length(None, heads[p], bi)
+        for s_, e_, lab in activities[p]:
+            if lab != "walk" and e_ - s_ > 2:
+                M.gesture_controls(c, s_, e_, lab, fps, rng, l_arm)
+        ctrls.append(c)
     return ctrls, contact
 
 
@@ -364,8 +458,7 @@ def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
         ctrls = _walk_scene(rng, T, fps, people, heads, bi, labels, 0.5, 1.0,
                             _spread_starts(rng, P, 1.2))
     else:  # studio
-        ctrls = _walk_scene(rng, T, fps, people, heads, bi, labels, 0.8, 1.0,
-                            _spread_starts(rng, P, 1.6))
+        ctrls, contact = _studio_scene(rng, T, fps, people, heads, bi, labels)
 
     posed = M.pose_controls(model, rest, ctrls, fps, _sole_ids(model))
 
