@@ -206,3 +206,23 @@ def test_bytes_do_not_depend_on_torch_threads():
         torch.set_num_threads(before)
     assert a.joints_smplx.tobytes() == b.joints_smplx.tobytes()
     assert a.vertices(5).tobytes() == b.vertices(5).tobytes()
+
+
+def test_studio_people_meet_for_a_handshake():
+    from appliance.bodymodels.anny_model import dominant_bone, load_anny_model
+
+    s = build_scene("studio", 240, 0)
+    assert s.contact.sum() >= 10, "the default scene has a handshake"
+    model = load_anny_model()
+    dom = dominant_bone(model)
+    hand = np.array([model.bone_labels[b].startswith(("wrist", "finger", "metacarpal")) for b in dom])
+    root = s.params["root_translation"][..., :2]
+    apart = np.linalg.norm(root[:, 0] - root[:, 1], axis=-1)
+    first = int(np.nonzero(s.contact)[0][0])
+    assert apart[:60].min() >= 1.0 - 1e-6, "walking apart they keep >= 1 m"
+    assert apart[first] < 0.8
+    for t in np.nonzero(s.contact)[0][::8]:
+        v = s.vertices(int(t))
+        assert min_distance(v[0][hand], v[1][hand]) < 0.02
+        assert penetration_depth(v[0], v[1], s.faces) < 0.005
+        assert penetration_depth(v[1], v[0], s.faces) < 0.005
