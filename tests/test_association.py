@@ -139,3 +139,18 @@ def test_config_file_lists_every_default():
     table = tomllib.loads(path.read_text())["association"]
     assert AssociationConfig.from_dict(table) == AssociationConfig()
     assert set(table) == set(AssociationConfig().to_dict())
+
+
+def test_noisy_pafs_between_people_do_not_merge_them():
+    """Every wrong limb pair gets a PAF score of 0.1 (0.63 after the power 0.2)."""
+    rng = np.random.default_rng(3)
+    cams = make_rig(4)
+    assoc = Associator(cams)
+    for f in range(5):
+        truth = [person_pose((-1.0, 0.0), 0.2, 0.3 * f), person_pose((1.0, 0.3), 2.0, 0.2 * f),
+                 person_pose((0.0, -1.2), -1.0, 0.0), person_pose((0.2, 1.3), 3.0, 0.1 * f)]
+        people = assoc.step(render_detections(cams, truth, rng, cross_paf=0.1)[0])
+    matched = _match(people, truth)
+    assert len(people) == 4
+    assert len({pid for pid, _ in matched.values()}) == 4
+    assert all(err < 0.02 for _, err in matched.values())

@@ -18,9 +18,18 @@ def test_shelf_pcp_in_process(shelf_dir):
     pcp, strict = res["pcp"], res["pcp_strict"]
     # figures reached by this implementation (public C++: 99.6 / 96.2 / 97.9, avg 97.9)
     assert pcp["actor1"] >= 99.6
-    assert pcp["actor2"] >= 94.5
+    assert pcp["actor2"] >= 95.5   # the public C++ reaches 96.2 here (its body-model fit helps)
     assert pcp["actor3"] >= 97.9
-    assert pcp["average"] >= 97.4
-    assert strict["average"] >= 97.0
+    assert pcp["average"] >= 97.9
+    assert strict["average"] >= 97.5
     # ids are stable: few distinct ids over 301 frames with 2-4 people
     assert len({i for fr in preds for i in fr}) <= 12
+
+
+def test_shelf_without_one_camera(shelf_dir):
+    """Any number of cameras: four of the five Shelf views still track everybody."""
+    _, gt = read_skeleton_file(shelf_dir / "gt.txt")
+    preds, _ = run_associator(str(shelf_dir), drop_cameras=["4"])
+    res = evaluate_pcp(preds, gt)
+    assert res["pcp"]["average"] >= 95.0
+    assert res["pcp_strict"]["average"] >= 94.0

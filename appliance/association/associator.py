@@ -147,11 +147,11 @@ class Associator:
         cnt, off, uv, rays, node_view, node_joint, paf_flat, paf_off = self._pack(frame)
         track_joints, track_valid = self.tracker.previous()
         T = track_joints.shape[0]
-        E = edges.edge_matrix(off, cnt, rays, self._centers, cfg.max_epi_dist, paf_flat, paf_off, self._pairs)
+        bone_a, bone_b, bone_paf, boff = edges.limb_nodes(off, cnt, paf_flat, paf_off, self._paf_a,
+                                                          self._paf_b, self._min_paf, cfg.max_limb_partners)
+        E = edges.edge_matrix(off, cnt, rays, self._centers, cfg.max_epi_dist, bone_a, bone_b, bone_paf)
         temp = edges.temporal_edges(node_view, node_joint, rays, self._centers, track_joints, track_valid,
                                     cfg.max_temp_dist)
-        bone_a, bone_b, bone_paf, boff = edges.limb_nodes(off, cnt, paf_flat, paf_off, self._paf_a,
-                                                          self._paf_b, self._min_paf)
         pn, ptrk, alive, owner = solver.solve_bundles(
             T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, self._pairs, self._j2p_off, self._j2o, E, temp,
             self._params, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles), track_valid,

@@ -20,6 +20,9 @@ class AssociationConfig:
     paf_power: float = 0.2
     #: Raw PAF score at or below which a limb candidate (parsing edge) is dropped.
     min_paf: float = 0.0
+    #: A limb candidate is kept only if it is among the best ``max_limb_partners`` PAF
+    #: partners of one of its two joint candidates; 0 keeps all.
+    max_limb_partners: int = 2
     #: Cross-view edge: ray-to-ray distance (metres) at which the edge weight reaches 0
     #: (weight = 1 - d / max_epi_dist; no edge beyond).
     max_epi_dist: float = 0.15
@@ -111,7 +114,7 @@ class AssociationConfig:
             raise ConfigError(f"[association] min_views must be >= 2, got {self.min_views}")
         if self.fragment_max_joints < -1:
             raise ConfigError(f"[association] fragment_max_joints must be >= -1, got {self.fragment_max_joints}")
-        for key in ("min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
+        for key in ("max_limb_partners", "min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
                     "death_frames", "hold_frames"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")

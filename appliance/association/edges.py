@@ -122,16 +122,16 @@ def _line_line_dist(c1, d1, c2, d2):
 
 
 @njit(cache=True)
-def edge_matrix(off, cnt, rays, centers, max_epi_dist, paf_flat, paf_off, pairs):
+def edge_matrix(off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf):
     """Dense node-to-node edges (N, N).
 
     ``E[n1, n2]`` is the cross-view weight between candidates of the same joint in two
-    views, the PAF score (already raised to ``paf_power``) between candidates of the two
-    joints of a PAF pair in the same view, and 0 otherwise.
+    views, the PAF score (already raised to ``paf_power``) between the two candidates of a
+    kept limb candidate (see :func:`limb_nodes`), and 0 otherwise.
     """
     V, J = cnt.shape
     N = rays.shape[0]
-    E = np.zeros((N, N))
+    E = np.zeros((N, N), np.float32)
     for j in range(J):
         for v1 in range(V):
             for c1 in range(cnt[v1, j]):
@@ -144,17 +144,10 @@ def edge_matrix(off, cnt, rays, centers, max_epi_dist, paf_flat, paf_off, pairs)
                             w = 1.0 - d / max_epi_dist
                             E[n1, n2] = w
                             E[n2, n1] = w
-    for v in range(V):
-        for p in range(pairs.shape[0]):
-            a = pairs[p, 0]
-            b = pairs[p, 1]
-            nb = cnt[v, b]
-            base = paf_off[v, p]
-            for i in range(cnt[v, a]):
-                for k in range(nb):
-                    s = paf_flat[base + i * nb + k]
-                    E[off[v, a] + i, off[v, b] + k] = s
-                    E[off[v, b] + k, off[v, a] + i] = s
+    # parsing edges: only the kept limb candidates (see limb_nodes)
+    for k in range(bone_a.shape[0]):
+        E[bone_a[k], bone_b[k]] = bone_paf[k]
+        E[bone_b[k], bone_a[k]] = bone_paf[k]
     return E
 
 
@@ -225,13 +218,15 @@ def temporal_edges(node_view, node_joint, rays, centers, track_joints, track_val
 
 
 @njit(cache=True)
-def limb_nodes(off, cnt, paf_flat, paf_off, paf_a, paf_b, min_paf):
+def limb_nodes(off, cnt, paf_flat, paf_off, paf_a, paf_b, min_paf, max_partners):
     """Limb candidates (bone nodes): per PAF pair and view, the candidate pairs with PAF > min_paf.
 
     ``paf_flat`` holds the PAF matrices already raised to ``paf_power``; ``min_paf`` is on
-    the same scale. Returns ``(bone_a, bone_b, bone_paf, boff)``: flat node of joint a and
-    of joint b, the PAF score, and ``boff[p, v]`` / ``boff[p, v + 1]`` bounds per (pair, view)
-    (``boff`` has shape (P, V + 1)).
+    the same scale. With ``max_partners`` > 0 a pair is kept only if it is among the
+    ``max_partners`` best partners of its joint-a candidate or of its joint-b candidate
+    (bounds the graph in crowded scenes with noisy PAFs). Returns ``(bone_a, bone_b,
+    bone_paf, boff)``: flat node of joint a and of joint b, the PAF score, and
+    ``boff[p, v]`` / ``boff[p, v + 1]`` bounds per (pair, view) (``boff`` is (P, V + 1)).
     """
     V = cnt.shape[0]
     P = paf_a.shape[0]
@@ -255,10 +250,26 @@ def limb_nodes(off, cnt, paf_flat, paf_off, paf_a, paf_b, min_paf):
             for i in range(na):
                 for jj in range(nb):
                     s = paf_flat[base + i * nb + jj]
-                    if s > min_paf:
-                        bone_a[k] = off[v, a] + i
-                        bone_b[k] = off[v, b] + jj
-                        bone_paf[k] = s
-                        k += 1
+                    if s <= min_paf:
+                        continue
+                    if max_partners > 0 and (na > max_partners or nb > max_partners):
+                        # rank of jj among row i and of i among column jj
+                        # rank of jj among row i and of i among column jj (ties by index)
+                        rank_row = 0
+                        for q in range(nb):
+                            x = paf_flat[base + i * nb + q]
+                            if x > s or (x == s and q < jj):
+                                rank_row += 1
+                        rank_col = 0
+                        for q in range(na):
+                            x = paf_flat[base + q * nb + jj]
+                            if x > s or (x == s and q < i):
+                                rank_col += 1
+                        if rank_row >= max_partners and rank_col >= max_partners:
+                            continue
+                    bone_a[k] = off[v, a] + i
+                    bone_b[k] = off[v, b] + jj
+                    bone_paf[k] = s
+                    k += 1
         boff[p, V] = k
     return bone_a[:k], bone_b[:k], bone_paf[:k], boff
