@@ -83,26 +83,6 @@ def prepare_nodes(uv, cnt, paf_raw, paf_sizes, paf_power, Kinv, R, distorted, xy
     return off, node_view, node_joint, rays, paf_flat, paf_off
 
 
-@njit(cache=True)
-def world_rays(xy, node_view, R):
-    """Unit world ray directions (N, 3) from undistorted normalized coordinates (N, 2)."""
-    n = xy.shape[0]
-    out = np.empty((n, 3))
-    for i in range(n):
-        v = node_view[i]
-        x = xy[i, 0]
-        y = xy[i, 1]
-        # d = R^T [x, y, 1]
-        dx = R[v, 0, 0] * x + R[v, 1, 0] * y + R[v, 2, 0]
-        dy = R[v, 0, 1] * x + R[v, 1, 1] * y + R[v, 2, 1]
-        dz = R[v, 0, 2] * x + R[v, 1, 2] * y + R[v, 2, 2]
-        s = 1.0 / np.sqrt(dx * dx + dy * dy + dz * dz)
-        out[i, 0] = dx * s
-        out[i, 1] = dy * s
-        out[i, 2] = dz * s
-    return out
-
-
 @njit(cache=True, inline="always")
 def _line_line_dist(c1, d1, c2, d2):
     """Distance (metres) between the lines c1 + s d1 and c2 + s d2 (unit directions)."""
@@ -149,47 +129,6 @@ def edge_matrix(off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf)
         E[bone_a[k], bone_b[k]] = bone_paf[k]
         E[bone_b[k], bone_a[k]] = bone_paf[k]
     return E
-
-
-@njit(cache=True)
-def epipolar_edges(off, cnt, rays, centers, max_epi_dist):
-    """Cross-view edges per joint.
-
-    Returns ``(epi, eoff, jloc, jn)``: the flat edge buffer, each joint's block offset,
-    each node's index inside its joint block and each joint's total candidate count.
-    """
-    V, J = cnt.shape
-    N = rays.shape[0]
-    jn = np.zeros(J, np.int64)
-    jloc = np.empty(N, np.int64)
-    for j in range(J):
-        k = 0
-        for v in range(V):
-            for c in range(cnt[v, j]):
-                jloc[off[v, j] + c] = k
-                k += 1
-        jn[j] = k
-    eoff = np.zeros(J + 1, np.int64)
-    for j in range(J):
-        eoff[j + 1] = eoff[j] + jn[j] * jn[j]
-    epi = np.full(eoff[J], -1.0)
-    for j in range(J):
-        nj = jn[j]
-        base = eoff[j]
-        for v1 in range(V):
-            for c1 in range(cnt[v1, j]):
-                n1 = off[v1, j] + c1
-                l1 = jloc[n1]
-                for v2 in range(v1 + 1, V):
-                    for c2 in range(cnt[v2, j]):
-                        n2 = off[v2, j] + c2
-                        d = _line_line_dist(centers[v1], rays[n1], centers[v2], rays[n2])
-                        if d < max_epi_dist:
-                            w = 1.0 - d / max_epi_dist
-                            l2 = jloc[n2]
-                            epi[base + l1 * nj + l2] = w
-                            epi[base + l2 * nj + l1] = w
-    return epi, eoff, jloc, jn
 
 
 @njit(cache=True)
