@@ -11,7 +11,6 @@ SHELF  ?= ../shared/datasets/shelf
 OUT    ?= out
 
 export ANNY_CACHE_DIR ?= $(CURDIR)/.cache/anny
-export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 
 .PHONY: install demo test bench clean
 
@@ -22,6 +21,8 @@ $(STAMP): pyproject.toml
 	# torch is pinned exactly (a CPU wheel is cached locally; anything else downloads gigabytes)
 	$(BIN)/python -m pip install --quiet "torch==2.13.0"
 	$(BIN)/python -m pip install --quiet -e ".[test]"
+	# body-model cache (anny, ~1-2 min the first time) and compiled kernels (numba)
+	$(BIN)/appliance warmup
 	touch $(STAMP)
 
 demo: install
