@@ -3,6 +3,13 @@
 Evaluates a replay output (``--pred FILE.jsonl``, written by ``appliance replay``) or, without
 ``--pred``, runs the Associator in-process over the dataset. Any dataset in the Shelf
 layout with a ``gt.txt`` works (e.g. the synthetic studio export).
+
+The predicted head part is made by a head rule (appliance.evaluation.head_rules):
+``--head-rule auto`` (default) uses the 4D Association rule for Shelf and any dataset without
+an ``appliance sim`` ``scene.json``, and the studio rule for datasets made by ``appliance sim``.
+
+``appliance eval fit-head-rule --data DIR [--data DIR ...]`` refits the studio rule's
+constants on simulated datasets' ground truth (GT BODY25 -> GT heads; never predictions).
 """
 
 from __future__ import annotations
@@ -25,8 +32,61 @@ def register(sub, groups) -> None:
     p.add_argument("--drop-camera", action="append", default=[], metavar="NAME",
                    help="ignore this camera (repeatable; in-process runs only)")
     p.add_argument("--max-frames", type=int, default=0, help="evaluate at most N frames (0: all)")
+    p.add_argument("--head-rule", choices=("auto", "4da", "studio"), default="auto",
+                   help="how the predicted head is made: 4da (Shelf), studio (appliance sim datasets), "
+                        "auto (default: studio when scene.json says appliance sim made the dataset)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
+
+    f = groups["eval"].add_parser(
+        "fit-head-rule",
+        help="fit the studio head rule's constants on appliance sim ground truth (GT BODY25 -> GT heads)",
+        description="Least-squares fit of appliance.evaluation.head_rules.STUDIO_HEAD_BOTTOM / "
+        "STUDIO_HEAD_TOP on the ground-truth BODY25 (groundtruth.npz) and ground-truth heads (gt.txt) of "
+        "datasets written by appliance sim. Prints the constants to paste into head_rules.py and the "
+        "residuals (metres), on these and, for comparison, with the constants now in the code.",
+    )
+    f.add_argument("--data", action="append", required=True, metavar="DIR",
+                   help="an appliance sim dataset (repeatable)")
+    f.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    f.set_defaults(func=run_fit_head_rule)
+
+
+def run_fit_head_rule(args) -> int:
+    """``appliance eval fit-head-rule``: refit and print the studio head rule's constants."""
+    import numpy as np
+
+    from appliance.commands._common import print_figures
+    from appliance.evaluation import head_rules as H
+
+    joints, heads = [], []
+    for d in args.data:
+        if not H.is_sim_dataset(d):
+            raise ApplianceError(f"{d}: not a dataset written by appliance sim (no sim scene.json)")
+        j, h = H.head_pairs(d)
+        joints.append(j)
+        heads.append(h)
+    joints, heads = np.concatenate(joints), np.concatenate(heads)
+    fit = H.fit_head_rule(joints, heads)
+    now = np.array([np.stack(H.studio_head_joints(j)) for j in joints])
+    err_now = np.linalg.norm(now - heads, axis=2)
+    figures = {
+        "datasets": list(args.data),
+        "samples": fit["samples"],
+        "STUDIO_HEAD_BOTTOM": list(fit["bottom"]),
+        "STUDIO_HEAD_TOP": list(fit["top"]),
+        "residual_m": fit["residual_m"],
+        "code_constants_residual_m": {
+            "bottom_mean": float(np.nanmean(err_now[:, 0])), "bottom_max": float(np.nanmax(err_now[:, 0])),
+            "top_mean": float(np.nanmean(err_now[:, 1])), "top_max": float(np.nanmax(err_now[:, 1])),
+        },
+    }
+    if not args.json:
+        print(f"studio head rule fitted on {fit['samples']} GT (frame, person) pairs of {', '.join(args.data)}")
+        print(f"STUDIO_HEAD_BOTTOM: tuple[float, ...] = {tuple(fit['bottom'])}")
+        print(f"STUDIO_HEAD_TOP: tuple[float, ...] = {tuple(fit['top'])}")
+    print_figures(figures, args.json)
+    return 0
 
 
 def load_association_config(path: str | None):
@@ -77,6 +137,7 @@ def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0)
 def run(args) -> int:
     from appliance.commands._common import print_figures
     from appliance.datasets.groundtruth import read_skeleton_file
+    from appliance.evaluation.head_rules import choose_head_rule
     from appliance.evaluation.shelf_pcp import evaluate_pcp, read_replay_jsonl
 
     gt_path = Path(args.data) / "gt.txt"
@@ -92,14 +153,16 @@ def run(args) -> int:
         source = "in-process Associator" + (f" without cameras {args.drop_camera}" if args.drop_camera else "")
     if args.max_frames:
         gt = gt[: args.max_frames]
-    res = evaluate_pcp(preds, gt)
-    figures = {"pcp": res["pcp"], "pcp_strict": res["pcp_strict"]}
+    head_rule = choose_head_rule(args.data, args.head_rule)
+    res = evaluate_pcp(preds, gt, head_rule=head_rule)
+    figures = {"pcp": res["pcp"], "pcp_strict": res["pcp_strict"], "head_rule": head_rule}
     if not args.json:
-        print(f"Shelf PCP of {source} over {len(gt)} frames ({args.data})")
+        print(f"Shelf PCP of {source} over {len(gt)} frames ({args.data}); head rule {head_rule}")
         print("lenient = 4D Association protocol (unmatched GT person drops out); strict = it scores 0")
         for name in ("actor1", "actor2", "actor3", "average"):
             print(f"  {name:8s} PCP {res['pcp'][name]:6.2f}   strict {res['pcp_strict'][name]:6.2f}")
         return 0
     figures["frames_scored"] = res["frames_scored"]
+    figures["pcp_head"] = {a: parts["head"] for a, parts in res["pcp_parts"].items()}
     print_figures(figures, True)
     return 0

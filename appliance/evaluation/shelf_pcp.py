@@ -62,8 +62,12 @@ def _first_finite(*points: np.ndarray) -> np.ndarray:
     return np.full(3, np.nan)
 
 
-def body25_to_shelf(joints: np.ndarray) -> np.ndarray:
+def body25_to_shelf(joints: np.ndarray, head_rule: str = "4da") -> np.ndarray:
     """BODY25 joints (25, >=3; NaN = missing) -> Shelf 15 joints (15, 3).
+
+    ``head_rule`` picks how the head part is made (appliance.evaluation.head_rules):
+    ``"4da"`` (default; described below) or ``"studio"`` (datasets of ``appliance sim``:
+    :func:`~appliance.evaluation.head_rules.studio_head_joints`; limbs and pelvis as below).
 
     The 4DA rule with the BODY25 joints that play the SKEL19 roles: pelvis = hip midpoint
     (else ``mid_hip``), neck = ``neck``, ear centre = mean of the ears. Fallbacks for missing
@@ -76,6 +80,13 @@ def body25_to_shelf(joints: np.ndarray) -> np.ndarray:
     out[:12] = j[list(S.LIMB_FROM_BODY25)]
     pelvis = _first_finite(0.5 * (j[idx["r_hip"]] + j[idx["l_hip"]]), j[idx["mid_hip"]])
     out[14] = pelvis
+    if head_rule == "studio":
+        from appliance.evaluation.head_rules import studio_head_joints
+
+        out[12], out[13] = studio_head_joints(j)
+        return out
+    if head_rule != "4da":
+        raise ValueError(f"unknown head rule {head_rule!r} ('4da' or 'studio')")
     sr, sl = j[idx["r_shoulder"]], j[idx["l_shoulder"]]
     ear_c = _first_finite(
         0.5 * (j[idx["r_ear"]] + j[idx["l_ear"]]), j[idx["r_ear"]], j[idx["l_ear"]],
@@ -151,20 +162,22 @@ def evaluate_pcp_shelf15(pred_frames: list[list[np.ndarray]], gt_frames: list[di
 
 
 def evaluate_pcp(pred_frames: list[dict[int, np.ndarray]], gt_frames: list[dict[int, np.ndarray]],
-                 protocol: str = "4da") -> dict:
+                 protocol: str = "4da", head_rule: str = "4da") -> dict:
     """Shelf PCP of BODY25 predictions.
 
     Args:
         pred_frames: per frame, person id -> (25, >=3) BODY25 joints in metres (NaN = missing).
         gt_frames: per frame, GT id -> (15, 4) Shelf joints (``read_skeleton_file`` of gt.txt).
         protocol: only ``"4da"`` (the 4D Association authors' protocol) is implemented.
+        head_rule: how predicted heads are made, ``"4da"`` (Shelf) or ``"studio"`` (datasets of
+            ``appliance sim``); see appliance.evaluation.head_rules (``choose_head_rule``).
 
     Returns:
         ``{"pcp": {"actor1", "actor2", "actor3", "average"}, "pcp_strict": {...}, ...}`` in percent.
     """
     if protocol != "4da":
         raise ValueError(f"unknown PCP protocol {protocol!r} (only '4da')")
-    shelf = [[body25_to_shelf(j) for _, j in sorted(frame.items())] for frame in pred_frames]
+    shelf = [[body25_to_shelf(j, head_rule) for _, j in sorted(frame.items())] for frame in pred_frames]
     return evaluate_pcp_shelf15(shelf, gt_frames)
 
 
