@@ -9,9 +9,14 @@ reset once it has run ``stable_after_s``), and counted. Ctrl-C / SIGTERM stops a
 then SIGKILL after ``stop_timeout_s``). A one-line status (fps, latency, drops, rejects,
 restarts per service, from their heartbeats) is shown on stderr every ``status_interval_s``.
 
-:meth:`Supervisor.run_replay` (``appliance replay``) runs the same processes without restarts
-and returns when every service with ``sink = true`` has exited 0; any service exiting
-non-zero stops the run and its exit code is returned.
+:meth:`Supervisor.run_replay` (``appliance replay``, ``appliance up --until-done``,
+``appliance demo``) runs the same processes without restarts and returns when every service
+with ``sink = true`` has exited 0; any service exiting non-zero stops the run and its exit
+code is returned. With ``monitor=True`` it also listens to the heartbeats (as live does) and
+to extra ``taps`` (key expression, callback(sample)) for the caller's own figures;
+:meth:`Supervisor.service_report` then gives each service's message counts and mean
+processing latency over the run. :func:`until_done_config` turns a live config (e.g.
+configs/studio.toml) into that lossless, self-ending form.
 
 Children get ``APPLIANCE_SUPERVISOR_PID`` so they die with the supervisor (Linux prctl).
 
@@ -62,6 +67,9 @@ class Managed:
     next_start: float | None = None
     exit_code: int | None = None
     heartbeat: dict = field(default_factory=dict)
+    #: processing latency summed over the run (ms x messages) and the messages it covers
+    latency_ms_sum: float = 0.0
+    latency_msgs: int = 0
 
 
 class Supervisor:
@@ -199,7 +207,29 @@ class Supervisor:
             return
         for m in self.services:
             if m.name == hb["service"]:
+                handled = hb["msgs_in"] - m.heartbeat.get("msgs_in", 0) if hb["pid"] == m.heartbeat.get("pid") \
+                    else hb["msgs_in"]
+                if handled > 0:
+                    m.latency_ms_sum += hb["latency_ms"] * handled
+                    m.latency_msgs += handled
                 m.heartbeat = dict(hb, received=time.monotonic())
+
+    def service_report(self) -> dict[str, dict]:
+        """Per service (router excluded), from the heartbeats seen: msgs_in, msgs_out, dropped,
+        rejected, errors, restarts and latency_ms_mean (processing: received -> handled, ms,
+        averaged over every message of the run). Empty figures for a service never heard."""
+        out = {}
+        for m in self.services:
+            if m.module == "router":
+                continue
+            hb = m.heartbeat
+            out[m.name] = {
+                "msgs_in": hb.get("msgs_in", 0), "msgs_out": hb.get("msgs_out", 0),
+                "dropped": hb.get("dropped", 0), "rejected": hb.get("rejected", 0),
+                "errors": hb.get("errors", 0), "restarts": m.restarts,
+                "latency_ms_mean": m.latency_ms_sum / m.latency_msgs if m.latency_msgs else 0.0,
+            }
+        return out
 
     def status_line(self) -> str:
         parts = []
@@ -271,12 +301,29 @@ class Supervisor:
                 print(file=sys.stderr)
         return 0
 
-    def run_replay(self, timeout_s: float = 600.0) -> int:
-        """Run until all sinks exited 0 (returns 0), a service failed (its code) or timeout (124)."""
+    def run_replay(self, timeout_s: float = 600.0, monitor: bool = False, taps=()) -> int:
+        """Run until all sinks exited 0 (returns 0), a service failed (its code) or timeout (124).
+
+        ``monitor``: also open a bus session for the heartbeats (:meth:`service_report`) and
+        ``taps``, a sequence of ``(key_expr, callback(sample))`` subscribed for the run."""
         sinks = [m for m in self.services if m.sink]
         if not sinks:
             raise ConfigError(f"{self.config_path}: replay needs at least one service with sink = true")
         self.start_all()
+        session = None
+        if monitor:
+            session = open_session(self.bus, "client")
+            session.declare_subscriber(keys.heartbeats(self.bus.rig), self._on_heartbeat)
+            for key_expr, callback in taps:
+                session.declare_subscriber(key_expr, callback)
+        try:
+            return self._replay_loop(sinks, timeout_s)
+        finally:
+            if session is not None:
+                # the services' last heartbeats (sent as they exit) are in by now
+                session.close()
+
+    def _replay_loop(self, sinks: list[Managed], timeout_s: float) -> int:
         deadline = time.monotonic() + timeout_s
         code = 0
         try:
@@ -299,3 +346,46 @@ class Supervisor:
             return 130
         finally:
             self.stop_all()
+
+
+#: modules that play a recorded stream and end it (end_of_stream) in replay mode
+SOURCE_MODULES = ("sim_grabber", "replay_source")
+#: modules whose end_of_stream ends the detections of a stream (what a rerun logger waits for)
+DETECTOR_MODULES = ("sim_detector", "replay_source")
+
+
+def until_done_config(cfg: dict, config_path: str | Path = "config") -> dict:
+    """A copy of a live config made lossless and self-ending (``appliance up --until-done``).
+
+    ``mode = "replay"`` (lossless queues, no restarts); every source (sim_grabber,
+    replay_source) waits for the other services' ready heartbeats and ends with end_of_stream;
+    each recorder ends after the association's end_of_stream, each rerun_logger after the
+    detector's and the association's, and both are sinks, so the run ends once the stream has
+    been played and written. Settings already in the config are kept.
+    """
+    import copy
+
+    out = copy.deepcopy(cfg)
+    out["mode"] = "replay"
+    services = out.get("services", {})
+    module = {name: sec.get("module", name) for name, sec in services.items()}
+    sources = [n for n, m in module.items() if m in SOURCE_MODULES]
+    if not sources:
+        raise ConfigError(f"{config_path}: --until-done needs a source that ends "
+                          f"({' or '.join(SOURCE_MODULES)}); none in [services.*]")
+    others = [n for n, m in module.items() if m != "router" and n not in sources]
+    assoc = [n for n, m in module.items() if m == "association"]
+    detectors = [n for n, m in module.items() if m in DETECTOR_MODULES]
+    for name in sources:
+        services[name].setdefault("wait_for", others)
+    for name, m in module.items():
+        if m == "recorder":
+            services[name].setdefault("eos_from", assoc)
+            services[name].setdefault("sink", True)
+        elif m == "rerun_logger":
+            services[name].setdefault("eos_from", detectors + assoc)
+            services[name].setdefault("sink", True)
+    if not any(sec.get("sink") for sec in services.values()):
+        raise ConfigError(f"{config_path}: --until-done needs a recorder or rerun_logger (or a service "
+                          f"with sink = true) to tell when the stream has been written")
+    return out
