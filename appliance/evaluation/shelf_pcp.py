@@ -11,6 +11,9 @@ All positions are metres in the Shelf world frame (z up). See
 - A part is correct when ``|pa - ga| + |pb - gb| < |ga - gb|`` (averaged-endpoint PCP).
 - ``protocol="4da"`` (lenient): a GT person left without a prediction drops out of the
   denominator. ``pcp_strict``: such a GT person scores 0 on all 10 parts of that frame.
+- The predicted head part comes from a head rule: the 4DA authors' (default, Shelf) or, for
+  datasets written by ``appliance sim``, the studio rule fitted on the simulator's ground
+  truth (``head_rule="studio"``; appliance.evaluation.head_rules).
 - Scores are per actor (GT ids 0, 1, 2 = Actors 1, 2, 3), in percent, plus their mean.
 """
 

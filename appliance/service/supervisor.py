@@ -312,10 +312,16 @@ class Supervisor:
         self.start_all()
         session = None
         if monitor:
-            session = open_session(self.bus, "client")
-            session.declare_subscriber(keys.heartbeats(self.bus.rig), self._on_heartbeat)
-            for key_expr, callback in taps:
-                session.declare_subscriber(key_expr, callback)
+            try:
+                session = open_session(self.bus, "client")
+                session.declare_subscriber(keys.heartbeats(self.bus.rig), self._on_heartbeat)
+                for key_expr, callback in taps:
+                    session.declare_subscriber(key_expr, callback)
+            except BaseException:
+                if session is not None:
+                    session.close()
+                self.stop_all()
+                raise
         try:
             return self._replay_loop(sinks, timeout_s)
         finally:
