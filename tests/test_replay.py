@@ -209,7 +209,7 @@ def test_replay_shelf_30_frames_with_rerun_recording(tmp_path, shelf_dir):
 
 def test_demo_writes_jsonl_rrd_and_summary(tmp_path, shelf_dir):
     res = subprocess.run(
-        [sys.executable, "-m", "appliance.cli", "demo", "--out", str(tmp_path), "--max-frames", "20", "--json"],
+        [sys.executable, "-m", "appliance.cli", "demo", "--scene", "shelf", "--out", str(tmp_path), "--max-frames", "20", "--json"],
         cwd=REPO, capture_output=True, text=True, timeout=600,
     )
     assert res.returncode == 0, res.stderr
