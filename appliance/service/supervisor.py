@@ -292,6 +292,8 @@ class Supervisor:
                         self._show_status()
                         next_status += self.settings["status_interval_s"]
                     self._stop.wait(0.05)
+                if self.settings["status"]:
+                    self._show_status()  # the final state (restart counts included) before stopping
                 sub.undeclare()
         finally:
             self.stop_all()
