@@ -41,18 +41,6 @@ class Person3D:
     joints: np.ndarray
 
 
-def _joint_depths() -> np.ndarray:
-    """Depth of each BODY25 joint in the kinematic tree (root mid_hip = 0)."""
-    depth = np.zeros(J, np.int64)
-    for j in range(J):
-        d, k = 0, j
-        while body25.PARENTS[k] >= 0:
-            k = body25.PARENTS[k]
-            d += 1
-        depth[j] = d
-    return depth
-
-
 class Associator:
     """Stateful per-frame 4D association over one camera rig.
 
@@ -81,7 +69,7 @@ class Associator:
         self._j2p_off = np.cumsum([0] + [len(x) for x in j2p]).astype(np.int64)
         self._j2o = np.asarray([pairs[p, 0] + pairs[p, 1] - j for j, x in enumerate(j2p) for p in x], np.int64)
         self._pairs = np.ascontiguousarray(pairs.astype(np.int64))
-        depth = _joint_depths()
+        depth = triangulation.tree_depths(np.asarray(body25.PARENTS, dtype=np.int64))
         hier = np.minimum(depth[self._paf_a], depth[self._paf_b]).astype(np.float64)
         self._hier = 1.0 - (hier / max(hier.max(), 1.0)) ** 4
         cfg = self.config

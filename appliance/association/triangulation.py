@@ -14,6 +14,19 @@ from numba import njit
 
 
 @njit(cache=True)
+def tree_depths(parents):
+    """Depth of each joint in the kinematic tree given by ``parents`` (root = 0), int64 (J,)."""
+    J = parents.shape[0]
+    depth = np.zeros(J, np.int64)
+    for j in range(J):
+        k = j
+        while parents[k] >= 0:
+            k = parents[k]
+            depth[j] += 1
+    return depth
+
+
+@njit(cache=True)
 def _solve_rays(ns, m, node_view, rays, centers, weights):
     """Weighted closest point to the rays of nodes ns[:m]; NaN if degenerate."""
     a00 = a01 = a02 = a11 = a12 = a22 = 0.0
@@ -145,12 +158,7 @@ def complete_single_view(pn, alive, ptrk, X, conf, node_view, rays, centers, sco
     P, J, V = pn.shape
     # joints ordered so that parents come first
     order = np.empty(J, np.int64)
-    depth = np.zeros(J, np.int64)
-    for j in range(J):
-        k = j
-        while parents[k] >= 0:
-            k = parents[k]
-            depth[j] += 1
+    depth = tree_depths(parents)
     m = 0
     for dd in range(J):
         for j in range(J):
@@ -236,12 +244,7 @@ def clamp_bones(X, alive, ptrk, parents, bone_len, tolerance):
     is moved along the bone. Only tracked persons with a known bone length are changed.
     """
     P, J, _ = X.shape
-    depth = np.zeros(J, np.int64)
-    for j in range(J):
-        k = j
-        while parents[k] >= 0:
-            k = parents[k]
-            depth[j] += 1
+    depth = tree_depths(parents)
     for q in range(P):
         t = ptrk[q]
         if not alive[q] or t < 0:
