@@ -42,7 +42,10 @@ def test_replay_shelf_pcp(replay_output, shelf_dir):
     assert len(replay_output) == 301
     _, gt = read_skeleton_file(shelf_dir / "gt.txt")
     scores = evaluate_pcp(replay_output, gt)
-    assert scores["pcp"]["average"] >= 97.9, scores["pcp"]
+    # the numbers of issue 2: average >= 97.9, no actor below the public C++ (99.6 / 96.2 / 97.9)
+    pcp = scores["pcp"]
+    assert pcp["average"] >= 97.9, pcp
+    assert pcp["actor1"] >= 99.6 and pcp["actor2"] >= 96.2 and pcp["actor3"] >= 97.9, pcp
 
 
 @pytest.mark.slow

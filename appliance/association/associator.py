@@ -2,7 +2,10 @@
 
 Per frame (Zhang et al., CVPR 2020): build the graph of 2D joint candidates (nodes) with
 parsing (PAF), cross-view (epipolar) and temporal edges, enumerate and greedily assign
-limb bundles to persons, triangulate each person, and update the tracks.
+limb bundles to persons, triangulate each person, and update the tracks. The reported
+skeletons then get their limbs fitted to fixed lengths (:mod:`appliance.association.limb_fit`,
+the counterpart of the public release's skeleton solver); the tracks keep the triangulated
+joints, so the fit never changes what is associated.
 
 Inputs: :class:`~appliance.datasets.detections.ViewDetections` per camera (pixels,
 OpenCV convention, raw PAF scores). Rays come from :meth:`Camera.pixels_to_normalized`,
@@ -16,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from appliance.association import edges, solver, triangulation
+from appliance.association import edges, limb_fit, solver, triangulation
 from appliance.association.config import AssociationConfig
 from appliance.association.tracking import Tracker
 from appliance.datasets.detections import MultiViewDetections
@@ -77,6 +80,8 @@ class Associator:
                                         cfg.view_count_welsch], self._hier]).astype(np.float64)
         self._min_paf = cfg.min_paf ** cfg.paf_power if cfg.min_paf > 0 else 0.0
         self._parents = np.asarray(body25.PARENTS, np.int64)
+        self._limb_chains = limb_fit.chains_array()
+        self._limb_template = limb_fit.template_array()
         self.tracker = Tracker(cfg)
         self._last = None
 
@@ -157,7 +162,17 @@ class Associator:
             triangulation.clamp_bones(X, alive, ptrk, self._parents, self.tracker.bone, cfg.bone_clamp)
         person_id = self.tracker.update(X, conf, multi, ptrk, alive)
         self._last = (owner, person_id, cnt, off)
-        return [Person3D(id=i, joints=j) for i, j in self.tracker.reported()]
+        slots = self.tracker.reported_slots()
+        out = self.tracker.joints_of(slots)
+        if cfg.limb_fit and len(slots):
+            # on the reported skeletons only: the tracks (and so the temporal edges) keep the
+            # triangulated joints
+            xyz = np.ascontiguousarray(out[:, :, :3])
+            limb_fit.fit_limbs(xyz, np.ascontiguousarray(out[:, :, 3]), np.ones(len(slots), np.bool_), slots,
+                               self.tracker.bone, self._limb_template, self._limb_chains, cfg.limb_fit_sweeps,
+                               limb_fit.MIN_SCALE_BONES)
+            out[:, :, :3] = xyz
+        return [Person3D(id=int(self.tracker.ids[s]), joints=j) for s, j in zip(slots, out)]
 
     @property
     def last_assignment(self) -> list[list[np.ndarray]]:

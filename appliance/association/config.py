@@ -64,6 +64,11 @@ class AssociationConfig:
     #: Bones of tracked persons are limited to (1 +- bone_clamp) x the track's running bone
     #: length (the child joint moves along the bone); 0 disables.
     bone_clamp: float = 0.05
+    #: 1: the arms and legs of tracked persons get fixed bone lengths, template proportions
+    #: scaled to the person (appliance.association.limb_fit); 0 disables.
+    limb_fit: int = 1
+    #: Coordinate-descent steps per limb chain of the limb fit.
+    limb_fit_sweeps: int = 10
     # -- tracking -------------------------------------------------------------------------
     #: A new track needs at least this many triangulated joints in its first frame.
     birth_min_joints: int = 6
@@ -115,7 +120,7 @@ class AssociationConfig:
         if self.fragment_max_joints < -1:
             raise ConfigError(f"[association] fragment_max_joints must be >= -1, got {self.fragment_max_joints}")
         for key in ("max_limb_partners", "min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
-                    "death_frames", "hold_frames"):
+                    "death_frames", "hold_frames", "limb_fit", "limb_fit_sweeps"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")
         if not 0.0 <= self.single_view_confidence <= 1.0:

@@ -158,15 +158,22 @@ class Tracker:
                     setattr(self, name, getattr(self, name)[keep])
         return person_id
 
+    def reported_slots(self) -> np.ndarray:
+        """(R,) int64 slots of the tracks seen this frame and old enough to report."""
+        return np.nonzero((self.missed == 0) & (self.hits >= self.config.birth_frames))[0].astype(np.int64)
+
+    def joints_of(self, slots: np.ndarray) -> np.ndarray:
+        """(len(slots), 25, 4) x, y, z (metres), confidence of the given tracks (a copy;
+        missing joints: NaN xyz, confidence 0)."""
+        j = np.empty((len(slots), NUM_JOINTS, 4))
+        j[:, :, :3] = self.joints[slots]
+        j[:, :, 3] = self.conf[slots]
+        missing = ~np.isfinite(j[:, :, 0])
+        j[missing, :3] = np.nan
+        j[missing, 3] = 0.0
+        return j
+
     def reported(self) -> list[tuple[int, np.ndarray]]:
         """(id, (25, 4) x, y, z, confidence) of the tracks seen this frame and old enough."""
-        out = []
-        for s in np.nonzero((self.missed == 0) & (self.hits >= self.config.birth_frames))[0]:
-            j = np.empty((NUM_JOINTS, 4))
-            j[:, :3] = self.joints[s]
-            j[:, 3] = self.conf[s]
-            missing = ~np.isfinite(j[:, 0])
-            j[missing, :3] = np.nan
-            j[missing, 3] = 0.0
-            out.append((int(self.ids[s]), j))
-        return out
+        slots = self.reported_slots()
+        return [(int(self.ids[s]), j) for s, j in zip(slots, self.joints_of(slots))]

@@ -40,3 +40,22 @@ MIRROR: tuple[int, ...] = tuple(
 def paf_pairs_array() -> np.ndarray:
     """PAF pairs as an int array of shape (26, 2)."""
     return np.asarray(PAF_PAIRS, dtype=np.int64)
+
+
+#: The four limb chains as (root, middle, end) joints: right arm, left arm (shoulder, elbow,
+#: wrist), right leg, left leg (hip, knee, ankle). Each middle/end joint's parent is the
+#: previous joint of its chain.
+LIMB_CHAINS: tuple[tuple[int, int, int], ...] = ((2, 3, 4), (5, 6, 7), (9, 10, 11), (12, 13, 14))
+
+#: Height (metres) of the template body below: anny's default body (every phenotype 0.5).
+TEMPLATE_HEIGHT_M = 1.6262
+
+#: Template bone length (metres) from each limb joint to its parent, on anny's default
+#: body (rest pose; BODY25 landmarks of ``smplx_layout.body25_regressor``): upper arm
+#: (shoulder-elbow), forearm (elbow-wrist), thigh (hip-knee), shin (knee-ankle); 0 for the
+#: joints that end no limb bone. Only the proportions matter: the limb fit of the 4D
+#: association scales them per person. Regenerated and checked by tests/test_limb_fit.py.
+TEMPLATE_LIMB_LENGTHS: tuple[float, ...] = tuple(
+    {3: 0.2525, 4: 0.2271, 6: 0.2525, 7: 0.2271, 10: 0.3917, 11: 0.4023, 13: 0.3917, 14: 0.4023}.get(j, 0.0)
+    for j in range(NUM_JOINTS)
+)
