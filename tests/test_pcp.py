@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from appliance.datasets.groundtruth import read_skeleton_file
-from appliance.evaluation.shelf_pcp import (body25_to_shelf, evaluate_pcp, evaluate_pcp_shelf15,
+from appliance.evaluation.shelf_pcp import (body25_to_shelf, evaluate_pcp, evaluate_pcp_shelf15, scored_actors,
                                             skel19_to_shelf)
 from appliance.skeletons import body25 as B
 
@@ -49,6 +49,26 @@ def test_lenient_vs_strict_and_wrong_parts():
     assert res["pcp"]["actor2"] == pytest.approx(100.0)     # lenient: missed frame drops out
     assert res["pcp_strict"]["actor2"] == pytest.approx(50.0)
     assert res["pcp_parts"]["actor1"]["r_lower_arm"] == pytest.approx(50.0)
+
+
+def test_scored_actors_shelf_protocol_or_every_gt_person():
+    gt0, pred0 = _gt_person()
+    gt1, pred1 = _gt_person((2.0, 0.0, 0.0))
+    gt3, _ = _gt_person((4.0, 0.0, 0.0))
+    frames_gt = [{0: gt0, 1: gt1, 3: gt3}]
+    frames_pred = [{5: pred0, 6: pred1}]
+    assert scored_actors(frames_gt, "shelf") == (0, 1, 2)
+    assert scored_actors(frames_gt, "all") == (0, 1, 3)
+    shelf = evaluate_pcp(frames_pred, frames_gt)
+    assert set(shelf["pcp"]) == {"actor1", "actor2", "actor3", "average"}
+    assert shelf["pcp"]["average"] == pytest.approx(100.0)          # actor 3 absent: not averaged
+    every = evaluate_pcp(frames_pred, frames_gt, actors=scored_actors(frames_gt, "all"))
+    assert set(every["pcp"]) == {"actor1", "actor2", "actor4", "average"}
+    assert every["pcp"]["actor4"] != every["pcp"]["actor4"]          # matched nobody: NaN (lenient)
+    assert every["pcp_strict"]["actor4"] == 0.0
+    assert every["pcp_strict"]["average"] == pytest.approx(200.0 / 3)
+    with pytest.raises(ValueError):
+        scored_actors(frames_gt, "some")
 
 
 def test_missing_ears_fall_back_and_missing_limb_is_wrong():

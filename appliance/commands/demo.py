@@ -282,12 +282,14 @@ def _pcp(frames: list[dict], dataset: Path):
     try:
         from appliance.datasets.groundtruth import read_skeleton_file
         from appliance.evaluation.head_rules import choose_head_rule
-        from appliance.evaluation.shelf_pcp import evaluate_pcp
+        from appliance.evaluation.shelf_pcp import evaluate_pcp, scored_actors
     except ImportError as exc:
         return f"unavailable ({exc})", None
     rule = choose_head_rule(dataset)
     try:
         _, gt = read_skeleton_file(dataset / "gt.txt")
-        return evaluate_pcp(frames, gt[: len(frames)], head_rule=rule)["pcp"], rule
+        gt = gt[: len(frames)]
+        actors = scored_actors(gt, "all" if rule == "studio" else "shelf")
+        return evaluate_pcp(frames, gt, head_rule=rule, actors=actors)["pcp"], rule
     except Exception as exc:  # noqa: BLE001 - the summary must still print
         return f"failed ({exc})", rule

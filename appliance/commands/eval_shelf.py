@@ -35,6 +35,9 @@ def register(sub, groups) -> None:
     p.add_argument("--head-rule", choices=("auto", "4da", "studio"), default="auto",
                    help="how the predicted head is made: 4da (Shelf), studio (appliance sim datasets), "
                         "auto (default: studio when scene.json says appliance sim made the dataset)")
+    p.add_argument("--actors", choices=("auto", "shelf", "all"), default="auto",
+                   help="who is scored: shelf (GT ids 0-2 = Actors 1-3, the Shelf protocol), all (every GT "
+                        "id), auto (default: all for appliance sim datasets, else shelf)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -138,7 +141,7 @@ def run(args) -> int:
     from appliance.commands._common import print_figures
     from appliance.datasets.groundtruth import read_skeleton_file
     from appliance.evaluation.head_rules import choose_head_rule
-    from appliance.evaluation.shelf_pcp import evaluate_pcp, read_replay_jsonl
+    from appliance.evaluation.shelf_pcp import evaluate_pcp, read_replay_jsonl, scored_actors
 
     gt_path = Path(args.data) / "gt.txt"
     if not gt_path.exists():
@@ -154,12 +157,15 @@ def run(args) -> int:
     if args.max_frames:
         gt = gt[: args.max_frames]
     head_rule = choose_head_rule(args.data, args.head_rule)
-    res = evaluate_pcp(preds, gt, head_rule=head_rule)
+    actors = args.actors
+    if actors == "auto":
+        actors = "all" if head_rule == "studio" else "shelf"
+    res = evaluate_pcp(preds, gt, head_rule=head_rule, actors=scored_actors(gt, actors))
     figures = {"pcp": res["pcp"], "pcp_strict": res["pcp_strict"], "head_rule": head_rule}
     if not args.json:
         print(f"Shelf PCP of {source} over {len(gt)} frames ({args.data}); head rule {head_rule}")
         print("lenient = 4D Association protocol (unmatched GT person drops out); strict = it scores 0")
-        for name in ("actor1", "actor2", "actor3", "average"):
+        for name in [k for k in res["pcp"] if k != "average"] + ["average"]:
             print(f"  {name:8s} PCP {res['pcp'][name]:6.2f}   strict {res['pcp_strict'][name]:6.2f}")
         return 0
     figures["frames_scored"] = res["frames_scored"]

@@ -164,8 +164,18 @@ def evaluate_pcp_shelf15(pred_frames: list[list[np.ndarray]], gt_frames: list[di
     }
 
 
+def scored_actors(gt_frames: list[dict[int, np.ndarray]], which: str) -> tuple[int, ...]:
+    """GT ids to score: ``"shelf"`` -> (0, 1, 2) (Actors 1-3 of the Shelf protocol), ``"all"`` ->
+    every id in ``gt_frames`` (e.g. the six people of the simulated crowd)."""
+    if which == "shelf":
+        return (0, 1, 2)
+    if which == "all":
+        return tuple(sorted({g for frame in gt_frames for g in frame}))
+    raise ValueError(f"unknown actor set {which!r} (shelf or all)")
+
+
 def evaluate_pcp(pred_frames: list[dict[int, np.ndarray]], gt_frames: list[dict[int, np.ndarray]],
-                 protocol: str = "4da", head_rule: str = "4da") -> dict:
+                 protocol: str = "4da", head_rule: str = "4da", actors: tuple[int, ...] = (0, 1, 2)) -> dict:
     """Shelf PCP of BODY25 predictions.
 
     Args:
@@ -174,6 +184,8 @@ def evaluate_pcp(pred_frames: list[dict[int, np.ndarray]], gt_frames: list[dict[
         protocol: only ``"4da"`` (the 4D Association authors' protocol) is implemented.
         head_rule: how predicted heads are made, ``"4da"`` (Shelf) or ``"studio"`` (datasets of
             ``appliance sim``); see appliance.evaluation.head_rules (``choose_head_rule``).
+        actors: GT ids scored, reported as ``actor<id+1>`` (Shelf: 0-2; the fourth Shelf person,
+            id 3, is not part of the protocol). Every GT person takes part in the matching.
 
     Returns:
         ``{"pcp": {"actor1", "actor2", "actor3", "average"}, "pcp_strict": {...}, ...}`` in percent.
@@ -181,7 +193,7 @@ def evaluate_pcp(pred_frames: list[dict[int, np.ndarray]], gt_frames: list[dict[
     if protocol != "4da":
         raise ValueError(f"unknown PCP protocol {protocol!r} (only '4da')")
     shelf = [[body25_to_shelf(j, head_rule) for _, j in sorted(frame.items())] for frame in pred_frames]
-    return evaluate_pcp_shelf15(shelf, gt_frames)
+    return evaluate_pcp_shelf15(shelf, gt_frames, actors=tuple(actors))
 
 
 def read_replay_jsonl(path: str | Path) -> list[dict[int, np.ndarray]]:
