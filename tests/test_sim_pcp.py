@@ -15,11 +15,9 @@ from appliance.evaluation.shelf_pcp import body25_to_shelf
 
 
 @pytest.fixture(scope="module")
-def studio40(tmp_path_factory):
+def studio40(sim_dataset):
     """40 frames of the studio scene (2 people, 6 cameras), seed 0, detections only."""
-    out = tmp_path_factory.mktemp("studio40") / "ds"
-    assert main(["sim", "--scene", "studio", "--frames", "40", "--seed", "0", "--out", str(out), "--json"]) == 0
-    return out
+    return sim_dataset("studio", 40)
 
 
 def _last_json(capsys) -> dict:

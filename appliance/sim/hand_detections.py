@@ -34,6 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from appliance.bootstrap.rois import (  # noqa: F401 - the RoIs the simulated detector answers
+    LEFT, RIGHT, ROI_FOREARM_EXTENSION, HandRoi, hand_rois_for_view, roi_from_arm,
+)
 from appliance.geometry import Camera
 from appliance.sim.config import HandSimConfig
 from appliance.sim.detections import in_image, noise_sigma
@@ -41,25 +44,6 @@ from appliance.sim.detections import in_image, noise_sigma
 NUM_HAND_JOINTS = 21
 #: Hand joints whose mean is the hand centre (wrist and the five MCPs / thumb CMC).
 HAND_CENTER_JOINTS = (0, 1, 5, 9, 13, 17)
-#: The RoI centre lies this fraction of the forearm beyond the wrist (elbow -> wrist).
-ROI_FOREARM_EXTENSION = 0.3
-LEFT, RIGHT = 0, 1
-
-
-@dataclass
-class HandRoi:
-    """A coarse, skeleton-guided hand RoI in one view (pixels).
-
-    Attributes:
-        person: id of the skeleton the RoI comes from.
-        side: chirality the skeleton assigns (0 left, 1 right).
-        center: (2,) px; radius: half-size of the square RoI in px.
-    """
-
-    person: int
-    side: int
-    center: np.ndarray
-    radius: float
 
 
 @dataclass
@@ -89,48 +73,6 @@ class HandRoiResult:
     #: Provenance per detection: (person index, side) of the true hand, (-1, -1) for a
     #: false positive. For tests and diagnostics; never published.
     truth: list[tuple[int, int]]
-
-
-def roi_from_arm(camera: Camera, elbow: np.ndarray, wrist: np.ndarray, radius_m: float):
-    """Coarse RoI (center px (2,), radius px) of the hand beyond ``wrist`` (world metres).
-
-    The hand centre is extrapolated along the forearm; the RoI is the projection of a
-    sphere of ``radius_m`` metres around it (None when behind the camera).
-    """
-    center3 = np.asarray(wrist, float) + ROI_FOREARM_EXTENSION * (np.asarray(wrist, float) - np.asarray(elbow, float))
-    uv, z = camera.project(center3[None], return_depth=True)
-    if not np.isfinite(uv).all() or z[0] <= 1e-3:
-        return None
-    f_px = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
-    return uv[0], float(f_px * radius_m / z[0])
-
-
-def hand_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids, radius_m: float) -> list[HandRoi]:
-    """Coarse RoIs (left, then right, per person) of one view from BODY25 skeletons.
-
-    ``joints_body25``: (P, 25, >=3) world metres (NaN = missing); RoIs entirely outside
-    the image or from missing arm joints are left out. Same result as :func:`roi_from_arm`
-    per arm.
-    """
-    j = np.asarray(joints_body25, dtype=np.float64)
-    if len(j) == 0:
-        return []
-    elbows = j[:, [6, 3], :3]   # (P, 2, 3): left, right (BODY25)
-    wrists = j[:, [7, 4], :3]
-    centers = wrists + ROI_FOREARM_EXTENSION * (wrists - elbows)
-    uv, z = camera.project(centers, return_depth=True)
-    f_px = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
-    rois = []
-    for k, pid in enumerate(person_ids):
-        for side in (LEFT, RIGHT):
-            c = uv[k, side]
-            if not (np.isfinite(centers[k, side]).all() and np.isfinite(c).all()) or z[k, side] <= 1e-3:
-                continue
-            rad = float(f_px * radius_m / z[k, side])
-            if c[0] + rad < 0 or c[1] + rad < 0 or c[0] - rad > camera.width - 1 or c[1] - rad > camera.height - 1:
-                continue
-            rois.append(HandRoi(person=int(pid), side=side, center=c.copy(), radius=rad))
-    return rois
 
 
 @dataclass
