@@ -73,32 +73,16 @@ class AssociationService(Service):
         self.cameras = None
         self._calib_sig = None
         self._published = 0
-        self._last_query = 0.0
         self.publish_assignment = s.get("publish_assignment", True, bool)
         self.step_seconds = 0.0  # total time in Associator.step
         self._early: list[dict] = []  # replay: detections that overtook the calibration
 
     def setup(self):
         rig = self.rig
-        self.subscribe(keys.calibration(rig), "calibration", self.on_calibration, lossless=True)
+        self.subscribe_calibration(self.on_calibration)
         self.subscribe(keys.body_detections(rig), "body_detections", self.on_detections)
         self.pub_skel = self.publisher(keys.skeletons(rig), "skeletons")
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
-
-    def tick(self) -> bool:
-        # live start-up after the source: ask for the calibration (the source serves it)
-        if self.cameras is None and self.mode == "live" and time.monotonic() - self._last_query > 2.0:
-            self._last_query = time.monotonic()
-            self.session.get(keys.calibration(self.rig), self._on_calibration_reply, timeout=1.0)
-        return False
-
-    def _on_calibration_reply(self, reply) -> None:
-        ok = reply.ok
-        if ok is None:
-            return
-        # hand it to the main thread through the calibration subscription's queue
-        sub = next(s for s in self._subs if s.type_name == "calibration")
-        self._on_sample(sub, ok)
 
     def on_calibration(self, body, key):
         sig = b"".join(np.asarray(c[k]).tobytes() for c in body["cameras"] for k in ("K", "R", "t", "dist"))

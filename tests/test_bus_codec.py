@@ -67,6 +67,7 @@ SAMPLES = {
                         "chirality": "left",
                         "chirality_score": 0.8,
                         "pose": {"params": RNG.random(48).astype(np.float32), "joints_2d": RNG.random((21, 2))},
+                        "roi": {"person": 3, "side": "left", "center": np.array([15.0, 20.0]), "radius": 25.0},
                     },
                     {
                         "box": np.array([1.0, 2.0, 30.0, 40.0]),
@@ -77,6 +78,16 @@ SAMPLES = {
                     },
                 ],
             }
+        ],
+    },
+    "hand_associations": {
+        "frame": 1,
+        "timestamp_ns": 5,
+        "hands": [
+            {"id": 3, "side": "left", "pose": RNG.random(45), "views": [
+                {"camera": "0", "box": np.array([1.0, 2.0, 30.0, 40.0]), "keypoints": RNG.random((21, 3)),
+                 "joints_2d": RNG.random((21, 2)), "zeta": 0.8, "xi": 0.9}]},
+            {"id": 3, "side": "right", "views": []},
         ],
     },
     "face_detections": {
@@ -187,6 +198,19 @@ def test_wrong_type_rejected():
         decode(data, "skeletons")
     with pytest.raises(MessageError, match="unknown message type"):
         decode(data, "no_such_type")
+
+
+def test_bad_hand_roi_and_association_rejected():
+    import copy
+
+    body = copy.deepcopy(SAMPLES["hand_detections"])
+    body["views"][0]["hands"][0]["roi"]["side"] = "up"
+    with pytest.raises(MessageError, match=r"roi\.side"):
+        encode("hand_detections", body)
+    assoc = copy.deepcopy(SAMPLES["hand_associations"])
+    assoc["hands"][0]["views"][0]["keypoints"] = np.zeros((20, 3))
+    with pytest.raises(MessageError, match=r"hands\[0\]\.views\[0\]\.keypoints"):
+        encode("hand_associations", assoc)
 
 
 def _raw_skeleton(joints_nd, drop=None):

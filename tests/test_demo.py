@@ -28,8 +28,8 @@ def test_until_done_config_of_the_studio():
     grabbers = [n for n, sec in s.items() if sec.get("module") == "sim_grabber"]
     assert len(grabbers) == 6
     for g in grabbers:
-        assert set(s[g]["wait_for"]) == {"sim_detector", "association", "recorder", "rerun_logger"}
-    assert s["recorder"]["eos_from"] == ["association"] and s["recorder"]["sink"] is True
+        assert set(s[g]["wait_for"]) == {"sim_detector", "association", "bootstrap", "recorder", "rerun_logger"}
+    assert s["recorder"]["eos_from"] == ["association", "bootstrap"] and s["recorder"]["sink"] is True
     assert s["rerun_logger"]["eos_from"] == ["sim_detector", "association"] and s["rerun_logger"]["sink"]
     assert "wait_for" not in live["services"]["grabber_0"]          # the input is not modified
     with pytest.raises(ConfigError, match="source that ends"):
@@ -49,8 +49,11 @@ def test_demo_on_a_short_studio_scene(tmp_path, capsys):
     assert res["head_rule"] == "studio" and res["pcp"]["average"] >= 99.0
     assert res["hand_detections"]["messages"] == 30 and res["hand_detections"]["hands"] > 30
     assert res["face_detections"]["messages"] == 30 and res["face_detections"]["faces"] > 0
+    # the bootstrap service associates every frame's hands (2 people: up to 4 hands a frame)
+    assoc = res["hand_associations"]
+    assert assoc["messages"] == 30 and 90 <= assoc["hands"] <= 120 and assoc["views_per_hand"] >= 3
     assert res["errors"] == 0 and res["dropped"] == 0 and res["pipeline_fps"] > 0
-    assert set(res["latency_ms"]) >= {"sim_detector", "association", "recorder"}
+    assert set(res["latency_ms"]) >= {"sim_detector", "association", "bootstrap", "recorder"}
     jsonl, rrd = out / "studio.jsonl", out / "studio.rrd"
     assert Path(res["jsonl"]) == jsonl and rrd.stat().st_size > 1000
     assert len(jsonl.read_text().splitlines()) == 31

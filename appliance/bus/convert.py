@@ -84,3 +84,60 @@ def skeletons_body(frame: int, timestamp_ns: int, people, assignment=None) -> di
     if assignment:
         body["assignment"] = [[np.asarray(a, dtype=np.int32).reshape(-1) for a in view] for view in assignment]
     return body
+
+
+_SIDE_NAMES = ("left", "right")
+
+
+def hand_candidates_from_view(view: dict, body_wrists: dict):
+    """One view of a ``hand_detections`` body -> (HandCandidates, the hand dicts used).
+
+    Only hands that carry their ``roi`` (the skeleton RoI they answer) take part; a hand
+    without a pose regression gets NaN regressed joints (``zeta`` = 0). ``body_wrists``:
+    (person id, side) -> (2,) px (:func:`appliance.bootstrap.hand_association.body_wrists_2d`).
+    """
+    from appliance.bootstrap.hand_association import HandCandidates
+
+    used = [h for h in view["hands"] if h.get("roi") is not None]
+    if not used:
+        return HandCandidates.empty(), []
+    nan21 = np.full((21, 2), np.nan)
+    person = np.array([int(h["roi"]["person"]) for h in used], np.int64)
+    side = np.array([_SIDE_NAMES.index(h["roi"]["side"]) for h in used], np.int64)
+    c = HandCandidates(
+        person=person,
+        side=side,
+        boxes=np.array([np.asarray(h["box"], np.float64) for h in used]),
+        scores=np.array([float(h["score"]) for h in used]),
+        keypoints=np.array([np.asarray(h["keypoints"], np.float64) for h in used]),
+        joints2d=np.array([np.asarray(h["pose"]["joints_2d"], np.float64) if h.get("pose") else nan21
+                           for h in used]),
+        body_wrist=np.array([body_wrists.get((int(p), int(s)), np.full(2, np.nan)) for p, s in zip(person, side)]),
+    )
+    c.validate(f"hand_detections view {view.get('camera', '?')}")
+    return c, used
+
+
+def hand_associations_body(frame: int, timestamp_ns: int, cameras: list[str], views: list[tuple[list, object]]) -> dict:
+    """Double-check NMS results -> ``hand_associations`` body.
+
+    ``views``: per view (rig order), (the hand dicts of :func:`hand_candidates_from_view`,
+    its :class:`~appliance.bootstrap.hand_association.HandMatches`).
+    """
+    from appliance.bootstrap.hand_association import best_views
+
+    best = best_views([m for _, m in views])
+    hands: dict[tuple[int, int], dict] = {}
+    for v, (used, m) in enumerate(views):
+        for (pid, side), i in sorted(m.chosen().items()):
+            h = used[i]
+            entry = hands.setdefault((pid, side), {"id": pid, "side": _SIDE_NAMES[side], "views": []})
+            view = {"camera": cameras[v], "box": np.asarray(h["box"], np.float64),
+                    "keypoints": np.asarray(h["keypoints"], np.float64), "zeta": float(m.zeta[i]),
+                    "xi": float(m.xi[i])}
+            if h.get("pose"):
+                view["joints_2d"] = np.asarray(h["pose"]["joints_2d"], np.float64)
+                if best.get((pid, side)) == (v, i):
+                    entry["pose"] = np.asarray(h["pose"]["params"], np.float64)
+            entry["views"].append(view)
+    return {"frame": int(frame), "timestamp_ns": int(timestamp_ns), "hands": [hands[k] for k in sorted(hands)]}

@@ -24,7 +24,14 @@ Message types, version 1 (fields; ``?`` = optional):
 - ``hand_detections``: ``frame``, ``seq``, ``timestamp_ns``, ``views``: list of {``camera``,
   ``hands``: list of {``box`` (4,) [x0 y0 x1 y1] px, ``score`` float, ``keypoints`` (21,3)
   [x px, y px, score], ``chirality`` left/right/unknown, ``chirality_score`` float,
-  ``pose``? {``params`` (P,) pose-regression parameters, ``joints_2d`` (21,2) px} }}.
+  ``pose``? {``params`` (P,) pose-regression parameters, ``joints_2d`` (21,2) px},
+  ``roi``? {``person`` track id, ``side`` left/right, ``center`` (2,) px, ``radius`` px}: the
+  skeleton RoI the box was found in (the pose regression ran for roi.side) }}.
+- ``hand_associations``: ``frame``, ``timestamp_ns``, ``hands``: list of {``id`` track id,
+  ``side`` left/right, ``views``: list of {``camera``, ``box`` (4,) px, ``keypoints`` (21,3)
+  [x px, y px, score], ``joints_2d``? (21,2) px regressed, ``zeta``, ``xi`` consistency scores},
+  ``pose``? (K,) the pose regression of the view with the highest zeta + xi} -- the output of
+  the double-check NMS (appliance.bootstrap.hand_association), one entry per hand seen.
 - ``face_detections``: as hands with ``faces``: list of {``box``, ``score``, ``keypoints`` (68,3)}.
 - ``skeletons``: ``frame``, ``timestamp_ns``, ``people``: list of {``id`` int track id,
   ``joints`` (25,4) f4/f8: x y z metres + confidence in BODY25 order; a missing joint is NaN
@@ -358,7 +365,9 @@ register(
                                     optional={
                                         "pose": Nullable(
                                             Struct({"params": Array(F, (None,)), "joints_2d": Array(F, (21, 2))})
-                                        )
+                                        ),
+                                        "roi": Struct({"person": Int(), "side": Str(("left", "right")),
+                                                       "center": Array(F, (2,)), "radius": Float()}),
                                     },
                                 )
                             ),
@@ -368,6 +377,35 @@ register(
             }
         ),
         "per view hand boxes, 21 keypoints (pixels), chirality, optional pose regression",
+    )
+)
+
+register(
+    MessageType(
+        "hand_associations",
+        1,
+        Struct(
+            {
+                **_TIMED,
+                "hands": List(
+                    Struct(
+                        {
+                            "id": Int(),
+                            "side": Str(("left", "right")),
+                            "views": List(
+                                Struct(
+                                    {"camera": Str(), "box": Array(F, (4,)), "keypoints": Array(F, (21, 3)),
+                                     "zeta": Float(), "xi": Float()},
+                                    optional={"joints_2d": Array(F, (21, 2))},
+                                )
+                            ),
+                        },
+                        optional={"pose": Array(F, (None,))},
+                    )
+                ),
+            }
+        ),
+        "hand boxes and keypoints per tracked person and side, per view (double-check NMS)",
     )
 )
 

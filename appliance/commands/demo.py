@@ -131,6 +131,7 @@ class DetectionCounter:
     def __init__(self):
         self._lock = threading.Lock()
         self.hand_frames = self.hands = self.face_frames = self.faces = self.bad = 0
+        self.assoc_frames = self.assoc_hands = self.assoc_views = 0
 
     def _count(self, sample, type_name: str, item: str) -> None:
         from appliance.bus.codec import decode
@@ -140,6 +141,12 @@ class DetectionCounter:
         except Exception:  # noqa: BLE001 - a bad message is the services' problem, not the summary's
             with self._lock:
                 self.bad += 1
+            return
+        if item == "associations":
+            with self._lock:
+                self.assoc_frames += 1
+                self.assoc_hands += len(body["hands"])
+                self.assoc_views += sum(len(h["views"]) for h in body["hands"])
             return
         n = sum(len(v[item]) for v in body["views"])
         with self._lock:
@@ -154,11 +161,14 @@ class DetectionCounter:
         from appliance.bus import keys
 
         return [(keys.hand_detections(rig), lambda s: self._count(s, "hand_detections", "hands")),
-                (keys.face_detections(rig), lambda s: self._count(s, "face_detections", "faces"))]
+                (keys.face_detections(rig), lambda s: self._count(s, "face_detections", "faces")),
+                (keys.hand_associations(rig), lambda s: self._count(s, "hand_associations", "associations"))]
 
     def figures(self) -> dict:
         return {"hand_detections": {"messages": self.hand_frames, "hands": self.hands},
-                "face_detections": {"messages": self.face_frames, "faces": self.faces}}
+                "face_detections": {"messages": self.face_frames, "faces": self.faces},
+                "hand_associations": {"messages": self.assoc_frames, "hands": self.assoc_hands,
+                                      "views_per_hand": self.assoc_views / self.assoc_hands if self.assoc_hands else 0.0}}
 
 
 def run_studio(args, out_dir: Path) -> tuple[int, dict, Path, Path, Path | None]:

@@ -163,6 +163,7 @@ class Service:
         self._handled_by_key: dict[str, int] = {}
         self._eos: dict[str, dict] = {}
         self._pending_eos: list[tuple[float, dict]] = []
+        self._calib_query_t = 0.0
         self.configure(s)
         s.finish()
 
@@ -208,6 +209,31 @@ class Service:
         sub.zenoh_sub = self.session.declare_subscriber(key, lambda sample, _s=sub: self._on_sample(_s, sample))
         self._subs.append(sub)
         return sub
+
+    def subscribe_calibration(self, handler: Callable[[dict, str], None]):
+        """Subscribe to the rig's ``calibration`` (lossless) for ``handler(body, key)``. Until
+        the first one arrives, live services also query the calibration queryable every 2 s
+        (a service started after the source); the reply goes through the same queue, so the
+        handler always runs on the main thread."""
+        def first(body, key):
+            self._calib_seen = True
+            handler(body, key)
+
+        self._calib_seen = False
+        self._calib_sub = self.subscribe(keys.calibration(self.rig), "calibration", first, lossless=True)
+        return self._calib_sub
+
+    def _request_calibration(self) -> None:
+        if getattr(self, "_calib_sub", None) is None or self._calib_seen or self.mode != "live":
+            return
+        if time.monotonic() - self._calib_query_t <= 2.0:
+            return
+        self._calib_query_t = time.monotonic()
+        self.session.get(keys.calibration(self.rig), self._on_calibration_reply, timeout=1.0)
+
+    def _on_calibration_reply(self, reply) -> None:
+        if reply.ok is not None:
+            self._on_sample(self._calib_sub, reply.ok)
 
     def publisher(self, key: str, type_name: str, control: bool = False, use_shm: bool = False) -> Publisher:
         """A publisher of ``type_name`` on ``key``: blocks when congested in replay mode or for
@@ -423,6 +449,7 @@ class Service:
                     self._eos_check()
                 continue
             try:
+                self._request_calibration()
                 busy = self.tick()
             except Exception as exc:  # noqa: BLE001 - periodic work failing must not kill the service
                 self.record_error("tick failed", exc)

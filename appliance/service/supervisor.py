@@ -367,7 +367,7 @@ def until_done_config(cfg: dict, config_path: str | Path = "config") -> dict:
 
     ``mode = "replay"`` (lossless queues, no restarts); every source (sim_grabber,
     replay_source) waits for the other services' ready heartbeats and ends with end_of_stream;
-    each recorder ends after the association's end_of_stream, each rerun_logger after the
+    each recorder ends after the association's (and the bootstrap's) end_of_stream, each rerun_logger after the
     detector's and the association's, and both are sinks, so the run ends once the stream has
     been played and written. Settings already in the config are kept.
     """
@@ -383,12 +383,13 @@ def until_done_config(cfg: dict, config_path: str | Path = "config") -> dict:
                           f"({' or '.join(SOURCE_MODULES)}); none in [services.*]")
     others = [n for n, m in module.items() if m != "router" and n not in sources]
     assoc = [n for n, m in module.items() if m == "association"]
+    boot = [n for n, m in module.items() if m == "bootstrap"]
     detectors = [n for n, m in module.items() if m in DETECTOR_MODULES]
     for name in sources:
         services[name].setdefault("wait_for", others)
     for name, m in module.items():
         if m == "recorder":
-            services[name].setdefault("eos_from", assoc)
+            services[name].setdefault("eos_from", assoc + boot)
             services[name].setdefault("sink", True)
         elif m == "rerun_logger":
             services[name].setdefault("eos_from", detectors + assoc)

@@ -1,0 +1,124 @@
+"""The bootstrap service (services/bootstrap.py) in-process on a simulated close interaction:
+association -> sim hand detector answering the tracked skeletons' RoIs -> double-check NMS."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.bus.codec import decode, encode
+from appliance.bus.schemas import MessageError
+
+pytestmark = pytest.mark.slow
+T = 20
+
+
+class _Capture:
+    """Stands in for a Publisher: validates like the real one (encode) and keeps the bodies."""
+
+    def __init__(self, type_name):
+        self.type_name, self.bodies, self.key = type_name, [], f"test/{type_name}"
+
+    def put(self, body):
+        self.bodies.append(decode(encode(self.type_name, body), self.type_name))
+
+
+@pytest.fixture(scope="module")
+def pipeline(sim_dataset):
+    """Messages of T frames of duo_close: calibration, body detections, skeletons (+ assignment)
+    of the real Associator, and the sim detector's answers to their hand RoIs."""
+    from appliance.association import Associator
+    from appliance.bus.convert import calibration_body, skeletons_body
+    from appliance.sim.export import load_sim_dataset
+    from services.sim_detector import SimDetector
+
+    root = sim_dataset("duo_close", 40)
+    data = load_sim_dataset(root)
+    det = SimDetector({"mode": "replay", "services": {"sim_detector": {"dataset": str(root), "grabbers": ["g"]}}},
+                      "sim_detector")
+    det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
+        _Capture("hand_detections")
+    det.pub_calib = _Capture("calibration")
+    det._calib_before_first = True
+    for t in range(T):
+        for cam in data.cameras:
+            det._on_frame({"camera": cam.name, "seq": t, "t_trigger_ns": 1000 * t}, "k")
+    assoc = Associator(data.cameras)
+    skeletons = []
+    for t, body in enumerate(det.pub_body.bodies):
+        people = assoc.step(data.body[t])
+        skel = decode(encode("skeletons", skeletons_body(t, body["timestamp_ns"], people, assoc.last_assignment)),
+                      "skeletons")
+        skeletons.append(skel)
+        det._on_skeletons(skel, "k")
+    assert len(det.pub_hand.bodies) == T
+    calib = decode(encode("calibration", calibration_body(data.cameras)), "calibration")
+    return data, calib, det.pub_body.bodies, skeletons, det.pub_hand.bodies
+
+
+def _service():
+    from services.bootstrap import BootstrapService
+
+    svc = BootstrapService({"mode": "replay", "services": {"bootstrap": {}}}, "bootstrap")
+    svc.pub = _Capture("hand_associations")
+    svc.pub_eos = _Capture("end_of_stream")
+    return svc
+
+
+def test_hand_boxes_go_to_the_right_person_and_side(pipeline):
+    data, calib, bodies, skeletons, hands = pipeline
+    svc = _service()
+    svc.on_calibration(calib, "k")
+    for b, s, h in zip(bodies, skeletons, hands):
+        svc.on_body(b, "k")
+        svc.on_skeletons(s, "k")
+        svc.on_hands(h, "k")
+    out = svc.pub.bodies
+    assert [o["frame"] for o in out] == list(range(T))
+    gt = data.groundtruth
+    right = wrong = 0
+    for t, (o, skel) in enumerate(zip(out, skeletons)):
+        truth25 = np.asarray(gt["joints_body25"][t], float)
+        track_to_gt = {}
+        for p in skel["people"]:
+            err = np.nanmean(np.linalg.norm(truth25 - p["joints"][None, :, :3], axis=2), axis=1)
+            track_to_gt[p["id"]] = int(np.argmin(err))
+        hands3 = np.asarray(gt["hands"][t], float)
+        assert len({(h["id"], h["side"]) for h in o["hands"]}) == len(o["hands"])
+        for h in o["hands"]:
+            side = ("left", "right").index(h["side"])
+            assert "pose" in h and len(h["views"]) >= 1
+            for view in h["views"]:
+                cam = data.cameras[data.cameras.names.index(view["camera"])]
+                uv = cam.project(hands3.reshape(-1, 3)).reshape(hands3.shape[:-1] + (2,))
+                d = np.linalg.norm(uv - view["keypoints"][None, None, :, :2], axis=-1).mean(-1)
+                p, s = np.unravel_index(int(np.argmin(d)), d.shape)
+                if (p, s) == (track_to_gt[h["id"]], side):
+                    right += 1
+                else:
+                    wrong += 1
+                assert 0.0 <= view["zeta"] <= 1.0 and 0.0 <= view["xi"] <= 1.0
+    assert right >= 200
+    assert wrong <= 0.05 * right
+
+
+def test_hands_wait_for_their_skeletons_and_bad_views_are_rejected(pipeline):
+    data, calib, bodies, skeletons, hands = pipeline
+    svc = _service()
+    svc.on_calibration(calib, "k")
+    svc.on_hands(hands[0], "k")                # hands overtook their skeletons: kept
+    assert svc.pub.bodies == []
+    svc.on_body(bodies[0], "k")
+    svc.on_skeletons(skeletons[0], "k")        # now associated
+    assert [o["frame"] for o in svc.pub.bodies] == [0]
+    svc.on_skeletons(skeletons[1], "k")
+    bad = dict(hands[1])
+    bad["views"] = list(reversed(hands[1]["views"]))
+    with pytest.raises(MessageError, match="do not match the calibration"):
+        svc.on_hands(bad, "k")
+    svc.on_hands(hands[1], "k")                # the service goes on
+    assert [o["frame"] for o in svc.pub.bodies] == [0, 1]
+    from appliance.bus import keys
+
+    svc.on_end_of_stream({"source": "sim_detector", "stream": keys.hand_detections(svc.rig), "frames": 2})
+    assert svc.pub_eos.bodies[-1]["frames"] == 2
