@@ -1,28 +1,37 @@
-"""Bootstrap: gives the hand boxes found in skeleton RoIs to (person, side) -- double-check NMS.
+"""Bootstrap: gives hand boxes to (person, side) and face detections to people.
 
-The hand half of the paper's bootstrapping (appliance.bootstrap): the association publishes
+The paper's hand and face bootstrapping (appliance.bootstrap). Hands: the association publishes
 tracked skeletons; the hand detector (the inference service, or the sim detector) answers the
 coarse RoIs around their hands with boxes, keypoints and a pose regression per RoI; this
 service scores every (RoI, box) pair with the cross-modality (zeta) and cross-scale (xi)
 consistency, keeps at most one box per RoI and one RoI per box, and publishes per person and
-side the kept box of every view, plus the pose regression of the best view.
+side the kept box of every view, plus the pose regression of the best view. Faces: the face
+detections of the frame (no identity) go to the skeletons whose face RoI holds them, by the
+cross-scale consistency of the body's nose and eyes with the landmarks.
 
 Inputs:
     mocap/<rig>/calibration           calibration (subscription; at start-up also queried)
     mocap/<rig>/detections/body       body_detections: the 2D wrist candidates (for xi)
     mocap/<rig>/skeletons             skeletons with ``assignment``: which wrist candidate is whose
     mocap/<rig>/detections/hands      hand_detections whose hands carry ``roi``
-    mocap/<rig>/control/eos           end_of_stream of detections/hands -> forwarded for hands
+    mocap/<rig>/detections/face       face_detections
+    mocap/<rig>/control/eos           end_of_stream of detections/hands, detections/face (and
+                                      skeletons): forwarded for hands and faces, together, once
+                                      both inputs ended and no frame waits for its skeletons
 Outputs:
     mocap/<rig>/hands                 hand_associations: per (track id, side) the kept box,
                                       keypoints (px), zeta, xi of each view; best pose regression
-    mocap/<rig>/control/eos           end_of_stream (stream = hands key)
+    mocap/<rig>/faces                 face_associations: per track id the face box, 68 landmarks
+                                      (px) and xi of each view
+    mocap/<rig>/control/eos           end_of_stream (stream = hands key, faces key)
 Settings ([services.bootstrap]):
     iou_threshold = 0.5               NMS IoU above which a box is the same hand (the paper's 0.5)
     min_score = 0.0                   zeta + xi below which a RoI keeps no box
+    face_radius_m = 0.15              sphere radius (metres) of the face RoIs around the head
+    face_min_score = 0.0              xi below which a person takes no face (0: any xi > 0)
     buffer_frames = 64                frames of skeletons / body detections kept while the hands
                                       of that frame are awaited (older ones are dropped)
-A hand_detections message whose frame has no skeletons (yet) waits up to buffer_frames frames;
+A hand or face message whose frame has no skeletons (yet) waits up to buffer_frames frames;
 one whose cameras do not match the calibration is rejected (counted).
 """
 
@@ -33,26 +42,35 @@ from collections import OrderedDict
 
 import numpy as np
 
+from appliance.bootstrap.body_points import body_points_2d
+from appliance.bootstrap.face_association import BODY_FACE_JOINTS, associate_faces, face_candidates
 from appliance.bootstrap.hand_association import body_wrists_2d, double_check_nms
-from appliance.bootstrap.rois import wrist_index
+from appliance.bootstrap.rois import face_rois_for_view, wrist_index
 from appliance.bus import keys
-from appliance.bus.convert import cameras_from_body, hand_associations_body, hand_candidates_from_view
+from appliance.bus.convert import (
+    cameras_from_body, face_associations_body, hand_associations_body, hand_candidates_from_view,
+)
 from appliance.bus.schemas import MessageError
 from appliance.service.base import Service, main
 
 
 class BootstrapService(Service):
-    """Hand association (double-check NMS) of the hand detections of tracked skeletons."""
+    """Hand (double-check NMS) and face association of the detections of tracked skeletons."""
 
     def configure(self, s):
         self.iou_threshold = s.get("iou_threshold", 0.5, float)
         self.min_score = s.get("min_score", 0.0, float)
+        self.face_radius_m = s.get("face_radius_m", 0.15, float)
+        self.face_min_score = s.get("face_min_score", 0.0, float)
         self.buffer_frames = max(1, s.get("buffer_frames", 64, int))
         self.cameras = None
         self._skeletons: OrderedDict[int, dict] = OrderedDict()
         self._body: OrderedDict[int, dict] = OrderedDict()
-        self._waiting: OrderedDict[int, dict] = OrderedDict()
-        self._published = 0
+        self._waiting = {"hands": OrderedDict(), "faces": OrderedDict()}
+        self._published = {"hands": 0, "faces": 0}
+        self._ended: set[str] = set()
+        self._skeletons_ended = False
+        self._finished = False
 
     def setup(self):
         rig = self.rig
@@ -60,7 +78,9 @@ class BootstrapService(Service):
         self.subscribe(keys.body_detections(rig), "body_detections", self.on_body)
         self.subscribe(keys.skeletons(rig), "skeletons", self.on_skeletons)
         self.subscribe(keys.hand_detections(rig), "hand_detections", self.on_hands)
+        self.subscribe(keys.face_detections(rig), "face_detections", self.on_faces)
         self.pub = self.publisher(keys.hand_associations(rig), "hand_associations")
+        self.pub_faces = self.publisher(keys.face_associations(rig), "face_associations")
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
 
     def on_calibration(self, body, key):
@@ -76,47 +96,95 @@ class BootstrapService(Service):
 
     def on_skeletons(self, body, key):
         self._keep(self._skeletons, body["frame"], body)
-        waiting = self._waiting.pop(body["frame"], None)
-        if waiting is not None:
-            self._process(waiting)
+        for kind, handler in (("faces", self._process_faces), ("hands", self._process_hands)):
+            waiting = self._waiting[kind].pop(body["frame"], None)
+            if waiting is not None:
+                handler(waiting)
+        self._maybe_finish()
 
     def on_hands(self, body, key):
         if body["frame"] not in self._skeletons:
-            self._keep(self._waiting, body["frame"], body)
+            self._keep(self._waiting["hands"], body["frame"], body)
             return
-        self._process(body)
+        self._process_hands(body)
 
-    def _process(self, hands):
+    def on_faces(self, body, key):
+        if body["frame"] not in self._skeletons:
+            self._keep(self._waiting["faces"], body["frame"], body)
+            return
+        self._process_faces(body)
+
+    def _frame_people(self, msg: dict, type_name: str):
+        """(skeletons, body detections or None, ids, (P, 25, 4) joints) of ``msg``'s frame."""
         if self.cameras is None:
-            raise MessageError("hand_detections", "", "no calibration received yet")
-        names = [v["camera"] for v in hands["views"]]
+            raise MessageError(type_name, "", "no calibration received yet")
+        names = [v["camera"] for v in msg["views"]]
         if names != self.cameras.names:
-            raise MessageError("hand_detections", "views",
-                               f"cameras {names} do not match the calibration {self.cameras.names}")
-        frame = hands["frame"]
-        skel = self._skeletons[frame]
-        det = self._body.get(frame)
+            raise MessageError(type_name, "views", f"cameras {names} do not match the calibration {self.cameras.names}")
+        skel = self._skeletons[msg["frame"]]
         ids = [p["id"] for p in skel["people"]]
         joints = np.array([p["joints"] for p in skel["people"]]).reshape(-1, 25, 4)
+        return skel, self._body.get(msg["frame"]), ids, joints
+
+    @staticmethod
+    def _assigned(skel: dict, det: dict | None, v: int, joints: tuple[int, ...]):
+        """Per joint, the view's 2D candidates (n, 3) and their person ids (n,) (empty if unknown)."""
         assignment = skel.get("assignment")
+        if det is None or assignment is None or v >= len(det["views"]) or v >= len(assignment):
+            return [np.zeros((0, 3))] * len(joints), [np.zeros(0, np.int64)] * len(joints)
+        return ([np.asarray(det["views"][v]["joints"][j]).reshape(-1, 3) for j in joints],
+                [np.asarray(assignment[v][j]) for j in joints])
+
+    def _process_hands(self, hands):
+        skel, det, ids, joints = self._frame_people(hands, "hand_detections")
+        wrists = (wrist_index(0), wrist_index(1))
         views = []
         for v, (cam, view) in enumerate(zip(self.cameras, hands["views"])):
-            cand, owner = [np.zeros((0, 3))] * 2, [np.zeros(0, np.int64)] * 2
-            if det is not None and assignment is not None and v < len(det["views"]) and v < len(assignment):
-                cand = [np.asarray(det["views"][v]["joints"][wrist_index(s)]).reshape(-1, 3) for s in (0, 1)]
-                owner = [np.asarray(assignment[v][wrist_index(s)]) for s in (0, 1)]
-            wrists = body_wrists_2d(cam, ids, joints, cand, owner)
-            c, used = hand_candidates_from_view(view, wrists)
+            cand, owner = self._assigned(skel, det, v, wrists)
+            c, used = hand_candidates_from_view(view, body_wrists_2d(cam, ids, joints, cand, owner))
             views.append((used, double_check_nms(c, self.iou_threshold, self.min_score)))
-        self.pub.put(hand_associations_body(frame, hands["timestamp_ns"], self.cameras.names, views))
-        self._published += 1
+        self.pub.put(hand_associations_body(hands["frame"], hands["timestamp_ns"], self.cameras.names, views))
+        self._published["hands"] += 1
+
+    def _process_faces(self, faces):
+        skel, det, ids, joints = self._frame_people(faces, "face_detections")
+        views = []
+        for v, (cam, view) in enumerate(zip(self.cameras, faces["views"])):
+            cand, owner = self._assigned(skel, det, v, BODY_FACE_JOINTS)
+            points = body_points_2d(cam, ids, joints, BODY_FACE_JOINTS, cand, owner)
+            found = view["faces"]
+            boxes = np.array([f["box"] for f in found], np.float64).reshape(-1, 4)
+            lms = np.array([f["keypoints"] for f in found], np.float64).reshape(-1, 68, 3)
+            rois = face_rois_for_view(cam, joints, ids, self.face_radius_m)
+            views.append((found, associate_faces(face_candidates(rois, boxes, lms, points), self.face_min_score)))
+        self.pub_faces.put(face_associations_body(faces["frame"], faces["timestamp_ns"], self.cameras.names, views))
+        self._published["faces"] += 1
 
     def on_end_of_stream(self, body):
-        if body["stream"] == keys.hand_detections(self.rig):
-            for frame in list(self._waiting):
-                self.log.warning("frame %d: hand detections without skeletons, not associated", frame)
-            self._waiting.clear()
-            self.pub_eos.put({"source": self.section, "stream": self.pub.key, "frames": self._published})
+        # Faces end with the body detections, before their skeletons (and the hands, which
+        # answer the skeletons) have come: both end-of-streams go out together, once both
+        # inputs ended and nothing waits for skeletons any more (or the skeletons ended too).
+        stream = body["stream"]
+        if stream == keys.hand_detections(self.rig):
+            self._ended.add("hands")
+        elif stream == keys.face_detections(self.rig):
+            self._ended.add("faces")
+        elif stream == keys.skeletons(self.rig):
+            self._skeletons_ended = True
+        self._maybe_finish()
+
+    def _maybe_finish(self) -> None:
+        if self._finished or self._ended != {"hands", "faces"}:
+            return
+        if any(self._waiting.values()) and not self._skeletons_ended:
+            return
+        for kind in ("faces", "hands"):
+            for frame in list(self._waiting[kind]):
+                self.log.warning("frame %d: %s detections without skeletons, not associated", frame, kind[:-1])
+            self._waiting[kind].clear()
+        self._finished = True
+        for kind, pub in (("faces", self.pub_faces), ("hands", self.pub)):
+            self.pub_eos.put({"source": self.section, "stream": pub.key, "frames": self._published[kind]})
 
 
 if __name__ == "__main__":

@@ -116,3 +116,63 @@ def test_candidates_validate_names_the_bad_field():
     c.boxes = np.zeros((1, 4))
     with pytest.raises(ValueError, match="boxes"):
         c.validate()
+
+
+# -- faces ----------------------------------------------------------------------------------
+
+def _face(center, size=60.0):
+    """A face box with landmarks: nose tip (30) at the centre, eyes (36-41 / 42-47) above."""
+    lm = np.zeros((68, 3))
+    lm[:, :2] = center
+    lm[:, 2] = 0.9
+    lm[36:42, :2] = center + [-size / 5, -size / 6]     # right eye: image left in a frontal view
+    lm[42:48, :2] = center + [size / 5, -size / 6]
+    box = np.r_[center - size / 2, center + size / 2]
+    return box, lm
+
+
+def test_face_rois_and_cross_scale_scores():
+    from appliance.bootstrap.face_association import cross_scale_face, face_points
+    from appliance.bootstrap.rois import face_rois_for_view
+
+    cam = _camera()
+    j = np.full((2, 25, 3), np.nan)
+    j[0, [0, 15, 16, 17, 18]] = [[0, 0, 2.0], [-0.03, -0.03, 2.0], [0.03, -0.03, 2.0], [-0.07, 0, 2.05], [0.07, 0, 2.05]]
+    rois = face_rois_for_view(cam, j, [4, 5], 0.15)                  # person 5 has no head joints
+    assert [r.person for r in rois] == [4]
+    head = j[0, [0, 15, 16, 17, 18]].mean(axis=0)
+    np.testing.assert_allclose(rois[0].center, cam.project(head[None])[0])
+    assert rois[0].radius == pytest.approx(800 * 0.15 / head[2])
+
+    box, lm = _face(np.array([100.0, 100.0]))
+    pts = face_points(lm[None])[0]
+    np.testing.assert_allclose(pts, [[100, 100], [88, 90], [112, 90]])
+    diag = np.hypot(60, 60)
+    assert cross_scale_face(pts[None], lm[None], box[None])[0] == pytest.approx(1.0)
+    half = pts.copy()
+    half[0] += [diag / 4, 0]                                         # nose half-way off; eyes unknown
+    half[1:] = np.nan
+    assert cross_scale_face(half[None], lm[None], box[None])[0] == pytest.approx(0.5)
+    assert cross_scale_face(np.full((1, 3, 2), np.nan), lm[None], box[None])[0] == 0.0
+
+
+def test_faces_go_one_to_one_by_cross_scale_and_never_without_evidence():
+    from appliance.bootstrap.face_association import associate_faces, face_candidates, face_points
+    from appliance.bootstrap.rois import FaceRoi
+
+    fa, fb = _face(np.array([100.0, 100.0])), _face(np.array([130.0, 100.0]))
+    boxes, lms = np.array([fa[0], fb[0]]), np.array([fa[1], fb[1]])
+    pa, pb = face_points(fa[1][None])[0], face_points(fb[1][None])[0]
+    # both RoIs hold both faces (close heads); RoI centres favour the wrong pairing
+    rois = [FaceRoi(1, np.array([128.0, 100.0]), 80.0), FaceRoi(2, np.array([102.0, 100.0]), 80.0)]
+    body = {(1, 0): pa[0], (1, 15): pa[1], (1, 16): pa[2], (2, 0): pb[0], (2, 15): pb[1], (2, 16): pb[2]}
+    c = face_candidates(rois, boxes, lms, body)
+    assert len(c) == 4
+    m = associate_faces(c)
+    assert m.chosen() == {1: 0, 2: 1}
+    # a person whose body shows no face keypoint (seen from behind) takes no face
+    c2 = face_candidates(rois, boxes[:1], lms[:1], {(1, 0): pa[0]})
+    assert associate_faces(c2).chosen() == {1: 0}
+    far = face_candidates(rois, boxes, lms, {})
+    assert associate_faces(far).chosen() == {}
+    assert associate_faces(face_candidates([], boxes, lms, body)).chosen() == {}

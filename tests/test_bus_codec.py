@@ -90,6 +90,12 @@ SAMPLES = {
             {"id": 3, "side": "right", "views": []},
         ],
     },
+    "face_associations": {
+        "frame": 1,
+        "timestamp_ns": 5,
+        "faces": [{"id": 2, "views": [{"camera": "0", "box": np.array([0.0, 0, 9, 9]), "keypoints": RNG.random((68, 3)),
+                                       "xi": 0.7}]}],
+    },
     "face_detections": {
         "frame": 1,
         "seq": 1,

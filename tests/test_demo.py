@@ -52,6 +52,8 @@ def test_demo_on_a_short_studio_scene(tmp_path, capsys):
     # the bootstrap service associates every frame's hands (2 people: up to 4 hands a frame)
     assoc = res["hand_associations"]
     assert assoc["messages"] == 30 and 90 <= assoc["hands"] <= 120 and assoc["views_per_hand"] >= 3
+    faces = res["face_associations"]
+    assert faces["messages"] == 30 and 30 <= faces["faces"] <= 60 and faces["views_per_face"] >= 1
     assert res["errors"] == 0 and res["dropped"] == 0 and res["pipeline_fps"] > 0
     assert set(res["latency_ms"]) >= {"sim_detector", "association", "bootstrap", "recorder"}
     jsonl, rrd = out / "studio.jsonl", out / "studio.rrd"

@@ -53,7 +53,7 @@ def pipeline(sim_dataset):
         det._on_skeletons(skel, "k")
     assert len(det.pub_hand.bodies) == T
     calib = decode(encode("calibration", calibration_body(data.cameras)), "calibration")
-    return data, calib, det.pub_body.bodies, skeletons, det.pub_hand.bodies
+    return data, calib, det.pub_body.bodies, skeletons, det.pub_hand.bodies, det.pub_face.bodies
 
 
 def _service():
@@ -61,16 +61,26 @@ def _service():
 
     svc = BootstrapService({"mode": "replay", "services": {"bootstrap": {}}}, "bootstrap")
     svc.pub = _Capture("hand_associations")
+    svc.pub_faces = _Capture("face_associations")
     svc.pub_eos = _Capture("end_of_stream")
     return svc
 
 
+def _track_to_gt(skel, truth25):
+    out = {}
+    for p in skel["people"]:
+        err = np.nanmean(np.linalg.norm(truth25 - p["joints"][None, :, :3], axis=2), axis=1)
+        out[p["id"]] = int(np.argmin(err))
+    return out
+
+
 def test_hand_boxes_go_to_the_right_person_and_side(pipeline):
-    data, calib, bodies, skeletons, hands = pipeline
+    data, calib, bodies, skeletons, hands, faces = pipeline
     svc = _service()
     svc.on_calibration(calib, "k")
-    for b, s, h in zip(bodies, skeletons, hands):
+    for b, f, s, h in zip(bodies, faces, skeletons, hands):
         svc.on_body(b, "k")
+        svc.on_faces(f, "k")          # faces come with the body detections, before the skeletons
         svc.on_skeletons(s, "k")
         svc.on_hands(h, "k")
     out = svc.pub.bodies
@@ -78,11 +88,7 @@ def test_hand_boxes_go_to_the_right_person_and_side(pipeline):
     gt = data.groundtruth
     right = wrong = 0
     for t, (o, skel) in enumerate(zip(out, skeletons)):
-        truth25 = np.asarray(gt["joints_body25"][t], float)
-        track_to_gt = {}
-        for p in skel["people"]:
-            err = np.nanmean(np.linalg.norm(truth25 - p["joints"][None, :, :3], axis=2), axis=1)
-            track_to_gt[p["id"]] = int(np.argmin(err))
+        track_to_gt = _track_to_gt(skel, np.asarray(gt["joints_body25"][t], float))
         hands3 = np.asarray(gt["hands"][t], float)
         assert len({(h["id"], h["side"]) for h in o["hands"]}) == len(o["hands"])
         for h in o["hands"]:
@@ -100,10 +106,25 @@ def test_hand_boxes_go_to_the_right_person_and_side(pipeline):
                 assert 0.0 <= view["zeta"] <= 1.0 and 0.0 <= view["xi"] <= 1.0
     assert right >= 200
     assert wrong <= 0.05 * right
+    # faces: every published face is its person's (projected ground-truth landmarks nearest)
+    assert [o["frame"] for o in svc.pub_faces.bodies] == list(range(T))
+    n_faces = 0
+    for t, (o, skel) in enumerate(zip(svc.pub_faces.bodies, skeletons)):
+        track_to_gt = _track_to_gt(skel, np.asarray(gt["joints_body25"][t], float))
+        face3 = np.asarray(gt["face68"][t], float)
+        for f in o["faces"]:
+            for view in f["views"]:
+                cam = data.cameras[data.cameras.names.index(view["camera"])]
+                uv = cam.project(face3.reshape(-1, 3)).reshape(face3.shape[:-1] + (2,))
+                d = np.linalg.norm(uv - view["keypoints"][None, :, :2], axis=-1).mean(-1)
+                assert int(np.argmin(d)) == track_to_gt[f["id"]]
+                assert 0.0 < view["xi"] <= 1.0
+                n_faces += 1
+    assert n_faces >= T
 
 
 def test_hands_wait_for_their_skeletons_and_bad_views_are_rejected(pipeline):
-    data, calib, bodies, skeletons, hands = pipeline
+    data, calib, bodies, skeletons, hands, faces = pipeline
     svc = _service()
     svc.on_calibration(calib, "k")
     svc.on_hands(hands[0], "k")                # hands overtook their skeletons: kept
@@ -120,5 +141,13 @@ def test_hands_wait_for_their_skeletons_and_bad_views_are_rejected(pipeline):
     assert [o["frame"] for o in svc.pub.bodies] == [0, 1]
     from appliance.bus import keys
 
-    svc.on_end_of_stream({"source": "sim_detector", "stream": keys.hand_detections(svc.rig), "frames": 2})
-    assert svc.pub_eos.bodies[-1]["frames"] == 2
+    # faces end first, with hands of frame 2 still waiting for their skeletons
+    svc.on_hands(hands[2], "k")
+    svc.on_end_of_stream({"source": "sim_detector", "stream": keys.face_detections(svc.rig), "frames": 0})
+    svc.on_end_of_stream({"source": "sim_detector", "stream": keys.hand_detections(svc.rig), "frames": 3})
+    assert svc.pub_eos.bodies == []
+    svc.on_body(bodies[2], "k")
+    svc.on_skeletons(skeletons[2], "k")        # the last hands are associated, then both streams end
+    assert [o["frame"] for o in svc.pub.bodies] == [0, 1, 2]
+    assert svc.pub_eos.bodies == [{"source": "bootstrap", "stream": svc.pub_faces.key, "frames": 0},
+                                  {"source": "bootstrap", "stream": svc.pub.key, "frames": 3}]

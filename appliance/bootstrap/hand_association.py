@@ -169,35 +169,18 @@ def double_check_nms(c: HandCandidates, iou_threshold: float = DEFAULT_IOU_THRES
 
 def body_wrists_2d(camera, person_ids, joints3d: np.ndarray, wrist_candidates, wrist_owner
                    ) -> dict[tuple[int, int], np.ndarray]:
-    """The 2D body wrist (px) of every (person id, side) in one view, for ``xi``.
+    """The 2D body wrist ``S_wrt`` (px) of every (person id, side 0 left / 1 right) in one view:
+    :func:`appliance.bootstrap.body_points.body_points_2d` of the two wrists.
 
-    The paper's ``S_wrt``: the body wrist detection the association assigned to the person
-    (the highest-scoring one if several), else the projection of its 3D wrist.
-
-    Args:
-        camera: the view's :class:`~appliance.geometry.Camera`.
-        person_ids: (P,) track ids; joints3d: (P, 25, >=3) BODY25 world metres (NaN = missing).
-        wrist_candidates: per side (0 left, 1 right), (n, 3) x px, y px, score of the view's
-            BODY25 wrist detections; wrist_owner: per side, (n,) person id of each (-1: none).
+    ``wrist_candidates`` / ``wrist_owner``: per side, the view's BODY25 wrist detections
+    (n, 3) and the person id the association gave each (n,).
     """
+    from appliance.bootstrap.body_points import body_points_2d
     from appliance.bootstrap.rois import wrist_index
 
-    out: dict[tuple[int, int], np.ndarray] = {}
-    joints3d = np.asarray(joints3d, float)
-    for k, pid in enumerate(person_ids):
-        for side in (0, 1):
-            cand = np.asarray(wrist_candidates[side], float).reshape(-1, 3)
-            owner = np.asarray(wrist_owner[side]).reshape(-1)
-            mine = np.nonzero(owner == pid)[0] if len(owner) == len(cand) else np.zeros(0, np.int64)
-            if len(mine):
-                out[(int(pid), side)] = cand[mine[np.argmax(cand[mine, 2])], :2].copy()
-                continue
-            w = joints3d[k, wrist_index(side), :3] if len(joints3d) else np.full(3, np.nan)
-            if np.isfinite(w).all():
-                uv, z = camera.project(w[None], return_depth=True)
-                if z[0] > 1e-3 and np.isfinite(uv).all():
-                    out[(int(pid), side)] = uv[0]
-    return out
+    wrists = (wrist_index(0), wrist_index(1))
+    pts = body_points_2d(camera, person_ids, joints3d, wrists, wrist_candidates, wrist_owner)
+    return {(pid, wrists.index(j)): uv for (pid, j), uv in pts.items()}
 
 
 def best_views(matches: list[HandMatches]) -> dict[tuple[int, int], tuple[int, int]]:

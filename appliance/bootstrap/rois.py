@@ -46,17 +46,23 @@ class HandRoi:
         return np.concatenate([self.center - self.radius, self.center + self.radius])
 
 
+def project_sphere(camera: Camera, center3: np.ndarray, radius_m: float):
+    """Circle (center px (2,), radius px) of a sphere of ``radius_m`` metres around ``center3``
+    (world metres) in ``camera``; None when the centre is behind the camera."""
+    uv, z = camera.project(np.asarray(center3, float).reshape(1, 3), return_depth=True)
+    if not np.isfinite(uv).all() or z[0] <= 1e-3:
+        return None
+    f_px = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+    return uv[0], float(f_px * radius_m / z[0])
+
+
 def roi_from_arm(camera: Camera, elbow: np.ndarray, wrist: np.ndarray, radius_m: float = DEFAULT_RADIUS_M):
     """Coarse RoI (center px (2,), radius px) of the hand beyond ``wrist`` (world metres).
 
     None when the hand centre is behind the camera.
     """
     center3 = np.asarray(wrist, float) + ROI_FOREARM_EXTENSION * (np.asarray(wrist, float) - np.asarray(elbow, float))
-    uv, z = camera.project(center3[None], return_depth=True)
-    if not np.isfinite(uv).all() or z[0] <= 1e-3:
-        return None
-    f_px = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
-    return uv[0], float(f_px * radius_m / z[0])
+    return project_sphere(camera, center3, radius_m)
 
 
 def hand_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids, radius_m: float = DEFAULT_RADIUS_M
@@ -86,6 +92,48 @@ def hand_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids, ra
                 continue
             rois.append(HandRoi(person=int(pid), side=side, center=c.copy(), radius=rad))
     return rois
+
+
+#: BODY25 joints whose mean is the head centre of a face RoI: nose, eyes, ears.
+HEAD_JOINTS = (0, 15, 16, 17, 18)
+#: Sphere radius (metres) of a face RoI around the head centre.
+DEFAULT_FACE_RADIUS_M = 0.15
+
+
+@dataclass
+class FaceRoi:
+    """A coarse, skeleton-guided face RoI in one view: square of half-size ``radius`` px
+    around ``center`` px, of the skeleton ``person``."""
+
+    person: int
+    center: np.ndarray
+    radius: float
+
+    @property
+    def box(self) -> np.ndarray:
+        return np.concatenate([self.center - self.radius, self.center + self.radius])
+
+
+def face_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids,
+                       radius_m: float = DEFAULT_FACE_RADIUS_M) -> list[FaceRoi]:
+    """Face RoIs of one view: the projected sphere around the mean of each skeleton's head
+    joints (nose, eyes, ears; those present). Skeletons without head joints, heads behind the
+    camera and RoIs entirely outside the image are left out."""
+    out = []
+    j = np.asarray(joints_body25, dtype=np.float64).reshape(-1, 25, np.shape(joints_body25)[-1] if len(joints_body25) else 3)
+    for k, pid in enumerate(person_ids):
+        head = j[k, list(HEAD_JOINTS), :3]
+        head = head[np.isfinite(head).all(axis=1)]
+        if not len(head):
+            continue
+        circle = project_sphere(camera, head.mean(axis=0), radius_m)
+        if circle is None:
+            continue
+        c, rad = circle
+        if c[0] + rad < 0 or c[1] + rad < 0 or c[0] - rad > camera.width - 1 or c[1] - rad > camera.height - 1:
+            continue
+        out.append(FaceRoi(person=int(pid), center=c, radius=rad))
+    return out
 
 
 def wrist_index(side: int) -> int:

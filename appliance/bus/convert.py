@@ -141,3 +141,20 @@ def hand_associations_body(frame: int, timestamp_ns: int, cameras: list[str], vi
                     entry["pose"] = np.asarray(h["pose"]["params"], np.float64)
             entry["views"].append(view)
     return {"frame": int(frame), "timestamp_ns": int(timestamp_ns), "hands": [hands[k] for k in sorted(hands)]}
+
+
+def face_associations_body(frame: int, timestamp_ns: int, cameras: list[str], views: list[tuple[list, object]]) -> dict:
+    """Face association results -> ``face_associations`` body.
+
+    ``views``: per view (rig order), (the view's face dicts of ``face_detections``, its
+    :class:`~appliance.bootstrap.face_association.FaceMatches`).
+    """
+    faces: dict[int, dict] = {}
+    for v, (found, m) in enumerate(views):
+        for i in np.nonzero(m.keep)[0]:
+            pid, f = int(m.person[i]), int(m.face[i])
+            entry = faces.setdefault(pid, {"id": pid, "views": []})
+            entry["views"].append({"camera": cameras[v], "box": np.asarray(found[f]["box"], np.float64),
+                                   "keypoints": np.asarray(found[f]["keypoints"], np.float64).reshape(68, 3),
+                                   "xi": float(m.xi[i])})
+    return {"frame": int(frame), "timestamp_ns": int(timestamp_ns), "faces": [faces[k] for k in sorted(faces)]}

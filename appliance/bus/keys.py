@@ -9,6 +9,7 @@ Layout (``<rig>`` and ``<camera>``/``<name>`` are single key chunks, no ``/`` or
     mocap/<rig>/detections/face             face_detections per view face boxes/keypoints
     mocap/<rig>/skeletons                   skeletons       tracked 3D BODY25 people (metres)
     mocap/<rig>/hands                       hand_associations hand boxes per person and side
+    mocap/<rig>/faces                       face_associations face boxes per person
     mocap/<rig>/smplx                       smplx           compact SMPL-X-layout parameters
     mocap/<rig>/service/<name>/heartbeat    heartbeat       per service, about once a second
     mocap/<rig>/control/eos                 end_of_stream   a finite stream (replay) has ended
@@ -59,6 +60,10 @@ def hand_detections(rig: str) -> str:
 
 def hand_associations(rig: str) -> str:
     return f"{_root(rig)}/hands"
+
+
+def face_associations(rig: str) -> str:
+    return f"{_root(rig)}/faces"
 
 
 def face_detections(rig: str) -> str:

@@ -32,6 +32,9 @@ Message types, version 1 (fields; ``?`` = optional):
   [x px, y px, score], ``joints_2d``? (21,2) px regressed, ``zeta``, ``xi`` consistency scores},
   ``pose``? (K,) the pose regression of the view with the highest zeta + xi} -- the output of
   the double-check NMS (appliance.bootstrap.hand_association), one entry per hand seen.
+- ``face_associations``: ``frame``, ``timestamp_ns``, ``faces``: list of {``id`` track id,
+  ``views``: list of {``camera``, ``box`` (4,) px, ``keypoints`` (68,3) [x px, y px, score],
+  ``xi`` cross-scale score}} (appliance.bootstrap.face_association), one entry per face seen.
 - ``face_detections``: as hands with ``faces``: list of {``box``, ``score``, ``keypoints`` (68,3)}.
 - ``skeletons``: ``frame``, ``timestamp_ns``, ``people``: list of {``id`` int track id,
   ``joints`` (25,4) f4/f8: x y z metres + confidence in BODY25 order; a missing joint is NaN
@@ -406,6 +409,30 @@ register(
             }
         ),
         "hand boxes and keypoints per tracked person and side, per view (double-check NMS)",
+    )
+)
+
+register(
+    MessageType(
+        "face_associations",
+        1,
+        Struct(
+            {
+                **_TIMED,
+                "faces": List(
+                    Struct(
+                        {
+                            "id": Int(),
+                            "views": List(
+                                Struct({"camera": Str(), "box": Array(F, (4,)), "keypoints": Array(F, (68, 3)),
+                                        "xi": Float()})
+                            ),
+                        }
+                    )
+                ),
+            }
+        ),
+        "face boxes and 68 landmarks per tracked person, per view",
     )
 )
 

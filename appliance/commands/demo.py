@@ -126,49 +126,57 @@ def studio_config(dataset: Path, jsonl: Path, rrd: Path | None, base: str | Path
 
 
 class DetectionCounter:
-    """Counts hand and face detections seen on the bus (callbacks for Supervisor taps)."""
+    """Counts hand / face detections and associations seen on the bus (Supervisor taps).
+
+    Per stream: messages, items (hands or faces, over all views for detections) and, for the
+    associations, the views per item."""
+
+    #: figure name -> (message type, key function name, items per message, views per item or None)
+    STREAMS = {
+        "hand_detections": ("hand_detections", "hand_detections", lambda b: sum(len(v["hands"]) for v in b["views"]), None),
+        "face_detections": ("face_detections", "face_detections", lambda b: sum(len(v["faces"]) for v in b["views"]), None),
+        "hand_associations": ("hand_associations", "hand_associations", lambda b: len(b["hands"]),
+                              lambda b: sum(len(h["views"]) for h in b["hands"])),
+        "face_associations": ("face_associations", "face_associations", lambda b: len(b["faces"]),
+                              lambda b: sum(len(f["views"]) for f in b["faces"])),
+    }
 
     def __init__(self):
         self._lock = threading.Lock()
-        self.hand_frames = self.hands = self.face_frames = self.faces = self.bad = 0
-        self.assoc_frames = self.assoc_hands = self.assoc_views = 0
+        self.bad = 0
+        self.counts = {name: [0, 0, 0] for name in self.STREAMS}  # messages, items, views
 
-    def _count(self, sample, type_name: str, item: str) -> None:
+    def _count(self, sample, name: str) -> None:
         from appliance.bus.codec import decode
 
+        type_name, _, items, views = self.STREAMS[name]
         try:
             body = decode(sample.payload.to_bytes(), type_name)
         except Exception:  # noqa: BLE001 - a bad message is the services' problem, not the summary's
             with self._lock:
                 self.bad += 1
             return
-        if item == "associations":
-            with self._lock:
-                self.assoc_frames += 1
-                self.assoc_hands += len(body["hands"])
-                self.assoc_views += sum(len(h["views"]) for h in body["hands"])
-            return
-        n = sum(len(v[item]) for v in body["views"])
         with self._lock:
-            if item == "hands":
-                self.hand_frames += 1
-                self.hands += n
-            else:
-                self.face_frames += 1
-                self.faces += n
+            c = self.counts[name]
+            c[0] += 1
+            c[1] += items(body)
+            c[2] += views(body) if views else 0
 
     def taps(self, rig: str) -> list:
         from appliance.bus import keys
 
-        return [(keys.hand_detections(rig), lambda s: self._count(s, "hand_detections", "hands")),
-                (keys.face_detections(rig), lambda s: self._count(s, "face_detections", "faces")),
-                (keys.hand_associations(rig), lambda s: self._count(s, "hand_associations", "associations"))]
+        return [(getattr(keys, key_fn)(rig), lambda s, _n=name: self._count(s, _n))
+                for name, (_, key_fn, _, _) in self.STREAMS.items()]
 
     def figures(self) -> dict:
-        return {"hand_detections": {"messages": self.hand_frames, "hands": self.hands},
-                "face_detections": {"messages": self.face_frames, "faces": self.faces},
-                "hand_associations": {"messages": self.assoc_frames, "hands": self.assoc_hands,
-                                      "views_per_hand": self.assoc_views / self.assoc_hands if self.assoc_hands else 0.0}}
+        out = {}
+        for name, (_, _, _, views) in self.STREAMS.items():
+            msgs, n, v = self.counts[name]
+            item = "hands" if name.startswith("hand") else "faces"
+            out[name] = {"messages": msgs, item: n}
+            if views:
+                out[name][f"views_per_{item[:-1]}"] = v / n if n else 0.0
+        return out
 
 
 def run_studio(args, out_dir: Path) -> tuple[int, dict, Path, Path, Path | None]:

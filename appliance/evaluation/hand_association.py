@@ -34,25 +34,40 @@ RULES = ("double_check", "zeta_only", "xi_only", "detector_nms", "top_score")
 _SIDES = {"left": 0, "right": 1}
 
 
-def _body_wrists(record: dict, body_view, gt_wrist_uv, pid_index) -> dict[tuple[int, int], np.ndarray]:
-    """(person, side) -> 2D body wrist (px) of one view, each detection given to one RoI at most
-    (nearest pairs first, within half the RoI radius of the projected ground-truth wrist)."""
+def gt_body_points(people_radius: list[tuple[int, float]], body_view, gt_uv: np.ndarray, joints, pid_index
+                   ) -> dict[tuple[int, int], np.ndarray]:
+    """(person id, BODY25 joint) -> 2D body detection (px) of one view, as a perfect body
+    association assigns them: per joint, nearest (detection, projected ground truth) pairs
+    first, within half the person's RoI radius, each detection given to one person.
+
+    ``people_radius``: (person id, RoI radius px) of the view's RoIs; ``gt_uv``: (P, J, 2)
+    projected ground truth of ``joints`` (index ``pid_index[id]``).
+    """
     out: dict[tuple[int, int], np.ndarray] = {}
-    for s in (0, 1):
-        cand = body_view.joints[wrist_index(s)]
+    for jj, j in enumerate(joints):
+        cand = body_view.joints[j]
         pairs = []
-        for roi in record["rois"]:
-            p = int(roi["person"])
+        for p, radius in people_radius:
             k = pid_index.get(p)
-            if _SIDES[roi["side"]] != s or k is None or not np.isfinite(gt_wrist_uv[k, s]).all() or not len(cand):
+            if k is None or not np.isfinite(gt_uv[k, jj]).all() or not len(cand):
                 continue
-            d = np.linalg.norm(cand[:, :2] - gt_wrist_uv[k, s], axis=1)
-            pairs += [(float(d[i]), p, i) for i in range(len(cand)) if d[i] <= 0.5 * float(roi["radius"])]
+            d = np.linalg.norm(cand[:, :2] - gt_uv[k, jj], axis=1)
+            pairs += [(float(d[i]), p, i) for i in range(len(cand)) if d[i] <= 0.5 * radius]
         used = set()
         for _, p, i in sorted(pairs):
-            if (p, s) not in out and i not in used:
-                out[(p, s)] = cand[i, :2].astype(float)
+            if (p, j) not in out and i not in used:
+                out[(p, j)] = cand[i, :2].astype(float)
                 used.add(i)
+    return out
+
+
+def _body_wrists(record: dict, body_view, gt_wrist_uv, pid_index) -> dict[tuple[int, int], np.ndarray]:
+    """(person, side) -> 2D body wrist (px) of one view (:func:`gt_body_points` per side)."""
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for s in (0, 1):
+        rois = [(int(r["person"]), float(r["radius"])) for r in record["rois"] if _SIDES[r["side"]] == s]
+        pts = gt_body_points(rois, body_view, gt_wrist_uv[:, s:s + 1], (wrist_index(s),), pid_index)
+        out.update({(p, s): uv for (p, _), uv in pts.items()})
     return out
 
 
@@ -147,6 +162,6 @@ def evaluate_hand_association(root: str | Path, min_score: float = 0.0,
                 if len(c) and int(((c.person == p) & (c.side == s)).sum()) >= 2:
                     n_amb += 1
     acc = {r: 100.0 * outcomes[r]["correct"] / max(n_rois, 1) for r in RULES}
-    acc_amb = {r: 100.0 * correct_amb[r] / max(n_amb, 1) for r in RULES}
+    acc_amb = {r: 100.0 * correct_amb[r] / n_amb if n_amb else None for r in RULES}  # None: no ambiguous RoI
     return {"rois": n_rois, "ambiguous_rois": n_amb, "accuracy": acc, "accuracy_ambiguous": acc_amb,
             "outcomes": outcomes, "min_score": min_score, "iou_threshold": iou_threshold, "frames": T}

@@ -1,5 +1,6 @@
-"""`appliance eval hands` on a simulated close interaction: the double-check NMS gives hand
-boxes to the right (person, side) far more often than the detector score does."""
+"""`appliance eval hands` / `eval faces` on a simulated close interaction: the double-check NMS
+gives hand boxes to the right (person, side) far more often than the detector score does, and
+faces go to their people."""
 
 from __future__ import annotations
 
@@ -35,3 +36,12 @@ def test_double_check_beats_detector_score_on_close_hands(duo40, last_json):
 def test_eval_hands_refuses_a_dataset_without_hands(tmp_path, capsys):
     assert main(["eval", "hands", "--data", str(tmp_path)]) == 2
     assert "no hands/ folder" in capsys.readouterr().err
+
+
+def test_faces_go_to_their_people(duo40, last_json):
+    assert main(["eval", "faces", "--data", str(duo40), "--json"]) == 0
+    res = last_json()
+    assert res["rois"] >= 40 * 2 and res["rois"] == sum(res["outcomes"]["cross_scale"].values())
+    assert res["outcomes"]["cross_scale"]["wrong_face"] == 0
+    assert res["accuracy"]["cross_scale"] >= 99.0
+    assert res["accuracy"]["cross_scale"] >= res["accuracy"]["nearest_center"]
