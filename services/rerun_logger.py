@@ -7,6 +7,8 @@ Inputs:
     mocap/<rig>/calibration           calibration (logged once, static)
     mocap/<rig>/detections/body       body_detections (if log_detections)
     mocap/<rig>/skeletons             skeletons (with ``assignment``: 2D candidates coloured per person)
+    mocap/<rig>/hands, .../faces      hand_associations, face_associations (if log_parts): boxes
+                                      and keypoints per view, coloured per track
     mocap/<rig>/control/eos           with eos_from = [...]: flush and exit 0 at the end
 Outputs: an .rrd file or a viewer (and the heartbeat).
 Settings ([services.rerun_logger]):
@@ -16,6 +18,7 @@ Settings ([services.rerun_logger]):
     log_detections = true    log the 2D detections (once skeletons carry the association's
                              assignment, each frame's candidates are logged with its skeletons,
                              coloured per person; frames without skeletons plainly)
+    log_parts = true         log the bootstrapping's hand and face boxes
     max_pending_frames = 30  detection frames kept waiting for their skeletons
     application_id = "mocap_appliance"
 """
@@ -38,6 +41,7 @@ class RerunLogger(Service):
         self.spawn = s.get("spawn", False, bool)
         self.connect = s.get("connect", "", str)
         self.log_detections = s.get("log_detections", True, bool)
+        self.log_parts = s.get("log_parts", True, bool)
         self.application_id = s.get("application_id", "mocap_appliance", str)
         if not (self.rrd or self.spawn or self.connect):
             raise ConfigError(f"[services.{self.section}]: set rrd, connect or spawn = true")
@@ -60,6 +64,9 @@ class RerunLogger(Service):
         if self.log_detections:
             self.subscribe(keys.body_detections(rig), "body_detections", self.on_detections)
         self.subscribe(keys.skeletons(rig), "skeletons", self.on_skeletons)
+        if self.log_parts:
+            self.subscribe(keys.hand_associations(rig), "hand_associations", self.on_hands)
+            self.subscribe(keys.face_associations(rig), "face_associations", self.on_faces)
 
     def on_calibration(self, body, key):
         names = [c["name"] for c in body["cameras"]]
@@ -97,6 +104,20 @@ class RerunLogger(Service):
         self.viz.set_frame(frame)
         self.viz.log_skeletons([(p["id"], p["joints"]) for p in body["people"]])
         self.msgs_out += 1
+
+    def on_hands(self, body, key):
+        parts = [(h["id"], v["camera"], f"{h['id']} {h['side'][0].upper()} {v['zeta'] + v['xi']:.2f}", v["box"],
+                  v["keypoints"]) for h in body["hands"] for v in h["views"]]
+        self._log_parts("hands", body, parts)
+
+    def on_faces(self, body, key):
+        parts = [(f["id"], v["camera"], str(f["id"]), v["box"], v["keypoints"]) for f in body["faces"] for v in f["views"]]
+        self._log_parts("faces", body, parts)
+
+    def _log_parts(self, kind: str, body: dict, parts: list) -> None:
+        cameras = self._rig_logged or sorted({p[1] for p in parts})
+        self.viz.set_frame(body["frame"])
+        self.viz.log_parts(kind, cameras, parts)
 
     def teardown(self):
         if self.viz is not None:

@@ -30,7 +30,7 @@ def test_until_done_config_of_the_studio():
     for g in grabbers:
         assert set(s[g]["wait_for"]) == {"sim_detector", "association", "bootstrap", "recorder", "rerun_logger"}
     assert s["recorder"]["eos_from"] == ["association", "bootstrap"] and s["recorder"]["sink"] is True
-    assert s["rerun_logger"]["eos_from"] == ["sim_detector", "association"] and s["rerun_logger"]["sink"]
+    assert s["rerun_logger"]["eos_from"] == ["sim_detector", "association", "bootstrap"] and s["rerun_logger"]["sink"]
     assert "wait_for" not in live["services"]["grabber_0"]          # the input is not modified
     with pytest.raises(ConfigError, match="source that ends"):
         until_done_config({"services": {"association": {}, "recorder": {}}})

@@ -36,6 +36,9 @@ def test_rrd_file_verifies_and_has_rig_detections_and_skeletons(tmp_path):
         joints = np.hstack([rng.random((25, 3)), np.ones((25, 1))])
         joints[5] = [np.nan, np.nan, np.nan, 0.0]
         log.log_skeletons([(1, joints), (4, joints + [1, 0, 0, 0])])
+        box = np.array([10.0, 20.0, 60.0, 70.0])
+        log.log_parts("hands", cams.names, [(1, "0", "1 L 1.80", box, rng.random((21, 3)) * 50)])
+        log.log_parts("faces", cams.names, [(4, "1", "4", box, rng.random((68, 3)) * 50)] if f else [])
     log.log_skeletons([])  # a frame with nobody is fine
     log.close()
     res = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
@@ -50,6 +53,10 @@ def test_rrd_file_verifies_and_has_rig_detections_and_skeletons(tmp_path):
         ("/world/skeletons/joints", "Points3D"),
         ("/world/skeletons/bones", "LineStrips3D"),
         ("/world", "AnnotationContext"),
+        ("/world/cams/0/hands", "Boxes2D"),
+        ("/world/cams/0/hand_keypoints", "Points2D"),
+        ("/world/cams/1/faces", "Boxes2D"),
+        ("/world/cams/1/face_landmarks", "Points2D"),
     ]:
         assert any(f"- {entity} -" in line and archetype in line for line in printed.splitlines()), (entity, archetype)
 

@@ -368,7 +368,7 @@ def until_done_config(cfg: dict, config_path: str | Path = "config") -> dict:
     ``mode = "replay"`` (lossless queues, no restarts); every source (sim_grabber,
     replay_source) waits for the other services' ready heartbeats and ends with end_of_stream;
     each recorder ends after the association's (and the bootstrap's) end_of_stream, each rerun_logger after the
-    detector's and the association's, and both are sinks, so the run ends once the stream has
+    detector's, the association's and the bootstrap's, and both are sinks, so the run ends once the stream has
     been played and written. Settings already in the config are kept.
     """
     import copy
@@ -392,7 +392,7 @@ def until_done_config(cfg: dict, config_path: str | Path = "config") -> dict:
             services[name].setdefault("eos_from", assoc + boot)
             services[name].setdefault("sink", True)
         elif m == "rerun_logger":
-            services[name].setdefault("eos_from", detectors + assoc)
+            services[name].setdefault("eos_from", detectors + assoc + boot)
             services[name].setdefault("sink", True)
     if not any(sec.get("sink") for sec in services.values()):
         raise ConfigError(f"{config_path}: --until-done needs a recorder or rerun_logger (or a service "

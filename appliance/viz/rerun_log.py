@@ -10,6 +10,11 @@ Entity layout (world frame: metres, right-handed, z up; the ``frame`` sequence t
                                        with the association's assignment: coloured per track
                                        id (unassigned: small, grey)
     world/cams/<camera>/bones          LineStrips2D: each person's 2D bones, per track colour
+    world/cams/<camera>/hands          Boxes2D: hand boxes kept by the bootstrapping, labelled
+                                       "<id> L/R" (zeta + xi), per track colour
+    world/cams/<camera>/hand_keypoints Points2D: their 21 keypoints
+    world/cams/<camera>/faces          Boxes2D: face boxes given to people, labelled "<id>"
+    world/cams/<camera>/face_landmarks Points2D: their 68 landmarks
     world/skeletons/joints             Points3D: joints of all people, coloured per track
     world/skeletons/bones              LineStrips3D: one strip per bone, coloured per track
     world/skeletons/ids                Points3D at each neck/root with the label "id N"
@@ -140,6 +145,26 @@ class RerunLog:
         # one (n, 2, 2) array: rerun converts a list of small arrays ~6x slower
         strips_arr = np.array(strips, dtype=np.float32).reshape(-1, 2, 2)
         self.rec.log(f"{path}/bones", rr.LineStrips2D(strips_arr, colors=strip_cols or None, radii=1.5))
+
+    def log_parts(self, kind: str, cameras: list[str], parts: list[tuple[int, str, str, np.ndarray, np.ndarray]]
+                  ) -> None:
+        """Hand or face boxes of one frame in image space (pixels), every camera of the rig.
+
+        ``kind``: "hands" or "faces" (entity names above); ``parts``: (track id, camera, label,
+        box (4,) x0 y0 x1 y1, keypoints (K, >=2)). Cameras without parts are cleared.
+        """
+        rr = self.rr
+        points = "hand_keypoints" if kind == "hands" else "face_landmarks"
+        for cam in cameras:
+            mine = [p for p in parts if p[1] == cam]
+            boxes = np.array([p[3] for p in mine], dtype=np.float32).reshape(-1, 4)
+            cols = [track_color(p[0]) for p in mine]
+            self.rec.log(f"world/cams/{cam}/{kind}", rr.Boxes2D(array=boxes, array_format=rr.Box2DFormat.XYXY,
+                                                               colors=cols or None, labels=[p[2] for p in mine] or None))
+            kps = [np.asarray(p[4], dtype=np.float32)[:, :2] for p in mine]
+            pts = np.concatenate(kps) if kps else np.zeros((0, 2), np.float32)
+            kcols = [c for c, k in zip(cols, kps) for _ in range(len(k))]
+            self.rec.log(f"world/cams/{cam}/{points}", rr.Points2D(pts, colors=kcols or None, radii=1.5))
 
     def log_skeletons(self, people) -> None:
         """People as (id, joints (25, 4) metres + confidence) pairs, coloured per track id."""
