@@ -102,7 +102,7 @@ def test_empty_frames_and_reset():
     assert assoc.step(empty) == []
     truth = [person_pose((0.0, 0.0), 0.0)]
     for _ in range(3):
-        people = assoc.step(render_detections(cams, truth, rng)[0], visibility=[None] * 3)
+        people = assoc.step(render_detections(cams, truth, rng)[0])
     assert [p.id for p in people] == [0]
     assoc.reset()
     for _ in range(3):

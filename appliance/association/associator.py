@@ -133,8 +133,10 @@ class Associator:
 
         Args:
             frame: one ViewDetections per camera, in rig order.
-            visibility: optional per-view soft masks from the feedback stage (accepted,
-                currently unused).
+            visibility: optional :class:`~appliance.feedback.masks.FeedbackMasks` of the
+                previous frame's tracks (one row per track, in ``tracker`` slot order), e.g.
+                rendered from the fitted models; they reweight the temporal edges. Without it,
+                ``config.feedback = 1`` renders the tracks' capsule proxies here.
         """
         cfg = self.config
         cnt, off, uv, rays, node_view, node_joint, paf_flat, paf_off = self._pack(frame)
@@ -145,6 +147,18 @@ class Associator:
         E = edges.edge_matrix(off, cnt, rays, self._centers, cfg.max_epi_dist, bone_a, bone_b, bone_paf)
         temp = edges.temporal_edges(node_view, node_joint, rays, self._centers, track_joints, track_valid,
                                     cfg.max_temp_dist)
+        if T and (visibility is not None or cfg.feedback):
+            from appliance.feedback.masks import render_feedback, reweight_temporal_edges
+
+            if visibility is None:
+                visibility = render_feedback(self.cameras, np.where(track_valid[..., None], track_joints, np.nan),
+                                             cfg.feedback_scale, cfg.feedback_falloff_px)
+            if not hasattr(visibility, "tau") or not hasattr(visibility, "at"):
+                raise DataFormatError(f"feedback masks: expected FeedbackMasks, got {type(visibility).__name__}")
+            if len(visibility.tau) != self.V or any(len(t) != T for t in visibility.tau):
+                raise DataFormatError(f"feedback masks: {[len(t) for t in visibility.tau]} tracks per view, "
+                                      f"the associator has {T} tracks and {self.V} views")
+            reweight_temporal_edges(temp, node_view, uv, visibility)
         pn, ptrk, alive, owner = solver.solve_bundles(
             T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, self._pairs, self._j2p_off, self._j2o, E, temp,
             self._params, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles), track_valid,

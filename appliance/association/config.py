@@ -69,6 +69,15 @@ class AssociationConfig:
     limb_fit: int = 1
     #: Coordinate-descent steps per limb chain of the limb fit.
     limb_fit_sweeps: int = 10
+    # -- feedback (appliance.feedback) ---------------------------------------------------
+    #: 1: the previous frame's tracks are rendered into every view (capsule proxy, z-buffer)
+    #: and their soft occupancy reweights the temporal edges (paper Eqn. 4); 0: off unless
+    #: ``Associator.step`` is given masks.
+    feedback: int = 0
+    #: Mask size / image size of the rendered feedback masks.
+    feedback_scale: float = 0.125
+    #: Occupancy falls from 1 at a mask's edge to 0 this many (full-resolution) pixels outside.
+    feedback_falloff_px: float = 40.0
     # -- tracking -------------------------------------------------------------------------
     #: A new track needs at least this many triangulated joints in its first frame.
     birth_min_joints: int = 6
@@ -108,7 +117,8 @@ class AssociationConfig:
 
     def validate(self) -> None:
         """Raise ConfigError on out-of-range values."""
-        positive = ("paf_power", "max_epi_dist", "max_temp_dist", "view_count_welsch", "triangulate_thresh")
+        positive = ("paf_power", "max_epi_dist", "max_temp_dist", "view_count_welsch", "triangulate_thresh",
+                    "feedback_scale", "feedback_falloff_px")
         for key in positive:
             if getattr(self, key) <= 0:
                 raise ConfigError(f"[association] {key} must be > 0, got {getattr(self, key)}")
@@ -120,7 +130,7 @@ class AssociationConfig:
         if self.fragment_max_joints < -1:
             raise ConfigError(f"[association] fragment_max_joints must be >= -1, got {self.fragment_max_joints}")
         for key in ("max_limb_partners", "min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
-                    "death_frames", "hold_frames", "limb_fit", "limb_fit_sweeps"):
+                    "death_frames", "hold_frames", "limb_fit", "limb_fit_sweeps", "feedback"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")
         if not 0.0 <= self.single_view_confidence <= 1.0:
