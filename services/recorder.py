@@ -31,22 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from appliance.bus import keys
+from appliance.bus.convert import skeletons_record
 from appliance.service.base import Service, main
 from appliance.skeletons import body25
-
-
-def frame_record(body: dict) -> dict:
-    """``skeletons`` body -> the JSON-lines record of one frame."""
-    people = []
-    for person in body["people"]:
-        joints = []
-        for x, y, z, c in np.asarray(person["joints"], dtype=np.float64):
-            if c <= 0 or not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-                joints.append(None)
-            else:
-                joints.append([round(float(x), 6), round(float(y), 6), round(float(z), 6), round(float(c), 6)])
-        people.append({"id": int(person["id"]), "joints": joints})
-    return {"frame": int(body["frame"]), "people": people}
 
 
 class Recorder(Service):
@@ -69,7 +56,7 @@ class Recorder(Service):
         self.subscribe(keys.skeletons(self.rig), "skeletons", self.on_skeletons)
 
     def on_skeletons(self, body, key):
-        self._file.write(json.dumps(frame_record(body), separators=(",", ":")) + "\n")
+        self._file.write(json.dumps(skeletons_record(body), separators=(",", ":")) + "\n")
         now = time.time_ns()
         self._t_first = self._t_first or now
         self._t_last = now

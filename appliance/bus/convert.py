@@ -158,3 +158,21 @@ def face_associations_body(frame: int, timestamp_ns: int, cameras: list[str], vi
                                    "keypoints": np.asarray(found[f]["keypoints"], np.float64).reshape(68, 3),
                                    "xi": float(m.xi[i])})
     return {"frame": int(frame), "timestamp_ns": int(timestamp_ns), "faces": [faces[k] for k in sorted(faces)]}
+
+
+def skeletons_record(body: dict) -> dict:
+    """``skeletons`` body -> the JSON-lines record of one frame (the ``appliance replay`` format):
+    ``{"frame": k, "people": [{"id": int, "joints": [[x, y, z, conf] or null, ... 25 ...]}]}``,
+    metres rounded to 1e-6; a joint is null when missing (NaN position or confidence 0)."""
+    import math
+
+    people = []
+    for person in body["people"]:
+        joints = []
+        for x, y, z, c in np.asarray(person["joints"], dtype=np.float64):
+            if c <= 0 or not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                joints.append(None)
+            else:
+                joints.append([round(float(x), 6), round(float(y), 6), round(float(z), 6), round(float(c), 6)])
+        people.append({"id": int(person["id"]), "joints": joints})
+    return {"frame": int(body["frame"]), "people": people}

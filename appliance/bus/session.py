@@ -78,8 +78,12 @@ def free_local_port() -> int:
         return s.getsockname()[1]
 
 
-def zenoh_config(settings: BusSettings, mode: str = "client"):
-    """A ``zenoh.Config`` for ``mode`` ``"router"`` (listens) or ``"client"``/``"peer"`` (connects)."""
+def zenoh_config(settings: BusSettings, mode: str = "client", connect_timeout_s: float | None = None):
+    """A ``zenoh.Config`` for ``mode`` ``"router"`` (listens) or ``"client"``/``"peer"`` (connects).
+
+    Clients wait for the router forever (services may start before it) unless
+    ``connect_timeout_s`` is given: then opening fails after that long without a router.
+    """
     import zenoh
 
     if mode not in ("router", "client", "peer"):
@@ -94,9 +98,14 @@ def zenoh_config(settings: BusSettings, mode: str = "client"):
     else:
         cfg.insert_json5("listen/endpoints", "[]")
         cfg.insert_json5("connect/endpoints", json.dumps([settings.endpoint]))
-        # keep trying until the router is up (services may start before it), never give up
-        cfg.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": -1}))
-        cfg.insert_json5("connect/exit_on_failure", json.dumps({"router": False, "peer": False, "client": False}))
+        if connect_timeout_s is None:
+            # keep trying until the router is up (services may start before it), never give up
+            cfg.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": -1}))
+            cfg.insert_json5("connect/exit_on_failure", json.dumps({"router": False, "peer": False, "client": False}))
+        else:
+            ms = max(1, int(connect_timeout_s * 1000))
+            cfg.insert_json5("connect/timeout_ms", json.dumps({"router": ms, "peer": ms, "client": ms}))
+            cfg.insert_json5("connect/exit_on_failure", json.dumps({"router": True, "peer": True, "client": True}))
         cfg.insert_json5(
             "connect/retry",
             json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}),
@@ -105,15 +114,16 @@ def zenoh_config(settings: BusSettings, mode: str = "client"):
     return cfg
 
 
-def open_session(settings: BusSettings, mode: str = "client"):
+def open_session(settings: BusSettings, mode: str = "client", connect_timeout_s: float | None = None):
     """Open a Zenoh session; use it as a context manager (``with open_session(s) as z:``).
 
-    Sessions must be closed, or a process with callbacks hangs at exit.
+    Sessions must be closed, or a process with callbacks hangs at exit. ``connect_timeout_s``:
+    see :func:`zenoh_config` (a client that must not wait for ever for the router).
     """
     import zenoh
 
     try:
-        return zenoh.open(zenoh_config(settings, mode))
+        return zenoh.open(zenoh_config(settings, mode, connect_timeout_s))
     except Exception as exc:  # noqa: BLE001 - zenoh.ZError and friends: say what failed
         verb = "listen on" if mode == "router" else "connect to"
         raise BusError(f"zenoh: cannot open a {mode} session to {verb} {settings.endpoint}: {exc}") from None
