@@ -47,14 +47,12 @@ class ReplaySource(Service):
         max_frames = s.get("max_frames", 0, int)
         self.fps = float(s.get("fps", 30.0, float))
         self.loop = s.get("loop", True, bool) and self.mode == "live"
-        self.wait_for = set(s.get("wait_for", [], list))
-        self.wait_timeout_s = float(s.get("wait_timeout_s", 120.0, float))
+        self.configure_wait_for(s, 120.0)
         self.dataset = load_dataset(self.dataset_dir, max_frames=max_frames or None)
         self.camera_names = self.dataset.cameras.names
         self.log.info(
             "%s: %d frames, %d cameras", self.dataset_dir, self.dataset.num_frames, len(self.camera_names)
         )
-        self._ready: set[str] = set()
         self._next = 0
         self._seq = 0
         self._published = 0
@@ -71,22 +69,12 @@ class ReplaySource(Service):
         self.pub_calib = self.publisher(self._calib_key, "calibration", control=True)
         self.pub_det = self.publisher(keys.body_detections(rig), "body_detections")
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
-        if self.wait_for:
-            self.subscribe(keys.heartbeats(rig), "heartbeat", self._on_heartbeat, lossless=True, counted=False)
-        self._wait_start = time.monotonic()
-
-    def _on_heartbeat(self, body, key):
-        if body["state"] in ("ready", "running"):
-            self._ready.add(body["service"])
+        self.subscribe_wait_for()
 
     def tick(self) -> bool:
         if self._phase == "waiting":
-            missing = self.wait_for - self._ready
             # ready heartbeats seen, and (belt and braces) the detections publisher matched
-            if missing or not self.pub_det.matching:
-                if time.monotonic() - self._wait_start > self.wait_timeout_s:
-                    self.log.error("services never became ready: %s", sorted(missing) or "(no detection subscriber)")
-                    self.stop(1)
+            if self.waiting_for_services(self.pub_det.matching, "(no detection subscriber)"):
                 return False
             self.pub_calib.put(self.calibration_message())
             self._phase = "publishing"

@@ -64,8 +64,7 @@ class SimGrabber(Service):
         self.period_ns = int(round(1e9 / self.fps))
         max_frames = s.get("max_frames", 0, int)
         self.blank = s.get("blank_images", False, bool)
-        self.wait_for = set(s.get("wait_for", [], list))
-        self.wait_timeout_s = float(s.get("wait_timeout_s", 60.0, float))
+        self.configure_wait_for(s, 60.0)
         cams = CameraGroup.load(self.dataset_dir / "calibration.json")
         if self.camera not in cams.names:
             raise ConfigError(f"[services.{self.section}] camera {self.camera!r} is not in "
@@ -83,7 +82,6 @@ class SimGrabber(Service):
         if not self.image_dir.is_dir() and not self.blank:
             raise ConfigError(f"{self.image_dir}: no images (write them with `appliance sim --images`, "
                               f"or set blank_images = true)")
-        self._ready: set[str] = set()
         self._phase = "waiting"
         self._published = 0
         self._next_seq = 0
@@ -93,13 +91,7 @@ class SimGrabber(Service):
     def setup(self):
         self.pub = self.publisher(keys.camera_frame(self.rig, self.camera), "camera_frame", use_shm=True)
         self.pub_eos = self.publisher(keys.end_of_stream(self.rig), "end_of_stream", control=True)
-        if self.wait_for:
-            self.subscribe(keys.heartbeats(self.rig), "heartbeat", self._on_heartbeat, lossless=True)
-        self._wait_start = time.monotonic()
-
-    def _on_heartbeat(self, body, key):
-        if body["state"] in ("ready", "running"):
-            self._ready.add(body["service"])
+        self.subscribe_wait_for()
 
     def load_image(self, frame: int) -> np.ndarray:
         """RGB (H, W, 3) uint8 of scene frame ``frame``."""
@@ -128,11 +120,7 @@ class SimGrabber(Service):
 
     def tick(self) -> bool:
         if self._phase == "waiting":
-            missing = self.wait_for - self._ready
-            if missing:
-                if time.monotonic() - self._wait_start > self.wait_timeout_s:
-                    self.log.error("services never became ready: %s", sorted(missing))
-                    self.stop(1)
+            if self.waiting_for_services():
                 return False
             self._phase = "publishing"
             return True

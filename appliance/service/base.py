@@ -210,6 +210,36 @@ class Service:
         self._subs.append(sub)
         return sub
 
+    # -- sources: start once the other services are ready --------------------------------
+    def configure_wait_for(self, s: Settings, default_timeout_s: float = 60.0) -> None:
+        """Read ``wait_for`` (service sections whose "ready" heartbeat must be seen first) and
+        ``wait_timeout_s`` (exit code 1 if they are not all ready by then)."""
+        self.wait_for = set(s.get("wait_for", [], list))
+        self.wait_timeout_s = float(s.get("wait_timeout_s", default_timeout_s, float))
+        self._ready: set[str] = set()
+        self._wait_start = time.monotonic()
+
+    def subscribe_wait_for(self) -> None:
+        """In ``setup``: watch the heartbeats of the ``wait_for`` services."""
+        if self.wait_for:
+            self.subscribe(keys.heartbeats(self.rig), "heartbeat", self._on_ready_heartbeat, lossless=True, counted=False)
+        self._wait_start = time.monotonic()
+
+    def _on_ready_heartbeat(self, body, key):
+        if body["state"] in ("ready", "running"):
+            self._ready.add(body["service"])
+
+    def waiting_for_services(self, also_ready: bool = True, what: str = "") -> bool:
+        """True while a ``wait_for`` service is not ready yet (or ``also_ready`` is False);
+        after ``wait_timeout_s`` it logs what was missing and stops with exit code 1."""
+        missing = self.wait_for - self._ready
+        if not missing and also_ready:
+            return False
+        if time.monotonic() - self._wait_start > self.wait_timeout_s:
+            self.log.error("services never became ready: %s", sorted(missing) or what)
+            self.stop(1)
+        return True
+
     def subscribe_calibration(self, handler: Callable[[dict, str], None]):
         """Subscribe to the rig's ``calibration`` (lossless) for ``handler(body, key)``. Until
         the first one arrives, live services also query the calibration queryable every 2 s
