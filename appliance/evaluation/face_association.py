@@ -21,7 +21,7 @@ import numpy as np
 
 from appliance.bootstrap.face_association import BODY_FACE_JOINTS, associate_faces, face_candidates
 from appliance.bootstrap.rois import face_rois_for_view
-from appliance.evaluation.hand_association import gt_body_points
+from appliance.evaluation.hand_association import gt_body_points, roi_outcome
 
 RULES = ("cross_scale", "nearest_center")
 
@@ -84,11 +84,7 @@ def evaluate_face_association(root: str | Path, min_score: float = 0.0, max_fram
                 amb = len(mine) >= 2
                 n_amb += amb
                 for rule in RULES:
-                    kept = chosen[rule].get(roi.person)
-                    if kept is not None:
-                        res = "correct" if kept in own else ("wrong_face" if own else "false_accept")
-                    else:
-                        res = "missed" if own else "correct"
+                    res = roi_outcome(chosen[rule].get(roi.person), own, "wrong_face")
                     outcomes[rule][res] += 1
                     correct_amb[rule] += amb and res == "correct"
     acc = {r: 100.0 * outcomes[r]["correct"] / max(n_rois, 1) for r in RULES}

@@ -100,6 +100,16 @@ def _candidates(record: dict, body_view, gt_hands_uv, gt_wrist_uv, pid_index) ->
     return c, np.asarray(truth, np.int64)
 
 
+def roi_outcome(kept, own: list, wrong: str) -> str:
+    """How one RoI went: ``kept`` the candidate it kept (None: none), ``own`` the candidates that
+    show its own person's hand (or face). -> "correct", ``wrong`` (kept another one while its
+    own was there), "missed" (kept none while its own was there) or "false_accept" (kept one
+    while its own was not there)."""
+    if kept is not None:
+        return "correct" if kept in own else (wrong if own else "false_accept")
+    return "missed" if own else "correct"
+
+
 def _select(c: HandCandidates, rule: str, min_score: float, iou_threshold: float) -> np.ndarray:
     if rule == "top_score":
         keep = np.zeros(len(c), np.bool_)
@@ -142,25 +152,21 @@ def evaluate_hand_association(root: str | Path, min_score: float = 0.0,
             wuv = cam.project(wrist3.reshape(-1, 3)).reshape(wrist3.shape[:-1] + (2,))
             rec = ds.hands[t][v]
             c, truth = _candidates(rec, ds.body[t][v], uv, wuv, pid_index)
-            rois = [(int(r["person"]), _SIDES[r["side"]]) for r in rec["rois"]]
-            for rule in RULES:
-                keep = _select(c, rule, min_score, iou_threshold) if len(c) else np.zeros(0, np.bool_)
-                for p, s in rois:
-                    mine = np.nonzero((c.person == p) & (c.side == s))[0] if len(c) else np.zeros(0, np.int64)
-                    k = pid_index.get(p, -2)
-                    own = [i for i in mine if truth[i, 0] == k and truth[i, 1] == s]
-                    kept = [i for i in mine if keep[i]]
-                    if kept:
-                        res = "correct" if kept[0] in own else ("wrong_hand" if own else "false_accept")
-                    else:
-                        res = "missed" if own else "correct"
-                    outcomes[rule][res] += 1
-                    if len(mine) >= 2 and res == "correct":
-                        correct_amb[rule] += 1
-            for p, s in rois:
+            keeps = {rule: _select(c, rule, min_score, iou_threshold) if len(c) else np.zeros(0, np.bool_)
+                     for rule in RULES}
+            for r in rec["rois"]:
+                p, s = int(r["person"]), _SIDES[r["side"]]
+                mine = np.nonzero((c.person == p) & (c.side == s))[0] if len(c) else np.zeros(0, np.int64)
+                k = pid_index.get(p, -2)
+                own = [i for i in mine if truth[i, 0] == k and truth[i, 1] == s]
                 n_rois += 1
-                if len(c) and int(((c.person == p) & (c.side == s)).sum()) >= 2:
-                    n_amb += 1
+                amb = len(mine) >= 2
+                n_amb += amb
+                for rule in RULES:
+                    kept = [i for i in mine if keeps[rule][i]]
+                    res = roi_outcome(kept[0] if kept else None, own, "wrong_hand")
+                    outcomes[rule][res] += 1
+                    correct_amb[rule] += amb and res == "correct"
     acc = {r: 100.0 * outcomes[r]["correct"] / max(n_rois, 1) for r in RULES}
     acc_amb = {r: 100.0 * correct_amb[r] / n_amb if n_amb else None for r in RULES}  # None: no ambiguous RoI
     return {"rois": n_rois, "ambiguous_rois": n_amb, "accuracy": acc, "accuracy_ambiguous": acc_amb,
