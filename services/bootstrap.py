@@ -29,10 +29,13 @@ Settings ([services.bootstrap]):
     min_score = 0.0                   zeta + xi below which a RoI keeps no box
     face_radius_m = 0.15              sphere radius (metres) of the face RoIs around the head
     face_min_score = 0.0              xi below which a person takes no face (0: any xi > 0)
-    buffer_frames = 64                frames of skeletons / body detections kept while the hands
-                                      of that frame are awaited (older ones are dropped)
-A hand or face message whose frame has no skeletons (yet) waits up to buffer_frames frames;
-one whose cameras do not match the calibration is rejected (counted).
+    buffer_frames = 64                live mode: frames of skeletons / body detections kept while
+                                      their hands and faces are awaited, and of hands / faces
+                                      waiting for their skeletons (older ones are dropped and
+                                      counted); replay mode keeps every frame until it is done
+A hand or face message whose frame has no skeletons (yet) waits for them; one whose cameras do
+not match the calibration is rejected (counted). A frame's skeletons and body detections are
+released once its hands and faces have been associated.
 """
 
 from __future__ import annotations
@@ -68,6 +71,7 @@ class BootstrapService(Service):
         self._body: OrderedDict[int, dict] = OrderedDict()
         self._waiting = {"hands": OrderedDict(), "faces": OrderedDict()}
         self._published = {"hands": 0, "faces": 0}
+        self._frames_done: dict[int, set[str]] = {}
         self._ended: set[str] = set()
         self._skeletons_ended = False
         self._finished = False
@@ -88,8 +92,20 @@ class BootstrapService(Service):
 
     def _keep(self, store: OrderedDict, frame: int, body: dict) -> None:
         store[frame] = body
-        while len(store) > self.buffer_frames:
+        while self.mode == "live" and len(store) > self.buffer_frames:
             store.popitem(last=False)
+            self.dropped += 1
+
+    def _done(self, frame: int, kind: str) -> None:
+        """Release a frame's skeletons and body detections once its hands and faces are done."""
+        done = self._frames_done.setdefault(frame, set())
+        done.add(kind)
+        if done >= {"hands", "faces"}:
+            self._skeletons.pop(frame, None)
+            self._body.pop(frame, None)
+            del self._frames_done[frame]
+        while len(self._frames_done) > 4 * self.buffer_frames and self.mode == "live":
+            self._frames_done.pop(next(iter(self._frames_done)))
 
     def on_body(self, body, key):
         self._keep(self._body, body["frame"], body)
@@ -145,6 +161,7 @@ class BootstrapService(Service):
             views.append((used, double_check_nms(c, self.iou_threshold, self.min_score)))
         self.pub.put(hand_associations_body(hands["frame"], hands["timestamp_ns"], self.cameras.names, views))
         self._published["hands"] += 1
+        self._done(hands["frame"], "hands")
 
     def _process_faces(self, faces):
         skel, det, ids, joints = self._frame_people(faces, "face_detections")
@@ -159,6 +176,7 @@ class BootstrapService(Service):
             views.append((found, associate_faces(face_candidates(rois, boxes, lms, points), self.face_min_score)))
         self.pub_faces.put(face_associations_body(faces["frame"], faces["timestamp_ns"], self.cameras.names, views))
         self._published["faces"] += 1
+        self._done(faces["frame"], "faces")
 
     def on_end_of_stream(self, body):
         # Faces end with the body detections, before their skeletons (and the hands, which

@@ -56,10 +56,10 @@ def pipeline(sim_dataset):
     return data, calib, det.pub_body.bodies, skeletons, det.pub_hand.bodies, det.pub_face.bodies
 
 
-def _service():
+def _service(mode="replay", **settings):
     from services.bootstrap import BootstrapService
 
-    svc = BootstrapService({"mode": "replay", "services": {"bootstrap": {}}}, "bootstrap")
+    svc = BootstrapService({"mode": mode, "services": {"bootstrap": settings}}, "bootstrap")
     svc.pub = _Capture("hand_associations")
     svc.pub_faces = _Capture("face_associations")
     svc.pub_eos = _Capture("end_of_stream")
@@ -151,3 +151,25 @@ def test_hands_wait_for_their_skeletons_and_bad_views_are_rejected(pipeline):
     assert [o["frame"] for o in svc.pub.bodies] == [0, 1, 2]
     assert svc.pub_eos.bodies == [{"source": "bootstrap", "stream": svc.pub_faces.key, "frames": 0},
                                   {"source": "bootstrap", "stream": svc.pub.key, "frames": 3}]
+
+
+def test_replay_keeps_every_frame_however_late_its_hands_come(pipeline):
+    """Replay is lossless: hands that come long after their skeletons are still associated,
+    and a frame's buffers are released once its hands and faces are done. Live mode keeps the
+    newest ``buffer_frames`` and counts the rest as dropped."""
+    data, calib, bodies, skeletons, hands, faces = pipeline
+    for mode, want in (("replay", T), ("live", 5)):
+        svc = _service(mode, buffer_frames=5)
+        svc.on_calibration(calib, "k")
+        for b, f, s in zip(bodies, faces, skeletons):   # every skeleton first, the hands much later
+            svc.on_body(b, "k")
+            svc.on_faces(f, "k")
+            svc.on_skeletons(s, "k")
+        for h in hands:
+            svc.on_hands(h, "k")
+        assert len(svc.pub_faces.bodies) == T
+        assert [o["frame"] for o in svc.pub.bodies] == list(range(T - want, T))
+        if mode == "replay":
+            assert svc._skeletons == {} and svc._body == {} and svc.dropped == 0
+        else:
+            assert svc.dropped > 0
