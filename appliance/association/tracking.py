@@ -172,8 +172,3 @@ class Tracker:
         j[missing, :3] = np.nan
         j[missing, 3] = 0.0
         return j
-
-    def reported(self) -> list[tuple[int, np.ndarray]]:
-        """(id, (25, 4) x, y, z, confidence) of the tracks seen this frame and old enough."""
-        slots = self.reported_slots()
-        return [(int(self.ids[s]), j) for s, j in zip(slots, self.joints_of(slots))]
