@@ -57,13 +57,6 @@ def face_points(landmarks: np.ndarray) -> np.ndarray:
     return np.stack([lm[:, list(idx)].mean(axis=1) for idx in FACE_POINTS], axis=1)
 
 
-def _inside_fraction(box: np.ndarray, roi: FaceRoi) -> float:
-    r0, r1 = roi.center - roi.radius, roi.center + roi.radius
-    w = max(0.0, min(box[2], r1[0]) - max(box[0], r0[0]))
-    h = max(0.0, min(box[3], r1[1]) - max(box[1], r0[1]))
-    return float(w * h / max((box[2] - box[0]) * (box[3] - box[1]), 1e-9))
-
-
 def face_candidates(rois: list[FaceRoi], boxes: np.ndarray, landmarks: np.ndarray,
                     body_points: dict[tuple[int, int], np.ndarray]) -> FaceCandidates:
     """Pair every RoI with every face box mostly inside it.
@@ -75,7 +68,7 @@ def face_candidates(rois: list[FaceRoi], boxes: np.ndarray, landmarks: np.ndarra
     """
     boxes = np.asarray(boxes, float).reshape(-1, 4)
     landmarks = np.asarray(landmarks, float).reshape(-1, 68, 3)
-    rows = [(roi.person, f) for roi in rois for f in range(len(boxes)) if _inside_fraction(boxes[f], roi) >= MIN_BOX_IN_ROI]
+    rows = [(roi.person, f) for roi in rois for f in range(len(boxes)) if roi.fraction_inside(boxes[f]) >= MIN_BOX_IN_ROI]
     person = np.array([p for p, _ in rows], np.int64)
     face = np.array([f for _, f in rows], np.int64)
     nan = np.full(2, np.nan)

@@ -25,8 +25,33 @@ LEFT, RIGHT = 0, 1
 _ARMS = ((6, 7), (3, 4))
 
 
+class _SquareRoi:
+    """Methods of a square RoI of half-size ``radius`` px around ``center`` px."""
+
+    center: np.ndarray
+    radius: float
+
+    @property
+    def box(self) -> np.ndarray:
+        """(4,) x0, y0, x1, y1 px of the RoI square."""
+        return np.concatenate([self.center - self.radius, self.center + self.radius])
+
+    def fraction_inside(self, box: np.ndarray) -> float:
+        """Fraction of ``box``'s (x0, y0, x1, y1 px) area that lies inside the RoI square."""
+        r0, r1 = self.center - self.radius, self.center + self.radius
+        w = max(0.0, min(box[2], r1[0]) - max(box[0], r0[0]))
+        h = max(0.0, min(box[3], r1[1]) - max(box[1], r0[1]))
+        return float(w * h / max((box[2] - box[0]) * (box[3] - box[1]), 1e-9))
+
+
+def _square_in_image(center: np.ndarray, radius: float, camera: Camera) -> bool:
+    """Whether a square RoI overlaps the image at all."""
+    return not (center[0] + radius < 0 or center[1] + radius < 0 or center[0] - radius > camera.width - 1
+                or center[1] - radius > camera.height - 1)
+
+
 @dataclass
-class HandRoi:
+class HandRoi(_SquareRoi):
     """A coarse, skeleton-guided hand RoI in one view (pixels).
 
     Attributes:
@@ -39,11 +64,6 @@ class HandRoi:
     side: int
     center: np.ndarray
     radius: float
-
-    @property
-    def box(self) -> np.ndarray:
-        """(4,) x0, y0, x1, y1 px of the RoI square."""
-        return np.concatenate([self.center - self.radius, self.center + self.radius])
 
 
 def project_sphere(camera: Camera, center3: np.ndarray, radius_m: float):
@@ -88,7 +108,7 @@ def hand_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids, ra
             if not (np.isfinite(centers[k, side]).all() and np.isfinite(c).all()) or z[k, side] <= 1e-3:
                 continue
             rad = float(f_px * radius_m / z[k, side])
-            if c[0] + rad < 0 or c[1] + rad < 0 or c[0] - rad > camera.width - 1 or c[1] - rad > camera.height - 1:
+            if not _square_in_image(c, rad, camera):
                 continue
             rois.append(HandRoi(person=int(pid), side=side, center=c.copy(), radius=rad))
     return rois
@@ -101,17 +121,13 @@ DEFAULT_FACE_RADIUS_M = 0.15
 
 
 @dataclass
-class FaceRoi:
+class FaceRoi(_SquareRoi):
     """A coarse, skeleton-guided face RoI in one view: square of half-size ``radius`` px
     around ``center`` px, of the skeleton ``person``."""
 
     person: int
     center: np.ndarray
     radius: float
-
-    @property
-    def box(self) -> np.ndarray:
-        return np.concatenate([self.center - self.radius, self.center + self.radius])
 
 
 def face_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids,
@@ -130,7 +146,7 @@ def face_rois_for_view(camera: Camera, joints_body25: np.ndarray, person_ids,
         if circle is None:
             continue
         c, rad = circle
-        if c[0] + rad < 0 or c[1] + rad < 0 or c[0] - rad > camera.width - 1 or c[1] - rad > camera.height - 1:
+        if not _square_in_image(c, rad, camera):
             continue
         out.append(FaceRoi(person=int(pid), center=c, radius=rad))
     return out

@@ -139,16 +139,6 @@ def _draw_hand(uv, depth, pose, visible, camera, cfg, rng) -> _HandDraw:
     return _HandDraw(detectable, box, score, keypoints, same, other)
 
 
-def _overlap_fraction(box: np.ndarray, roi: HandRoi) -> float:
-    """Fraction of ``box``'s area inside the RoI square."""
-    r0 = roi.center - roi.radius
-    r1 = roi.center + roi.radius
-    w = max(0.0, min(box[2], r1[0]) - max(box[0], r0[0]))
-    h = max(0.0, min(box[3], r1[1]) - max(box[1], r0[1]))
-    area = max((box[2] - box[0]) * (box[3] - box[1]), 1e-9)
-    return float(w * h / area)
-
-
 def simulate_hand_view(
     hands_world: np.ndarray,
     hand_pose: np.ndarray,
@@ -186,7 +176,7 @@ def simulate_hand_view(
         for p in range(P):
             for s in (LEFT, RIGHT):
                 d = draws[p][s]
-                if not d.detectable or _overlap_fraction(d.box, roi) < cfg.min_box_overlap:
+                if not d.detectable or roi.fraction_inside(d.box) < cfg.min_box_overlap:
                     continue
                 pose, joints2d = d.regression_same if s == roi.side else d.regression_other
                 found.append((HandDetection(d.box.copy(), d.score, d.keypoints.copy(), pose.copy(), joints2d.copy()), (p, s)))
