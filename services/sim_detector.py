@@ -30,7 +30,8 @@ Settings ([services.sim_detector]):
     grabbers = []                grabber service sections: their end_of_stream ends the input
                                  (eos_from defaults to grabbers, + "association" with skeletons)
     publish_calibration = true   publish the dataset's calibration (no other service does in sim)
-    complete_timeout_s = 1.0     live: a frame set still incomplete after this is dropped
+    complete_timeout_s = 1.0     live: a frame set still incomplete after this is dropped (frame
+                                 sets: appliance.capture.sync, incomplete sets dropped)
     seed = -1                    hand noise seed (-1: the dataset's seed, so answers to
                                  ground-truth RoIs reproduce the dataset's hands files)
 """
@@ -45,6 +46,7 @@ import numpy as np
 from appliance.bus import keys
 from appliance.bus.codec import encode
 from appliance.bus.convert import body_detections_body, calibration_body
+from appliance.capture.sync import FrameSetSynchronizer
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.sim.detections import STREAM_HAND, view_rng
@@ -109,12 +111,15 @@ class SimDetector(Service):
         self.seed = int(self.data.info.get("seed", 0)) if seed < 0 else int(seed)
         self.names = self.data.cameras.names
         self.T = self.data.num_frames
-        self._pending: dict[int, dict] = {}      # seq -> {camera: t_trigger_ns}
-        self._first_seen: dict[int, float] = {}
+        # complete frame sets only (the simulated detections cover every view); replay: never
+        # expire a set (lossless), live: give it up after complete_timeout_s
+        self.sync = FrameSetSynchronizer(self.names, self.complete_timeout_s if self.mode == "live" else 0.0,
+                                         incomplete="drop")
         self._frames_of_seq: dict[int, tuple[int, int]] = {}   # frame field -> (scene frame, t_trigger)
         self._ended: set[str] = set()
         self._announced: dict[str, int] = {}
         self._body_eos_sent = False
+        self._sync_dropped = 0
         self.n_body = self.n_face = self.n_hand = 0
         self.log.info("%s: %d frames, %d cameras, hands from %s", self.dataset_dir, self.T, len(self.names), self.hand_mode)
 
@@ -142,19 +147,14 @@ class SimDetector(Service):
         cam, seq = body["camera"], int(body["seq"])
         if cam not in self.names:
             raise ConfigError(f"camera_frame from unknown camera {cam!r} (rig has {self.names})")
-        entry = self._pending.setdefault(seq, {})
-        self._first_seen.setdefault(seq, time.monotonic())
-        entry[cam] = int(body["t_trigger_ns"])
-        if len(entry) == len(self.names):
-            self._publish_frame(seq, entry)
-            # older incomplete sets can never complete in order: drop them
-            for old in [s for s in self._pending if s < seq]:
-                self.dropped += 1
-                self._forget(old)
+        self._emit(self.sync.add(cam, int(body["t_trigger_ns"]), seq, int(body["t_trigger_ns"])))
 
-    def _forget(self, seq: int) -> None:
-        self._pending.pop(seq, None)
-        self._first_seen.pop(seq, None)
+    def _emit(self, sets) -> None:
+        for fs in sets:
+            self._publish_frame(fs.seq, fs.frames)
+        dropped = self.sync.stats.dropped + self.sync.stats.late
+        self.dropped += dropped - self._sync_dropped
+        self._sync_dropped = dropped
 
     def _publish_frame(self, seq: int, entry: dict) -> None:
         if self._calib_before_first:
@@ -164,7 +164,6 @@ class SimDetector(Service):
             self.pub_calib.put(calibration_body(self.data.cameras))
         t_trigger = min(entry.values())
         k = seq % self.T
-        self._forget(seq)
         self._frames_of_seq[seq] = (k, t_trigger)
         if len(self._frames_of_seq) > 256:
             self._frames_of_seq.pop(min(self._frames_of_seq))
@@ -215,9 +214,7 @@ class SimDetector(Service):
             self._calib_sent_at = now
             self.pub_calib.put(calibration_body(self.data.cameras))
         if self.mode == "live":
-            for seq in [s for s, t0 in self._first_seen.items() if now - t0 > self.complete_timeout_s]:
-                self.dropped += 1
-                self._forget(seq)
+            self._emit(self.sync.poll(now))
         if (not self._body_eos_sent and self.grabbers and set(self.grabbers) <= self._ended
                 and all(self._handled_by_key.get(k, 0) >= n for k, n in self._announced.items())):
             self._body_eos_sent = True
