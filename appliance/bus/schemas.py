@@ -16,7 +16,10 @@ Message types, version 1 (fields; ``?`` = optional):
   k1 k2 p1 p2 k3}.
 - ``camera_frame``: ``camera`` str, ``seq`` int (hardware trigger sequence number, the same for
   all cameras of one exposure), ``t_trigger_ns`` int, ``t_host_ns`` int (host receive time),
-  ``encoding`` one of rgb8/bgr8/mono8/bayer_rggb8, ``image`` uint8 (H,W) or (H,W,3).
+  ``encoding`` one of rgb8/bgr8/mono8/bayer_rggb8/bayer_bggr8/bayer_gbrg8/bayer_grbg8/jpeg,
+  ``image`` uint8 (H,W) or (H,W,3), or (N,) the JPEG file bytes (appliance.capture.frame.to_rgb
+  decodes any of them); optional ``t_device_ns`` (the camera's own exposure timestamp),
+  ``frame_id`` (the camera's frame counter), ``trigger_count`` (the trigger box's pulse count).
   Real grabbers and the simulator publish the same message.
 - ``body_detections``: ``frame`` int, ``seq`` int, ``timestamp_ns`` int, ``views``: list (rig
   order) of {``camera`` str, ``joints``: 25 arrays (n,3) f4/f8 [x px, y px, score],
@@ -297,9 +300,11 @@ register(
                 "seq": Int(),
                 "t_trigger_ns": Int(),
                 "t_host_ns": Int(),
-                "encoding": Str(("rgb8", "bgr8", "mono8", "bayer_rggb8")),
-                "image": Array("uint8", (None, None), (None, None, 3)),
-            }
+                "encoding": Str(("rgb8", "bgr8", "mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8",
+                                 "jpeg")),
+                "image": Array("uint8", (None, None), (None, None, 3), (None,)),
+            },
+            {"t_device_ns": Int(), "frame_id": Int(), "trigger_count": Int()},
         ),
         "one camera image with trigger sequence number and timestamps",
     )
