@@ -9,8 +9,20 @@ Layout of ``DIR`` (readable by :func:`appliance.datasets.fourda.load_dataset`, s
                               head = top of the neck, top of head = the crown, 15th = hip
                               midpoint), 4th row 1, ids = person ids, metres, world z up
     groundtruth.npz           full ground truth: person_ids (P,), present (T,P), joints_body25
-                              (T,P,25,3), hands (T,P,2,21,3) [left,right], face68 (T,P,68,3),
-                              hand_pose (T,P,2,K); float32 metres / radians
+                              (T,P,25,3), hands (T,P,2,21,3) [left,right], face68 (T,P,68,3)
+                              (with the expressions: jaw, lips, lids), hand_pose (T,P,2,K);
+                              float32 metres / radians. Anny scenes add the face and the
+                              SMPL-X-layout joints (appliance.sim.face_motion):
+                              joints_smplx (T,P,55,3) metres (appliance.skeletons.smplx_layout),
+                              expression (T,P,52) weights in [0,1], expression_labels (52,)
+                              their ARKit names, jaw_rotvec (T,P,3) radians (anny has no jaw
+                              bone: the rotation about the SMPL-X jaw joint equivalent to the
+                              jawOpen/jawLeft/jawRight blendshapes; head's local-ref axes, x the
+                              person's left, y back, z up, + about x opens), eye_rotvec
+                              (T,P,2,3) radians, local-ref rotation vectors of the anny bones
+                              eye_bones (2,) = ["eye.L", "eye.R"] (left, right eye), gaze
+                              (T,P,2,2) eye-in-head [yaw (own left +), pitch (up +)] degrees,
+                              talking (T,P) bool
     visibility.npz            what the depth buffer showed: body (T,V,P,25), hands (T,V,P,2,21),
                               face (T,V,P,68) bool (P = all people; False when absent), so the
                               sim detector service can answer hand RoIs without the scene
@@ -196,6 +208,20 @@ def write_full_groundtruth(path: Path, seq) -> None:
         "face68": np.asarray(seq.face68, dtype=np.float32),
         "hand_pose": np.asarray(seq.hand_pose, dtype=np.float32),
     }
+    params = getattr(seq, "params", None) or {}
+    if "jaw_rotvec" in params:  # a scene with faces that move (anny scenes)
+        from appliance.sim.face_motion import EYE_BONES
+
+        arrays.update({
+            "joints_smplx": np.asarray(seq.joints_smplx, dtype=np.float32),
+            "expression": np.asarray(params["expression"], dtype=np.float32),
+            "expression_labels": np.asarray(seq.expression_labels, dtype=str),
+            "jaw_rotvec": np.asarray(params["jaw_rotvec"], dtype=np.float32),
+            "eye_rotvec": np.asarray(params["eye_rotvec"], dtype=np.float32),
+            "eye_bones": np.asarray(EYE_BONES, dtype=str),
+            "gaze": np.asarray(params["gaze"], dtype=np.float32),
+            "talking": np.asarray(params["talking"], dtype=bool),
+        })
     np.savez_compressed(path, **arrays)
 
 

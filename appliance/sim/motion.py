@@ -4,7 +4,8 @@ A motion is described per person and frame by :class:`Controls` (world frame: me
 yaw = facing direction in radians from +x towards +y): the pelvis path on the floor, the
 facing direction, trunk and head angles, a wrist target per arm (relative to the shoulder,
 in the chest frame: x = person's left, -y = forward, z = up) or a world-frame contact point,
-finger curls per hand and 52 expression weights. :func:`pose_controls` turns them into
+finger curls per hand, 52 expression weights and the eye-in-head gaze (faces:
+:mod:`appliance.sim.face_motion`). :func:`pose_controls` turns them into
 anny local-ref bone rotations (see :mod:`appliance.bodymodels.anny_model`): procedural gait
 for the legs (phase driven by the pelvis speed, so feet step while the pelvis moves),
 analytic two-bone IK for the arms, finger flexion about each finger bone's hinge axis,
@@ -24,6 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+
+from appliance.sim.face_motion import EYE_BONES, eye_rotations
 
 # ----------------------------------------------------------------------------- rotations
 
@@ -151,6 +154,10 @@ class Controls:
     finger_curl: np.ndarray = None
     #: (T, 52) expression weights in [0, 1].
     expression: np.ndarray = None
+    #: (T,) bool: frames the person speaks in (syllables: :mod:`appliance.sim.face_motion`).
+    talking: np.ndarray = None
+    #: (T, 2, 2) eye-in-head gaze, degrees, [left, right eye] x [yaw (own left +), pitch (up +)].
+    gaze: np.ndarray = None
     #: (T,) gait amplitude scale (0 = no stepping even if the pelvis moves).
     gait_scale: np.ndarray = None
 
@@ -174,6 +181,10 @@ class Controls:
             self.finger_curl = np.full((t, 2, 5), 0.25)
         if self.expression is None:
             self.expression = np.zeros((t, 52))
+        if self.talking is None:
+            self.talking = np.zeros(t, dtype=bool)
+        if self.gaze is None:
+            self.gaze = np.zeros((t, 2, 2))
         if self.gait_scale is None:
             self.gait_scale = np.ones(t)
 
@@ -446,35 +457,6 @@ def gesture_controls(ctrl: Controls, start: int, end: int, label: str, fps: floa
         ctrl.spine[sl, 1] = 3.0 * np.sin(2 * np.pi * 0.2 * t) * ramp
 
 
-def expression_track(rng: np.random.Generator, num_frames: int, fps: float, labels) -> np.ndarray:
-    """(T, 52) expression weights: blinks every 2-5 s, smiles, brow raises, talking jaw."""
-    e = np.zeros((num_frames, len(labels)))
-    idx = {n: i for i, n in enumerate(labels)}
-    t = 0.0
-    while True:
-        t += rng.uniform(2.0, 5.0)
-        f0 = int(t * fps)
-        if f0 >= num_frames:
-            break
-        for k in range(int(0.2 * fps)):
-            if f0 + k < num_frames:
-                w = np.sin(np.pi * k / (0.2 * fps))
-                e[f0 + k, idx["eyeBlinkLeft"]] = w
-                e[f0 + k, idx["eyeBlinkRight"]] = w
-    times = np.arange(num_frames) / fps
-    # slow random smile / brow / talk envelopes (sums of a few sines with random phases)
-    def env(freq):
-        ph = rng.uniform(0, 2 * np.pi, 3)
-        return np.clip(sum(np.sin(2 * np.pi * freq * (k + 1) * 0.7 * times + ph[k]) for k in range(3)) / 3 + 0.1, 0, 1)
-    smile = 0.7 * env(0.07)
-    e[:, idx["mouthSmileLeft"]] = smile
-    e[:, idx["mouthSmileRight"]] = smile
-    e[:, idx["browInnerUp"]] = 0.5 * env(0.11)
-    talk = env(0.05) > 0.35
-    e[:, idx["jawOpen"]] = talk * 0.25 * (0.5 + 0.5 * np.sin(2 * np.pi * 3.5 * times))
-    return e
-
-
 # ----------------------------------------------------------------------------- posing
 
 
@@ -548,6 +530,9 @@ def pose_controls(model, rest, controls: list[Controls], fps: float, sole_ids: n
         for b, share in (("neck01", 0.3), ("neck02", 0.3), ("head", 0.4)):
             R[:, p, bi[b]] = (rot_z(np.radians(nk[:, 2] * share)) @ rot_y(np.radians(nk[:, 1] * share))
                               @ rot_x(np.radians(nk[:, 0] * share)))
+        # eyes (gaze, see appliance.sim.face_motion)
+        for e_i, bone in enumerate(EYE_BONES):
+            R[:, p, bi[bone]] = eye_rotations(c.gaze[:, e_i])
         # fingers
         curl = np.clip(c.finger_curl, 0.0, 1.0)
         curls_all[:, p] = curl

@@ -144,13 +144,34 @@ def vertex_parts(model) -> np.ndarray:
     return parts
 
 
+@functools.lru_cache(maxsize=4)
+def iris_vertices(model) -> np.ndarray:
+    """Eyeball vertices within 17 degrees of the eye's forward axis (-y at rest) seen from
+    the eye centre: coloured dark, so the rendered eyes show where they look."""
+    from appliance.bodymodels.anny_model import DEFAULT_PHENOTYPE, dominant_bone
+
+    rest = model.rest(torch.tensor([DEFAULT_PHENOTYPE]))
+    v = rest.vertices[0].numpy().astype(np.float64)
+    dom = dominant_bone(model)
+    out = []
+    for side in "LR":
+        bone = model.bone_index[f"eye.{side}"]
+        ids = np.flatnonzero(dom == bone)
+        d = v[ids] - rest.bone_heads[0, bone].numpy()
+        cos = -d[:, 1] / np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+        out.append(ids[cos > np.cos(np.radians(17.0))])
+    return np.concatenate(out)
+
+
 def vertex_colors(model, people: list[Person]) -> np.ndarray:
-    """(P, V, 3) uint8 albedo per person and vertex."""
+    """(P, V, 3) uint8 albedo per person and vertex (eyes: white with a dark iris)."""
     parts = vertex_parts(model)
     out = np.zeros((len(people), len(parts), 3), dtype=np.uint8)
     eye = np.array([235, 235, 230], dtype=np.float64)
+    iris = iris_vertices(model)
     for p, person in enumerate(people):
         table = np.stack([person.skin_rgb, person.upper_rgb, person.lower_rgb, person.hair_rgb,
                           person.shoe_rgb, eye])
         out[p] = np.clip(table[parts], 0, 255).astype(np.uint8)
+        out[p, iris] = (60, 42, 30)
     return out

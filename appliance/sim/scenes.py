@@ -27,7 +27,12 @@ fps) -> the same arrays, byte for byte.
   root head, near the pelvis), ``root_yaw`` () facing direction radians (from +x towards
   +y), ``finger_curl`` (2, 5) in [0, 1] (thumb..pinky), ``expression`` (52) weights in
   [0, 1] (names ``seq.expression_labels``, ARKit blendshapes), ``joint_angles`` (22) degrees
-  (names :data:`appliance.sim.motion.ANGLE_NAMES`), ``gait_speed`` () m/s.
+  (names :data:`appliance.sim.motion.ANGLE_NAMES`), ``gait_speed`` () m/s; the face
+  (:mod:`appliance.sim.face_motion`): ``jaw_rotvec`` (3) radians, the jaw rotation equivalent
+  to the jaw blendshapes (anny has no jaw bone), ``eye_rotvec`` (2, 3) radians, local-ref
+  rotation vectors of the bones ``eye.L``, ``eye.R`` (also in ``bone_rotvec``), ``gaze``
+  (2, 2) eye-in-head [yaw (own left +), pitch (up +)] degrees per eye [left, right],
+  ``talking`` () bool (the person speaks: jaw and mouth visemes move).
 - ``contact`` (T,) bool: frames where two people's hands are meant to touch (duo scenes).
 """
 
@@ -42,6 +47,7 @@ import numpy as np
 import torch
 
 from appliance.errors import ConfigError
+from appliance.sim import face_motion as F
 from appliance.sim import motion as M
 from appliance.sim.people import Person, make_people, vertex_colors, vertex_parts
 
@@ -190,7 +196,7 @@ def _walk_scene(rng, T, fps, people, heads, bi, labels, walk_prob, clearance, st
     ctrls = []
     for p, person in enumerate(people):
         c = M.Controls(T, plan.position[:, p].copy(), plan.yaw[:, p].copy())
-        c.expression = M.expression_track(rng, T, fps, labels)
+        c.expression, c.talking = F.expression_track(rng, T, fps, labels)
         l_arm = _arm_length(None, heads[p], bi)
         for (s, e, label, _yaw) in plan.activity[p]:
             if label != "walk" and e - s > 2:
@@ -214,7 +220,7 @@ def _duo_scene(rng, T, fps, people, heads, bi, labels):
     """Two people within arm's length: handshake, high five, pass an object, shoulder to shoulder."""
     ctrls = [M.Controls(T, np.zeros((T, 2)), np.zeros(T)) for _ in range(2)]
     for c in ctrls:
-        c.expression = M.expression_track(rng, T, fps, labels)
+        c.expression, c.talking = F.expression_track(rng, T, fps, labels)
     contact = np.zeros(T, dtype=bool)
     H = np.array([pp.height_m for pp in people])
     half_w = np.array([abs(heads[p][bi["upperarm01.L"], 0]) + 0.075 for p in range(2)])
@@ -388,7 +394,7 @@ def _studio_scene(rng, T, fps, people, heads, bi, labels):
     ctrls = []
     for p in range(2):
         c = M.Controls(T, pos[:, p].copy(), yaw[:, p].copy())
-        c.expression = M.expression_track(rng, T, fps, labels)
+        c.expression, c.talking = F.expression_track(rng, T, fps, labels)
         c.palm_world = hand_world[:, p]
         c.palm_normal = normal_world[:, p]
         c.palm_dir = dir_world[:, p]
@@ -460,6 +466,8 @@ def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
     else:  # studio
         ctrls, contact = _studio_scene(rng, T, fps, people, heads, bi, labels)
 
+    for p, c in enumerate(ctrls):  # speech and gaze: each person's own generator
+        F.animate_face(c, _rng(f"{name}/face/{p}", seed), fps, labels)
     posed = M.pose_controls(model, rest, ctrls, fps, _sole_ids(model))
 
     # landmarks: skin only the points they read, with expressions
@@ -495,6 +503,10 @@ def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
         "expression": expr,
         "joint_angles": posed.joint_angles,
         "gait_speed": speed.astype(np.float32),
+        "jaw_rotvec": F.jaw_rotvec(model, rest, expr),
+        "eye_rotvec": rotvec[:, :, [bi[b] for b in F.EYE_BONES]].copy(),
+        "gaze": np.stack([c.gaze for c in ctrls], 1).astype(np.float32),
+        "talking": np.stack([c.talking for c in ctrls], 1),
     }
     return SceneSequence(
         name=name, seed=int(seed), fps=float(fps), num_frames=T, num_people=P,
