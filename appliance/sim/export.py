@@ -55,7 +55,9 @@ from appliance.sim.config import SimConfig
 from appliance.sim.detections import FrameDetections, FrameSimulator
 from appliance.skeletons import body25 as B
 
-FORMAT_VERSION = 1
+#: Bumped when what a dataset holds changes (2: faces that move, face ground truth), so
+#: `appliance demo` regenerates an older studio dataset instead of reusing it.
+FORMAT_VERSION = 2
 #: File extension of written frames.
 IMAGE_EXT = "jpg"
 
