@@ -77,7 +77,7 @@ from appliance.bus import keys
 from appliance.capture.frame import Frame
 from appliance.capture.opencv_source import CaptureError
 from appliance.capture.sources import make_source
-from appliance.capture.transport import jpeg_encode
+from appliance.capture.transport import frame_message_parts, jpeg_encode
 from appliance.capture.trigger import TriggerClock
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
@@ -174,12 +174,16 @@ class Grabber(Service):
         if self.transport == "jpeg":
             image, encoding = jpeg_encode(image, encoding, self.jpeg_quality), "jpeg"
         body = {"camera": self.camera, "seq": int(seq), "t_trigger_ns": int(t_trigger_ns),
-                "t_host_ns": int(t_host_ns), "encoding": encoding, "image": image}
+                "t_host_ns": int(t_host_ns), "encoding": encoding}
         if frame.t_device_ns:
             body["t_device_ns"] = int(frame.t_device_ns)
         if frame.frame_id >= 0:
             body["frame_id"] = int(frame.frame_id)
-        self.pub.put(body)
+        body["image"] = image
+        if image.nbytes >= 1 << 16:
+            self.pub.put_parts(frame_message_parts(body))     # the image copied once, into SHM
+        else:
+            self.pub.put(body)
         self._published += 1
         self._delay = self.reopen_s      # delivering again: the next failure retries quickly
 

@@ -5,7 +5,8 @@ trigger: trigger k fires at ``k * period`` ns of the host clock (``time.time_ns`
 sleeps until the next trigger and returns its frame with ``frame_id = k`` (the trigger count
 a trigger box would give) and ``t_device_ns = k * period``. Images are precomputed test
 patterns (``mono8``, ``rgb8`` or ``bayer_rggb8``, ``width`` x ``height``) with the trigger
-count written into the first 8 bytes, so producing one costs nothing but a copy. A reader that
+count written into the first 8 bytes of one of four ring buffers (as a driver's stream
+buffers: a frame stays valid until three more were read), so producing one costs nothing. A reader that
 falls behind skips triggers (its next frame is the current trigger), as a real camera drops
 frames when its buffers are full.
 """
@@ -70,7 +71,7 @@ class FakeCameraSource:
         if wait > 0:
             time.sleep(wait / 1e9)
         self._last = k
-        img = self._images[k % len(self._images)].copy()
+        img = self._images[k % len(self._images)]     # a ring of buffers, as a camera driver's
         img.reshape(-1)[:8] = np.frombuffer(int(k).to_bytes(8, "little"), np.uint8)
         self.frames_read += 1
         return Frame(img, self.encoding, int(k * self.period_ns), int(k))

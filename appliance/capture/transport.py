@@ -33,3 +33,28 @@ def jpeg_encode(image: np.ndarray, encoding: str, quality: int = 90) -> np.ndarr
     if not ok:
         raise ValueError(f"JPEG encoding failed for a {image.shape} {encoding} image")
     return buf.reshape(-1)
+
+
+def frame_message_parts(body: dict) -> tuple[bytes, memoryview]:
+    """A ``camera_frame`` message as (header bytes, image bytes) whose concatenation is exactly
+    ``appliance.bus.codec.encode("camera_frame", body)``, without copying the image: the image
+    is packed last (the body's last field, its data the array header's last element), so the
+    message is the envelope packed with an empty placeholder whose msgpack bin header is then
+    given the image's length. For images of at least 64 KiB (bin32); smaller ones: use encode.
+    """
+    import msgpack
+
+    from appliance.bus.codec import ND_KEY
+    from appliance.bus.schemas import get
+
+    mt = get("camera_frame")
+    mt.validate(body)
+    img = np.ascontiguousarray(body["image"])
+    if img.nbytes < 1 << 16:
+        raise ValueError("frame_message_parts is for images of at least 64 KiB")
+    rest = {k: v for k, v in body.items() if k != "image"}
+    rest["image"] = {ND_KEY: [img.dtype.str, list(img.shape), b""]}
+    head = msgpack.packb({"type": mt.name, "v": mt.version, "body": rest}, use_bin_type=True)
+    assert head[-2:] == b"\xc4\x00", "the empty placeholder must be the message's last bytes"
+    head = head[:-2] + b"\xc6" + img.nbytes.to_bytes(4, "big")
+    return head, memoryview(img).cast("B")

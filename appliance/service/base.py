@@ -94,20 +94,36 @@ class Publisher:
     def put(self, body: dict) -> None:
         self.put_bytes(encode(self.type_name, body))
 
-    def put_bytes(self, data: bytes) -> None:
+    def put_parts(self, parts) -> None:
+        """Publish an encoded message given as consecutive byte chunks (e.g. a header and an
+        image buffer): copied once, straight into the shared-memory buffer when it goes there."""
+        n = sum(len(p) for p in parts)
+        if self._shm is not None and n >= SHM_MIN_BYTES:
+            self.put_bytes(parts, n)
+        else:
+            self.put_bytes(b"".join(parts))
+
+    def put_bytes(self, data, _n: int | None = None) -> None:
         """Publish an already encoded message."""
         sent = False
-        if self._shm is not None and len(data) >= SHM_MIN_BYTES:
+        n = len(data) if _n is None else _n
+        if self._shm is not None and n >= SHM_MIN_BYTES:
             try:
-                buf = self._shm.alloc(len(data))
-                buf[0 : len(data)] = data
+                buf = self._shm.alloc(n)
+                if _n is None:
+                    buf[0:n] = data
+                else:
+                    at = 0
+                    for part in data:
+                        buf[at : at + len(part)] = part
+                        at += len(part)
                 self._pub.put(buf)
                 self.shm_puts += 1
                 sent = True
             except Exception:  # noqa: BLE001 - pool exhausted / no SHM: TCP fallback
                 sent = False
         if not sent:
-            self._pub.put(data)
+            self._pub.put(data if _n is None else b"".join(data))
             self.tcp_puts += 1
         if self._on_put is not None:
             self._on_put()

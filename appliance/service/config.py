@@ -8,6 +8,8 @@ Layout::
     module = "association"      # services/<module>.py (default: <name>)
     ...                         # the service's own settings (documented in its module)
     [association]               # library settings shared by services (others may add tables)
+    [[rig.cameras]]             # the rig's camera table: one grabber service per row
+                                # (appliance.capture.rig)
 
 Relative paths inside a config are resolved against the current directory (the repo root
 when run through make or the CLI), not the config file.
@@ -35,7 +37,9 @@ def load_config(path: str | Path) -> dict:
         raise ConfigError(f"{path}: invalid {'JSON' if path.suffix == '.json' else 'TOML'}: {exc}") from None
     if not isinstance(cfg.get("services", {}), dict):
         raise ConfigError(f"{path}: [services] must be a table of service tables")
-    return cfg
+    from appliance.capture.rig import expand_rig_cameras
+
+    return expand_rig_cameras(cfg, path)   # [[rig.cameras]] rows -> one grabber service each
 
 
 def service_section(cfg: dict, name: str, path: str | Path = "config") -> dict:
