@@ -10,6 +10,10 @@ Zenoh shared memory to consumers on this host when ``[bus] shm = true``).
 
 Trigger ``seq`` (all grabbers of a rig give one exposure the same ``seq``):
 
+- ``trigger_box = true``: the trigger box's pulse number (services/trigger_box.py publishes the
+  box's last pulse and its host time; a frame gets the pulse nearest its arrival minus
+  ``latency_ms``), also sent as ``trigger_count``; frames before the box is heard are dropped
+  (counted);
 - ``source = "aravis"`` with ``trigger = "software"``: the grabber fires the camera on the host
   clock's trigger grid of period ``1/fps`` (trigger k at ``k * period`` ns): ``seq = k``;
 - ``source = "fake"``: the synthetic camera's trigger count (it runs on that same grid);
@@ -23,10 +27,12 @@ and ``last_error`` in the heartbeat, a log line), closed, and reopened after ``r
 doubling up to ``reopen_max_s`` until it delivers again; the service keeps running (downstream,
 the frame-set synchronizer gives its sets up as partial meanwhile). Skipped triggers count as
 ``dropped``. The heartbeat also carries ``capture``: {camera, source, open, frames, reconnects,
-skipped, incomplete} (incomplete: frames the camera delivered broken, lost packets).
+skipped, incomplete, untagged} (incomplete: frames the camera delivered broken, lost
+packets; untagged: frames dropped before the trigger box was heard).
 
 Inputs:
     mocap/<rig>/service/*/heartbeat   only while waiting for ``wait_for`` services
+    mocap/<rig>/trigger               trigger (with ``trigger_box = true``)
 Outputs:
     mocap/<rig>/cam/<camera>/frame    camera_frame
     mocap/<rig>/control/eos           end_of_stream after the last frame (replay mode)
@@ -53,6 +59,7 @@ Settings ([services.<name>], module = "grabber"):
     trigger = "free_run"    aravis: "free_run", "line" (hardware trigger on trigger_line) or
                             "software" (fired by this grabber on the host clock grid)
     trigger_line = "Line0"  aravis: trigger input line
+    trigger_box = false     tag frames with the trigger box's pulse count (see above)
     buffers = 8             aravis: stream buffers queued
     packet_size = 0         aravis, GigE: stream packet size in bytes (0: the camera's)
     lost_after_s = 2.0      aravis: no frame for this long = the camera is gone (reopen)
@@ -79,6 +86,7 @@ from appliance.capture.opencv_source import CaptureError
 from appliance.capture.sources import make_source
 from appliance.capture.transport import frame_message_parts, jpeg_encode
 from appliance.capture.trigger import TriggerClock
+from appliance.capture.trigger_box import seq_from_box
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 
@@ -97,6 +105,12 @@ class Grabber(Service):
         self.fps = s.get("fps", 0.0, float)
         self.trigger = s.get("trigger", "free_run", str)
         self.latency_ns = int(s.get("latency_ms", 0.0, float) * 1e6)
+        self.use_box = s.get("trigger_box", False, bool)
+        if self.use_box and (self.kind == "video" or self.trigger == "software"):
+            raise ConfigError(f"[services.{self.section}] trigger_box = true needs a camera on the box's "
+                              f"trigger line (not a {'video file' if self.kind == 'video' else 'software trigger'})")
+        self._box = None
+        self.untagged = 0
         self.reopen_s = s.get("reopen_s", 0.5, float)
         self.reopen_max_s = max(self.reopen_s, s.get("reopen_max_s", 10.0, float))
         self.loop = s.get("loop", True, bool)
@@ -124,6 +138,11 @@ class Grabber(Service):
         self.pub = self.publisher(keys.camera_frame(self.rig, self.camera), "camera_frame", use_shm=True)
         self.pub_eos = self.publisher(keys.end_of_stream(self.rig), "end_of_stream", control=True)
         self.subscribe_wait_for()
+        if self.use_box:
+            self.subscribe(keys.trigger(self.rig), "trigger", self._on_trigger, counted=False)
+
+    def _on_trigger(self, body, key):
+        self._box = body
 
     # -- camera life cycle ---------------------------------------------------------------
     def _fail(self, exc: Exception) -> None:
@@ -165,7 +184,7 @@ class Grabber(Service):
         return Frame(out, "rgb8")          # OpenCV sources give RGB arrays
 
     # -- publishing ----------------------------------------------------------------------
-    def _put(self, frame: Frame, seq: int, t_trigger_ns: int, t_host_ns: int) -> None:
+    def _put(self, frame: Frame, seq: int, t_trigger_ns: int, t_host_ns: int, trigger_count: int | None = None) -> None:
         if self._last_seq is not None and seq > self._last_seq + 1 and self.mode == "live":
             self.skipped += seq - self._last_seq - 1
             self.dropped += seq - self._last_seq - 1
@@ -179,6 +198,8 @@ class Grabber(Service):
             body["t_device_ns"] = int(frame.t_device_ns)
         if frame.frame_id >= 0:
             body["frame_id"] = int(frame.frame_id)
+        if trigger_count is not None:
+            body["trigger_count"] = int(trigger_count)
         body["image"] = image
         if image.nbytes >= 1 << 16:
             self.pub.put_parts(frame_message_parts(body))     # the image copied once, into SHM
@@ -204,11 +225,20 @@ class Grabber(Service):
         if frame is None:
             return False
         t_host = time.time_ns()
-        if self.kind == "fake":
+        count = None
+        if self.use_box:
+            if self._box is None:
+                self.untagged += 1
+                self.dropped += 1
+                return True
+            b = self._box
+            count = seq_from_box(b["count"], b["t_pulse_ns"], b["period_ns"], t_host, self.latency_ns)
+            seq, t_trigger = count, b["t_pulse_ns"] + (count - b["count"]) * b["period_ns"]
+        elif self.kind == "fake":
             seq, t_trigger = frame.frame_id, frame.t_device_ns
         else:
             seq, t_trigger = self._clock.stamp(t_host)
-        self._put(frame, seq, t_trigger, t_host)
+        self._put(frame, seq, t_trigger, t_host, count)
         return True
 
     def _tick_replay(self) -> bool:
@@ -266,7 +296,8 @@ class Grabber(Service):
         body = super().heartbeat_body()
         body["capture"] = {"camera": self.camera, "source": self.source.uri, "open": bool(self.source.is_open),
                            "frames": self._published, "reconnects": self.reconnects, "skipped": self.skipped,
-                           "incomplete": int(getattr(self.source, "incomplete", 0))}
+                           "incomplete": int(getattr(self.source, "incomplete", 0)),
+                           "untagged": self.untagged}
         return body
 
     def teardown(self):

@@ -106,3 +106,13 @@ def test_bench_capture_runs_end_to_end():
     assert {"cameras", "fps", "sets_complete", "sets_partial", "sets_dropped", "latency_ms_p99"} <= set(fig)
     assert fig["cameras"] == 2 and fig["sets_complete"] > 0 and fig["fps"] > 0
     assert fig["frames_rejected"] == 0 and fig["latency_ms_p99"] > 0
+
+
+def test_bench_capture_with_the_trigger_box_tags_every_camera():
+    out = subprocess.run([sys.executable, "-m", "appliance.cli", "bench", "capture", "--cameras", "2",
+                          "--size", "320x240", "--seconds", "1.5", "--warmup", "2", "--trigger-box", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    fig = json.loads(out.stdout.strip().splitlines()[-1])
+    assert fig["cameras_box_tagged"] == 2 and fig["sets_complete"] > 0
+    assert fig["sets_complete"] >= 3 * (fig["sets_partial"] + fig["sets_dropped"])

@@ -14,6 +14,7 @@ Layout (``<rig>`` and ``<camera>``/``<name>`` are single key chunks, no ``/`` or
     mocap/<rig>/service/<name>/heartbeat    heartbeat       per service, about once a second
     mocap/<rig>/control/eos                 end_of_stream   a finite stream (replay) has ended
     mocap/<rig>/control/<what>              (other control messages)
+    mocap/<rig>/trigger                     trigger         the trigger box's last pulse
 
 The right-hand column is the message type (appliance.bus.schemas) carried on the key.
 """
@@ -93,6 +94,10 @@ def control(rig: str, what: str) -> str:
 
 def end_of_stream(rig: str) -> str:
     return control(rig, "eos")
+
+
+def trigger(rig: str) -> str:
+    return f"{_root(rig)}/trigger"
 
 
 #: symbolic stream names used in config files (``inputs``/``outputs``) -> key function

@@ -55,6 +55,8 @@ Message types, version 1 (fields; ``?`` = optional):
   interval), ``last_error`` str ("" if none).
 - ``end_of_stream``: ``source`` service name, ``stream`` key it ends, ``frames`` int (messages
   published on it).
+- ``trigger``: ``count`` int (the trigger box's last pulse number), ``t_pulse_ns`` int (its
+  time, host clock), ``period_ns`` int, ``running`` bool.
 """
 
 from __future__ import annotations
@@ -530,5 +532,21 @@ register(
         1,
         Struct({"source": Str(), "stream": Str(), "frames": Int()}),
         "a finite stream has ended after `frames` messages",
+    )
+)
+
+register(
+    MessageType(
+        "trigger",
+        1,
+        Struct(
+            {
+                "count": Int(),
+                "t_pulse_ns": Int(),
+                "period_ns": Int(),
+                "running": Bool(),
+            }
+        ),
+        "the trigger box's last pulse: its number and host-clock time (services/trigger_box.py)",
     )
 )

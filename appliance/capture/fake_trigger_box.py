@@ -8,6 +8,9 @@ vendor requests and the string descriptors pyusb reads for the serial number. It
 Faults to inject: ``stall`` (requests answered with a STALL), ``timeout`` (requests that time
 out), ``replies`` (request -> raw reply bytes replacing the real one: short, corrupt),
 ``unplugged`` (every transfer fails with ENODEV), :meth:`skip_pulses` (the count jumps).
+``align = True`` puts the pulses on the multiples of the period of ``clock_us`` (with the host's
+``time.time_ns() // 1000`` as clock: the trigger grid appliance.capture.fake_source's cameras
+expose on, so an emulated rig behaves like a wired one).
 """
 
 from __future__ import annotations
@@ -33,10 +36,11 @@ class _DeviceDescriptor:
 
 
 class FakeTriggerBoxBackend(usb.backend.IBackend):
-    def __init__(self, serial: str = "TB0001", clock_us=None):
+    def __init__(self, serial: str = "TB0001", clock_us=None, align: bool = False):
         super().__init__()
         self.serial = serial
         self.clock_us = clock_us or (lambda: time.monotonic_ns() // 1000)
+        self.align = bool(align)
         self.rate_mhz, self.pulse_us = 30_000, 1000
         self.running = False
         self._t_first_us = 0          # time of pulse 1 since START
@@ -95,6 +99,8 @@ class FakeTriggerBoxBackend(usb.backend.IBackend):
                 self._freeze(now)
             self.running = True
             self._t_first_us = now + 1000
+            if self.align:   # pulses on the multiples of the period (the fake cameras' grid)
+                self._t_first_us = int(-(-self._t_first_us // self.period_us) * self.period_us)
             return b""
         if req == tb.STOP:
             self._freeze(now)

@@ -13,7 +13,9 @@ Figures (one JSON object with ``--json``): ``cameras``, ``fps`` (complete sets p
 (triggers no camera delivered), ``frames_late``, ``latency_ms_p50`` / ``latency_ms_p99`` /
 ``latency_ms_max`` (grab to complete set: from the earliest ``t_host_ns`` of a set's frames,
 when its grabber had the frame, to the set's completion in this process, host clock),
-``grabber_skipped`` (triggers the grabbers missed, from their heartbeats), ``size``,
+``grabber_skipped`` (triggers the grabbers missed, from their heartbeats),
+``cameras_box_tagged`` (cameras whose frames carry the trigger box's count, ``--trigger-box``:
+an emulated box, services/trigger_box.py ``fake = true``, gives the pulse numbers), ``size``,
 ``format``, ``transport``, ``seconds``.
 """
 
@@ -42,6 +44,8 @@ def register(sub, groups) -> None:
     p.add_argument("--warmup", type=float, default=3.0, help="seconds before measuring (default 3)")
     p.add_argument("--deadline-ms", type=float, default=100.0, help="synchronizer deadline, ms (default 100)")
     p.add_argument("--transport", choices=("raw", "jpeg"), default="raw", help="raw (shared memory) or jpeg")
+    p.add_argument("--trigger-box", action="store_true",
+                   help="tag frames with an emulated USB trigger box's count (services/trigger_box.py, fake = true)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -56,9 +60,10 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def bench_config(cameras: int, width: int, height: int, fmt: str, fps: float, transport: str, port: int) -> dict:
-    """The benchmark's appliance config: a rig table of fake cameras, nothing else."""
-    return {
+def bench_config(cameras: int, width: int, height: int, fmt: str, fps: float, transport: str, port: int,
+                 trigger_box: bool = False) -> dict:
+    """The benchmark's appliance config: a rig table of fake cameras (and an emulated trigger box)."""
+    cfg = {
         "mode": "live",
         "bus": {"rig": "bench", "endpoint": f"tcp/127.0.0.1:{port}", "shm": True},
         "supervisor": {"status": False},
@@ -67,6 +72,10 @@ def bench_config(cameras: int, width: int, height: int, fmt: str, fps: float, tr
                 "cameras": [{"id": f"c{i}"} for i in range(cameras)]},
         "services": {},
     }
+    if trigger_box:
+        cfg["services"]["trigger_box"] = {"module": "trigger_box", "fake": True, "rate_hz": fps}
+        cfg["rig"]["grabber"]["trigger_box"] = True
+    return cfg
 
 
 def run(args) -> int:
@@ -80,7 +89,7 @@ def run(args) -> int:
     if args.cameras < 1 or args.seconds <= 0 or args.fps <= 0:
         raise ConfigError("--cameras >= 1, --seconds > 0 and --fps > 0 required")
     w, h = _size(args.size)
-    cfg = bench_config(args.cameras, w, h, args.format, args.fps, args.transport, free_local_port())
+    cfg = bench_config(args.cameras, w, h, args.format, args.fps, args.transport, free_local_port(), args.trigger_box)
     names = [f"c{i}" for i in range(args.cameras)]
     with tempfile.TemporaryDirectory(prefix="bench_capture_") as tmp:
         path = Path(tmp) / "bench_capture.json"
@@ -126,9 +135,10 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode) -> dict:
     latencies: list[float] = []
     complete = 0
     bad = 0
+    tagged_by: dict[str, bool] = {}
     while True:
         now = time.monotonic()
-        if t_measure is None and now - t_start >= args.warmup and len(heartbeats) >= len(names):
+        if t_measure is None and now - t_start >= args.warmup and len(heartbeats) >= len(names) + args.trigger_box:
             t_measure, t_end = now, now + args.seconds
             base = sync.stats.as_dict()
             skipped0 = {n: hb.get("capture", {}).get("skipped", 0) for n, hb in heartbeats.items()}
@@ -149,6 +159,7 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode) -> dict:
                 bad += 1
                 continue
             sets += sync.add(body["camera"], body["t_host_ns"], body["seq"], body["t_trigger_ns"])
+            tagged_by[body["camera"]] = "trigger_count" in body
         sets += sync.poll()
         t_now = time.time_ns()
         if t_measure is None:
@@ -160,6 +171,7 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode) -> dict:
     stats = sync.stats.as_dict()
     d = {k: stats[k] - base[k] for k in ("complete", "partial", "dropped", "gaps", "late")}
     skipped = sum(hb.get("capture", {}).get("skipped", 0) - skipped0.get(n, 0) for n, hb in heartbeats.items())
+    tagged = sum(1 for c in tagged_by.values() if c)
     lat = np.asarray(latencies) if latencies else np.zeros(1)
     return {
         "cameras": len(names),
@@ -174,5 +186,6 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode) -> dict:
         "latency_ms_p99": float(np.percentile(lat, 99)),
         "latency_ms_max": float(lat.max()),
         "grabber_skipped": int(skipped),
+        "cameras_box_tagged": tagged,
         "seconds": args.seconds,
     }
