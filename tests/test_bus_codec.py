@@ -137,6 +137,7 @@ SAMPLES = {
         "last_error": "",
     },
     "end_of_stream": {"source": "replay_source", "stream": "mocap/x/detections/body", "frames": 301},
+    "trigger": {"count": 1234, "t_pulse_ns": 1_700_000_000_000_000_000, "period_ns": 33_333_333, "running": True},
 }
 
 
