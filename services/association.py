@@ -38,7 +38,7 @@ from appliance.bus.convert import cameras_from_body, detections_from_body, skele
 from appliance.bus.schemas import MessageError
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
-from appliance.service.config import load_config
+from appliance.service.config import Setting, load_config
 
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,6 +46,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 class AssociationService(Service):
     """Run 4D association on multi-view BODY25 detections; publish tracked 3D skeletons."""
+
+    SETTINGS = (
+        Setting("associator", "appliance.association", 'module providing Associator and AssociationConfig '
+                '("module:Class" picks another class of the module)'),
+        Setting("association_config", "", "optional TOML file whose [association] table (or whole content) "
+                "configures the Associator"),
+        Setting("publish_assignment", True, "add Associator.last_assignment (person id of every 2D candidate) "
+                "to the skeletons message"),
+    )
 
     def configure(self, s):
         spec = s.get("associator", "appliance.association", str)

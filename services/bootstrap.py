@@ -25,14 +25,14 @@ Outputs:
                                       (px) and xi of each view
     mocap/<rig>/control/eos           end_of_stream (stream = hands key, faces key)
 Settings ([services.bootstrap]):
-    iou_threshold = 0.5               NMS IoU above which a box is the same hand (the paper's 0.5)
-    min_score = 0.0                   zeta + xi below which a RoI keeps no box
-    face_radius_m = 0.15              sphere radius (metres) of the face RoIs around the head
-    face_min_score = 0.0              xi below which a person takes no face (0: any xi > 0)
-    buffer_frames = 64                live mode: frames of skeletons / body detections kept while
-                                      their hands and faces are awaited, and of hands / faces
-                                      waiting for their skeletons (older ones are dropped and
-                                      counted); replay mode keeps every frame until it is done
+    iou_threshold = 0.5   NMS IoU above which a box is the same hand (the paper's 0.5) [0.0..1.0]
+    min_score = 0.0       zeta + xi below which a RoI keeps no box [>= 0.0]
+    face_radius_m = 0.15  sphere radius (metres) of the face RoIs around the head [0.001..2.0]
+    face_min_score = 0.0  xi below which a person takes no face (0: any xi > 0) [>= 0.0]
+    buffer_frames = 64    live mode: frames of skeletons / body detections kept while their hands
+                          and faces are awaited, and of hands / faces waiting for their skeletons
+                          (older ones are dropped and counted); replay mode keeps every frame until
+                          it is done [1..100000]
 A hand or face message whose frame has no skeletons (yet) waits for them; one whose cameras do
 not match the calibration is rejected (counted). A frame's skeletons and body detections are
 released once its hands and faces have been associated.
@@ -55,10 +55,21 @@ from appliance.bus.convert import (
 )
 from appliance.bus.schemas import MessageError
 from appliance.service.base import Service, main
+from appliance.service.config import Setting
 
 
 class BootstrapService(Service):
     """Hand (double-check NMS) and face association of the detections of tracked skeletons."""
+
+    SETTINGS = (
+        Setting("iou_threshold", 0.5, "NMS IoU above which a box is the same hand (the paper's 0.5)", min=0.0, max=1.0),
+        Setting("min_score", 0.0, "zeta + xi below which a RoI keeps no box", min=0.0),
+        Setting("face_radius_m", 0.15, "sphere radius (metres) of the face RoIs around the head", min=0.001, max=2.0),
+        Setting("face_min_score", 0.0, "xi below which a person takes no face (0: any xi > 0)", min=0.0),
+        Setting("buffer_frames", 64, "live mode: frames of skeletons / body detections kept while their hands "
+                "and faces are awaited, and of hands / faces waiting for their skeletons (older ones are "
+                "dropped and counted); replay mode keeps every frame until it is done", min=1, max=100000),
+    )
 
     def configure(self, s):
         self.iou_threshold = s.get("iou_threshold", 0.5, float)

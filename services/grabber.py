@@ -38,39 +38,43 @@ Outputs:
     mocap/<rig>/control/eos           end_of_stream after the last frame (replay mode)
 Settings ([services.<name>], module = "grabber"):
     camera = ""             camera name, as in the rig's calibration (required)
-    source = ""             "v4l2", "aravis", "video", "fake"; or (older configs) a /dev/videoN,
-                            N or video file path, meaning v4l2 or video (required)
+    source = ""             "v4l2", "aravis", "video", "fake"; or (older configs) a /dev/videoN, N
+                            or video file path, meaning v4l2 or video (required)
     address = ""            v4l2: /dev/videoN or N; video: file path; aravis: camera IP (GigE)
-    serial = ""             aravis: USB3 Vision camera serial (no address), or the serial the
-                            GigE camera at ``address`` must have
-    interface_address = ""  aravis: this host's address on the camera network ("": 127.0.0.1
-                            for a loopback camera, else any)
-    pixel_format = ""       aravis: Mono8 / RGB8 / BayerRG8 / BayerBG8 / BayerGB8 / BayerGR8
-                            ("": Mono8); fake: mono8 / rgb8 / bayer_rggb8 ("": mono8);
-                            v4l2: a fourcc, e.g. "MJPG" ("": the device's default)
+    serial = ""             aravis: USB3 Vision camera serial (no address), or the serial the GigE
+                            camera at ``address`` must have
+    interface_address = ""  aravis: this host's address on the camera network ("": 127.0.0.1 for a
+                            loopback camera, else any)
+    pixel_format = ""       aravis: Mono8 / RGB8 / BayerRG8 / BayerBG8 / BayerGB8 / BayerGR8 ("":
+                            Mono8); fake: mono8 / rgb8 / bayer_rggb8 ("": mono8); v4l2: a fourcc,
+                            e.g. "MJPG" ("": the device's default)
     fourcc = ""             v4l2: same as pixel_format (older configs)
-    width = 0, height = 0   capture size / ROI size (0: the device's default / full sensor;
-                            fake: 640 x 480)
-    offset_x = 0, offset_y = 0   aravis: ROI offset (sensor pixels)
-    exposure_us = 0.0       aravis: exposure time, microseconds (0: leave as is)
+    width = 0               capture / ROI width (0: the device's default / full sensor; fake: 640)
+                            [0..65536]
+    height = 0              capture / ROI height (0: the device's default / full sensor; fake: 480)
+                            [0..65536]
+    offset_x = 0            aravis: ROI offset (sensor pixels) [>= 0]
+    offset_y = 0            aravis: ROI offset (sensor pixels) [>= 0]
+    exposure_us = 0.0       aravis: exposure time, microseconds (0: leave as is) [>= 0.0]
     gain_db = -1.0          aravis: gain, dB (< 0: leave as is)
-    fps = 0.0               trigger rate (Hz); camera: requested frame rate; file: playback
-                            rate (0: the file's rate, else 30)
+    fps = 0.0               trigger rate (Hz); camera: requested frame rate; file: playback rate (0:
+                            the file's rate, else 30) [0.0..10000.0]
     trigger = "free_run"    aravis: "free_run", "line" (hardware trigger on trigger_line) or
                             "software" (fired by this grabber on the host clock grid)
     trigger_line = "Line0"  aravis: trigger input line
     trigger_box = false     tag frames with the trigger box's pulse count (see above)
-    buffers = 8             aravis: stream buffers queued
-    packet_size = 0         aravis, GigE: stream packet size in bytes (0: the camera's)
-    lost_after_s = 2.0      aravis: no frame for this long = the camera is gone (reopen)
-    latency_ms = 0.0        exposure-to-host delay subtracted from the arrival time
-    reopen_s = 0.5          first retry delay for a camera that failed (doubles per failure)
-    reopen_max_s = 10.0     longest retry delay
+    buffers = 8             aravis: stream buffers queued [>= 1]
+    packet_size = 0         aravis, GigE: stream packet size in bytes (0: the camera's) [>= 0]
+    lost_after_s = 2.0      aravis: no frame for this long = the camera is gone (reopen) [>= 0.0]
+    latency_ms = 0.0        exposure-to-host delay subtracted from the arrival time [>= 0.0]
+    reopen_s = 0.5          first retry delay for a camera that failed (doubles per failure) [>=
+                            0.0]
+    reopen_max_s = 10.0     longest retry delay [>= 0.0]
     loop = true             live mode, file: start over at its end
     transport = "raw"       "raw": frames as captured; "jpeg": JPEG-compressed (remote hosts)
-    jpeg_quality = 90       JPEG quality 1-100
+    jpeg_quality = 90       JPEG quality 1-100 [1..100]
     wait_for = []           service sections whose "ready" heartbeat must be seen first
-    wait_timeout_s = 60.0   give up (exit code 1) if they are not all ready by then
+    wait_timeout_s = 60.0   give up (exit code 1) if they are not all ready by then [>= 0.0]
 """
 
 from __future__ import annotations
@@ -88,11 +92,56 @@ from appliance.capture.transport import frame_message_parts, jpeg_encode
 from appliance.capture.trigger import TriggerClock
 from appliance.capture.trigger_box import seq_from_box
 from appliance.errors import ConfigError
-from appliance.service.base import Service, main
+from appliance.service.base import Service, main, wait_for_settings
+from appliance.service.config import Setting
 
 
 class Grabber(Service):
     """Publish one camera's frames with trigger sequence numbers."""
+
+    SETTINGS = (
+        Setting("camera", "", "camera name, as in the rig's calibration (required)"),
+        Setting("source", "", '"v4l2", "aravis", "video", "fake"; or (older configs) a /dev/videoN, N or video '
+                "file path, meaning v4l2 or video (required)"),
+        Setting("address", "", "v4l2: /dev/videoN or N; video: file path; aravis: camera IP (GigE)"),
+        Setting("serial", "", "aravis: USB3 Vision camera serial (no address), or the serial the GigE camera at "
+                "``address`` must have"),
+        Setting("interface_address", "", 'aravis: this host\'s address on the camera network ("": 127.0.0.1 '
+                "for a loopback camera, else any)"),
+        Setting("pixel_format", "", 'aravis: Mono8 / RGB8 / BayerRG8 / BayerBG8 / BayerGB8 / BayerGR8 ("": '
+                'Mono8); fake: mono8 / rgb8 / bayer_rggb8 ("": mono8); v4l2: a fourcc, e.g. "MJPG" ("": the '
+                "device's default)"),
+        Setting("fourcc", "", "v4l2: same as pixel_format (older configs)"),
+        Setting("width", 0, "capture / ROI width (0: the device's default / full sensor; fake: 640)",
+                min=0, max=65536),
+        Setting("height", 0, "capture / ROI height (0: the device's default / full sensor; fake: 480)",
+                min=0, max=65536),
+        Setting("offset_x", 0, "aravis: ROI offset (sensor pixels)", min=0),
+        Setting("offset_y", 0, "aravis: ROI offset (sensor pixels)", min=0),
+        Setting("exposure_us", 0.0, "aravis: exposure time, microseconds (0: leave as is)", min=0.0),
+        Setting("gain_db", -1.0, "aravis: gain, dB (< 0: leave as is)"),
+        Setting("fps", 0.0, "trigger rate (Hz); camera: requested frame rate; file: playback rate (0: the "
+                "file's rate, else 30)", min=0.0, max=10000.0),
+        Setting("trigger", "free_run", 'aravis: "free_run", "line" (hardware trigger on trigger_line) or '
+                '"software" (fired by this grabber on the host clock grid)'),
+        Setting("trigger_line", "Line0", "aravis: trigger input line"),
+        Setting("trigger_box", False, "tag frames with the trigger box's pulse count (see above)"),
+        Setting("buffers", 8, "aravis: stream buffers queued", min=1),
+        Setting("packet_size", 0, "aravis, GigE: stream packet size in bytes (0: the camera's)", min=0),
+        Setting("lost_after_s", 2.0, "aravis: no frame for this long = the camera is gone (reopen)", min=0.0),
+        Setting("latency_ms", 0.0, "exposure-to-host delay subtracted from the arrival time", min=0.0),
+        Setting("reopen_s", 0.5, "first retry delay for a camera that failed (doubles per failure)", min=0.0),
+        Setting("reopen_max_s", 10.0, "longest retry delay", min=0.0),
+        Setting("loop", True, "live mode, file: start over at its end"),
+        Setting("transport", "raw", '"raw": frames as captured; "jpeg": JPEG-compressed (remote hosts)'),
+        Setting("jpeg_quality", 90, "JPEG quality 1-100", min=1, max=100),
+        *wait_for_settings(60.0),
+    )
+
+    @classmethod
+    def check_settings(cls, table, where):
+        if not table["camera"] or not table["source"]:
+            raise ConfigError(f"[{where}] camera and source are required")
 
     idle_wait_s = 0.001
 

@@ -13,11 +13,11 @@ Inputs:
     mocap/<rig>/control/eos           with eos_from = ["association"]: exit 0 at the end
 Outputs: the file only (and the heartbeat).
 Settings ([services.recorder]):
-    out = "out/skeletons.jsonl"       output file (folders are created)
-    flush_every = 30                  flush the file every N frames
-    stats_out = ""                    at exit write JSON figures here: frames, fps (first to last
-                                      frame received), end-to-end latency (ms, detections
-                                      timestamp -> written; same-host clock)
+    out = "out/skeletons.jsonl"  output file (folders are created)
+    flush_every = 30             flush the file every N frames [>= 1]
+    stats_out = ""               at exit write JSON figures here: frames, fps (first to last frame
+                                 received), end-to-end latency (ms, detections timestamp -> written;
+                                 same-host clock)
 """
 
 from __future__ import annotations
@@ -33,11 +33,19 @@ import numpy as np
 from appliance.bus import keys
 from appliance.bus.convert import skeletons_record
 from appliance.service.base import Service, main
+from appliance.service.config import Setting
 from appliance.skeletons import body25
 
 
 class Recorder(Service):
     """Write the skeleton stream to a JSON Lines file."""
+
+    SETTINGS = (
+        Setting("out", "out/skeletons.jsonl", "output file (folders are created)"),
+        Setting("flush_every", 30, "flush the file every N frames", min=1),
+        Setting("stats_out", "", "at exit write JSON figures here: frames, fps (first to last frame received), "
+                "end-to-end latency (ms, detections timestamp -> written; same-host clock)"),
+    )
 
     def configure(self, s):
         self.out_path = Path(s.get("out", "out/skeletons.jsonl", str))

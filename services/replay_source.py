@@ -13,13 +13,13 @@ Outputs:
     mocap/<rig>/detections/body       body_detections, one multi-view message per frame
     mocap/<rig>/control/eos           end_of_stream after the last frame (not when looping)
 Settings ([services.replay_source]):
-    dataset = ""            dataset folder (required)
-    max_frames = 0          publish at most this many frames (0: all)
-    fps = 30.0              live mode: frames per second (0: as fast as possible);
-                            replay mode always goes as fast as downstream takes them (lossless)
+    dataset = ""            dataset folder (a 4D Association layout) [required]
+    max_frames = 0          publish at most this many frames (0: all) [>= 0]
+    fps = 30.0              live mode: frames per second (0: as fast as possible); replay mode
+                            always goes as fast as downstream takes them (lossless) [0.0..10000.0]
     loop = true             live mode: start again after the last frame
     wait_for = []           service sections whose "ready" heartbeat must be seen first
-    wait_timeout_s = 120.0  give up (exit code 1) if they are not all ready by then
+    wait_timeout_s = 120.0  give up (exit code 1) if they are not all ready by then [>= 0.0]
 """
 
 from __future__ import annotations
@@ -32,11 +32,21 @@ from appliance.bus.codec import encode
 from appliance.bus.convert import body_detections_body, calibration_body
 from appliance.datasets.fourda import load_dataset
 from appliance.errors import ConfigError
-from appliance.service.base import Service, main
+from appliance.service.base import Service, main, wait_for_settings
+from appliance.service.config import Setting
 
 
 class ReplaySource(Service):
     """Publish a 4D Association dataset's calibration and per-frame multi-view detections."""
+
+    SETTINGS = (
+        Setting("dataset", "", "dataset folder (a 4D Association layout)", required=True),
+        Setting("max_frames", 0, "publish at most this many frames (0: all)", min=0),
+        Setting("fps", 30.0, "live mode: frames per second (0: as fast as possible); replay mode always goes "
+                "as fast as downstream takes them (lossless)", min=0.0, max=10000.0),
+        Setting("loop", True, "live mode: start again after the last frame"),
+        *wait_for_settings(120.0),
+    )
 
     idle_wait_s = 0.002
 

@@ -12,15 +12,18 @@ Inputs:
     mocap/<rig>/control/eos           with eos_from = [...]: flush and exit 0 at the end
 Outputs: an .rrd file or a viewer (and the heartbeat).
 Settings ([services.rerun_logger]):
-    rrd = ""                 write this .rrd file ("" = no file)
-    spawn = false            open a local viewer (needs a display) when rrd and connect are empty
-    connect = ""             stream to a running viewer, e.g. "rerun+http://127.0.0.1:9876/proxy"
-    log_detections = true    log the 2D detections (once skeletons carry the association's
-                             assignment, each frame's candidates are logged with its skeletons,
-                             coloured per person; frames without skeletons plainly)
-    log_parts = true         log the bootstrapping's hand and face boxes
-    max_pending_frames = 30  detection frames kept waiting for their skeletons
-    application_id = "mocap_appliance"
+    rrd = ""                            write this .rrd file ("" = no file)
+    spawn = false                       open a local viewer (needs a display) when rrd and connect
+                                        are empty
+    connect = ""                        stream to a running viewer, e.g.
+                                        "rerun+http://127.0.0.1:9876/proxy"
+    log_detections = true               log the 2D detections (once skeletons carry the
+                                        association's assignment, each frame's candidates are logged
+                                        with its skeletons, coloured per person; frames without
+                                        skeletons plainly)
+    log_parts = true                    log the bootstrapping's hand and face boxes
+    max_pending_frames = 30             detection frames kept waiting for their skeletons [>= 1]
+    application_id = "mocap_appliance"  rerun application id
 """
 
 from __future__ import annotations
@@ -31,10 +34,28 @@ from appliance.bus import keys
 from appliance.bus.convert import cameras_from_body, detections_from_body
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
+from appliance.service.config import Setting
 
 
 class RerunLogger(Service):
     """Log calibration, detections and skeletons to rerun (file or viewer)."""
+
+    SETTINGS = (
+        Setting("rrd", "", 'write this .rrd file ("" = no file)'),
+        Setting("spawn", False, "open a local viewer (needs a display) when rrd and connect are empty"),
+        Setting("connect", "", 'stream to a running viewer, e.g. "rerun+http://127.0.0.1:9876/proxy"'),
+        Setting("log_detections", True, "log the 2D detections (once skeletons carry the association's "
+                "assignment, each frame's candidates are logged with its skeletons, coloured per person; "
+                "frames without skeletons plainly)"),
+        Setting("log_parts", True, "log the bootstrapping's hand and face boxes"),
+        Setting("max_pending_frames", 30, "detection frames kept waiting for their skeletons", min=1),
+        Setting("application_id", "mocap_appliance", "rerun application id"),
+    )
+
+    @classmethod
+    def check_settings(cls, table, where):
+        if not (table["rrd"] or table["spawn"] or table["connect"]):
+            raise ConfigError(f"[{where}]: set rrd, connect or spawn = true")
 
     def configure(self, s):
         self.rrd = s.get("rrd", "", str)

@@ -1,8 +1,10 @@
 """Router: the Zenoh router every other service connects to (a Python session in router mode).
 
 Inputs: none. Outputs: mocap/<rig>/service/<section>/heartbeat.
-Settings ([services.router], optional): only the common ones (see appliance.service.base). The endpoint
-it listens on is ``[bus] endpoint`` (default tcp/127.0.0.1:7447, loopback only).
+The endpoint it listens on is ``[bus] endpoint`` (default tcp/127.0.0.1:7447, loopback only).
+A router that cannot listen there (port in use) exits with code 78: the supervisor stops.
+Settings ([services.router], optional; the common ones of appliance.service.base):
+    (none besides the common ones)
 
 Run: ``python -m services.router --config FILE [--section router]``.
 """
@@ -16,6 +18,8 @@ from appliance.service.base import Service, main
 
 class RouterService(Service):
     """Zenoh router for the appliance's services (listens on [bus] endpoint)."""
+
+    SETTINGS = ()
 
     session_mode = "router"
     idle_wait_s = 0.5

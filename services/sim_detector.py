@@ -24,16 +24,18 @@ Outputs:
                                       answers (the pose regression ran for roi.side)
     mocap/<rig>/control/eos           end_of_stream for each output stream
 Settings ([services.sim_detector]):
-    dataset = ""                 simulated dataset folder (required; ``appliance sim --out``)
-    hand_rois = "skeletons"      "skeletons": answer RoIs of tracked skeletons; "ground_truth":
-                                 publish the dataset's answers to ground-truth RoIs with the body
-    grabbers = []                grabber service sections: their end_of_stream ends the input
-                                 (eos_from defaults to grabbers, + "association" with skeletons)
-    publish_calibration = true   publish the dataset's calibration (no other service does in sim)
-    complete_timeout_s = 1.0     live: a frame set still incomplete after this is dropped (frame
-                                 sets: appliance.capture.sync, incomplete sets dropped)
-    seed = -1                    hand noise seed (-1: the dataset's seed, so answers to
-                                 ground-truth RoIs reproduce the dataset's hands files)
+    dataset = ""                simulated dataset folder (``appliance sim --out``) [required]
+    hand_rois = "skeletons"     "skeletons": answer RoIs of tracked skeletons; "ground_truth":
+                                publish the dataset's answers to ground-truth RoIs with the body
+                                [one of "skeletons", "ground_truth"]
+    grabbers = []               grabber service sections: their end_of_stream ends the input
+                                (eos_from defaults to grabbers, + "association" with skeletons)
+    publish_calibration = true  publish the dataset's calibration (no other service does in sim)
+    complete_timeout_s = 1.0    live: a frame set still incomplete after this is dropped (frame
+                                sets: appliance.capture.sync, incomplete sets dropped)
+                                [0.001..3600.0]
+    seed = -1                   hand noise seed (-1: the dataset's seed, so answers to ground-truth
+                                RoIs reproduce the dataset's hands files) [>= -1]
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from appliance.bus.convert import body_detections_body, calibration_body
 from appliance.capture.sync import FrameSetSynchronizer
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
+from appliance.service.config import Setting
 from appliance.sim.detections import STREAM_HAND, view_rng
 from appliance.sim.export import load_sim_dataset
 from appliance.sim.hand_detections import hand_rois_for_view, simulate_hand_view
@@ -91,6 +94,20 @@ def faces_view_body(camera: str, record: dict) -> dict:
 
 class SimDetector(Service):
     """Publish simulated body/face detections per frame set and answer hand RoIs of skeletons."""
+
+    SETTINGS = (
+        Setting("dataset", "", "simulated dataset folder (``appliance sim --out``)", required=True),
+        Setting("hand_rois", "skeletons", '"skeletons": answer RoIs of tracked skeletons; "ground_truth": '
+                "publish the dataset's answers to ground-truth RoIs with the body",
+                choices=("skeletons", "ground_truth")),
+        Setting("grabbers", [], "grabber service sections: their end_of_stream ends the input (eos_from "
+                'defaults to grabbers, + "association" with skeletons)', items=str),
+        Setting("publish_calibration", True, "publish the dataset's calibration (no other service does in sim)"),
+        Setting("complete_timeout_s", 1.0, "live: a frame set still incomplete after this is dropped (frame "
+                "sets: appliance.capture.sync, incomplete sets dropped)", min=0.001, max=3600.0),
+        Setting("seed", -1, "hand noise seed (-1: the dataset's seed, so answers to ground-truth RoIs reproduce "
+                "the dataset's hands files)", min=-1),
+    )
 
     idle_wait_s = 0.005
 

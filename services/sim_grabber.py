@@ -20,14 +20,14 @@ Outputs:
     mocap/<rig>/cam/<camera>/frame    camera_frame (encoding rgb8, image (H, W, 3) uint8)
     mocap/<rig>/control/eos           end_of_stream after the last frame (replay mode)
 Settings ([services.<name>], module = "sim_grabber"):
-    dataset = ""            simulated dataset folder (required)
-    camera = ""             camera name in its calibration (required)
-    fps = 30.0              trigger rate, frames per second
-    max_frames = 0          replay: publish at most this many frames (0: all)
-    blank_images = false    publish mid-grey frames when the dataset has no images (for runs
-                            that only need the timing, e.g. with the sim detector)
-    wait_for = []           service sections whose "ready" heartbeat must be seen first
-    wait_timeout_s = 60.0   give up (exit code 1) if they are not all ready by then
+    dataset = ""           simulated dataset folder [required]
+    camera = ""            camera name in its calibration [required]
+    fps = 30.0             trigger rate, frames per second [0.01..1000.0]
+    max_frames = 0         replay: publish at most this many frames (0: all) [>= 0]
+    blank_images = false   publish mid-grey frames when the dataset has no images (for runs that
+                           only need the timing, e.g. with the sim detector)
+    wait_for = []          service sections whose "ready" heartbeat must be seen first
+    wait_timeout_s = 60.0  give up (exit code 1) if they are not all ready by then [>= 0.0]
 """
 
 from __future__ import annotations
@@ -42,13 +42,24 @@ import numpy as np
 from appliance.bus import keys
 from appliance.errors import ConfigError, DataFormatError
 from appliance.geometry import CameraGroup
-from appliance.service.base import Service, main
+from appliance.service.base import Service, main, wait_for_settings
+from appliance.service.config import Setting
 
 IMAGE_EXT = "jpg"  # appliance.sim.export.IMAGE_EXT (not imported: keeps this process light)
 
 
 class SimGrabber(Service):
     """Publish one simulated camera's frames with trigger sequence numbers and timestamps."""
+
+    SETTINGS = (
+        Setting("dataset", "", "simulated dataset folder", required=True),
+        Setting("camera", "", "camera name in its calibration", required=True),
+        Setting("fps", 30.0, "trigger rate, frames per second", min=0.01, max=1000.0),
+        Setting("max_frames", 0, "replay: publish at most this many frames (0: all)", min=0),
+        Setting("blank_images", False, "publish mid-grey frames when the dataset has no images (for runs that "
+                "only need the timing, e.g. with the sim detector)"),
+        *wait_for_settings(60.0),
+    )
 
     idle_wait_s = 0.001
 

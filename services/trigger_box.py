@@ -12,15 +12,16 @@ Inputs:
 Outputs:
     mocap/<rig>/trigger               trigger (count, t_pulse_ns host clock, period_ns, running)
 Settings ([services.trigger_box]):
-    rate_hz = 30.0          pulse rate (Hz), the rig's frame rate
-    pulse_us = 1000         pulse width (microseconds)
-    vid = 0x1209, pid = 0x0001   USB ids of the box (deploy/trigger_box/README.md)
-    serial = ""             the box's serial number ("": the first box found)
-    poll_hz = 20.0          GET_LAST_PULSE requests per second
-    keep_count = false      START keeps the count of a previous run instead of restarting at 0
-    reopen_s = 2.0          retry interval for a failed box
-    fake = false            an emulated box (appliance.capture.fake_trigger_box), no hardware;
-                            its pulses fall on the host clock's trigger grid (fake cameras)
+    rate_hz = 30.0      pulse rate (Hz), the rig's frame rate [0.01..10000.0]
+    pulse_us = 1000     pulse width (microseconds) [>= 1]
+    vid = 4617          USB vendor id of the box (deploy/trigger_box/README.md) [0..65535]
+    pid = 1             USB product id of the box [0..65535]
+    serial = ""         the box's serial number ("": the first box found)
+    poll_hz = 20.0      GET_LAST_PULSE requests per second [>= 0.001]
+    keep_count = false  START keeps the count of a previous run instead of restarting at 0
+    reopen_s = 2.0      retry interval for a failed box [>= 0.0]
+    fake = false        an emulated box (appliance.capture.fake_trigger_box), no hardware; its
+                        pulses fall on the host clock's trigger grid (fake cameras)
 """
 
 from __future__ import annotations
@@ -32,10 +33,24 @@ from appliance.bus import keys
 from appliance.capture.trigger_box import VID, PID, BoxClock, TriggerBox, TriggerBoxError
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
+from appliance.service.config import Setting
 
 
 class TriggerBoxService(Service):
     """Run the trigger box and publish its pulses."""
+
+    SETTINGS = (
+        Setting("rate_hz", 30.0, "pulse rate (Hz), the rig's frame rate", min=0.01, max=10000.0),
+        Setting("pulse_us", 1000, "pulse width (microseconds)", min=1),
+        Setting("vid", VID, "USB vendor id of the box (deploy/trigger_box/README.md)", min=0, max=0xFFFF),
+        Setting("pid", PID, "USB product id of the box", min=0, max=0xFFFF),
+        Setting("serial", "", 'the box\'s serial number ("": the first box found)'),
+        Setting("poll_hz", 20.0, "GET_LAST_PULSE requests per second", min=0.001),
+        Setting("keep_count", False, "START keeps the count of a previous run instead of restarting at 0"),
+        Setting("reopen_s", 2.0, "retry interval for a failed box", min=0.0),
+        Setting("fake", False, "an emulated box (appliance.capture.fake_trigger_box), no hardware; its pulses "
+                "fall on the host clock's trigger grid (fake cameras)"),
+    )
 
     idle_wait_s = 0.002
     allow_missing_section = True

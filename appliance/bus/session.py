@@ -13,28 +13,79 @@ config explicitly sets ``allow_non_loopback = true`` in ``[bus]``. Shared memory
 is enabled so that large buffers (camera frames) allocated through :func:`shm_provider`
 travel zero-copy between processes on the host; everything else falls back to TCP.
 
-``[bus]`` settings (all optional):
+The ``[bus]`` settings are declared in :data:`BUS_SETTINGS` and checked with the rest of the
+config before anything starts.
 
-- ``rig`` (str, default ``"default"``): rig name, first component of every key (see keys.py).
-- ``endpoint`` (str, default ``"tcp/127.0.0.1:7447"``): the router's endpoint.
-- ``shm`` (bool, default true): enable the SHM transport.
-- ``allow_non_loopback`` (bool, default false).
+Settings ([bus], all optional):
+    rig = "default"                  rig name, first component of every key (see keys.py)
+    endpoint = "tcp/127.0.0.1:7447"  the router's endpoint, tcp/HOST:PORT (HOST loopback:
+                                     127.0.0.0/8, [::1] or localhost)
+    shm = true                       shared-memory transport for big payloads (camera frames)
+    allow_non_loopback = false       accept an endpoint that is not loopback (exposes the bus)
+    connect_timeout_s = 10.0         a client session fails if no router answers by then (s)
+                                     [0.1..600.0]
+
+Every session opens with a timeout (``connect_timeout_s``): a client that finds no router
+there by then fails with :class:`BusError` naming the endpoint, so nothing waits for ever.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import socket
 from dataclasses import dataclass
 
 from appliance.errors import ApplianceError, ConfigError
+from appliance.service.config import Setting, check_table
 
 
 class BusError(ApplianceError):
     """The bus could not be opened (endpoint in use, bad config)."""
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+#: host names taken as loopback besides 127.0.0.0/8 and ::1
+LOOPBACK_NAMES = ("localhost",)
+
+#: the ``[bus]`` table
+BUS_SETTINGS = (
+    Setting("rig", "default", "rig name, first component of every key (see keys.py)"),
+    Setting("endpoint", DEFAULT_ENDPOINT, "the router's endpoint, tcp/HOST:PORT (HOST loopback: "
+            "127.0.0.0/8, [::1] or localhost)"),
+    Setting("shm", True, "shared-memory transport for big payloads (camera frames)"),
+    Setting("allow_non_loopback", False, "accept an endpoint that is not loopback (exposes the bus)"),
+    Setting("connect_timeout_s", 10.0, "a client session fails if no router answers by then (s)",
+            min=0.1, max=600.0),
+)
+
+
+def parse_endpoint(endpoint) -> tuple[str, int]:
+    """``tcp/HOST:PORT`` -> (host, port), host without IPv6 brackets; ConfigError if malformed."""
+    if not isinstance(endpoint, str) or not endpoint.startswith("tcp/"):
+        raise ConfigError(f"[bus] endpoint = {endpoint!r}: expected tcp/HOST:PORT")
+    rest = endpoint[4:]
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host:
+        raise ConfigError(f"[bus] endpoint = {endpoint!r}: expected tcp/HOST:PORT (no port)")
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ConfigError(f"[bus] endpoint = {endpoint!r}: port {port!r} is not in 1..65535")
+    if host.startswith("["):
+        if not host.endswith("]"):
+            raise ConfigError(f"[bus] endpoint = {endpoint!r}: unbalanced [ ] around the IPv6 address")
+        host = host[1:-1]
+    elif ":" in host:
+        raise ConfigError(f"[bus] endpoint = {endpoint!r}: write an IPv6 address in brackets, tcp/[::1]:PORT")
+    return host, int(port)
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``."""
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 @dataclass
@@ -45,30 +96,38 @@ class BusSettings:
     endpoint: str = DEFAULT_ENDPOINT
     shm: bool = True
     allow_non_loopback: bool = False
+    connect_timeout_s: float = 10.0
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "BusSettings":
-        d = dict(d or {})
-        known = {"rig", "endpoint", "shm", "allow_non_loopback"}
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"[bus]: unknown setting(s) {sorted(unknown)} (known: {sorted(known)})")
-        s = cls(**d)
+        s = cls(**check_table(d if d is not None else {}, BUS_SETTINGS, "bus"))
         s.check()
         return s
+
+    @property
+    def host_port(self) -> tuple[str, int]:
+        return parse_endpoint(self.endpoint)
 
     def check(self) -> None:
         from appliance.bus.keys import check_name
 
         check_name(self.rig, "bus.rig")
-        if not self.endpoint.startswith("tcp/"):
-            raise ConfigError(f"[bus] endpoint {self.endpoint!r}: expected tcp/HOST:PORT")
-        host = self.endpoint[4:].rsplit(":", 1)[0]
-        if host not in LOOPBACK_HOSTS and not self.allow_non_loopback:
+        host, _ = parse_endpoint(self.endpoint)
+        if not is_loopback(host) and not self.allow_non_loopback:
             raise ConfigError(
-                f"[bus] endpoint {self.endpoint!r} is not a loopback address; "
+                f"[bus] endpoint {self.endpoint!r} is not a loopback address (127.0.0.0/8, [::1], localhost); "
                 "set allow_non_loopback = true to expose the bus"
             )
+
+
+def endpoint_listening(settings: BusSettings, timeout_s: float = 0.5) -> bool:
+    """Whether something accepts TCP connections on the endpoint right now."""
+    host, port = settings.host_port
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
 
 
 def free_local_port() -> int:
@@ -81,8 +140,9 @@ def free_local_port() -> int:
 def zenoh_config(settings: BusSettings, mode: str = "client", connect_timeout_s: float | None = None):
     """A ``zenoh.Config`` for ``mode`` ``"router"`` (listens) or ``"client"``/``"peer"`` (connects).
 
-    Clients wait for the router forever (services may start before it) unless
-    ``connect_timeout_s`` is given: then opening fails after that long without a router.
+    A client waits ``connect_timeout_s`` (default: ``settings.connect_timeout_s``) for the
+    router; opening fails after that long without one. ``connect_timeout_s = -1``: wait for
+    ever (only for code that guards the wait itself).
     """
     import zenoh
 
@@ -99,6 +159,8 @@ def zenoh_config(settings: BusSettings, mode: str = "client", connect_timeout_s:
         cfg.insert_json5("listen/endpoints", "[]")
         cfg.insert_json5("connect/endpoints", json.dumps([settings.endpoint]))
         if connect_timeout_s is None:
+            connect_timeout_s = settings.connect_timeout_s
+        if connect_timeout_s < 0:
             # keep trying until the router is up (services may start before it), never give up
             cfg.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": -1}))
             cfg.insert_json5("connect/exit_on_failure", json.dumps({"router": False, "peer": False, "client": False}))
@@ -118,7 +180,7 @@ def open_session(settings: BusSettings, mode: str = "client", connect_timeout_s:
     """Open a Zenoh session; use it as a context manager (``with open_session(s) as z:``).
 
     Sessions must be closed, or a process with callbacks hangs at exit. ``connect_timeout_s``:
-    see :func:`zenoh_config` (a client that must not wait for ever for the router).
+    see :func:`zenoh_config` (default ``settings.connect_timeout_s``).
     """
     import zenoh
 

@@ -21,12 +21,27 @@ What the base does for every service:
 - end of stream: with ``eos_from = ["svc", ...]`` the service ends (exit code 0) once every
   listed service has sent ``end_of_stream`` and all announced messages were handled
   (hook :meth:`Service.on_streams_ended`);
-- clean shutdown on SIGINT / SIGTERM (exit code 0).
+- clean shutdown on SIGINT / SIGTERM (exit code 0); under the supervisor it also ends when
+  the supervisor dies, even by ``kill -9`` (PR_SET_PDEATHSIG and a parent watchdog);
+- exit codes: 0 done, :data:`EXIT_FATAL` (78) for a configuration or data error that a
+  restart would not cure (the supervisor does not restart it and stops, naming the reason),
+  :data:`EXIT_BUS` (69) when the bus cannot be reached (a restart may help), others: a crash.
 
-Common settings of every ``[services.<name>]`` table: ``module``, ``mode`` (live/replay;
-default: top-level ``mode`` or live), ``queue_size`` (2), ``heartbeat_s`` (1.0), ``eos_from``
-([]), ``restart`` (supervisor, default true in live mode), ``sink`` (supervisor: replay
-ends when all sinks have exited), ``log_level`` ("INFO").
+A service declares its own settings in ``SETTINGS`` (appliance.service.config.Setting) and
+reads them in :meth:`Service.configure` with ``s.get(name)``; the common settings below
+come with every service.
+
+Settings ([services.<name>], common to every service):
+    module = ""         services/<module>.py to run (default: the table's name)
+    mode = "live"       live (bounded queues, newest wins) or replay (lossless); default: the top-
+                        level mode [one of "live", "replay"]
+    queue_size = 2      live mode: messages kept per input queue [1..100000]
+    heartbeat_s = 1.0   seconds between heartbeats [0.01..3600.0]
+    eos_from = []       end (exit 0) once these services sent end_of_stream
+    restart = true      supervisor: restart the service when it crashes (live mode)
+    sink = false        supervisor (replay): the run ends once every sink has exited
+    log_level = "INFO"  DEBUG, INFO, WARNING or ERROR [one of "DEBUG", "INFO", "WARNING", "ERROR",
+                        "debug", "info", "warning", "error"]
 """
 
 from __future__ import annotations
@@ -47,9 +62,40 @@ from typing import Callable
 from appliance.bus import keys
 from appliance.bus.codec import decode, encode
 from appliance.bus.schemas import MessageError
-from appliance.bus.session import BusSettings, open_session, shm_provider
+from appliance.bus.session import BusError, BusSettings, open_session, shm_provider
 from appliance.errors import ApplianceError, ConfigError
-from appliance.service.config import Settings, load_config, service_section
+from appliance.service.config import Setting, Settings, load_config, service_section
+
+#: exit code of a service that stopped on a configuration or data error (do not restart)
+EXIT_FATAL = 78
+#: exit code of a service whose bus session could not be opened (restart may help)
+EXIT_BUS = 69
+#: environment variable naming a folder where a failing service writes ``<section>.reason``
+REASON_DIR_ENV = "APPLIANCE_REASON_DIR"
+
+#: settings every ``[services.<name>]`` table may have
+COMMON_SETTINGS = (
+    Setting("module", "", "services/<module>.py to run (default: the table's name)"),
+    Setting("mode", "live", "live (bounded queues, newest wins) or replay (lossless); default: "
+            "the top-level mode", choices=("live", "replay")),
+    Setting("queue_size", 2, "live mode: messages kept per input queue", min=1, max=100000),
+    Setting("heartbeat_s", 1.0, "seconds between heartbeats", min=0.01, max=3600.0),
+    Setting("eos_from", [], "end (exit 0) once these services sent end_of_stream", items=str),
+    Setting("restart", True, "supervisor: restart the service when it crashes (live mode)"),
+    Setting("sink", False, "supervisor (replay): the run ends once every sink has exited"),
+    Setting("log_level", "INFO", "DEBUG, INFO, WARNING or ERROR",
+            choices=("DEBUG", "INFO", "WARNING", "ERROR", "debug", "info", "warning", "error")),
+)
+
+
+def wait_for_settings(timeout_s: float = 60.0) -> tuple[Setting, Setting]:
+    """Declarations of ``wait_for`` / ``wait_timeout_s`` (sources; :meth:`Service.configure_wait_for`)."""
+    return (
+        Setting("wait_for", [], "service sections whose \"ready\" heartbeat must be seen first", items=str),
+        Setting("wait_timeout_s", float(timeout_s), "give up (exit code 1) if they are not all ready by then",
+                min=0.0),
+    )
+
 
 #: payloads at least this big go through a shared-memory buffer when SHM is available
 SHM_MIN_BYTES = 256 * 1024
@@ -140,6 +186,23 @@ class Service:
     eos_grace_s = 5.0
     #: run with default settings when the config has no [services.<section>] table
     allow_missing_section = False
+    #: this service's own settings (appliance.service.config.Setting); None: not declared
+    #: (older services: their keys are only checked when the process reads them)
+    SETTINGS: tuple[Setting, ...] | None = None
+
+    @classmethod
+    def check_settings(cls, table: dict, where: str) -> None:
+        """Checks across settings (``table``: declared values with defaults filled in), run
+        by the config check before start-up; raise ConfigError. Default: none."""
+
+    @classmethod
+    def declared_settings(cls) -> tuple[Setting, ...]:
+        """The common settings and this class's own (``SETTINGS`` along the class hierarchy)."""
+        out = {s.name: s for s in COMMON_SETTINGS}
+        for klass in reversed(cls.__mro__):
+            for s in klass.__dict__.get("SETTINGS") or ():
+                out[s.name] = s
+        return tuple(out.values())
 
     def __init__(self, config: dict, section: str, config_path: str | Path = "config"):
         self.config = config
@@ -150,16 +213,18 @@ class Service:
             table = {}
         else:
             table = service_section(config, section, config_path)
-        self.settings = Settings(table, f"services.{section}")
+        self.settings = Settings(table, f"services.{section}", self.declared_settings())
         self.bus = BusSettings.from_dict(config.get("bus"))
         self.rig = self.bus.rig
         s = self.settings
-        self.mode = s.get("mode", config.get("mode", "live"), str)
+        self.mode = s.get("mode") if "mode" in s else config.get("mode", "live")
         if self.mode not in ("live", "replay"):
             raise ConfigError(f"[services.{section}] mode = {self.mode!r}: expected live or replay")
-        self.queue_size = s.get("queue_size", 2, int)
-        self.heartbeat_s = s.get("heartbeat_s", 1.0, float)
-        self.eos_from = list(s.get("eos_from", [], list))
+        self.queue_size = s.get("queue_size")
+        self.heartbeat_s = s.get("heartbeat_s")
+        self.eos_from = list(s.get("eos_from"))
+        for name in ("module", "restart", "sink", "log_level"):
+            s.get(name)
         self.log = logging.getLogger(section)
         # counters (heartbeat)
         self.msgs_in = self.msgs_out = self.dropped = self.rejected = self.errors = 0
@@ -232,6 +297,12 @@ class Service:
         ``wait_timeout_s`` (exit code 1 if they are not all ready by then)."""
         self.wait_for = set(s.get("wait_for", [], list))
         self.wait_timeout_s = float(s.get("wait_timeout_s", default_timeout_s, float))
+        unknown = self.wait_for - set(self.config.get("services", {})) - {"router"}
+        if unknown:
+            from appliance.service.config import did_you_mean
+
+            names = ", ".join(f"{n!r}{did_you_mean(n, self.config.get('services', {}))}" for n in sorted(unknown))
+            raise ConfigError(f"[services.{self.section}] wait_for: no such service {names}")
         self._ready: set[str] = set()
         self._wait_start = time.monotonic()
 
@@ -510,19 +581,47 @@ class Service:
                     self._cond.wait(self.idle_wait_s)
 
 
-def _die_with_supervisor() -> None:
-    """Under the supervisor (env APPLIANCE_SUPERVISOR_PID): get SIGTERM when it dies (Linux)."""
+def _die_with_supervisor(grace_s: float = 3.0) -> None:
+    """Under the supervisor (env APPLIANCE_SUPERVISOR_PID): end when it dies, even by kill -9.
+
+    PR_SET_PDEATHSIG asks Linux for SIGTERM when the parent dies; a daemon thread also checks
+    the parent pid every 0.2 s and, once it changed, sends SIGTERM to this process and exits
+    hard ``grace_s`` later if the clean stop did not finish (a main thread blocked in a call
+    that never returns cannot run its signal handler)."""
     pid = os.environ.get("APPLIANCE_SUPERVISOR_PID")
     if not pid:
         return
+    parent = int(pid)
     try:
         import ctypes
 
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except Exception:  # noqa: BLE001 - not Linux: the supervisor still stops us normally
+    except Exception:  # noqa: BLE001 - not Linux: the watchdog below still works
+        pass
+    if os.getppid() != parent:  # it died before prctl took effect
+        os._exit(1)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+        except OSError:
+            pass
+        time.sleep(grace_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="supervisor-watchdog", daemon=True).start()
+
+
+def _write_reason(section: str, text: str) -> None:
+    folder = os.environ.get(REASON_DIR_ENV)
+    if not folder:
         return
-    if os.getppid() != int(pid):  # it died before prctl took effect
-        sys.exit(1)
+    try:
+        Path(folder, f"{section}.reason").write_text(text)
+    except OSError:
+        pass
 
 
 def main(service_cls: type[Service], argv: list[str] | None = None, default_section: str | None = None) -> int:
@@ -548,8 +647,14 @@ def main(service_cls: type[Service], argv: list[str] | None = None, default_sect
         )
         service = service_cls(config, args.section, args.config)
         return service.run()
+    except BusError as exc:
+        fatal = service_cls.session_mode == "router"  # cannot listen: another restart would not help
+        print(f"{args.section}: error: {exc}", file=sys.stderr, flush=True)
+        _write_reason(args.section, str(exc))
+        return EXIT_FATAL if fatal else EXIT_BUS
     except ApplianceError as exc:
         print(f"{args.section}: error: {exc}", file=sys.stderr, flush=True)
-        return 2
+        _write_reason(args.section, str(exc))
+        return EXIT_FATAL
     except KeyboardInterrupt:
         return 130

@@ -20,9 +20,25 @@ configs/studio.toml) into that lossless, self-ending form.
 
 Children get ``APPLIANCE_SUPERVISOR_PID`` so they die with the supervisor (Linux prctl).
 
-``[supervisor]`` settings (defaults): router = true, restart_backoff_s = 0.5,
-restart_backoff_max_s = 10.0, stable_after_s = 10.0, stop_timeout_s = 5.0, status = true,
-status_interval_s = 1.0.
+The whole config is checked (appliance.service.config_check) before any process starts.
+
+Settings ([supervisor]):
+    router = true                 start a router ([services.router] or an implicit one); false: use
+                                  an external router on [bus] endpoint
+    join = false                  when a router already answers on the endpoint: false refuses to
+                                  start (one appliance per endpoint), true joins it (starts no
+                                  router of its own)
+    restart_backoff_s = 0.5       first restart delay (s); doubles per failure in a row
+                                  [0.0..3600.0]
+    restart_backoff_max_s = 10.0  longest restart delay (s) [0.0..3600.0]
+    stable_after_s = 10.0         running this long resets the backoff (s) [>= 0.0]
+    max_restarts = 5              a service restarted more than this often within restart_window_s
+                                  is a crash loop: up gives up (0: never) [>= 0]
+    restart_window_s = 60.0       the crash-loop window (s) [>= 1.0]
+    start_timeout_s = 8.0         the router must accept connections within this (s) [0.5..600.0]
+    stop_timeout_s = 5.0          SIGTERM, then SIGKILL after this (s) [0.1..600.0]
+    status = true                 one-line status on stderr
+    status_interval_s = 1.0       seconds between status lines [>= 0.05]
 """
 
 from __future__ import annotations
@@ -40,16 +56,26 @@ from appliance.bus import keys
 from appliance.bus.codec import decode
 from appliance.bus.session import BusSettings, open_session
 from appliance.errors import ConfigError
+from appliance.service.config import Setting, check_table
 
-DEFAULTS = {
-    "router": True,
-    "restart_backoff_s": 0.5,
-    "restart_backoff_max_s": 10.0,
-    "stable_after_s": 10.0,
-    "stop_timeout_s": 5.0,
-    "status": True,
-    "status_interval_s": 1.0,
-}
+#: the ``[supervisor]`` table
+SUPERVISOR_SETTINGS = (
+    Setting("router", True, "start a router ([services.router] or an implicit one); false: use an "
+            "external router on [bus] endpoint"),
+    Setting("join", False, "when a router already answers on the endpoint: false refuses to start (one "
+            "appliance per endpoint), true joins it (starts no router of its own)"),
+    Setting("restart_backoff_s", 0.5, "first restart delay (s); doubles per failure in a row", min=0.0, max=3600.0),
+    Setting("restart_backoff_max_s", 10.0, "longest restart delay (s)", min=0.0, max=3600.0),
+    Setting("stable_after_s", 10.0, "running this long resets the backoff (s)", min=0.0),
+    Setting("max_restarts", 5, "a service restarted more than this often within restart_window_s is a "
+            "crash loop: up gives up (0: never)", min=0),
+    Setting("restart_window_s", 60.0, "the crash-loop window (s)", min=1.0),
+    Setting("start_timeout_s", 8.0, "the router must accept connections within this (s)", min=0.5, max=600.0),
+    Setting("stop_timeout_s", 5.0, "SIGTERM, then SIGKILL after this (s)", min=0.1, max=600.0),
+    Setting("status", True, "one-line status on stderr"),
+    Setting("status_interval_s", 1.0, "seconds between status lines", min=0.05),
+)
+DEFAULTS = {s.name: s.default for s in SUPERVISOR_SETTINGS}
 
 
 @dataclass
@@ -78,12 +104,10 @@ class Supervisor:
         self.config_path = str(config_path)
         self.replay = replay
         self.python = python
-        sup = dict(DEFAULTS)
-        user = config.get("supervisor", {})
-        unknown = set(user) - set(DEFAULTS)
-        if unknown:
-            raise ConfigError(f"{config_path}: [supervisor] unknown setting(s) {sorted(unknown)}")
-        sup.update(user)
+        from appliance.service.config_check import check_config
+
+        check_config(config, str(config_path))
+        sup = check_table(config.get("supervisor", {}), SUPERVISOR_SETTINGS, "supervisor")
         self.settings = sup
         self.bus = BusSettings.from_dict(config.get("bus"))
         services = config.get("services", {})
