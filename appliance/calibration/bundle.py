@@ -297,7 +297,6 @@ def bundle_adjust(state: RigState, obs: Observations, fixed_camera: int = 0, fix
             S = np.zeros((C * C, NCAM, NCAM))
             np.add.at(S, cc_index, -np.einsum("qij,qkj->qik", Y[q1], W[q2]))
             S = S.reshape(C, C, NCAM, NCAM).transpose(0, 2, 1, 3).reshape(C * NCAM, C * NCAM)
-            S[np.arange(C * NCAM), np.arange(C * NCAM)] += 0.0
             for c in range(C):
                 S[c * NCAM:(c + 1) * NCAM, c * NCAM:(c + 1) * NCAM] += Ud[c]
             Ygp = np.einsum("qij,qj->qi", Y, gp[pair_pose])

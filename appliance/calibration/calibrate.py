@@ -83,6 +83,7 @@ class CameraStats:
     coverage: np.ndarray | None = None
     connected: bool = False
     corners_uv: np.ndarray | None = None
+    errors_px: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {"views_detected": self.views_detected, "views_used": self.views_used,
@@ -323,6 +324,7 @@ def calibrate(detections: dict[str, list[Detection]], sizes: dict[str, tuple[int
         stt.corners_used = int(m.sum())
         stt.rms_px = float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else None
         stt.corners_uv = obs.uv[m]
+        stt.errors_px = e[m]
         stt.coverage = coverage_grid([Detection(0, np.zeros(int(m.sum()), int), obs.uv[m])], stt.width, stt.height)
         lo, hi = np.percentile(obs.uv[m], 2, axis=0), np.percentile(obs.uv[m], 98, axis=0)
         span = (hi - lo) / np.array([stt.width, stt.height])

@@ -7,6 +7,10 @@ per-axis median) by more than ``--min-bias`` px and ``--ratio`` x the other came
 listed as ``suspect`` (bumped or stale calibration), then left out of the references while the
 rest is checked again.
 
+``--calibration FILE`` checks that calibration instead of the dataset's ``calibration.json``: any
+format appliance.calibration.formats reads (4D Association JSON, EasyMocap intri.yml/extri.yml,
+Anipose/Pose2Sim/FreeMoCap TOML), with the dataset's camera names.
+
 ``--turn-camera NAME:DEG`` evaluates as if that camera had been turned (checks the check).
 
 ``--json`` keys: ``cameras`` ({name: {samples, median_px, p90_px, bias_px}}), ``worst``,
@@ -25,6 +29,9 @@ def register(sub, groups) -> None:
     p.add_argument("--max-frames", type=int, default=0, help="use at most N frames (0: all)")
     p.add_argument("--ratio", type=float, default=2.0, help="suspect when the bias exceeds this x the others'")
     p.add_argument("--min-bias", type=float, default=5.0, help="... and this many pixels")
+    p.add_argument("--calibration", default=None, metavar="FILE",
+                   help="check this calibration (.json, .toml, EasyMocap folder or intri.yml) instead of the dataset's")
+    p.add_argument("--units", default=None, choices=("m", "mm"), help="units of a TOML calibration (default: guessed)")
     p.add_argument("--turn-camera", default=None, metavar="NAME:DEG",
                    help="check the check: evaluate as if camera NAME had been turned by DEG degrees")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
@@ -40,6 +47,16 @@ def run(args) -> int:
         raise ApplianceError(f"--ratio must be > 1, got {args.ratio}")
     ds = load_dataset(args.data, max_frames=args.max_frames or None)
     cameras = ds.cameras
+    if args.calibration:
+        from appliance.calibration.formats import load_calibration
+        from appliance.geometry import CameraGroup
+
+        other = load_calibration(args.calibration, units=args.units)
+        missing = [n for n in cameras.names if n not in other.names]
+        if missing:
+            raise ApplianceError(f"{args.calibration}: no camera named {', '.join(missing)} "
+                                 f"(the dataset's cameras are {', '.join(cameras.names)})")
+        cameras = CameraGroup([other[other.names.index(n)] for n in cameras.names])
     if args.turn_camera:
         name, _, deg = args.turn_camera.rpartition(":")
         try:

@@ -17,14 +17,15 @@ from appliance.commands._common import print_figures
 from appliance.errors import ApplianceError
 
 #: Default number of cameras per scene (the studio: 6).
-DEFAULT_CAMERAS = {"solo": 4, "duo_close": 6, "crowd": 8, "studio": 6}
+DEFAULT_CAMERAS = {"solo": 4, "duo_close": 6, "crowd": 8, "studio": 6, "charuco": 6}
 DEFAULT_SCENE = "studio"
 
 
 def register(sub, groups) -> None:
     p = sub.add_parser("sim", help="simulate a scene and write a dataset (calibration, ground truth, detections, images)",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("--scene", default=DEFAULT_SCENE, help="scene name: solo, duo_close, crowd, studio (default studio)")
+    p.add_argument("--scene", default=DEFAULT_SCENE, help="scene name: solo, duo_close, crowd, studio (default studio), or charuco (a "
+                        "calibration board in every camera, see appliance.sim.charuco)")
     p.add_argument("--cameras", type=int, default=None, help="number of cameras (default per scene: studio 6)")
     p.add_argument("--people", type=int, default=None, help="number of people (default per scene)")
     p.add_argument("--frames", type=int, default=300, help="frames to simulate (default 300)")
@@ -67,6 +68,8 @@ def build(args):
 
 
 def run_sim(args) -> int:
+    if args.scene == "charuco":
+        return run_charuco(args)
     from appliance.sim.config import load_sim_config
     from appliance.sim.export import contact_sheet, export_sequence, write_rrd
 
@@ -104,6 +107,27 @@ def run_sim(args) -> int:
         figures["seconds_pipeline"] = round(time.perf_counter() - t1, 3)
     figures["seconds_total"] = round(time.perf_counter() - t0, 3)
     print_figures(figures, args.json, title=f"appliance sim: {args.scene} -> {args.out}")
+    return 0
+
+
+def run_charuco(args) -> int:
+    """``appliance sim --scene charuco``: the board scene (true rig, board, poses, PNG images)."""
+    from appliance.sim.charuco import CharucoSceneConfig, write_scene
+    from appliance.sim.rig import make_rig
+
+    if args.frames < 2:
+        raise ApplianceError(f"--frames {args.frames}: need at least 2 (frame 0 is the floor board)")
+    cameras = args.cameras if args.cameras is not None else DEFAULT_CAMERAS["charuco"]
+    if cameras < 2:
+        raise ApplianceError(f"--cameras {cameras}: need at least 2 cameras")
+    rig = make_rig(num_cameras=cameras, width=args.width, height=args.height, seed=args.seed)
+
+    def progress(done, total):
+        if not args.json and sys.stderr.isatty():
+            print(f"\rsim: frame {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
+
+    figures = write_scene(rig, None, CharucoSceneConfig(frames=args.frames, seed=args.seed), args.out, progress)
+    print_figures(figures, args.json, title=f"appliance sim: charuco -> {args.out}")
     return 0
 
 
