@@ -32,9 +32,6 @@ INTRINSICS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 NCAM = 15
 #: Parameters per board pose: 3 rotation, 3 translation.
 NPOSE = 6
-#: Central-difference steps per camera parameter and per pose parameter.
-_CAM_STEPS = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
-_POSE_STEPS = np.full(6, 1e-6)
 
 
 def rotation_exp(w: np.ndarray) -> np.ndarray:
@@ -147,52 +144,59 @@ def predict(state: RigState, obs: Observations) -> np.ndarray:
     return distort_project(state.intr[obs.cam], Xc)
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) cross-product matrices of (N, 3) vectors."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return S
+
+
 def _jacobian(state: RigState, obs: Observations, slices):
-    """Central-difference blocks: Jc (N, 2, 15) wrt the observation's camera, Jp (N, 2, 6)
-    wrt its pose; and the prediction (N, 2)."""
+    """Analytic Jacobian blocks: Jc (N, 2, 15) wrt the observation's camera (intrinsics, left
+    rotation increment, translation), Jp (N, 2, 6) wrt its board pose; and the prediction (N, 2)."""
     N = len(obs)
     ci, pi = obs.cam, obs.pose
     Xw = _world(state, obs)
     Xc = _to_camera(state, obs, Xw, slices)
-    intr = state.intr[ci]
-    base = distort_project(intr, Xc)
-    Jc = np.empty((N, 2, NCAM))
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = state.intr[ci].T
+    iz = 1.0 / Xc[:, 2]
+    x, y = Xc[:, 0] * iz, Xc[:, 1] * iz
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    pred = np.stack([fx * xd + cx, fy * yd + cy], axis=1)
+    Jc = np.zeros((N, 2, NCAM))
+    Jc[:, 0, 0] = xd
+    Jc[:, 1, 1] = yd
+    Jc[:, 0, 2] = 1.0
+    Jc[:, 1, 3] = 1.0
+    Jc[:, 0, 4], Jc[:, 1, 4] = fx * x * r2, fy * y * r2
+    Jc[:, 0, 5], Jc[:, 1, 5] = fx * x * r4, fy * y * r4
+    Jc[:, 0, 6], Jc[:, 1, 6] = fx * 2 * x * y, fy * (r2 + 2 * y * y)
+    Jc[:, 0, 7], Jc[:, 1, 7] = fx * (r2 + 2 * x * x), fy * 2 * x * y
+    Jc[:, 0, 8], Jc[:, 1, 8] = fx * x * r4 * r2, fy * y * r4 * r2
+    # d pixels / d camera point: diag(f) . d distortion / d (x, y) . d (x, y) / d Xc
+    drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    a00 = rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+    a01 = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+    a11 = rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+    D = np.empty((N, 2, 3))
+    D[:, 0, 0] = fx * a00 * iz
+    D[:, 0, 1] = fx * a01 * iz
+    D[:, 0, 2] = -fx * (a00 * x + a01 * y) * iz
+    D[:, 1, 0] = fy * a01 * iz
+    D[:, 1, 1] = fy * a11 * iz
+    D[:, 1, 2] = -fy * (a01 * x + a11 * y) * iz
+    Jc[:, :, 12:15] = D
+    Jc[:, :, 9:12] = -np.einsum("nij,njk->nik", D, _skew(Xc - state.tc[ci]))
+    DR = np.einsum("nij,njk->nik", D, state.Rc[ci])
     Jp = np.empty((N, 2, NPOSE))
-    for k in range(9):
-        h = _CAM_STEPS[k]
-        a, b = intr.copy(), intr.copy()
-        a[:, k] += h
-        b[:, k] -= h
-        Jc[:, :, k] = (distort_project(a, Xc) - distort_project(b, Xc)) / (2 * h)
-    tci = state.tc[ci]
-    for k in range(3):
-        h = _CAM_STEPS[9 + k]
-        e = np.zeros(3)
-        e[k] = h
-        Ea, Eb = rotation_exp(e), rotation_exp(-e)
-        Xa = (Xc - tci) @ Ea.T + tci
-        Xb_ = (Xc - tci) @ Eb.T + tci
-        Jc[:, :, 9 + k] = (distort_project(intr, Xa) - distort_project(intr, Xb_)) / (2 * h)
-        h = _CAM_STEPS[12 + k]
-        Xa = Xc.copy()
-        Xa[:, k] += h
-        Xb_ = Xc.copy()
-        Xb_[:, k] -= h
-        Jc[:, :, 12 + k] = (distort_project(intr, Xa) - distort_project(intr, Xb_)) / (2 * h)
-    tpi = state.tp[pi]
-    Rci = state.Rc[ci]
-    for k in range(3):
-        h = _POSE_STEPS[k]
-        e = np.zeros(3)
-        e[k] = h
-        Ea, Eb = rotation_exp(e), rotation_exp(-e)
-        Xa = _to_camera(state, obs, (Xw - tpi) @ Ea.T + tpi, slices)
-        Xb_ = _to_camera(state, obs, (Xw - tpi) @ Eb.T + tpi, slices)
-        Jp[:, :, k] = (distort_project(intr, Xa) - distort_project(intr, Xb_)) / (2 * h)
-        h = _POSE_STEPS[3 + k]
-        col = Rci[:, :, k] * h
-        Jp[:, :, 3 + k] = (distort_project(intr, Xc + col) - distort_project(intr, Xc - col)) / (2 * h)
-    return Jc, Jp, base
+    Jp[:, :, 3:] = DR
+    Jp[:, :, :3] = -np.einsum("nij,njk->nik", DR, _skew(Xw - state.tp[pi]))
+    return Jc, Jp, pred
 
 
 def _huber(e: np.ndarray, delta: float):
@@ -243,7 +247,10 @@ def bundle_adjust(state: RigState, obs: Observations, fixed_camera: int = 0, fix
 
     # pairs (camera, pose) and the pairs of pairs that share a pose (for the Schur complement)
     pair_key = obs.cam * P + obs.pose
-    pairs, pair_of_obs = np.unique(pair_key, return_inverse=True)
+    pairs, pair_start = np.unique(pair_key, return_index=True)
+    pair_start = np.r_[pair_start, len(obs)]
+    if np.any(np.diff(pair_start) <= 0):
+        raise ValueError("observations must be sorted by camera, then pose")
     pair_cam, pair_pose = pairs // P, pairs % P
     order = np.argsort(pair_pose, kind="stable")
     q1, q2 = [], []
@@ -271,23 +278,36 @@ def bundle_adjust(state: RigState, obs: Observations, fixed_camera: int = 0, fix
         Jc, Jp, pred = _jacobian(state, obs, slices)
         r = pred - obs.uv
         _, w = _huber(np.linalg.norm(r, axis=1), huber_px)
-        Jcw = Jc * w[:, None, None]
-        Jpw = Jp * w[:, None, None]
-        U = np.zeros((C, NCAM, NCAM))
-        gc = np.zeros((C, NCAM))
-        for c, s in enumerate(slices):
-            A = Jc[s].reshape(-1, NCAM)
-            Aw = Jcw[s].reshape(-1, NCAM)
-            U[c] = Aw.T @ A
-            gc[c] = Aw.T @ r[s].ravel()
-        Vo = np.einsum("nki,nkj->nij", Jpw, Jp).reshape(len(obs), -1)
-        V = np.stack([np.bincount(obs.pose, Vo[:, k], minlength=P) for k in range(36)], 1).reshape(P, 6, 6)
-        go = np.einsum("nki,nk->ni", Jpw, r)
-        gp = np.stack([np.bincount(obs.pose, go[:, k], minlength=P) for k in range(6)], 1)
-        Wo = np.einsum("nki,nkj->nij", Jcw, Jp).reshape(len(obs), -1)
+        # normal-equation blocks per (camera, pose) pair: observations are sorted by camera
+        # then pose, so each pair is one contiguous run
+        sw = np.sqrt(w)[:, None]
+        Jcw = (Jc * sw[:, :, None]).reshape(-1, 2 * NCAM)
+        Jpw = (Jp * sw[:, :, None]).reshape(-1, 2 * NPOSE)
+        rw = r * sw
         Q = len(pairs)
-        W = np.stack([np.bincount(pair_of_obs, Wo[:, k], minlength=Q) for k in range(NCAM * NPOSE)], 1)
-        W = W.reshape(Q, NCAM, NPOSE)
+        Uq = np.empty((Q, NCAM, NCAM))
+        Vq = np.empty((Q, NPOSE, NPOSE))
+        W = np.empty((Q, NCAM, NPOSE))
+        gcq = np.empty((Q, NCAM))
+        gpq = np.empty((Q, NPOSE))
+        for q in range(Q):
+            s0, s1 = pair_start[q], pair_start[q + 1]
+            A = Jcw[s0:s1].reshape(-1, NCAM)
+            B = Jpw[s0:s1].reshape(-1, NPOSE)
+            rr = rw[s0:s1].ravel()
+            Uq[q] = A.T @ A
+            Vq[q] = B.T @ B
+            W[q] = A.T @ B
+            gcq[q] = A.T @ rr
+            gpq[q] = B.T @ rr
+        U = np.zeros((C, NCAM, NCAM))
+        np.add.at(U, pair_cam, Uq)
+        gc = np.zeros((C, NCAM))
+        np.add.at(gc, pair_cam, gcq)
+        V = np.zeros((P, NPOSE, NPOSE))
+        np.add.at(V, pair_pose, Vq)
+        gp = np.zeros((P, NPOSE))
+        np.add.at(gp, pair_pose, gpq)
         accepted = False
         while not accepted:
             Ud = U + lam * np.einsum("cii->ci", U)[:, :, None] * np.eye(NCAM) + 1e-12 * np.eye(NCAM)

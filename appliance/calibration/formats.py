@@ -162,8 +162,10 @@ def _open_yaml(path: Path):
         raise DataFormatError(f"{path}: calibration file not found")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "parse error"
+    except (cv2.error, SystemError) as exc:  # OpenCV's parser error surfaces as either
+        cause = exc.__cause__ or exc.__context__ or exc
+        text = str(cause).strip()
+        msg = text.splitlines()[-1] if text else "parse error"
         raise DataFormatError(f"{path}: not OpenCV YAML ({msg})") from None
     if not fs.isOpened():
         raise DataFormatError(f"{path}: not OpenCV YAML (cannot be parsed)")
