@@ -116,3 +116,26 @@ def test_bench_capture_with_the_trigger_box_tags_every_camera():
     fig = json.loads(out.stdout.strip().splitlines()[-1])
     assert fig["cameras_box_tagged"] == 2 and fig["sets_complete"] > 0
     assert fig["sets_complete"] >= 3 * (fig["sets_partial"] + fig["sets_dropped"])
+
+
+def test_grabber_heartbeats_show_in_appliance_listen():
+    from appliance.bus.listener import Listener
+    from appliance.bus.session import BusSettings
+    from appliance.commands.listen import _line
+
+    def sample(body):
+        data = encode("heartbeat", body)
+        return type("S", (), {"payload": type("P", (), {"to_bytes": lambda self: data})()})()
+
+    hb = {"service": "grabber_c0", "pid": 1, "state": "running", "mode": "live", "uptime_s": 3.0, "msgs_in": 0,
+          "msgs_out": 90, "dropped": 4, "rejected": 0, "errors": 2, "latency_ms": 0.0, "latency_ms_max": 0.0,
+          "fps": 30.0, "last_error": "camera c0: gone",
+          "capture": {"camera": "c0", "source": "fake://c0", "open": False, "frames": 90, "reconnects": 1,
+                      "skipped": 4, "incomplete": 0, "untagged": 0}}
+    li = Listener(BusSettings())
+    li._on_heartbeat(sample(hb))
+    li._on_heartbeat(sample(dict(hb, service="grabber_c1", capture=dict(hb["capture"], open=True, skipped=1))))
+    summary = li.summary()
+    assert summary["services"]["grabber_c0"]["capture"]["reconnects"] == 1
+    assert summary["services"]["grabber_c0"]["dropped"] == 4
+    assert "cameras 1/2 up, 5 skipped, 2 reconnects" in _line(summary)

@@ -119,6 +119,7 @@ class Listener:
                 "streams": {n: f.summary() for n, f in self.figures.items()},
                 "rejected": self.rejected,
                 "services": {n: {"state": hb["state"], "fps": hb["fps"], "errors": hb["errors"],
-                                 "rejected": hb["rejected"], "dropped": hb["dropped"]}
+                                 "rejected": hb["rejected"], "dropped": hb["dropped"],
+                                 **({"capture": hb["capture"]} if isinstance(hb.get("capture"), dict) else {})}
                              for n, hb in sorted(self.services.items())},
             }

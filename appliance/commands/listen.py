@@ -9,7 +9,8 @@ parameters and heartbeats (appliance.bus.listener), and prints once a second::
 ``--out FILE.jsonl`` writes the skeleton stream in the replay format (joint names first).
 ``--seconds N`` stops after N seconds (default: Ctrl-C); with ``--json`` the last line is
 ``{"seconds", "streams": {name: {messages, fps, latency_ms_mean, items_per_message,
-last_frame}}, "rejected", "services": {name: {state, fps, errors, rejected, dropped}}}``.
+last_frame}}, "rejected", "services": {name: {state, fps, errors, rejected, dropped,
+capture?}}}`` (``capture``: a grabber's camera figures -- open, frames, reconnects, skipped).
 """
 
 from __future__ import annotations
@@ -46,6 +47,11 @@ def _line(summary: dict) -> str:
             parts.append(f"{name} -")
     svc = summary["services"]
     errors = sum(s["errors"] for s in svc.values())
+    cams = [s["capture"] for s in svc.values() if "capture" in s]     # grabbers' heartbeats
+    if cams:
+        down = sum(1 for c in cams if not c.get("open", True))
+        parts.append(f"cameras {len(cams) - down}/{len(cams)} up, {sum(c.get('skipped', 0) for c in cams)} "
+                     f"skipped, {sum(c.get('reconnects', 0) for c in cams)} reconnects")
     return "listen: " + " | ".join(parts) + f" | {len(svc)} services, {errors} errors, {summary['rejected']} rejected"
 
 
