@@ -139,3 +139,20 @@ def test_grabber_heartbeats_show_in_appliance_listen():
     assert summary["services"]["grabber_c0"]["capture"]["reconnects"] == 1
     assert summary["services"]["grabber_c0"]["dropped"] == 4
     assert "cameras 1/2 up, 5 skipped, 2 reconnects" in _line(summary)
+
+
+@pytest.mark.parametrize("name", ["capture.toml", "rig_gige.toml"])
+def test_the_shipped_rig_configs_load_and_configure(name):
+    from pathlib import Path
+
+    from appliance.service.supervisor import Supervisor
+    from services.grabber import Grabber
+
+    path = Path(__file__).resolve().parents[1] / "configs" / name
+    cfg = load_config(path)
+    sup = Supervisor(cfg, path)
+    grabbers = rig_grabbers(cfg)
+    assert len(grabbers) == 4 and all(g in [m.name for m in sup.services] for g in grabbers)
+    for g in grabbers:
+        svc = Grabber(cfg, g, path)
+        assert svc.use_box
