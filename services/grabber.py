@@ -27,8 +27,9 @@ and ``last_error`` in the heartbeat, a log line), closed, and reopened after ``r
 doubling up to ``reopen_max_s`` until it delivers again; the service keeps running (downstream,
 the frame-set synchronizer gives its sets up as partial meanwhile). Skipped triggers count as
 ``dropped``. The heartbeat also carries ``capture``: {camera, source, open, frames, reconnects,
-skipped, incomplete, untagged} (incomplete: frames the camera delivered broken, lost
-packets; untagged: frames dropped before the trigger box was heard).
+skipped, incomplete, untagged, shm_puts, tcp_puts} (incomplete: frames the camera delivered
+broken, lost packets; untagged: frames dropped before the trigger box was heard; shm/tcp_puts:
+frames sent through shared memory / as bytes).
 
 Inputs:
     mocap/<rig>/service/*/heartbeat   only while waiting for ``wait_for`` services
@@ -346,7 +347,8 @@ class Grabber(Service):
         body["capture"] = {"camera": self.camera, "source": self.source.uri, "open": bool(self.source.is_open),
                            "frames": self._published, "reconnects": self.reconnects, "skipped": self.skipped,
                            "incomplete": int(getattr(self.source, "incomplete", 0)),
-                           "untagged": self.untagged}
+                           "untagged": self.untagged, "shm_puts": getattr(self.pub, "shm_puts", 0),
+                           "tcp_puts": getattr(self.pub, "tcp_puts", 0)}
         return body
 
     def teardown(self):

@@ -47,3 +47,27 @@ def test_router_endpoint_in_use_is_a_clear_error():
     with open_session(settings, "router"):
         with pytest.raises(BusError, match=r"cannot open a router session to listen on tcp/127\.0\.0\.1:\d+"):
             open_session(settings, "router")
+
+
+def test_shared_memory_is_reused_past_the_pool_size():
+    """More big frames than the SHM pool holds at once still all go through shared memory (the
+    buffers receivers released are reclaimed), not over TCP once the pool was used up."""
+    import time
+
+    if shm_provider() is None:
+        import pytest
+
+        pytest.skip("no Zenoh shared memory on this platform")
+    settings = BusSettings(rig="shm", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    key = keys.camera_frame("shm", "cam0")
+    with BusProbe(settings) as probe, open_session(settings, "client") as client:
+        probe.collect(key)
+        zpub = client.declare_publisher(key)
+        pub = Publisher(zpub, key, "camera_frame", use_shm=True)
+        probe.wait(lambda: zpub.matching_status, 30, "the probe's subscription to reach the publisher")
+        img = np.zeros((2048, 2048), np.uint8)                  # 4 MiB: 16 fill the 64 MiB pool
+        for k in range(40):
+            pub.put({"camera": "cam0", "seq": k, "t_trigger_ns": 0, "t_host_ns": 0, "encoding": "mono8", "image": img})
+            time.sleep(0.01)
+        got = probe.wait_messages(key, 40, timeout=30)
+    assert len(got) == 40 and pub.shm_puts == 40 and pub.tcp_puts == 0

@@ -15,7 +15,10 @@ Figures (one JSON object with ``--json``): ``cameras``, ``fps`` (complete sets p
 when its grabber had the frame, to the set's completion in this process, host clock),
 ``grabber_skipped`` (triggers the grabbers missed, from their heartbeats),
 ``cameras_box_tagged`` (cameras whose frames carry the trigger box's count, ``--trigger-box``:
-an emulated box, services/trigger_box.py ``fake = true``, gives the pulse numbers), ``size``,
+an emulated box, services/trigger_box.py ``fake = true``, gives the pulse numbers),
+``cpu_cores_grabbers`` / ``cpu_cores_consumer`` / ``cpu_cores_total`` (CPU seconds per measured
+second of the grabber processes, this consumer, and all of them with the router and box: what
+the capture path costs, whatever else the machine runs), ``size``,
 ``format``, ``transport``, ``seconds``.
 """
 
@@ -117,7 +120,7 @@ def run(args) -> int:
             with open_session(bus, "client", connect_timeout_s=30.0) as session:
                 subs = [session.declare_subscriber(keys.camera_frames("bench"), on_frame),
                         session.declare_subscriber(keys.heartbeats("bench"), on_heartbeat)]
-                figures = _measure(args, names, inbox, cond, heartbeats, FrameSetSynchronizer, decode)
+                figures = _measure(args, names, inbox, cond, heartbeats, FrameSetSynchronizer, decode, sup.cpu_seconds)
                 for s in subs:
                     s.undeclare()
         finally:
@@ -127,7 +130,14 @@ def run(args) -> int:
     return 0
 
 
-def _measure(args, names, inbox, cond, heartbeats, Sync, decode) -> dict:
+def _cpu_self() -> float:
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _measure(args, names, inbox, cond, heartbeats, Sync, decode, cpu_of) -> dict:
     sync = Sync(names, deadline_s=args.deadline_ms / 1000.0, incomplete="partial")
     t_start = time.monotonic()
     t_measure = t_end = None
@@ -141,6 +151,7 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode) -> dict:
         if t_measure is None and now - t_start >= args.warmup and len(heartbeats) >= len(names) + args.trigger_box:
             t_measure, t_end = now, now + args.seconds
             base = sync.stats.as_dict()
+            cpu0, cpu_self0 = cpu_of(), _cpu_self()
             skipped0 = {n: hb.get("capture", {}).get("skipped", 0) for n, hb in heartbeats.items()}
         if t_end is not None and now >= t_end:
             break
@@ -168,6 +179,10 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode) -> dict:
             if s.complete:
                 complete += 1
                 latencies.append((t_now - min(s.frames.values())) / 1e6)
+    cpu1, cpu_self1 = cpu_of(), _cpu_self()
+    cpu = {n: cpu1.get(n, 0.0) - cpu0.get(n, 0.0) for n in cpu1}
+    cpu_grabbers = sum(v for n, v in cpu.items() if n.startswith("grabber_"))
+    cpu_consumer = cpu_self1 - cpu_self0
     stats = sync.stats.as_dict()
     d = {k: stats[k] - base[k] for k in ("complete", "partial", "dropped", "gaps", "late")}
     skipped = sum(hb.get("capture", {}).get("skipped", 0) - skipped0.get(n, 0) for n, hb in heartbeats.items())
@@ -187,5 +202,8 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode) -> dict:
         "latency_ms_max": float(lat.max()),
         "grabber_skipped": int(skipped),
         "cameras_box_tagged": tagged,
+        "cpu_cores_grabbers": cpu_grabbers / args.seconds,
+        "cpu_cores_consumer": cpu_consumer / args.seconds,
+        "cpu_cores_total": (sum(cpu.values()) + cpu_consumer) / args.seconds,
         "seconds": args.seconds,
     }

@@ -113,6 +113,12 @@ class _Subscription:
     zenoh_sub: object = None
 
 
+def _shm_policy():
+    import zenoh.shm
+
+    return zenoh.shm.GarbageCollect(zenoh.shm.JustAlloc(), zenoh.shm.JustAlloc())
+
+
 class Publisher:
     """Encodes and publishes one message type on one key.
 
@@ -142,34 +148,26 @@ class Publisher:
 
     def put_parts(self, parts) -> None:
         """Publish an encoded message given as consecutive byte chunks (e.g. a header and an
-        image buffer): copied once, straight into the shared-memory buffer when it goes there."""
-        n = sum(len(p) for p in parts)
-        if self._shm is not None and n >= SHM_MIN_BYTES:
-            self.put_bytes(parts, n)
-        else:
-            self.put_bytes(b"".join(parts))
+        image's memoryview): joined with one copy (Zenoh's SHM buffers take only bytes)."""
+        self.put_bytes(b"".join(parts))
 
-    def put_bytes(self, data, _n: int | None = None) -> None:
+    def put_bytes(self, data: bytes) -> None:
         """Publish an already encoded message."""
         sent = False
-        n = len(data) if _n is None else _n
+        n = len(data)
         if self._shm is not None and n >= SHM_MIN_BYTES:
             try:
-                buf = self._shm.alloc(n)
-                if _n is None:
-                    buf[0:n] = data
-                else:
-                    at = 0
-                    for part in data:
-                        buf[at : at + len(part)] = part
-                        at += len(part)
+                # buffers the receivers released are reclaimed (garbage-collected) when the
+                # pool is full; plain JustAlloc would fail for good once every chunk was used
+                buf = self._shm.alloc(n, _shm_policy())
+                buf[0:n] = data
                 self._pub.put(buf)
                 self.shm_puts += 1
                 sent = True
             except Exception:  # noqa: BLE001 - pool exhausted / no SHM: TCP fallback
                 sent = False
         if not sent:
-            self._pub.put(data if _n is None else b"".join(data))
+            self._pub.put(data)
             self.tcp_puts += 1
         if self._on_put is not None:
             self._on_put()
