@@ -40,7 +40,11 @@ class FakeGvCamera:
         deadline = time.monotonic() + wait_s
         while True:
             try:
-                Aravis.GvDevice.new(lo, lo)
+                probe = Aravis.GvDevice.new(lo, lo)
+                del probe                   # gives the camera's control channel back
+                import gc
+
+                gc.collect()
                 return
             except Exception:  # noqa: BLE001 - not answering yet
                 if time.monotonic() > deadline or self.proc.poll() is not None:

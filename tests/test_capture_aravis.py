@@ -125,7 +125,7 @@ def test_a_camera_killed_mid_stream_reconnects_and_the_sets_go_partial_meanwhile
     for t in threads:
         t.start()
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 40
         while len(gv.pub.bodies) < 10 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert len(gv.pub.bodies) >= 10, "the aravis grabber delivered no frames"

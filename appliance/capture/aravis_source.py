@@ -138,6 +138,7 @@ class AravisSource:
             cam = Aravis.Camera.new_with_device(device)
         except Exception as exc:  # noqa: BLE001 - GLib.Error: the message names the device
             raise CaptureError(f"{self.uri}: cannot open the camera ({exc})") from None
+        err = None
         try:
             if self.serial and self.address and cam.get_device_serial_number() != self.serial:
                 raise CaptureError(f"{self.uri}: the camera at {self.address} has serial "
@@ -151,10 +152,18 @@ class AravisSource:
                 stream.push_buffer(Aravis.Buffer.new_allocate(payload))
             device.connect("control-lost", self._on_control_lost)
             cam.start_acquisition()
-        except CaptureError:
-            raise
+        except CaptureError as exc:
+            err = str(exc)
         except Exception as exc:  # noqa: BLE001 - GLib.Error from a feature the camera refused
-            raise CaptureError(f"{self.uri}: cannot configure the camera ({exc})") from None
+            err = f"{self.uri}: cannot configure the camera ({exc})"
+        if err is not None:
+            # release the camera's control channel now (a GigE camera takes one controller:
+            # a half-opened one left to the garbage collector would lock the next attempt out)
+            cam = device = stream = None
+            import gc
+
+            gc.collect()
+            raise CaptureError(err)
         self._cam, self._stream, self._device_obj = cam, stream, device
         self._lost = False
         self._last_frame_t = time.monotonic()
