@@ -1,10 +1,18 @@
-"""Rerun logger: the rig, each view's 2D detections and the 3D skeletons, on a ``frame`` timeline.
+"""Rerun logger: the rig, camera frames, each view's 2D detections and the 3D skeletons, on a
+``frame`` timeline, in a recording that opens with a readable layout.
 
-Uses appliance.viz.rerun_log (entity layout documented there): cameras as posed pinholes,
-BODY25 candidates in image space per camera, skeletons coloured per track id.
+Uses appliance.viz.rerun_log (entity layout and layout documented there): a large 3D view
+above a strip of camera views; cameras as posed pinholes showing their frames; BODY25
+candidates as points (coloured per person once associated); each tracked skeleton in 3D and
+reprojected into every view, labelled "person N"; joint names on hover.
 
 Inputs:
-    mocap/<rig>/calibration           calibration (logged once, static)
+    mocap/<rig>/calibration           calibration (logged once, static; sends the layout)
+    mocap/<rig>/cam/*/frame           camera_frame (if log_images): every image_every-th frame
+                                      set, JPEG, on the frame timeline at its trigger ``seq``
+                                      (the detections' ``frame``); blank (uniform) frames are
+                                      skipped. Read on a second bus session: in replay the
+                                      grabbers wait for the logger, and nothing else does.
     mocap/<rig>/detections/body       body_detections (if log_detections)
     mocap/<rig>/skeletons             skeletons (with ``assignment``: 2D candidates coloured per person)
     mocap/<rig>/hands, .../faces      hand_associations, face_associations (if log_parts): boxes
@@ -24,17 +32,32 @@ Settings ([services.rerun_logger]):
     log_parts = true                    log the bootstrapping's hand and face boxes
     max_pending_frames = 30             detection frames kept waiting for their skeletons [>= 1]
     application_id = "mocap_appliance"  rerun application id
+    log_images = true                   log the camera frames (JPEG; blank, uniform frames are
+                                        skipped)
+    image_every = 1                     log the frames of every N-th frame set [>= 1]
+    image_quality = 75                  JPEG quality of the logged frames [1..100]
+    image_idle_s = 3.0                  at the end of a finite run (eos_from), wait for the camera
+                                        frames still arriving until each camera's end_of_stream
+                                        count is reached or none came for this long [>= 0.0]
+    blueprint = true                    send the layout (a 3D view over a strip of camera views)
+                                        with the recording
+    fps = 30.0                          playback rate the layout sets for the frame timeline [>=
+                                        1.0]
 """
 
 from __future__ import annotations
 
 import sys
+import threading
+import time
 
 from appliance.bus import keys
+from appliance.bus.codec import MessageError, decode
 from appliance.bus.convert import cameras_from_body, detections_from_body
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
+from appliance.viz.rerun_log import person_label
 
 
 class RerunLogger(Service):
@@ -50,6 +73,14 @@ class RerunLogger(Service):
         Setting("log_parts", True, "log the bootstrapping's hand and face boxes"),
         Setting("max_pending_frames", 30, "detection frames kept waiting for their skeletons", min=1),
         Setting("application_id", "mocap_appliance", "rerun application id"),
+        Setting("log_images", True, "log the camera frames (JPEG; blank, uniform frames are skipped)"),
+        Setting("image_every", 1, "log the frames of every N-th frame set", min=1),
+        Setting("image_quality", 75, "JPEG quality of the logged frames", min=1, max=100),
+        Setting("image_idle_s", 3.0, "at the end of a finite run (eos_from), wait for the camera frames "
+                "still arriving until each camera's end_of_stream count is reached or none came for this long",
+                min=0.0),
+        Setting("blueprint", True, "send the layout (a 3D view over a strip of camera views) with the recording"),
+        Setting("fps", 30.0, "playback rate the layout sets for the frame timeline", min=1.0),
     )
 
     @classmethod
@@ -64,6 +95,20 @@ class RerunLogger(Service):
         self.log_detections = s.get("log_detections", True, bool)
         self.log_parts = s.get("log_parts", True, bool)
         self.application_id = s.get("application_id", "mocap_appliance", str)
+        self.log_images = s.get("log_images")
+        self.image_every = s.get("image_every")
+        self.image_quality = s.get("image_quality")
+        self.blueprint = s.get("blueprint")
+        self.fps = s.get("fps")
+        self.images_logged = 0
+        self.images_blank = 0
+        self._image_sub = None
+        self._images_closed = False
+        self.image_idle_s = s.get("image_idle_s")
+        self._image_arrived: dict[str, int] = {}   # camera frame key -> frames arrived
+        self._image_expected: dict[str, int] = {}  # camera frame key -> frames its end_of_stream announced
+        self._image_last_t = 0.0
+        self._drain_since = None
         if not (self.rrd or self.spawn or self.connect):
             raise ConfigError(f"[services.{self.section}]: set rrd, connect or spawn = true")
         self.viz = None
@@ -79,9 +124,20 @@ class RerunLogger(Service):
 
         if self.rrd:
             Path(self.rrd).parent.mkdir(parents=True, exist_ok=True)
-        self.viz = RerunLog(self.application_id, rrd_path=self.rrd or None, spawn=self.spawn, connect_url=self.connect or None)
+        self.viz = RerunLog(self.application_id, rrd_path=self.rrd or None, spawn=self.spawn,
+                            connect_url=self.connect or None, blueprint=self.blueprint, fps=self.fps)
         rig = self.rig
         self.subscribe(keys.calibration(rig), "calibration", self.on_calibration, lossless=True)
+        if self.log_images:
+            # Not through the service queue: a raw frame is megabytes, and queued frames would
+            # pile up without bound when the grabbers run ahead (replay). Each frame is encoded
+            # and logged on arrival on the bus thread of a session of its own, so a slow encode
+            # holds back the camera frames only (the grabbers, in replay), never the skeletons.
+            from appliance.bus.session import open_session
+
+            self._image_lock = threading.Lock()
+            self._image_session = open_session(self.bus, self.session_mode)
+            self._image_sub = self._image_session.declare_subscriber(keys.camera_frames(rig), self._on_image_sample)
         if self.log_detections:
             self.subscribe(keys.body_detections(rig), "body_detections", self.on_detections)
         self.subscribe(keys.skeletons(rig), "skeletons", self.on_skeletons)
@@ -96,6 +152,66 @@ class RerunLogger(Service):
         self.viz.log_rig(cameras_from_body(body))
         self._rig_logged = names
 
+    # -- camera frames (their own session and thread) ----------------------------------------
+    def _on_image_sample(self, sample) -> None:
+        key = str(sample.key_expr)
+        self._image_arrived[key] = self._image_arrived.get(key, 0) + 1
+        self._image_last_t = time.monotonic()
+        try:
+            body = decode(sample.payload.to_bytes(), "camera_frame")
+        except MessageError as exc:
+            self.rejected += 1
+            self.last_error = f"rejected on {key}: {exc}"
+            if self.rejected <= 10:
+                self.log.warning("rejected camera frame on %s: %s", key, exc)
+            return
+        with self._image_lock:
+            if self._images_closed:
+                return
+            try:
+                self.on_image(body, key)
+            except Exception as exc:  # noqa: BLE001 - a service never dies from one message
+                self.record_error(f"camera frame on {key}", exc)
+
+    def on_image(self, body, key):
+        """Log one camera frame (JPEG) at its trigger ``seq`` (every image_every-th)."""
+        from appliance.capture.transport import jpeg_encode
+
+        seq = int(body["seq"])
+        if seq % self.image_every:
+            return
+        image = body["image"]
+        if body["encoding"] == "jpeg":
+            data = image
+        elif image.size and image.min() == image.max():  # a placeholder frame (no images)
+            self.images_blank += 1
+            return
+        else:
+            data = jpeg_encode(image, body["encoding"], self.image_quality)
+        self.viz.set_frame(seq)
+        self.viz.log_image(body["camera"], data)
+        self.images_logged += 1
+
+    def on_end_of_stream(self, body):
+        stream = body["stream"]
+        if self.log_images and "/cam/" in stream and stream.endswith("/frame"):
+            self._image_expected[stream] = int(body["frames"])
+
+    def on_streams_ended(self):
+        """The other streams ended: wait for the camera frames still on their way (the slow
+        part: encoding) -- every announced frame arrived, or none for image_idle_s."""
+        self._drain_since = time.monotonic()
+
+    def tick(self) -> bool:
+        if self._drain_since is None:
+            return False
+        done = all(self._image_arrived.get(k, 0) >= n for k, n in self._image_expected.items())
+        idle = time.monotonic() - max(self._image_last_t, self._drain_since) > self.image_idle_s
+        if not self._image_arrived or (done and self._image_expected) or idle:
+            self.stop(0)
+        return False
+
+    # -- detections, skeletons, hands and faces -----------------------------------------------
     def on_detections(self, body, key):
         views = [(view["camera"], det) for view, det in zip(body["views"], detections_from_body(body))]
         if not self._expect_assignment:
@@ -127,12 +243,13 @@ class RerunLogger(Service):
         self.msgs_out += 1
 
     def on_hands(self, body, key):
-        parts = [(h["id"], v["camera"], f"{h['id']} {h['side'][0].upper()} {v['zeta'] + v['xi']:.2f}", v["box"],
-                  v["keypoints"]) for h in body["hands"] for v in h["views"]]
+        parts = [(h["id"], v["camera"], f"{person_label(h['id'])} {h['side']} hand (zeta+xi {v['zeta'] + v['xi']:.2f})",
+                  v["box"], v["keypoints"]) for h in body["hands"] for v in h["views"]]
         self._log_parts("hands", body, parts)
 
     def on_faces(self, body, key):
-        parts = [(f["id"], v["camera"], str(f["id"]), v["box"], v["keypoints"]) for f in body["faces"] for v in f["views"]]
+        parts = [(f["id"], v["camera"], f"{person_label(f['id'])} face (xi {v['xi']:.2f})", v["box"], v["keypoints"])
+                 for f in body["faces"] for v in f["views"]]
         self._log_parts("faces", body, parts)
 
     def _log_parts(self, kind: str, body: dict, parts: list) -> None:
@@ -141,6 +258,14 @@ class RerunLogger(Service):
         self.viz.log_parts(kind, cameras, parts)
 
     def teardown(self):
+        if self._image_sub is not None:
+            with self._image_lock:
+                self._images_closed = True
+            self._image_sub.undeclare()
+            self._image_session.close()
+            self.log.info("camera frames: %d arrived, %d logged, %d blank ones skipped, %d announced",
+                          sum(self._image_arrived.values()), self.images_logged, self.images_blank,
+                          sum(self._image_expected.values()))
         if self.viz is not None:
             for frame in list(self._recent):
                 self._log_views(frame, self._recent.pop(frame), None)

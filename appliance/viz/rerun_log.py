@@ -1,23 +1,36 @@
-"""Rerun logging of the rig, 2D detections and tracked 3D skeletons (rerun-sdk 0.41).
+"""Rerun logging of the rig, camera frames, 2D detections, 3D skeletons and fitted meshes
+(rerun-sdk 0.41), with a saved layout so the recording opens readable.
 
 Entity layout (world frame: metres, right-handed, z up; the ``frame`` sequence timeline):
 
-    world                              ViewCoordinates RIGHT_HAND_Z_UP (static)
+    world                              ViewCoordinates RIGHT_HAND_Z_UP; AnnotationContext: the
+                                       joint names of BODY25, hand 21 and face 68 (hover a point)
     world/cams/<camera>                Transform3D camera-from-world (x_cam = R X + t) +
                                        Pinhole (K, image size, RDF = OpenCV axes) (static)
+    world/cams/<camera>/image          EncodedImage: the camera frame (JPEG)
     world/cams/<camera>/detections     Points2D: every BODY25 candidate of the view, pixels,
-                                       keypoint ids = joint index (labels from the annotation);
-                                       with the association's assignment: coloured per track
-                                       id (unassigned: small, grey)
-    world/cams/<camera>/bones          LineStrips2D: each person's 2D bones, per track colour
+                                       points only (candidates of several people are never
+                                       joined); with the association's assignment coloured per
+                                       track (unassigned: small, grey)
+    world/cams/<camera>/skeletons      LineStrips2D: each tracked 3D skeleton reprojected into
+                                       the view (lens distortion included), per track colour
+    world/cams/<camera>/people         Points2D at each reprojected neck, labelled "person N"
     world/cams/<camera>/hands          Boxes2D: hand boxes kept by the bootstrapping, labelled
-                                       "<id> L/R" (zeta + xi), per track colour
-    world/cams/<camera>/hand_keypoints Points2D: their 21 keypoints
-    world/cams/<camera>/faces          Boxes2D: face boxes given to people, labelled "<id>"
-    world/cams/<camera>/face_landmarks Points2D: their 68 landmarks
-    world/skeletons/joints             Points3D: joints of all people, coloured per track
-    world/skeletons/bones              LineStrips3D: one strip per bone, coloured per track
-    world/skeletons/ids                Points3D at each neck/root with the label "id N"
+                                       e.g. "person 3 left hand (zeta+xi 1.80)", per track colour
+    world/cams/<camera>/hand_keypoints Points2D: their 21 keypoints (names on hover)
+    world/cams/<camera>/faces          Boxes2D: face boxes given to people ("person 3 face")
+    world/cams/<camera>/face_landmarks Points2D: their 68 landmarks (names on hover)
+    world/skeletons/joints             Points3D: joints of all people, coloured per track,
+                                       BODY25 names on hover
+    world/skeletons/bones              LineStrips3D: one strip per bone of one person
+    world/skeletons/people             Points3D above each neck, labelled "person N"
+    world/fitted/person_<N>            Mesh3D: the fitted body of track N (triangles static,
+                                       vertices per logged frame; cleared when N leaves)
+
+The layout (a rerun blueprint sent with the recording once the rig is known, see
+:func:`layout`): a large 3D view of ``world`` (camera frustums with their frames, skeletons,
+meshes; the per-view 2D overlays left out) above a strip of one 2D view per camera (its frame
+with the detections, reprojected skeletons, hand and face boxes).
 
 ``RerunLog(rrd_path=...)`` writes a .rrd file; ``RerunLog(spawn=True)`` opens a viewer;
 ``RerunLog(connect_url=...)`` streams to a running viewer (rerun+http://127.0.0.1:9876/proxy).
@@ -26,13 +39,21 @@ Entity layout (world frame: metres, right-handed, z up; the ``frame`` sequence t
 from __future__ import annotations
 
 import colorsys
+import zlib
 
 import numpy as np
 
-from appliance.skeletons import body25
+from appliance.skeletons import body25, face68, hand21
 
 #: BODY25 bones (child, parent) from the joint tree
 BONES: tuple[tuple[int, int], ...] = tuple((j, p) for j, p in enumerate(body25.PARENTS) if p >= 0)
+
+#: Annotation class ids (their keypoint names show on hover; no keypoint connections: lines
+#: are drawn per person, so points of different people are never joined).
+CLASS_BODY25, CLASS_HAND21, CLASS_FACE68 = 1, 2, 3
+
+#: The 2D overlays of each camera, left out of the 3D view (they belong to the camera strip).
+OVERLAYS_2D = ("detections", "skeletons", "people", "hands", "hand_keypoints", "faces", "face_landmarks")
 
 
 def track_color(track_id: int) -> tuple[int, int, int]:
@@ -40,6 +61,38 @@ def track_color(track_id: int) -> tuple[int, int, int]:
     h = (0.61803398875 * (int(track_id) + 1)) % 1.0
     r, g, b = colorsys.hsv_to_rgb(h, 0.75, 0.95)
     return int(r * 255), int(g * 255), int(b * 255)
+
+
+def person_label(track_id: int) -> str:
+    """What a track id is called in the recording."""
+    return f"person {int(track_id)}"
+
+
+def layout(camera_names, fps: float = 30.0):
+    """The recording's blueprint: a large 3D view above a strip of camera views."""
+    import rerun.blueprint as rrb
+
+    names = list(camera_names)
+    hidden = [f"- /world/cams/{c}/{o}" for c in names for o in OVERLAYS_2D]
+    view3d = rrb.Spatial3DView(origin="/world", name="3D", contents=["+ /world/**", *hidden])
+    strip = rrb.Horizontal(*[rrb.Spatial2DView(origin=f"/world/cams/{c}", name=f"camera {c}") for c in names])
+    return rrb.Blueprint(
+        rrb.Vertical(view3d, strip, row_shares=[3, 1]) if names else view3d,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="frame", fps=float(fps)),
+    )
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float32 unit area-weighted vertex normals of a triangle mesh."""
+    v = np.asarray(vertices, dtype=np.float32)
+    f = np.asarray(faces, dtype=np.int64)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    out = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(out, f[:, k], n)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
 class RerunLog:
@@ -51,6 +104,8 @@ class RerunLog:
         rrd_path: str | None = None,
         spawn: bool = False,
         connect_url: str | None = None,
+        blueprint: bool = True,
+        fps: float = 30.0,
     ):
         import rerun as rr
 
@@ -62,23 +117,35 @@ class RerunLog:
             self.rec.connect_grpc(connect_url)
         elif spawn:
             self.rec.spawn()
+        self.blueprint = bool(blueprint)
+        self.fps = float(fps)
+        self.cameras: dict = {}
+        self._mesh_ids: set[int] = set()
+        self._mesh_topology: dict = {}
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._log_annotation()
 
     def _log_annotation(self) -> None:
         rr = self.rr
-        desc = rr.ClassDescription(
-            info=rr.AnnotationInfo(id=0, label="BODY25"),
-            keypoint_annotations=[rr.AnnotationInfo(id=i, label=n) for i, n in enumerate(body25.JOINT_NAMES)],
-            keypoint_connections=list(BONES),
-        )
-        self.rec.log("world", rr.AnnotationContext([desc]), static=True)
+
+        def cls(cid, label, names):
+            return rr.ClassDescription(
+                info=rr.AnnotationInfo(id=cid, label=label),
+                keypoint_annotations=[rr.AnnotationInfo(id=i, label=n) for i, n in enumerate(names)],
+            )
+
+        self.rec.log("world", rr.AnnotationContext([
+            cls(CLASS_BODY25, "BODY25", body25.JOINT_NAMES),
+            cls(CLASS_HAND21, "hand", hand21.JOINT_NAMES),
+            cls(CLASS_FACE68, "face", face68.JOINT_NAMES),
+        ]), static=True)
 
     def set_frame(self, frame: int) -> None:
         self.rec.set_time("frame", sequence=int(frame))
 
     def log_rig(self, cameras) -> None:
-        """Cameras (appliance.geometry.CameraGroup) as posed pinholes (static)."""
+        """Cameras (appliance.geometry.CameraGroup) as posed pinholes (static), and the
+        layout with one view per camera (when ``blueprint``)."""
         rr = self.rr
         for cam in cameras:
             path = f"world/cams/{cam.name}"
@@ -99,14 +166,21 @@ class RerunLog:
                 ),
                 static=True,
             )
+            self.cameras[cam.name] = cam
+        if self.blueprint:
+            self.rec.send_blueprint(layout(list(self.cameras), self.fps))
+
+    def log_image(self, camera_name: str, jpeg: bytes | np.ndarray) -> None:
+        """One camera frame, as JPEG bytes (appliance.capture.transport.jpeg_encode)."""
+        data = jpeg.tobytes() if isinstance(jpeg, np.ndarray) else bytes(jpeg)
+        self.rec.log(f"world/cams/{camera_name}/image", self.rr.EncodedImage(contents=data, media_type="image/jpeg"))
 
     def log_detections(self, camera_name: str, view, person_ids=None) -> None:
-        """One view's BODY25 candidates (ViewDetections, pixels) in image space.
+        """One view's BODY25 candidates (ViewDetections, pixels) in image space, as points.
 
         With ``person_ids`` (per joint, (n_j,) ints aligned with ``view.joints``; -1 = none,
         e.g. the association's ``last_assignment``) candidates get their person's track colour
-        (unassigned ones grey) and each person's 2D bones are drawn; otherwise the annotation
-        context colours them per joint.
+        (unassigned ones small and grey); otherwise they are grey.
         """
         rr = self.rr
         joints = [np.asarray(c) for c in view.joints]
@@ -114,12 +188,11 @@ class RerunLog:
         n = sum(counts)
         positions = np.concatenate([c[:, :2] for c in joints if len(c)]) if n else np.zeros((0, 2))
         kp = np.repeat(np.arange(len(joints)), counts)
-        path = f"world/cams/{camera_name}"
+        path = f"world/cams/{camera_name}/detections"
+        class_ids = np.full(n, CLASS_BODY25, dtype=np.int64)
         if person_ids is None:
-            self.rec.log(
-                f"{path}/detections",
-                rr.Points2D(positions, class_ids=np.zeros(n, dtype=np.int64), keypoint_ids=kp, radii=3.0),
-            )
+            self.rec.log(path, rr.Points2D(positions, colors=[(170, 170, 170)], radii=3.0, class_ids=class_ids,
+                                           keypoint_ids=kp))
             return
         ids = [np.asarray(a).reshape(-1) for a in person_ids]
         if [len(a) for a in ids] != counts:
@@ -127,24 +200,7 @@ class RerunLog:
         owner = np.concatenate(ids) if n else np.zeros(0, dtype=np.int64)
         colors = np.array([track_color(int(o)) if o >= 0 else (128, 128, 128) for o in owner], dtype=np.uint8).reshape(-1, 3)
         radii = np.where(owner >= 0, 4.0, 2.0).astype(np.float32)
-        self.rec.log(
-            f"{path}/detections",
-            rr.Points2D(positions, colors=colors, radii=radii, class_ids=np.zeros(n, dtype=np.int64), keypoint_ids=kp),
-        )
-        # 2D bones: per person, the first candidate it owns of each joint
-        first: dict[tuple[int, int], int] = {}
-        for i in np.flatnonzero(owner >= 0):
-            first.setdefault((int(owner[i]), int(kp[i])), int(i))
-        strips, strip_cols = [], []
-        for pid in sorted({p for p, _ in first}):
-            for a, b in BONES:
-                ia, ib = first.get((pid, a)), first.get((pid, b))
-                if ia is not None and ib is not None:
-                    strips.append(positions[[ia, ib]])
-                    strip_cols.append(track_color(pid))
-        # one (n, 2, 2) array: rerun converts a list of small arrays ~6x slower
-        strips_arr = np.array(strips, dtype=np.float32).reshape(-1, 2, 2)
-        self.rec.log(f"{path}/bones", rr.LineStrips2D(strips_arr, colors=strip_cols or None, radii=1.5))
+        self.rec.log(path, rr.Points2D(positions, colors=colors, radii=radii, class_ids=class_ids, keypoint_ids=kp))
 
     def log_parts(self, kind: str, cameras: list[str], parts: list[tuple[int, str, str, np.ndarray, np.ndarray]]
                   ) -> None:
@@ -155,6 +211,7 @@ class RerunLog:
         """
         rr = self.rr
         points = "hand_keypoints" if kind == "hands" else "face_landmarks"
+        cid = CLASS_HAND21 if kind == "hands" else CLASS_FACE68
         for cam in cameras:
             mine = [p for p in parts if p[1] == cam]
             boxes = np.array([p[3] for p in mine], dtype=np.float32).reshape(-1, 4)
@@ -164,17 +221,23 @@ class RerunLog:
             kps = [np.asarray(p[4], dtype=np.float32)[:, :2] for p in mine]
             pts = np.concatenate(kps) if kps else np.zeros((0, 2), np.float32)
             kcols = [c for c, k in zip(cols, kps) for _ in range(len(k))]
-            self.rec.log(f"world/cams/{cam}/{points}", rr.Points2D(pts, colors=kcols or None, radii=1.5))
+            kid = np.concatenate([np.arange(len(k)) for k in kps]) if kps else np.zeros(0, np.int64)
+            self.rec.log(f"world/cams/{cam}/{points}", rr.Points2D(
+                pts, colors=kcols or None, radii=1.5, class_ids=np.full(len(pts), cid, dtype=np.int64), keypoint_ids=kid))
 
     def log_skeletons(self, people) -> None:
-        """People as (id, joints (25, 4) metres + confidence) pairs, coloured per track id."""
+        """People as (id, joints (25, 4) metres + confidence) pairs, coloured per track id; in
+        3D, and reprojected into every camera of the rig (once :meth:`log_rig` ran)."""
         rr = self.rr
-        joint_pts, joint_cols, strips, strip_cols, id_pts, id_labels, id_cols = [], [], [], [], [], [], []
+        joint_pts, joint_cols, joint_ids, strips, strip_cols, id_pts, id_labels, id_cols = [], [], [], [], [], [], [], []
+        clean = []
         for pid, joints in people:
             joints = np.asarray(joints, dtype=np.float64)
             ok = (joints[:, 3] > 0) & np.all(np.isfinite(joints[:, :3]), axis=1)
+            clean.append((int(pid), joints[:, :3], ok))
             col = track_color(pid)
             joint_pts.append(joints[ok, :3])
+            joint_ids.append(np.flatnonzero(ok))
             joint_cols += [col] * int(ok.sum())
             for a, b in BONES:
                 if ok[a] and ok[b]:
@@ -183,16 +246,86 @@ class RerunLog:
             anchor = next((j for j in (1, 8, 0) if ok[j]), None)
             if anchor is not None:
                 id_pts.append(joints[anchor, :3] + np.array([0.0, 0.0, 0.25]))
-                id_labels.append(f"id {pid}")
+                id_labels.append(person_label(pid))
                 id_cols.append(col)
         pts = np.concatenate(joint_pts) if joint_pts else np.zeros((0, 3))
-        self.rec.log("world/skeletons/joints", rr.Points3D(pts, colors=joint_cols or None, radii=0.02))
+        kid = np.concatenate(joint_ids) if joint_ids else np.zeros(0, np.int64)
+        self.rec.log("world/skeletons/joints", rr.Points3D(
+            pts, colors=joint_cols or None, radii=0.02, class_ids=np.full(len(pts), CLASS_BODY25, dtype=np.int64),
+            keypoint_ids=kid))
         strips_arr = np.array(strips, dtype=np.float32).reshape(-1, 2, 3)
         self.rec.log("world/skeletons/bones", rr.LineStrips3D(strips_arr, colors=strip_cols or None, radii=0.01))
         self.rec.log(
-            "world/skeletons/ids",
+            "world/skeletons/people",
             rr.Points3D(np.array(id_pts).reshape(-1, 3), labels=id_labels or None, colors=id_cols or None, radii=0.001),
         )
+        for name, cam in self.cameras.items():
+            self._log_reprojected(name, cam, clean)
+
+    def _log_reprojected(self, name: str, cam, people) -> None:
+        """Each skeleton's bones projected into one camera (only joints in front of it)."""
+        rr = self.rr
+        strips, cols, anchors, labels, acols = [], [], [], [], []
+        for pid, xyz, ok in people:
+            if not ok.any():
+                continue
+            uv = np.full((len(xyz), 2), np.nan)
+            uv_ok, depth = cam.project(xyz[ok], return_depth=True)
+            uv[ok] = uv_ok
+            seen = np.zeros(len(xyz), dtype=bool)
+            seen[ok] = (depth > 0.05) & np.all(np.isfinite(uv_ok), axis=1)
+            col = track_color(pid)
+            for a, b in BONES:
+                if seen[a] and seen[b]:
+                    strips.append(uv[[a, b]])
+                    cols.append(col)
+            anchor = next((j for j in (1, 8, 0) if seen[j]), None)
+            if anchor is not None:
+                anchors.append(uv[anchor])
+                labels.append(person_label(pid))
+                acols.append(col)
+        self.rec.log(f"world/cams/{name}/skeletons",
+                     rr.LineStrips2D(np.array(strips, dtype=np.float32).reshape(-1, 2, 2), colors=cols or None, radii=2.0))
+        self.rec.log(f"world/cams/{name}/people",
+                     rr.Points2D(np.array(anchors, dtype=np.float32).reshape(-1, 2), labels=labels or None,
+                                 colors=acols or None, radii=1.0))
+
+    def log_meshes(self, people, faces: np.ndarray, decimate_m: float = 0.0) -> None:
+        """Fitted bodies of one frame: (track id, vertices (V, 3) metres world) pairs sharing
+        the triangles ``faces`` (F, 3). ``decimate_m`` > 0 keeps one vertex per cube of that
+        size (vertex clustering, computed once per topology) to keep the recording small.
+        Tracks logged before and missing now are cleared."""
+        rr = self.rr
+        faces = np.asarray(faces)
+        seen = set()
+        for pid, verts in people:
+            pid = int(pid)
+            verts = np.asarray(verts, dtype=np.float32)
+            keep, tri = self._topology(verts, faces, decimate_m)
+            v = verts if keep is None else verts[keep]
+            path = f"world/fitted/person_{pid}"
+            if self._mesh_topology.get(("logged", pid)) is not tri:
+                col = track_color(pid)
+                self.rec.log(path, rr.Mesh3D.from_fields(triangle_indices=tri, albedo_factor=(*col, 255)), static=True)
+                self._mesh_topology[("logged", pid)] = tri
+            self.rec.log(path, rr.Mesh3D.from_fields(vertex_positions=v, vertex_normals=vertex_normals(v, tri)))
+            seen.add(pid)
+        for pid in sorted(self._mesh_ids - seen):
+            self.rec.log(f"world/fitted/person_{pid}", rr.Clear(recursive=False))
+        self._mesh_ids = seen
+
+    def _topology(self, verts: np.ndarray, faces: np.ndarray, decimate_m: float):
+        key = (faces.shape, zlib.crc32(np.ascontiguousarray(faces).tobytes()), float(decimate_m))
+        hit = self._mesh_topology.get(key)
+        if hit is None:
+            if decimate_m > 0:
+                from appliance.sim.detections import cluster_decimation
+
+                keep, tri = cluster_decimation(verts, faces, decimate_m)
+            else:
+                keep, tri = None, np.ascontiguousarray(faces, dtype=np.uint32)
+            hit = self._mesh_topology[key] = (keep, np.ascontiguousarray(tri, dtype=np.uint32))
+        return hit
 
     def flush(self) -> None:
         self.rec.flush()
