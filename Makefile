@@ -36,6 +36,8 @@ $(STAMP): pyproject.toml
 	else echo "make install: no gobject-introspection/cairo dev files: Aravis (PyGObject) skipped"; fi
 	# body-model cache (anny, ~1-2 min the first time) and compiled kernels (numba)
 	$(BIN)/appliance warmup
+	# inference models: the mediapipe wheel's .tflite files -> ONNX, checked, under .cache/models
+	$(BIN)/appliance models install
 	touch $(STAMP)
 
 demo: install
