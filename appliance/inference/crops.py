@@ -1,0 +1,79 @@
+"""Square, possibly rotated, image crops for the top-down networks (pixels).
+
+A :class:`Crop` is a square of side ``size`` px centred on ``center`` (OpenCV pixels of the
+full image), rotated by ``angle`` radians (counter-clockwise in the image as seen on screen;
+the crop's "up" is the image's up rotated by ``angle``). :func:`extract` resamples crops to
+the network's ``S x S`` input (bilinear, zero outside the image) and scales pixel values to
+the network's input range; :meth:`Crop.to_image` maps points of the ``S x S`` input back to
+the image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class Crop:
+    """center (2,) px, size px (side), angle radians; ``tag`` is free for the caller."""
+
+    center: np.ndarray
+    size: float
+    angle: float = 0.0
+    tag: object = None
+
+    def matrix(self, S: int) -> np.ndarray:
+        """(2, 3) affine map image px -> crop input px (``S x S``)."""
+        s = S / max(self.size, 1e-6)
+        c, si = np.cos(self.angle), np.sin(self.angle)
+        # rotate image points about the centre by +angle (y down: this turns the crop's up to the image's up)
+        R = np.array([[c, -si], [si, c]]) * s
+        t = np.array([S / 2.0, S / 2.0]) - R @ np.asarray(self.center, float)
+        return np.hstack([R, t[:, None]])
+
+    def to_image(self, pts: np.ndarray, S: int) -> np.ndarray:
+        """(N, 2) crop input px -> image px."""
+        M = self.matrix(S)
+        A, t = M[:, :2], M[:, 2]
+        return (np.asarray(pts, float)[:, :2] - t) @ np.linalg.inv(A).T
+
+    @property
+    def box(self) -> np.ndarray:
+        """Axis-aligned (x0, y0, x1, y1) px of the (unrotated) square."""
+        h = self.size / 2.0
+        return np.array([self.center[0] - h, self.center[1] - h, self.center[0] + h, self.center[1] + h])
+
+
+def extract(image: np.ndarray, crops: list[Crop], S: int, value_range=(0.0, 1.0)) -> np.ndarray:
+    """(N, 3, S, S) float32 network inputs of ``crops`` of an RGB uint8 image."""
+    lo, hi = value_range
+    out = np.empty((len(crops), 3, S, S), np.float32)
+    for k, c in enumerate(crops):
+        patch = cv2.warpAffine(image, c.matrix(S), (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                               borderValue=(0, 0, 0))
+        out[k] = patch.transpose(2, 0, 1)
+    out *= (hi - lo) / 255.0
+    out += lo
+    return out
+
+
+def angle_up(direction: np.ndarray) -> float:
+    """Crop angle that turns image vector ``direction`` (px) to point straight up in the crop."""
+    # up is (0, -1) px; R(angle) turns the vector's angle atan2(dy, dx) into -pi/2
+    return float(-np.pi / 2 - np.arctan2(float(direction[1]), float(direction[0])))
+
+
+def rgb_of(image: np.ndarray, encoding: str) -> np.ndarray:
+    """An (H, W, 3) RGB uint8 view of a camera_frame image of ``encoding``."""
+    if encoding == "rgb8":
+        return image
+    if encoding == "bgr8":
+        return image[..., ::-1]
+    if encoding == "mono8":
+        return np.repeat(image[..., None], 3, axis=2)
+    if encoding == "bayer_rggb8":
+        return cv2.cvtColor(image, cv2.COLOR_BayerBG2RGB)
+    raise ValueError(f"unsupported encoding {encoding!r}")

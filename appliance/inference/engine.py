@@ -1,0 +1,196 @@
+"""ONNX Runtime sessions: providers from the config, checks at start-up, timings per batch.
+
+Providers, in the order asked for: ``tensorrt`` (fp16, engine cache on disk, one optimisation
+profile covering batch 1..``max_batch``), ``cuda``, ``cpu``. ``providers = "auto"`` takes the
+ones this ONNX Runtime build has, in that order; an explicit list is a demand: a provider of
+the list that the build lacks stops the start-up (:class:`ProviderError`), and so does a
+session whose first provider is not the first one asked for (ONNX Runtime falls back to the
+CPU silently when, e.g., the CUDA libraries are missing). :attr:`Model.provider` is what a
+model really runs on (``session.get_providers()[0]``), logged and put in the heartbeat.
+
+The GPU PC needs the ``onnxruntime-gpu`` build (``pip install -e ".[gpu]"`` after removing
+``onnxruntime``) plus CUDA / TensorRT libraries.
+
+A model file is checked before its session is made: it must exist, match its SHA-256 (from
+the models manifest, or given) and take a ``(batch, C, H, W)`` input of the expected size;
+each failure raises :class:`ModelError` naming the file.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from appliance.errors import ApplianceError
+
+log = logging.getLogger("appliance.inference")
+
+PROVIDER_NAMES = {"tensorrt": "TensorrtExecutionProvider", "cuda": "CUDAExecutionProvider",
+                  "cpu": "CPUExecutionProvider"}
+SHORT = {v: k for k, v in PROVIDER_NAMES.items()}
+
+
+class ModelError(ApplianceError):
+    """A model file is missing, corrupt or of the wrong shape (the message names the file)."""
+
+
+class ProviderError(ApplianceError):
+    """The config demands an execution provider this ONNX Runtime does not have."""
+
+
+@dataclass
+class EngineConfig:
+    """Settings shared by every session.
+
+    providers: "auto" or a list of "tensorrt" / "cuda" / "cpu" (a demand, in order).
+    threads: intra-op threads per session (0: ONNX Runtime's default, one per core).
+    max_batch: largest batch (TensorRT profile max); trt_cache: engine cache folder.
+    fp16: TensorRT fp16 kernels.
+    """
+
+    providers: str | list[str] = "auto"
+    threads: int = 0
+    max_batch: int = 32
+    trt_cache: str = ".cache/trt"
+    fp16: bool = True
+
+
+def available_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return [SHORT.get(p, p) for p in ort.get_available_providers()]
+
+
+def resolve_providers(cfg: EngineConfig) -> list[str]:
+    """The short provider names to ask for, in order (raises ProviderError on a missing demand)."""
+    have = available_providers()
+    if cfg.providers == "auto":
+        return [p for p in ("tensorrt", "cuda", "cpu") if p in have] or ["cpu"]
+    asked = [cfg.providers] if isinstance(cfg.providers, str) else list(cfg.providers)
+    for p in asked:
+        if p not in PROVIDER_NAMES:
+            raise ProviderError(f"unknown execution provider {p!r} (known: {sorted(PROVIDER_NAMES)}, or \"auto\")")
+        if p not in have:
+            raise ProviderError(f"execution provider {p!r} is demanded by the config but this onnxruntime has only "
+                                f"{have} (on the GPU PC install the gpu extra: onnxruntime-gpu)")
+    return asked
+
+
+def _provider_options(p: str, cfg: EngineConfig, input_name: str, chw: tuple[int, int, int]):
+    if p == "tensorrt":
+        Path(cfg.trt_cache).mkdir(parents=True, exist_ok=True)
+        c, h, w = chw
+        return (PROVIDER_NAMES[p], {
+            "trt_fp16_enable": bool(cfg.fp16), "trt_engine_cache_enable": True,
+            "trt_engine_cache_path": str(cfg.trt_cache), "trt_timing_cache_enable": True,
+            "trt_profile_min_shapes": f"{input_name}:1x{c}x{h}x{w}",
+            "trt_profile_opt_shapes": f"{input_name}:{max(1, cfg.max_batch // 2)}x{c}x{h}x{w}",
+            "trt_profile_max_shapes": f"{input_name}:{cfg.max_batch}x{c}x{h}x{w}"})
+    return PROVIDER_NAMES[p]
+
+
+def check_model_file(path: str | Path, sha256: str | None) -> Path:
+    """Raise ModelError unless ``path`` exists and (when given) has SHA-256 ``sha256``."""
+    from appliance.inference.models import sha256_file
+
+    p = Path(path)
+    if not p.is_file():
+        raise ModelError(f"{p}: model file not found (run `appliance models install`, or fix the path in the config)")
+    if sha256:
+        got = sha256_file(p)
+        if got != sha256:
+            raise ModelError(f"{p}: SHA-256 {got[:16]}... differs from the expected {sha256[:16]}... "
+                             "(corrupt or replaced file; run `appliance models install --force`)")
+    return p
+
+
+@dataclass
+class BatchTimes:
+    """Run times (ms) per batch size."""
+
+    ms: dict[int, list[float]] = field(default_factory=lambda: defaultdict(list))
+
+    def add(self, batch: int, ms: float) -> None:
+        lst = self.ms[batch]
+        lst.append(ms)
+        if len(lst) > 200:
+            del lst[:100]
+
+    def summary(self) -> dict[str, float]:
+        """{batch: median ms} (string keys, for JSON)."""
+        return {str(b): round(float(np.median(v)), 2) for b, v in sorted(self.ms.items()) if v}
+
+
+class Model:
+    """One ONNX model in an ONNX Runtime session.
+
+    Args:
+        name: a label for logs; path: the .onnx file; sha256: expected checksum (None: unchecked).
+        input_chw: expected (C, H, W) of the image input (None: any); cfg: EngineConfig.
+    """
+
+    def __init__(self, name: str, path: str | Path, sha256: str | None = None,
+                 input_chw: tuple[int, int, int] | None = None, cfg: EngineConfig | None = None):
+        import onnxruntime as ort
+
+        self.name = name
+        self.cfg = cfg or EngineConfig()
+        self.path = check_model_file(path, sha256)
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        if self.cfg.threads:
+            so.intra_op_num_threads = int(self.cfg.threads)
+        asked = resolve_providers(self.cfg)
+        try:
+            probe = ort.InferenceSession(str(self.path), sess_options=so, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own classes
+            raise ModelError(f"{self.path}: not a readable ONNX model ({exc})") from exc
+        inp = probe.get_inputs()
+        if len(inp) != 1 or len(inp[0].shape) != 4:
+            raise ModelError(f"{self.path}: expected one (batch, C, H, W) input, got "
+                             f"{[(i.name, i.shape) for i in inp]}")
+        self.input_name = inp[0].name
+        chw = tuple(inp[0].shape[1:])
+        if not all(isinstance(d, int) for d in chw):
+            raise ModelError(f"{self.path}: input {self.input_name} has a symbolic size {inp[0].shape[1:]} "
+                             "(channels, height and width must be fixed)")
+        if input_chw is not None and tuple(input_chw) != chw:
+            raise ModelError(f"{self.path}: input {self.input_name} is {chw} (C, H, W) but the role expects "
+                             f"{tuple(input_chw)}")
+        self.input_chw: tuple[int, int, int] = chw  # type: ignore[assignment]
+        self.fixed_batch = inp[0].shape[0] if isinstance(inp[0].shape[0], int) else None
+        if asked == ["cpu"]:
+            self.session = probe
+        else:
+            provs = [_provider_options(p, self.cfg, self.input_name, chw) for p in asked]
+            self.session = ort.InferenceSession(str(self.path), sess_options=so, providers=provs)
+        got = self.session.get_providers()
+        self.provider = SHORT.get(got[0], got[0])
+        if self.provider != asked[0]:
+            raise ProviderError(f"{self.path}: asked for {asked[0]} but ONNX Runtime runs it on {self.provider} "
+                                f"(session providers {got}); check the CUDA / TensorRT installation")
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        self.times = BatchTimes()
+        log.info("model %s: %s on %s, input %s", name, self.path.name, self.provider, chw)
+
+    def run(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """Outputs for a (B, C, H, W) float32 batch (split when the model has a fixed batch)."""
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        if x.ndim != 4 or tuple(x.shape[1:]) != self.input_chw:
+            raise ValueError(f"{self.name}: batch of shape {x.shape}, expected (B, {self.input_chw})")
+        if len(x) == 0:
+            return {n: np.zeros((0,)) for n in self.output_names}
+        t0 = time.perf_counter()
+        if self.fixed_batch and len(x) != self.fixed_batch:
+            parts = [self.session.run(None, {self.input_name: x[i:i + 1]}) for i in range(len(x))]
+            outs = [np.concatenate([p[k] for p in parts]) for k in range(len(self.output_names))]
+        else:
+            outs = self.session.run(None, {self.input_name: x})
+        self.times.add(len(x), 1e3 * (time.perf_counter() - t0))
+        return dict(zip(self.output_names, outs))
