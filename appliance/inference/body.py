@@ -47,6 +47,39 @@ BLAZEPOSE_TO_BODY25: tuple[tuple[int, ...], ...] = (
     (32,), (32,), (30,),   # r_bigtoe, r_smalltoe, r_heel
 )
 
+#: Per BODY25 joint, the offset (x, y; fraction of the crop side, crop axes) from the point
+#: BlazePose marks to the body model's joint (joint definitions differ: e.g. BlazePose's
+#: shoulders and hips sit on the surface, anny's BODY25 joints at the bone heads). Median over
+#: the rendered studio, scene seed 1 (`appliance eval inference --data DIR --fit-offsets`,
+#: frames 0-19): evaluation runs use seed 0, so the table is not fitted to what it is scored on.
+BODY25_OFFSETS = np.array([
+    (-0.0014, -0.0014),   # nose
+    (-0.0022, -0.0160),   # neck
+    (+0.0001, +0.0094),   # r_shoulder
+    (-0.0008, +0.0039),   # r_elbow
+    (-0.0022, -0.0027),   # r_wrist
+    (-0.0021, +0.0074),   # l_shoulder
+    (-0.0005, +0.0039),   # l_elbow
+    (-0.0037, -0.0020),   # l_wrist
+    (-0.0052, -0.0069),   # mid_hip
+    (-0.0041, -0.0033),   # r_hip
+    (-0.0033, -0.0034),   # r_knee
+    (-0.0021, +0.0056),   # r_ankle
+    (-0.0048, -0.0060),   # l_hip
+    (-0.0016, -0.0097),   # l_knee
+    (-0.0023, +0.0090),   # l_ankle
+    (-0.0005, -0.0024),   # r_eye
+    (-0.0004, -0.0025),   # l_eye
+    (-0.0092, -0.0003),   # r_ear
+    (-0.0063, +0.0000),   # l_ear
+    (+0.0090, -0.0018),   # l_bigtoe
+    (-0.0018, -0.0048),   # l_smalltoe
+    (-0.0002, +0.0002),   # l_heel
+    (+0.0007, +0.0043),   # r_bigtoe
+    (-0.0075, +0.0011),   # r_smalltoe
+    (-0.0001, -0.0034),   # r_heel
+])
+
 # -- person detector (pose_detection, 224x224) -------------------------------------------------
 DET_SIZE = 224
 
@@ -183,8 +216,17 @@ class BodyLandmarks:
     body25: np.ndarray
 
 
-def decode_landmarks(outputs: dict[str, np.ndarray], crops: list[Crop], refine: bool = True) -> list[BodyLandmarks]:
-    """BodyLandmarks of a batch of pose_landmark_full outputs (outputs in the model's order)."""
+def crop_axes(crop: Crop) -> np.ndarray:
+    """(2, 2) rotation image axes -> crop axes of ``crop``."""
+    c, s = np.cos(crop.angle), np.sin(crop.angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def decode_landmarks(outputs: dict[str, np.ndarray], crops: list[Crop], refine: bool = True,
+                     offsets: np.ndarray | None = None) -> list[BodyLandmarks]:
+    """BodyLandmarks of a batch of pose_landmark_full outputs (outputs in the model's order);
+    BODY25 joints corrected by ``offsets`` (default :data:`BODY25_OFFSETS`)."""
+    offsets = BODY25_OFFSETS if offsets is None else np.asarray(offsets, float)
     lm = outputs["Identity"].reshape(len(crops), 39, 5)
     flag = outputs["Identity_1"].reshape(-1)
     xy = lm[:, :, :2].astype(np.float64)
@@ -198,6 +240,7 @@ def decode_landmarks(outputs: dict[str, np.ndarray], crops: list[Crop], refine: 
         for b, src in enumerate(BLAZEPOSE_TO_BODY25):
             j[b, :2] = pts[list(src)].mean(axis=0)
             j[b, 2] = vis[list(src)].min()
+        j[:, :2] += (offsets * crop.size) @ crop_axes(crop)
         res.append(BodyLandmarks(pts, vis, float(flag[k]), crop, j))
     return res
 

@@ -1,0 +1,70 @@
+"""``appliance eval inference``: the real networks on rendered studio frames vs the ground truth.
+
+Needs a dataset with images (``appliance sim --scene studio --images --out DIR``) and the
+installed models (``appliance models install``). Runs the inference service's frame set code
+over consecutive frames (see appliance.evaluation.inference_accuracy for the protocol) and
+prints: body joints within 10 / 15 px, hand keypoints within 5 / 10 px, face landmarks
+within 5 px, median errors in px and relative to the person / hand / face size, and the
+median time per frame set. ``--pictures DIR`` writes annotated frames. ``--json`` keys:
+``frames``, ``body``, ``hands``, ``face``, ``frame_set_ms_median``, ``providers``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub, groups) -> None:
+    p = groups["eval"].add_parser("inference", help="real models on rendered frames: 2D errors vs ground truth",
+                                  description=__doc__)
+    p.add_argument("--data", required=True, help="dataset folder written by appliance sim --images")
+    p.add_argument("--frames", type=int, default=30, help="consecutive frames from the first (default 30)")
+    p.add_argument("--start", type=int, default=0, help="first frame (default 0)")
+    p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,cpu")
+    p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
+    p.add_argument("--pictures", default=None, help="write annotated first/last frames of camera 0 here")
+    p.add_argument("--fit-offsets", action="store_true",
+                   help="also print the BODY25 / hand offset tables fitted on this dataset (use another seed than the scored one)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from appliance.commands._common import print_figures
+    from appliance.errors import ApplianceError
+    from appliance.evaluation.inference_accuracy import evaluate
+    from appliance.inference.engine import EngineConfig
+    from appliance.inference.frameset import FrameSetInference, load_role_models
+    from appliance.sim.export import load_sim_dataset
+
+    data = load_sim_dataset(args.data)
+    images = Path(args.data) / "images"
+    if not images.is_dir():
+        raise ApplianceError(f"{images}: no rendered images (make the dataset with `appliance sim ... --images`)")
+    frames = list(range(args.start, min(data.num_frames, args.start + args.frames)))
+    cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads)
+    models = load_role_models(cfg)
+    rep = evaluate(data, images, frames, FrameSetInference(models), Path(args.pictures) if args.pictures else None)
+    res = rep.summary()
+    res["providers"] = {role: m.provider for role, m in models.items()}
+    if args.fit_offsets:
+        from appliance.inference.body import BODY25_OFFSETS
+        from appliance.inference.hands import HAND_OFFSETS
+
+        res["offsets"] = rep.fitted_offsets(BODY25_OFFSETS, HAND_OFFSETS)
+        if not args.json:
+            for name, table in res["offsets"].items():
+                print(f"{name} = np.array({table})")
+    if args.json:
+        print_figures(res, True)
+        return 0
+    b, h, f = res["body"], res["hands"], res["face"]
+    print(f"{res['frames']} frames x {len(data.cameras)} views, providers {sorted(set(res['providers'].values()))}")
+    print(f"body  {b['joints']:6d} visible joints: {b['within_10px_pct']} % within 10 px, {b['within_15px_pct']} % "
+          f"within 15 px, median {b['median_px']} px = {b['median_rel_person']} of the person ({b['person_px_median']} px)")
+    print(f"hands {h['keypoints']:6d} visible keypoints: {h['within_5px_pct']} % within 5 px, {h['within_10px_pct']} % "
+          f"within 10 px, median {h['median_px']} px = {h['median_rel_hand']} of the hand ({h['hand_px_median']} px)")
+    print(f"face  {f['landmarks']:6d} visible landmarks: {f['within_5px_pct']} % within 5 px, median {f['median_px']} px "
+          f"= {f['median_rel_face']} of the face")
+    print(f"time  {res['frame_set_ms_median']} ms per frame set (median)")
+    return 0

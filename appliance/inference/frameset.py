@@ -1,0 +1,296 @@
+"""All inference for one frame set (every view of one trigger), one batch per role.
+
+:class:`FrameSetInference` owns the models of the roles and the crop tracking state:
+
+1. ``body``: crops from the projections of the tracked 3D skeletons (:meth:`set_skeletons`),
+   plus the person detector on the views where tracking gives no crop (and every
+   ``detect_every`` frame sets on all views, for people who just came in); detector crops
+   on a person that already has a crop are dropped. One ``pose_landmark_full`` batch for
+   all crops of all views -> BODY25 candidates + crop-grouping PAFs per view
+   (:mod:`appliance.inference.body`). A user OpenPose-style model (``body_kind =
+   "openpose"``) instead runs once per view on the whole frame
+   (:mod:`appliance.inference.openpose`).
+2. ``face_landmarks``: one face crop per body crop whose face points are seen (or the
+   previous landmarks of that person in that view), one ``face_landmark`` batch.
+3. ``hand_keypoints`` / ``hand_regression`` / ``hand_box``: for the skeleton hand RoIs of a
+   frame (:meth:`hands`), a crop per hand found in the RoI (the wrists of this frame's body
+   landmarks inside the RoI; or the previous keypoints of that (person, side) in that view),
+   one ``hand_landmark_full`` batch, a second batch re-cropped on the first keypoints for
+   hands without a tracking crop (:mod:`appliance.inference.hands`).
+
+Pixels are OpenCV pixels of each full camera image; 3D inputs are world metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from appliance.inference import body as B
+from appliance.inference import face as F
+from appliance.inference import hands as H
+from appliance.inference.batching import RoleBatch
+from appliance.inference.crops import Crop
+from appliance.inference.engine import EngineConfig, Model, ModelError, check_model_file
+from appliance.inference.models import DEFAULT_MODELS, MANIFEST, load_manifest, models_dir
+
+#: role -> default model name (models manifest).
+DEFAULT_ROLE_MODELS = {"person_detector": "pose_detection", "body": "pose_landmark_full",
+                       "hand_keypoints": "hand_landmark_full", "face_landmarks": "face_landmark"}
+#: The roles whose batches are timed (heartbeat / benchmark names).
+ROLES = ("person_detector", "body", "hand_keypoints", "face_landmarks")
+
+
+@dataclass
+class InferenceSettings:
+    """Settings of the frame set inference (defaults documented in services/inference.py)."""
+
+    body_crop_scale: float = 1.0
+    detect_every: int = 30
+    min_person_score: float = 0.5
+    min_pose_flag: float = 0.5
+    min_joint_score: float = 0.05
+    hand_pose_scale: float = 4.0
+    hand_pose_shift: float = 1.0
+    hand_track_scale: float = 1.7
+    hand_refine: bool = True
+    face_pose_scale: float = 1.6
+    face_track_scale: float = 1.5
+    face_track: bool = False
+    track: bool = True
+    max_batch: int = 32
+    body_kind: str = "blazepose"
+    user_models: dict = field(default_factory=dict)
+
+
+def load_role_models(cfg: EngineConfig, user_models: dict | None = None, root=None) -> dict[str, Model]:
+    """The model of every role: the installed default (checked against the manifest) unless
+    ``user_models[role] = {"path": ..., "sha256": ...?}`` names another ONNX file."""
+    user_models = user_models or {}
+    root = root or models_dir()
+    manifest = load_manifest(root).get("models", {})
+    out = {}
+    for role, name in DEFAULT_ROLE_MODELS.items():
+        if role in user_models:
+            u = user_models[role]
+            out[role] = Model(f"{role}:{u['path']}", u["path"], u.get("sha256"), cfg=cfg)
+            continue
+        entry = manifest.get(name)
+        path = root / (entry["file"] if entry else f"{name}.onnx")
+        if entry is None:
+            check_model_file(path, None)     # names a missing file first
+            raise ModelError(f"{path}: not in the models manifest {root / MANIFEST} (run `appliance models install`)")
+        out[role] = Model(role, path, entry["sha256"], tuple(entry["input"][1:]), cfg=cfg)
+    return out
+
+
+@dataclass
+class ViewBody:
+    """One view's body result: landmarks per crop and the BODY25 message arrays."""
+
+    landmarks: list
+    joints: list
+    pafs: list
+
+
+class FrameSetInference:
+    """Runs the roles over frame sets; keeps the crop tracking state between frame sets."""
+
+    def __init__(self, models: dict[str, Model], settings: InferenceSettings | None = None):
+        self.models = models
+        self.s = settings or InferenceSettings()
+        rng = {r: DEFAULT_MODELS[n].input_range for r, n in DEFAULT_ROLE_MODELS.items()}
+        self.ranges = rng
+        self._skeletons: tuple[np.ndarray, np.ndarray] | None = None   # (P, 25, 3) world m, ids
+        self._frame_sets = 0
+        self._prev_hands: dict[tuple[int, int, int], np.ndarray] = {}   # (view, person, side) -> (21, 3)
+        self._prev_faces: dict[tuple[int, int], np.ndarray] = {}        # (view, person) -> (68, 3)
+        self._last_body: list[ViewBody] = []
+        if self.s.body_kind == "openpose":
+            from appliance.inference.openpose import OpenPoseDecoder
+
+            self.openpose = OpenPoseDecoder()
+
+    # -- tracking inputs ----------------------------------------------------------------------
+    def set_skeletons(self, joints: np.ndarray, ids) -> None:
+        """Latest tracked skeletons: (P, 25, 3) world metres (NaN = missing), ids (P,)."""
+        self._skeletons = (np.asarray(joints, float).reshape(-1, 25, 3), np.asarray(ids, np.int64).reshape(-1))
+
+    # -- body -------------------------------------------------------------------------------------
+    def _skeleton_crops(self, camera) -> list[Crop]:
+        if self._skeletons is None:
+            return []
+        joints, ids = self._skeletons
+        out = []
+        for pid, j in zip(ids, joints):
+            uv = camera.project(j)
+            inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] > -0.2 * camera.width) & (uv[:, 0] < 1.2 * camera.width) \
+                & (uv[:, 1] > -0.2 * camera.height) & (uv[:, 1] < 1.2 * camera.height)
+            uv = np.where(inside[:, None], uv, np.nan)
+            c = B.crop_from_points(uv, self.s.body_crop_scale)
+            if c is not None:
+                c.tag = int(pid)
+                out.append(c)
+        return out
+
+    def _detect(self, images: list[np.ndarray], views: list[int]) -> dict[int, list[Crop]]:
+        det = self.models["person_detector"]
+
+        def decode(outputs, crops, metas):
+            return [B.decode_person_detections(outputs["Identity"][k], outputs["Identity_1"][k], c,
+                                               self.s.min_person_score) for k, c in enumerate(crops)]
+
+        batch = RoleBatch(det, decode, self.ranges["person_detector"], self.s.max_batch)
+        for v in views:
+            h, w = images[v].shape[:2]
+            batch.submit(images[v], Crop(np.array([w / 2.0, h / 2.0]), float(max(w, h))))
+        return {v: [B.crop_from_detection(d) for d in dets] for v, dets in zip(views, batch.run())}
+
+    def body(self, images: list[np.ndarray], cameras) -> list[ViewBody]:
+        """BODY25 candidates and PAFs of every view (``images[v]`` RGB uint8 of ``cameras[v]``)."""
+        self._frame_sets += 1
+        if self.s.body_kind == "openpose":
+            return self._body_openpose(images)
+        crops = [self._skeleton_crops(cam) for cam in cameras]
+        need = [v for v in range(len(images)) if not crops[v]
+                or (self.s.detect_every > 0 and self._frame_sets % self.s.detect_every == 1)]
+        if need:
+            for v, dcrops in self._detect(images, need).items():
+                for d in dcrops:
+                    if all(np.linalg.norm(d.center - c.center) > 0.25 * max(c.size, d.size) for c in crops[v]):
+                        crops[v].append(d)
+        batch = RoleBatch(self.models["body"], lambda o, c, m: B.decode_landmarks(o, c), self.ranges["body"],
+                          self.s.max_batch)
+        for v, cs in enumerate(crops):
+            for c in cs:
+                batch.submit(images[v], c, v)
+        results = batch.run()
+        per_view: list[list] = [[] for _ in images]
+        k = 0
+        for v, cs in enumerate(crops):
+            per_view[v] = results[k:k + len(cs)]
+            k += len(cs)
+        out = []
+        for lms in per_view:
+            joints, pafs = B.body_view(lms, self.s.min_pose_flag, self.s.min_joint_score)
+            out.append(ViewBody(lms, joints, pafs))
+        self._last_body = out
+        return out
+
+    def _body_openpose(self, images):
+        model = self.models["body"]
+        out = []
+        for img in images:
+            joints, pafs = self.openpose.run(model, img)
+            out.append(ViewBody([], joints, pafs))
+        self._last_body = out
+        return out
+
+    # -- faces ------------------------------------------------------------------------------------
+    def faces(self, images: list[np.ndarray], bodies: list[ViewBody]) -> list[list[F.FaceResult]]:
+        """68 landmarks of every face seen by a body crop, per view."""
+        batch = RoleBatch(self.models["face_landmarks"], lambda o, c, m: F.decode_faces(o, c, m),
+                          self.ranges["face_landmarks"], self.s.max_batch)
+        index = []
+        for v, vb in enumerate(bodies):
+            for lm in vb.landmarks:
+                if lm.flag < self.s.min_pose_flag:
+                    continue
+                vis = lm.visibility[list(F.POSE_FACE_POINTS)]
+                if vis.mean() < 0.5:
+                    continue
+                prev = (self._prev_faces.get((v, lm.crop.tag))
+                        if (self.s.face_track and lm.crop.tag is not None) else None)
+                c = F.crop_from_landmarks(prev, self.s.face_track_scale) if prev is not None else \
+                    F.crop_from_pose(lm.points, self.s.face_pose_scale)
+                batch.submit(images[v], c, float(vis.mean()))
+                index.append((v, lm.crop.tag))
+        results = batch.run()
+        out: list[list] = [[] for _ in images]
+        seen = set()
+        for (v, tag), r in zip(index, results):
+            out[v].append(r)
+            if tag is not None:
+                self._prev_faces[(v, tag)] = r.landmarks
+                seen.add((v, tag))
+        for key in [k for k in self._prev_faces if k not in seen]:
+            del self._prev_faces[key]
+        return out
+
+    # -- hands ------------------------------------------------------------------------------------
+    def hands(self, images: list[np.ndarray], rois_per_view: list, bodies: list[ViewBody] | None = None):
+        """Answers to skeleton hand RoIs: per view a list of (roi, [HandResult, ...]).
+
+        ``rois_per_view[v]``: :class:`appliance.bootstrap.rois.HandRoi` list of view v;
+        ``bodies``: this frame's body results (default: the last :meth:`body` call)."""
+        bodies = bodies if bodies is not None else self._last_body
+        model = self.models["hand_keypoints"]
+        batch = RoleBatch(model, lambda o, c, m: H.decode_hands(o, c), self.ranges["hand_keypoints"],
+                          self.s.max_batch)
+        slots = []          # (view, roi index, tracked?)
+        for v, rois in enumerate(rois_per_view):
+            lms = bodies[v].landmarks if v < len(bodies) else []
+            for ri, roi in enumerate(rois):
+                prev = self._prev_hands.get((v, roi.person, roi.side)) if self.s.track else None
+                if prev is not None and roi.fraction_inside(_kp_box(prev)) > 0.5:
+                    batch.submit(images[v], H.crop_from_keypoints(prev, self.s.hand_track_scale), None)
+                    slots.append((v, ri, True))
+                    continue
+                found = False
+                for lm in lms:
+                    if lm.flag < self.s.min_pose_flag:
+                        continue
+                    for side in (0, 1):
+                        w, pk, ix = (lm.points[i] for i in H.POSE_HAND_POINTS[side])
+                        if np.all(np.abs(w - roi.center) <= roi.radius):
+                            batch.submit(images[v], H.crop_from_pose(w, pk, ix, self.s.hand_pose_scale,
+                                                                     self.s.hand_pose_shift), None)
+                            slots.append((v, ri, False))
+                            found = True
+                if not found:
+                    batch.submit(images[v], Crop(np.asarray(roi.center, float), 2.0 * roi.radius), None)
+                    slots.append((v, ri, False))
+        results = batch.run()
+        if self.s.hand_refine:
+            redo = [k for k, (_, _, tracked) in enumerate(slots) if not tracked]
+            for k in redo:
+                v = slots[k][0]
+                batch.submit(images[v], H.crop_from_keypoints(results[k].keypoints, self.s.hand_track_scale), None)
+            for k, r in zip(redo, batch.run()):
+                results[k] = r
+        out = [[(roi, []) for roi in rois] for rois in rois_per_view]
+        for (v, ri, _), r in zip(slots, results):
+            out[v][ri][1].append(r)
+        self._prev_hands = {}
+        for v, rois in enumerate(rois_per_view):
+            for ri, roi in enumerate(rois):
+                hs = out[v][ri][1]
+                # drop duplicates (two crops on the same hand) and keep the best first
+                hs.sort(key=lambda r: -r.score)
+                kept = []
+                for r in hs:
+                    if all(_iou(r.box, q.box) < 0.5 for q in kept):
+                        kept.append(r)
+                out[v][ri] = (roi, kept)
+                near = [r for r in kept if r.score > 0.5]
+                if near:
+                    best = min(near, key=lambda r: np.linalg.norm(r.keypoints[0, :2] - roi.center))
+                    self._prev_hands[(v, roi.person, roi.side)] = best.keypoints
+        return out
+
+    def timings(self) -> dict[str, dict[str, float]]:
+        """{role: {batch size: median ms}} of the runs so far."""
+        return {role: m.times.summary() for role, m in self.models.items()}
+
+
+def _kp_box(kp: np.ndarray) -> np.ndarray:
+    xy = np.asarray(kp, float)[:, :2]
+    return np.concatenate([xy.min(axis=0), xy.max(axis=0)])
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    lo, hi = np.maximum(a[:2], b[:2]), np.minimum(a[2:], b[2:])
+    inter = float(np.prod(np.clip(hi - lo, 0, None)))
+    union = float(np.prod(a[2:] - a[:2]) + np.prod(b[2:] - b[:2])) - inter
+    return inter / union if union > 0 else 0.0
