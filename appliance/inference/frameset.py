@@ -53,12 +53,12 @@ class InferenceSettings:
     min_joint_score: float = 0.05
     hand_pose_scale: float = 4.0
     hand_pose_shift: float = 1.0
-    hand_track_scale: float = 1.7
-    hand_refine: bool = True
+    hand_track_scale: float = 1.4
+    hand_refine: int = 1
     face_pose_scale: float = 1.6
     face_track_scale: float = 1.5
     face_track: bool = False
-    track: bool = True
+    track: bool = False
     max_batch: int = 32
     body_kind: str = "blazepose"
     user_models: dict = field(default_factory=dict)
@@ -252,13 +252,12 @@ class FrameSetInference:
                     batch.submit(images[v], Crop(np.asarray(roi.center, float), 2.0 * roi.radius), None)
                     slots.append((v, ri, False))
         results = batch.run()
-        if self.s.hand_refine:
-            redo = [k for k, (_, _, tracked) in enumerate(slots) if not tracked]
-            for k in redo:
-                v = slots[k][0]
+        # refinement passes: re-crop every hand on its own keypoints of this frame (a crop
+        # from the previous frame lags the motion; one from the body points is loose)
+        for _ in range(int(self.s.hand_refine)):
+            for k, (v, _, _) in enumerate(slots):
                 batch.submit(images[v], H.crop_from_keypoints(results[k].keypoints, self.s.hand_track_scale), None)
-            for k, r in zip(redo, batch.run()):
-                results[k] = r
+            results = batch.run()
         out = [[(roi, []) for roi in rois] for rois in rois_per_view]
         for (v, ri, _), r in zip(slots, results):
             out[v][ri][1].append(r)

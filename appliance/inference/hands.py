@@ -42,27 +42,27 @@ LM_SIZE = 224
 #: --fit-offsets`); evaluation runs use seed 0. Only the component along the fingers is kept:
 #: the across component changes sign between left and right hands (the crop is not mirrored).
 HAND_OFFSETS = np.array([
-    (0.0, +0.1292),   # wrist
-    (0.0, -0.0247),   # thumb_cmc
-    (0.0, +0.0611),   # thumb_mcp
-    (0.0, -0.0023),   # thumb_ip
-    (0.0, -0.0577),   # thumb_tip
-    (0.0, -0.0521),   # index_mcp
-    (0.0, -0.0036),   # index_pip
-    (0.0, -0.0189),   # index_dip
-    (0.0, -0.0177),   # index_tip
-    (0.0, -0.0417),   # middle_mcp
-    (0.0, -0.0313),   # middle_pip
-    (0.0, -0.0550),   # middle_dip
-    (0.0, -0.0544),   # middle_tip
-    (0.0, -0.0496),   # ring_mcp
-    (0.0, -0.0287),   # ring_pip
-    (0.0, -0.0492),   # ring_dip
-    (0.0, -0.0302),   # ring_tip
-    (0.0, -0.0558),   # pinky_mcp
-    (0.0, -0.0201),   # pinky_pip
-    (0.0, -0.0086),   # pinky_dip
-    (0.0, -0.0024),   # pinky_tip
+    (0.0, +0.1141),   # wrist
+    (0.0, -0.0363),   # thumb_cmc
+    (0.0, +0.0549),   # thumb_mcp
+    (0.0, +0.0048),   # thumb_ip
+    (0.0, -0.0573),   # thumb_tip
+    (0.0, -0.0530),   # index_mcp
+    (0.0, -0.0066),   # index_pip
+    (0.0, -0.0183),   # index_dip
+    (0.0, -0.0154),   # index_tip
+    (0.0, -0.0485),   # middle_mcp
+    (0.0, -0.0196),   # middle_pip
+    (0.0, -0.0399),   # middle_dip
+    (0.0, -0.0504),   # middle_tip
+    (0.0, -0.0540),   # ring_mcp
+    (0.0, -0.0218),   # ring_pip
+    (0.0, -0.0413),   # ring_dip
+    (0.0, -0.0298),   # ring_tip
+    (0.0, -0.0566),   # pinky_mcp
+    (0.0, -0.0208),   # pinky_pip
+    (0.0, -0.0061),   # pinky_dip
+    (0.0, -0.0039),   # pinky_tip
 ])
 #: Box of the keypoints grown by this fraction of its side on each side.
 BOX_MARGIN = 0.1

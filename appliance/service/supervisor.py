@@ -383,7 +383,7 @@ class Supervisor:
 #: modules that play a recorded stream and end it (end_of_stream) in replay mode
 SOURCE_MODULES = ("sim_grabber", "replay_source")
 #: modules whose end_of_stream ends the detections of a stream (what a rerun logger waits for)
-DETECTOR_MODULES = ("sim_detector", "replay_source")
+DETECTOR_MODULES = ("sim_detector", "replay_source", "inference")
 
 
 def until_done_config(cfg: dict, config_path: str | Path = "config") -> dict:

@@ -1,0 +1,226 @@
+"""Inference: the real networks on camera frames, answering like the sim detector.
+
+One process owns the accelerator and runs every network (appliance.inference): per complete
+frame set (one ``camera_frame`` per camera with the same trigger ``seq``) it runs the body
+role (crops from the latest tracked skeletons, the person detector where tracking has none)
+and the face role, one batch per role across all views and crops, and publishes
+``body_detections`` (BODY25 candidates + crop-grouping limb scores in place of PAFs) and
+``face_detections`` (68 landmarks). For every ``skeletons`` message it answers the coarse
+hand RoIs of the tracked skeletons on that frame's images (kept for ``keep_frames``) with
+``hand_detections`` (box, 21 keypoints, chirality, pose regression, the RoI), as the paper's
+bootstrapping asks. The models, their checks and the execution providers: appliance.inference
+(engine, models, frameset); the heartbeat adds ``providers`` {role: provider really used} and
+``batches`` {role: {batch size: median ms}}.
+
+Inputs:
+    mocap/<rig>/cam/<camera>/frame    camera_frame, every camera of the calibration (one queue each)
+    mocap/<rig>/skeletons             skeletons: body crops of the next frame sets, hand RoIs
+    mocap/<rig>/control/eos           end_of_stream of the grabbers (and association)
+Outputs:
+    mocap/<rig>/calibration           calibration (when ``publish_calibration``; also a queryable)
+    mocap/<rig>/detections/body       body_detections (frame = seq, timestamp_ns = t_trigger_ns)
+    mocap/<rig>/detections/face       face_detections
+    mocap/<rig>/detections/hands      hand_detections, each hand with its ``roi``
+    mocap/<rig>/control/eos           end_of_stream for each output stream
+Settings ([services.inference]):
+    calibration = ""             calibration.json of the rig (required: camera names and the
+                                 projections of the skeletons)
+    publish_calibration = false  publish it (true when no other service does, e.g. rendered frames)
+    grabbers = []                grabber sections: their end_of_stream ends the input
+    providers = "auto"           "auto" (what this onnxruntime has: tensorrt, cuda, cpu) or a
+                                 list, demanded in order: start-up fails if one is missing
+    threads = 0                  intra-op threads per model (0: one per core)
+    max_batch = 32               largest batch per run (TensorRT profile maximum)
+    trt_cache = ".cache/trt"     TensorRT engine cache folder; fp16 = true: TensorRT fp16
+    models_dir = ""              installed models (default .cache/models, `appliance models install`)
+    user_models = {}             per role {path = "x.onnx", sha256 = "..."} replacing a default
+                                 (roles: person_detector, body, hand_keypoints, face_landmarks)
+    body_kind = "blazepose"      "openpose": the body model is an OpenPose BODY_25-style
+                                 bottom-up network (heatmaps + PAFs, appliance.inference.openpose)
+    window_ms = 50               live: a frame set still missing cameras this long after its
+                                 first frame is run with the views that came (the others empty)
+    keep_frames = 8              frame sets whose images are kept for the hand RoIs
+    detect_every = 30            run the person detector on every view every N frame sets (0: only
+                                 on views where tracking gives no body crop)
+    body_crop_scale = 1.0        side of a body crop / the projected skeleton's extent
+    hand_refine = 1              re-crop passes of each hand on its own keypoints
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from appliance.bootstrap.rois import hand_rois_for_view
+from appliance.bus import keys
+from appliance.bus.codec import encode
+from appliance.bus.convert import calibration_body
+from appliance.errors import ConfigError
+from appliance.geometry import CameraGroup
+from appliance.inference.crops import rgb_of
+from appliance.inference.engine import EngineConfig
+from appliance.inference.frameset import FrameSetInference, InferenceSettings, load_role_models
+from appliance.inference.messages import body_view_body, face_view_body, hand_view_body
+from appliance.service.base import Service, main
+
+
+class InferenceService(Service):
+    """Real networks per frame set; hand RoIs of the tracked skeletons."""
+
+    idle_wait_s = 0.002
+
+    def configure(self, s):
+        calib = s.get("calibration", "", str)
+        if not calib:
+            raise ConfigError(f"[services.{self.section}] calibration: required (the rig's calibration.json)")
+        self.cameras = CameraGroup.load(calib)
+        self.names = self.cameras.names
+        self.publish_calibration = s.get("publish_calibration", False, bool)
+        self.grabbers = list(s.get("grabbers", [], list))
+        if not self.eos_from and self.grabbers:
+            self.eos_from = self.grabbers + ["association"]
+        providers = s.get("providers", "auto", object)
+        cfg = EngineConfig(providers=providers, threads=s.get("threads", 0, int), max_batch=s.get("max_batch", 32, int),
+                           trt_cache=s.get("trt_cache", ".cache/trt", str), fp16=s.get("fp16", True, bool))
+        models_dir = s.get("models_dir", "", str)
+        settings = InferenceSettings(detect_every=s.get("detect_every", 30, int),
+                                     body_crop_scale=s.get("body_crop_scale", 1.0, float),
+                                     hand_refine=s.get("hand_refine", 1, int), max_batch=cfg.max_batch,
+                                     body_kind=s.get("body_kind", "blazepose", str))
+        # a missing / corrupt model or a missing provider stops the start-up here, naming it
+        self.models = load_role_models(cfg, s.get("user_models", {}, dict), Path(models_dir) if models_dir else None)
+        self.infer = FrameSetInference(self.models, settings)
+        self.window_s = s.get("window_ms", 50.0, float) / 1e3
+        self.keep_frames = s.get("keep_frames", 8, int)
+        self._pending: dict[int, dict] = {}          # seq -> {camera: (image, t_trigger)}
+        self._first_seen: dict[int, float] = {}
+        self._images: OrderedDict[int, tuple[list, int]] = OrderedDict()   # seq -> (images, t_trigger)
+        self._done_seq = -1
+        self._ended: set[str] = set()
+        self._announced: dict[str, int] = {}
+        self._eos_sent = False
+        self.n_body = self.n_face = self.n_hand = 0
+        for role, m in self.models.items():
+            self.log.info("role %s: %s on %s", role, m.path.name, m.provider)
+
+    def setup(self):
+        rig = self.rig
+        self.pub_body = self.publisher(keys.body_detections(rig), "body_detections")
+        self.pub_face = self.publisher(keys.face_detections(rig), "face_detections")
+        self.pub_hand = self.publisher(keys.hand_detections(rig), "hand_detections")
+        self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
+        if self.publish_calibration:
+            ck = keys.calibration(rig)
+            self._calib_bytes = encode("calibration", calibration_body(self.cameras))
+            self._calib_q = self.session.declare_queryable(ck, lambda q: q.reply(ck, self._calib_bytes))
+            self.pub_calib = self.publisher(ck, "calibration", control=True)
+            self.pub_calib.put(calibration_body(self.cameras))
+        self._calib_t = time.monotonic()
+        for name in self.names:
+            self.subscribe(keys.camera_frame(rig, name), "camera_frame", self._on_frame)
+        self.subscribe(keys.skeletons(rig), "skeletons", self._on_skeletons)
+
+    def heartbeat_body(self) -> dict:
+        body = super().heartbeat_body()
+        body["providers"] = {role: m.provider for role, m in self.models.items()}
+        body["batches"] = self.infer.timings()
+        return body
+
+    # -- frames -> body + faces -----------------------------------------------------------------
+    def _on_frame(self, body: dict, key: str) -> None:
+        cam, seq = body["camera"], int(body["seq"])
+        if cam not in self.names:
+            raise ConfigError(f"camera_frame from unknown camera {cam!r} (rig has {self.names})")
+        if seq <= self._done_seq:
+            self.dropped += 1            # late frame of a set already run
+            return
+        entry = self._pending.setdefault(seq, {})
+        self._first_seen.setdefault(seq, time.monotonic())
+        entry[cam] = (rgb_of(body["image"], body["encoding"]), int(body["t_trigger_ns"]))
+        if len(entry) == len(self.names):
+            self._run_frame_set(seq)
+
+    def _run_frame_set(self, seq: int) -> None:
+        entry = self._pending.pop(seq)
+        self._first_seen.pop(seq, None)
+        for old in [s for s in self._pending if s < seq]:    # older sets can no longer complete
+            self.dropped += 1
+            self._pending.pop(old)
+            self._first_seen.pop(old, None)
+        self._done_seq = seq
+        t_trigger = min(t for _, t in entry.values())
+        blank = None
+        images = []
+        for cam in self.cameras:
+            if cam.name in entry:
+                images.append(entry[cam.name][0])
+            else:                                              # missing view: nothing seen there
+                blank = blank if blank is not None else np.zeros((cam.height, cam.width, 3), np.uint8)
+                images.append(blank)
+        bodies = self.infer.body(images, list(self.cameras))
+        faces = self.infer.faces(images, bodies)
+        self._images[seq] = (images, t_trigger)
+        while len(self._images) > self.keep_frames:
+            self._images.popitem(last=False)
+        self.pub_body.put({"frame": seq, "seq": seq, "timestamp_ns": t_trigger,
+                           "views": [body_view_body(n, b) for n, b in zip(self.names, bodies)]})
+        self.pub_face.put({"frame": seq, "seq": seq, "timestamp_ns": t_trigger,
+                           "views": [face_view_body(n, f) for n, f in zip(self.names, faces)]})
+        self.n_body += 1
+        self.n_face += 1
+
+    # -- skeletons -> hand RoIs -> hands ----------------------------------------------------------
+    def _on_skeletons(self, body: dict, key: str) -> None:
+        frame = int(body["frame"])
+        people = body["people"]
+        ids = np.array([int(p["id"]) for p in people], dtype=np.int64)
+        joints = np.stack([np.asarray(p["joints"], float) for p in people]) if people else np.zeros((0, 25, 4))
+        j3 = joints[..., :3].copy()
+        j3[joints[..., 3] <= 0] = np.nan
+        self.infer.set_skeletons(j3, ids)
+        kept = self._images.get(frame)
+        if kept is None:
+            self.dropped += 1            # its images are gone (live mode fell behind): no answer
+            return
+        images, t_trigger = kept
+        rois = [hand_rois_for_view(cam, j3, ids) for cam in self.cameras]
+        answers = self.infer.hands(images, rois)
+        self.pub_hand.put({"frame": frame, "seq": frame, "timestamp_ns": t_trigger,
+                           "views": [hand_view_body(n, a) for n, a in zip(self.names, answers)]})
+        self.n_hand += 1
+
+    # -- end of stream ------------------------------------------------------------------------------
+    def on_end_of_stream(self, body: dict) -> None:
+        if body["source"] in self.grabbers:
+            self._ended.add(body["source"])
+            self._announced[body["stream"]] = int(body["frames"])
+
+    def tick(self) -> bool:
+        now = time.monotonic()
+        if self.mode == "live":
+            if self.publish_calibration and now - self._calib_t > 2.0:
+                self._calib_t = now
+                self.pub_calib.put(calibration_body(self.cameras))
+            for seq in sorted(s for s, t0 in self._first_seen.items() if now - t0 > self.window_s):
+                if seq in self._pending:
+                    self._run_frame_set(seq)
+        if (not self._eos_sent and self.grabbers and set(self.grabbers) <= self._ended
+                and all(self._handled_by_key.get(k, 0) >= n for k, n in self._announced.items())):
+            self._eos_sent = True
+            for pub, n in ((self.pub_body, self.n_body), (self.pub_face, self.n_face)):
+                self.pub_eos.put({"source": self.section, "stream": pub.key, "frames": n})
+            self.log.info("end of stream after %d frame sets", self.n_body)
+            return True
+        return False
+
+    def on_streams_ended(self) -> None:
+        self.pub_eos.put({"source": self.section, "stream": self.pub_hand.key, "frames": self.n_hand})
+        self.log.info("end of the hand stream after %d answers", self.n_hand)
+
+
+if __name__ == "__main__":
+    sys.exit(main(InferenceService))
