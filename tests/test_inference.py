@@ -1,0 +1,275 @@
+"""Inference: engine start-up checks, batching, the OpenPose-style decoder on a generated model,
+and the installed MediaPipe models on real pixels (skimage's astronaut photo, an empty frame).
+
+Tests that need the installed models (``appliance models install``, run by ``make install``)
+skip with a reason when they are absent.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+onnx = pytest.importorskip("onnx")
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
+from appliance.inference.batching import RoleBatch  # noqa: E402
+from appliance.inference.crops import Crop  # noqa: E402
+from appliance.inference.engine import EngineConfig, Model, ModelError, ProviderError, available_providers  # noqa: E402
+from appliance.inference.models import load_manifest, models_dir, sha256_file  # noqa: E402
+from appliance.skeletons import body25  # noqa: E402
+
+
+def _save(model, path) -> str:
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return str(path)
+
+
+def pooled_model(path, size: int = 16):
+    """A tiny (B, 3, size, size) -> (B, 3) model: the channel means (a crop's own answer)."""
+    x = helper.make_tensor_value_info("image", TensorProto.FLOAT, ["batch", 3, size, size])
+    y = helper.make_tensor_value_info("mean", TensorProto.FLOAT, ["batch", 3])
+    node = helper.make_node("ReduceMean", ["image"], ["mean"], axes=[2, 3], keepdims=0)
+    g = helper.make_graph([node], "pooled", [x], [y])
+    return _save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)]), path)
+
+
+def constant_maps_model(path, maps: np.ndarray, size: int):
+    """(1, 3, size, size) -> the fixed (1, C, h, w) ``maps`` (a model whose heatmaps/PAFs are known)."""
+    x = helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, size, size])
+    y = helper.make_tensor_value_info("net_output", TensorProto.FLOAT, list(maps.shape))
+    nodes = [helper.make_node("ReduceMean", ["image"], ["m"], axes=[1, 2, 3], keepdims=1),
+             helper.make_node("Mul", ["m", "zero"], ["z"]),
+             helper.make_node("Add", ["maps", "z"], ["net_output"])]
+    inits = [numpy_helper.from_array(maps.astype(np.float32), "maps"),
+             numpy_helper.from_array(np.zeros((1, 1, 1, 1), np.float32), "zero")]
+    g = helper.make_graph(nodes, "maps", [x], [y], inits)
+    return _save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)]), path)
+
+
+# -- engine start-up checks -------------------------------------------------------------------
+def test_missing_model_file_names_the_file(tmp_path):
+    path = tmp_path / "nope.onnx"
+    with pytest.raises(ModelError, match="nope.onnx: model file not found"):
+        Model("body", path)
+
+
+def test_wrong_checksum_names_the_file(tmp_path):
+    path = pooled_model(tmp_path / "pooled.onnx")
+    Model("x", path, sha256_file(path))        # the right checksum passes
+    with pytest.raises(ModelError, match=r"pooled\.onnx: SHA-256 .* differs"):
+        Model("x", path, "0" * 64)
+
+
+def test_wrong_input_shape_names_the_file(tmp_path):
+    path = pooled_model(tmp_path / "small.onnx", size=16)
+    with pytest.raises(ModelError, match=r"small\.onnx: input image is \(3, 16, 16\).*expects \(3, 256, 256\)"):
+        Model("body", path, None, (3, 256, 256))
+
+
+def test_corrupt_model_file_is_named(tmp_path):
+    path = tmp_path / "bad.onnx"
+    path.write_bytes(b"not a model")
+    with pytest.raises(ModelError, match="bad.onnx: not a readable ONNX model"):
+        Model("x", path)
+
+
+def test_demanded_missing_provider_refuses_to_start(tmp_path):
+    if "tensorrt" in available_providers():
+        pytest.skip("this onnxruntime has TensorRT")
+    path = pooled_model(tmp_path / "p.onnx")
+    with pytest.raises(ProviderError, match="tensorrt.*demanded"):
+        Model("x", path, cfg=EngineConfig(providers=["tensorrt", "cpu"]))
+    m = Model("x", path, cfg=EngineConfig(providers="auto"))
+    assert m.provider in available_providers()
+    assert m.session.get_providers()[0] == "CPUExecutionProvider" or m.provider != "cpu"
+
+
+# -- batching -----------------------------------------------------------------------------------
+def test_batching_returns_each_request_its_own_result(tmp_path):
+    model = Model("pooled", pooled_model(tmp_path / "pooled.onnx"))
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (40, 50, 3), dtype=np.uint8) for _ in range(3)]
+    crops = [Crop(np.array([10.0 + 5 * k, 12.0 + 3 * k]), 8.0 + 2 * k) for k in range(7)]
+
+    def decode(outputs, cs, metas):
+        return [(m, outputs["mean"][k].copy()) for k, m in enumerate(metas)]
+
+    batch = RoleBatch(model, decode, (0.0, 1.0), max_batch=3)
+    reqs = [(images[k % 3], crops[k], f"req{k}") for k in range(7)]
+    for img, c, meta in reqs:
+        batch.submit(img, c, meta)
+    got = batch.run()
+    assert [m for m, _ in got] == [f"req{k}" for k in range(7)]
+    for (img, c, meta), (_, value) in zip(reqs, got):
+        alone = RoleBatch(model, decode, (0.0, 1.0))
+        alone.submit(img, c, meta)
+        np.testing.assert_allclose(value, alone.run()[0][1], atol=1e-6)
+    assert len({tuple(np.round(v, 5)) for _, v in got}) == 7      # distinct crops, distinct answers
+    assert set(model.times.ms) == {3, 1}                           # batches of 3, 3, 1 then the singles
+    assert len(batch) == 0 and batch.run() == []
+
+
+# -- OpenPose-style decoder -----------------------------------------------------------------------
+def _synthetic_maps(people: list[np.ndarray], size: int, stride: int) -> np.ndarray:
+    """Heatmaps (Gaussians at the joints) + PAFs (unit vectors in a band along each limb) of
+    ``people`` (25, 2) input px, at 1/stride resolution, appliance layout with background."""
+    h = size // stride
+    ys, xs = np.mgrid[0:h, 0:h].astype(float)
+    maps = np.zeros((78, h, h), np.float32)
+    for p in people:
+        q = p / stride
+        for j in range(25):
+            maps[j] = np.maximum(maps[j], np.exp(-((xs - q[j, 0]) ** 2 + (ys - q[j, 1]) ** 2) / (2 * 1.0 ** 2)))
+        for k, (a, b) in enumerate(body25.PAF_PAIRS):
+            d = q[b] - q[a]
+            n = np.linalg.norm(d)
+            u = d / n
+            rel = np.stack([xs - q[a, 0], ys - q[a, 1]], axis=-1)
+            along = rel @ u
+            across = np.abs(rel @ np.array([-u[1], u[0]]))
+            band = (along >= -0.5) & (along <= n + 0.5) & (across <= 1.0)
+            maps[26 + 2 * k][band] = u[0]
+            maps[27 + 2 * k][band] = u[1]
+    maps[25] = 1.0 - maps[:25].max(axis=0)
+    return maps[None]
+
+
+def test_openpose_decoder_recovers_known_candidates_and_pafs(tmp_path):
+    from appliance.inference.openpose import OpenPoseDecoder
+
+    size, stride = 368, 4
+    rng = np.random.default_rng(1)
+    base = np.array([[0, -60], [0, -45], [-15, -45], [-22, -25], [-25, -5], [15, -45], [22, -25], [25, -5],
+                     [0, 0], [-9, 0], [-10, 30], [-10, 60], [9, 0], [10, 30], [10, 60], [-4, -64], [4, -64],
+                     [-8, -62], [8, -62], [14, 68], [18, 66], [8, 64], [-14, 68], [-18, 66], [-8, 64]], float)
+    base *= 1.8
+    people = [base + [100, 180], base * [1, 1.1] + [260, 190] + rng.normal(0, 0.5, (25, 2))]
+    maps = _synthetic_maps(people, size, stride)
+    model = Model("op", constant_maps_model(tmp_path / "op.onnx", maps, size))
+    image = np.zeros((736, 736, 3), np.uint8)          # the frame: 2x the network input
+    joints, pafs = OpenPoseDecoder().run(model, image)
+    assert len(joints) == 25 and len(pafs) == 26
+    truth = [p * 2.0 for p in people]                  # input px -> frame px
+    for j in range(25):
+        assert joints[j].shape == (2, 3), f"joint {j}: {joints[j].shape}"
+        for t in truth:
+            d = np.linalg.norm(joints[j][:, :2] - t[j], axis=1).min()
+            assert d < 2.0 * stride, f"joint {j}: nearest candidate {d:.1f} px from the truth"
+    for k, (a, b) in enumerate(body25.PAF_PAIRS):
+        P = pafs[k]
+        assert P.shape == (2, 2)
+        owner_a = [int(np.argmin([np.linalg.norm(c[:2] - t[a]) for t in truth])) for c in joints[a]]
+        owner_b = [int(np.argmin([np.linalg.norm(c[:2] - t[b]) for t in truth])) for c in joints[b]]
+        for i in range(2):
+            for j in range(2):
+                if owner_a[i] == owner_b[j]:
+                    assert P[i, j] > 0.5, f"limb {a}-{b}: same person scored {P[i, j]:.2f}"
+                else:
+                    assert P[i, j] < 0.1, f"limb {a}-{b}: across people scored {P[i, j]:.2f}"
+
+
+# -- the installed models on real pixels ---------------------------------------------------------------
+def _installed():
+    m = load_manifest().get("models", {})
+    if len(m) < 6:
+        pytest.skip(f"models not installed in {models_dir()} (run `appliance models install`)")
+    return m
+
+
+@pytest.fixture(scope="module")
+def infer():
+    _installed()
+    from appliance.inference.frameset import FrameSetInference, load_role_models
+
+    return FrameSetInference(load_role_models(EngineConfig(providers="auto")))
+
+
+def test_manifest_records_the_litert_check():
+    m = _installed()
+    for name, e in m.items():
+        assert e["check_max_rel_diff"] < 1e-3, name
+        assert sha256_file(models_dir() / e["file"]) == e["sha256"], name
+
+
+#: Points marked by eye on skimage.data.astronaut() (512 x 512, pixels): the person's right
+#: is the image left.
+ASTRONAUT_BODY = {"nose": (224, 126), "r_eye": (202, 100), "l_eye": (247, 101), "r_shoulder": (105, 240),
+                  "l_shoulder": (310, 255)}
+#: iBUG 68 index -> point: nose tip, outer eye corners, mouth corners, chin.
+ASTRONAUT_FACE = {30: (224, 126), 36: (193, 100), 45: (257, 100), 48: (204, 142), 54: (245, 142), 8: (224, 176)}
+
+
+def test_astronaut_body_and_face_land_where_they_should(infer):
+    skimage_data = pytest.importorskip("skimage.data")
+    img = skimage_data.astronaut()
+    bodies = infer.body([img], [None])
+    assert len(bodies[0].landmarks) == 1, "one person in the photo"
+    lm = bodies[0].landmarks[0]
+    assert lm.flag > 0.8
+    for name, (x, y) in ASTRONAUT_BODY.items():
+        j = body25.JOINT_INDEX[name]
+        tol = 25.0 if "shoulder" in name else 8.0
+        d = float(np.hypot(*(lm.body25[j, :2] - (x, y))))
+        assert d < tol, f"{name}: {d:.1f} px from the marked point"
+        assert len(bodies[0].joints[j]) == 1
+    faces = infer.faces([img], bodies)
+    assert len(faces[0]) == 1
+    f = faces[0][0]
+    for k, (x, y) in ASTRONAUT_FACE.items():
+        d = float(np.hypot(*(f.landmarks[k, :2] - (x, y))))
+        assert d < 8.0, f"face landmark {k}: {d:.1f} px from the marked point"
+    # limbs of the one crop hold together; the message arrays have the schema's shapes
+    from appliance.bus.codec import decode, encode
+    from appliance.inference.messages import body_view_body, face_view_body
+
+    body = {"frame": 0, "seq": 0, "timestamp_ns": 0, "views": [body_view_body("0", bodies[0])]}
+    decode(encode("body_detections", body), "body_detections")
+    decode(encode("face_detections", {"frame": 0, "seq": 0, "timestamp_ns": 0,
+                                      "views": [face_view_body("0", faces[0])]}), "face_detections")
+    assert bodies[0].pafs[0].shape == (1, 1) and bodies[0].pafs[0][0, 0] > 0.5
+
+
+def test_empty_frame_gives_empty_detections(infer):
+    img = np.full((480, 640, 3), 128, np.uint8)
+    bodies = infer.body([img, np.zeros((480, 640, 3), np.uint8)], [None, None])
+    for vb in bodies:
+        assert vb.landmarks == [] and all(len(j) == 0 for j in vb.joints)
+        assert all(p.size == 0 for p in vb.pafs)
+    assert infer.faces([img, img], bodies) == [[], []]
+    assert infer.hands([img, img], [[], []], bodies) == [[], []]
+
+
+def test_hand_answers_fit_the_schema_and_regression_follows_chirality(infer):
+    from appliance.bootstrap.rois import HandRoi
+    from appliance.bus.codec import decode, encode
+    from appliance.inference.hands import place_regression
+    from appliance.inference.messages import hand_view_body
+
+    img = np.full((300, 300, 3), 90, np.uint8)
+    rois = [[HandRoi(person=3, side=0, center=np.array([150.0, 150.0]), radius=40.0)]]
+    answers = infer.hands([img], rois, [infer.body([img], [None])[0]])
+    body = {"frame": 1, "seq": 1, "timestamp_ns": 5, "views": [hand_view_body("0", answers[0])]}
+    out = decode(encode("hand_detections", body), "hand_detections")
+    assert all(h["roi"]["person"] == 3 for h in out["views"][0]["hands"])
+    # the regression posed for the right chirality follows the keypoints, the mirrored one does not
+    rng = np.random.default_rng(0)
+    world = rng.normal(0, 0.03, (21, 3))
+    kp = world[:, :2] * 900.0 + [120.0, 80.0]
+    _, same = place_regression(world, kp, mirror=False)
+    _, other = place_regression(world, kp, mirror=True)
+    assert np.abs(same - kp).max() < 1e-6
+    assert np.linalg.norm(other - kp, axis=1).mean() > 5.0
+
+
+def test_models_install_is_idempotent(capsys):
+    _installed()
+    from appliance.inference.models import install
+
+    before = json.dumps(load_manifest(), sort_keys=True)
+    install(log=print)
+    assert "up to date" in capsys.readouterr().out
+    assert json.dumps(load_manifest(), sort_keys=True) == before
