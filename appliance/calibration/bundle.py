@@ -71,15 +71,20 @@ def distort_project(intr: np.ndarray, Xc: np.ndarray) -> np.ndarray:
 @dataclass
 class Observations:
     """Corner observations, sorted by camera: ``cam`` (N,) camera index, ``pose`` (N,) pose
-    index, ``Xb`` (N, 3) board-frame corner (m), ``uv`` (N, 2) detected pixels."""
+    index, ``Xb`` (N, 3) board-frame corner (m), ``uv`` (N, 2) detected pixels, ``weight`` (N,)
+    relative weight (1 / variance of the corner, default 1)."""
 
     cam: np.ndarray
     pose: np.ndarray
     Xb: np.ndarray
     uv: np.ndarray
+    weight: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.weight is None:
+            self.weight = np.ones(len(self.cam))
         order = np.lexsort((self.pose, self.cam))
+        self.weight = np.asarray(self.weight, dtype=np.float64)[order]
         self.cam = np.asarray(self.cam, dtype=np.int64)[order]
         self.pose = np.asarray(self.pose, dtype=np.int64)[order]
         self.Xb = np.asarray(self.Xb, dtype=np.float64)[order]
@@ -89,7 +94,7 @@ class Observations:
         return len(self.cam)
 
     def subset(self, keep: np.ndarray) -> "Observations":
-        return Observations(self.cam[keep], self.pose[keep], self.Xb[keep], self.uv[keep])
+        return Observations(self.cam[keep], self.pose[keep], self.Xb[keep], self.uv[keep], self.weight[keep])
 
 
 @dataclass
@@ -267,7 +272,7 @@ def bundle_adjust(state: RigState, obs: Observations, fixed_camera: int = 0, fix
 
     def cost_of(s: RigState):
         e = np.linalg.norm(predict(s, obs) - obs.uv, axis=1)
-        return float(_huber(e, huber_px)[0].sum()), e
+        return float((obs.weight * _huber(e, huber_px)[0]).sum()), e
 
     cost, e = cost_of(state)
     rms0 = float(np.sqrt(np.mean(e**2))) if len(e) else 0.0
@@ -278,6 +283,7 @@ def bundle_adjust(state: RigState, obs: Observations, fixed_camera: int = 0, fix
         Jc, Jp, pred = _jacobian(state, obs, slices)
         r = pred - obs.uv
         _, w = _huber(np.linalg.norm(r, axis=1), huber_px)
+        w = w * obs.weight
         # normal-equation blocks per (camera, pose) pair: observations are sorted by camera
         # then pose, so each pair is one contiguous run
         sw = np.sqrt(w)[:, None]

@@ -15,7 +15,8 @@ shared by all cameras (frame ``k`` of every camera is the same instant). Steps:
    graph (most shared views first); each link is the robust mean of its per-frame relative
    poses. Each board pose starts from the camera that saw it with the most corners.
 5. **Bundle adjustment** (:mod:`appliance.calibration.bundle`) of all cameras and board poses,
-   Huber loss; then corners farther than ``max(outlier_px, 5 sigma)`` from their reprojection
+   Huber loss, each view's corners weighted by cos^4 of its view angle (``weight_oblique``: the
+   corners of a foreshortened board are found less precisely); then corners farther than ``max(outlier_px, 5 sigma)`` from their reprojection
    are dropped and it runs again.
 6. **World frame**: the board of frame ``floor_frame``, lying face up on the floor, gives the
    origin (its pattern centre) and z up (:func:`appliance.calibration.board.world_from_floor_board`);
@@ -54,6 +55,8 @@ class CalibrationSettings:
         outlier_px: corners farther than max(this, 5 sigma) after the first adjustment are dropped.
         floor_frame: frame whose board lies on the floor (world frame); None: the reference camera.
         reference_camera: name of the camera the extrinsics are chained from (None: the first).
+        weight_oblique: weight each view's corners by cos^4 of its view angle in the adjustment
+            (their detection error grows as 1 / cos^2: 0.07 px face on, 0.3 px at 65 degrees).
     """
 
     fix_k3: bool = True
@@ -66,6 +69,7 @@ class CalibrationSettings:
     outlier_px: float = 2.0
     floor_frame: int | None = 0
     reference_camera: str | None = None
+    weight_oblique: bool = True
 
 
 @dataclass
@@ -195,7 +199,7 @@ def calibrate(detections: dict[str, list[Detection]], sizes: dict[str, tuple[int
             pose = _view_pose(board, d, K, dist)
             if pose is None or pose[2] > s.max_view_rms_px or pose[3] > s.max_view_angle_deg:
                 continue
-            kept[d.frame] = (d, pose[0], pose[1])
+            kept[d.frame] = (d, pose[0], pose[1], pose[3])
         if len(kept) < s.min_views:
             warnings.append(f"camera {n}: too few usable views ({len(kept)} of {len(dets)}: too oblique or "
                             f"badly fitted); not calibrated")
@@ -232,8 +236,8 @@ def calibrate(detections: dict[str, list[Detection]], sizes: dict[str, tuple[int
         a, b, _ = best
         Rs, ts = [], []
         for f in views[a].keys() & views[b].keys():
-            _, Ra, ta = views[a][f]
-            _, Rb, tb = views[b][f]
+            _, Ra, ta, _ = views[a][f]
+            _, Rb, tb, _ = views[b][f]
             # ref -> a -> board -> b
             R_ba = Rb @ Ra.T
             t_ba = tb - R_ba @ ta
@@ -259,18 +263,21 @@ def calibrate(detections: dict[str, list[Detection]], sizes: dict[str, tuple[int
     for f in frames:
         seen = [(len(views[n][f][0].ids), n) for n in used if f in views[n]]
         _, n = max(seen)
-        _, Rb, tb = views[n][f]
+        _, Rb, tb, _ = views[n][f]
         Rp[pose_of[f]] = Rw[n].T @ Rb
         tp[pose_of[f]] = Rw[n].T @ (tb - tw[n])
     corners = board.corners()
-    cam_l, pose_l, X_l, uv_l = [], [], [], []
+    cam_l, pose_l, X_l, uv_l, w_l = [], [], [], [], []
     for c, n in enumerate(used):
-        for f, (d, _, _) in views[n].items():
+        for f, (d, _, _, angle) in views[n].items():
+            # corners of oblique views are found less precisely: sigma ~ 1 / cos^2 (view angle)
+            w_l.append(np.full(len(d.ids), np.cos(np.radians(angle)) ** 4 if s.weight_oblique else 1.0))
             cam_l.append(np.full(len(d.ids), c))
             pose_l.append(np.full(len(d.ids), pose_of[f]))
             X_l.append(corners[d.ids])
             uv_l.append(d.uv)
-    obs = Observations(np.concatenate(cam_l), np.concatenate(pose_l), np.concatenate(X_l), np.concatenate(uv_l))
+    obs = Observations(np.concatenate(cam_l), np.concatenate(pose_l), np.concatenate(X_l), np.concatenate(uv_l),
+                       np.concatenate(w_l))
     I = np.zeros((len(used), 9))
     for c, n in enumerate(used):
         K, dist = intr[n]
