@@ -78,6 +78,15 @@ def test_the_zero_copy_frame_message_is_the_codec_message():
     got = decode(head + bytes(data), "camera_frame")
     np.testing.assert_array_equal(got["image"], img)
     assert got["frame_id"] == 4 and got["t_device_ns"] == 3
+    assert got["image"].base is not None and not got["image"].flags.writeable   # a view, not a copy
+    from appliance.bus.schemas import MessageError
+
+    with pytest.raises(MessageError, match="truncated"):
+        decode(head + bytes(data)[:-1], "camera_frame")
+    bad_head, _ = frame_message_parts(dict(_frame_body(img, "mono8"), camera="c0"))
+    bad = bad_head.replace(b"mono8", b"mono9") + bytes(data)
+    with pytest.raises(MessageError, match="encoding"):
+        decode(bad, "camera_frame")
 
 
 def test_jpeg_transport_and_every_encoding_decode_to_rgb():

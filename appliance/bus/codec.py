@@ -11,6 +11,9 @@ Usage (generic for every registered type, see appliance.bus.schemas)::
     body = decode(data, "skeletons")        # dict; arrays come back read-only
     type_name, body = decode_any(data)      # when a key carries several types
 
+Big messages whose body ends with an array stored as the message's last bytes (camera frames
+from the grabbers) decode without copying that array (a read-only view into the payload).
+
 ``encode`` validates too (a bug in a publisher fails loudly there). ``decode`` raises
 :class:`MessageError` (naming the type and field) for truncated or non-msgpack bytes, the wrong
 type or schema version, a bad array header (dtype not allowed, byte count not matching the
@@ -107,9 +110,53 @@ def decode_any(data: bytes | bytearray | memoryview) -> tuple[str, dict]:
     return name, _check(env, get(name))
 
 
+#: messages at least this big are first tried for the tail-array layout (no copy of the array)
+TAIL_ARRAY_MIN_BYTES = 1 << 16
+
+
+def _tail_array(data, mt):
+    """The body of a message whose body's last field is an array stored as the message's last
+    bytes (bin32; camera frames as grabbers pack them), with that array a read-only view into
+    ``data`` instead of a copy; None for any other layout (the caller unpacks normally)."""
+    try:
+        up = msgpack.Unpacker(raw=False, strict_map_key=True)
+        up.feed(memoryview(data)[: min(len(data), 4096)])
+        if (up.read_map_header() != 3 or up.unpack() != "type" or up.unpack() != mt.name or up.unpack() != "v"
+                or up.unpack() != mt.version or up.unpack() != "body"):
+            return None
+        n = up.read_map_header()
+        body = {}
+        for i in range(n):
+            key = up.unpack()
+            if i < n - 1:
+                body[key] = up.unpack()
+                continue
+            if up.read_map_header() != 1 or up.unpack() != ND_KEY or up.read_array_header() != 3:
+                return None
+            dtype, shape = up.unpack(), up.unpack()
+            at = up.tell()
+            dt = _DTYPES.get(dtype) if type(dtype) is str else None
+            if (dt is None or data[at] != 0xC6 or type(shape) is not list
+                    or not all(type(v) is int and v >= 0 for v in shape)):
+                return None
+            size = int.from_bytes(data[at + 1 : at + 5], "big")
+            if at + 5 + size != len(data) or size != dt.itemsize * math.prod(shape):
+                return None
+            body[key] = np.frombuffer(data, dt, offset=at + 5, count=math.prod(shape)).reshape(shape)
+            return body
+    except Exception:  # noqa: BLE001 - not this layout, or corrupt: the normal path decides
+        return None
+    return None
+
+
 def decode(data: bytes | bytearray | memoryview, expected_type: str) -> dict:
     """Decode and validate a message that must be of ``expected_type``; returns its body."""
     mt = get(expected_type)
+    if len(data) >= TAIL_ARRAY_MIN_BYTES and isinstance(data, bytes):
+        body = _tail_array(data, mt)
+        if body is not None:
+            mt.validate(body)
+            return body
     env = _unpack(data, expected_type)
     if env["type"] != mt.name:
         raise MessageError(expected_type, "type", f"got a {env['type']!r} message")

@@ -58,3 +58,12 @@ def frame_message_parts(body: dict) -> tuple[bytes, memoryview]:
     assert head[-2:] == b"\xc4\x00", "the empty placeholder must be the message's last bytes"
     head = head[:-2] + b"\xc6" + img.nbytes.to_bytes(4, "big")
     return head, memoryview(img).cast("B")
+
+
+
+def decode_camera_frame(data: bytes) -> dict:
+    """``appliance.bus.codec.decode(data, "camera_frame")``; the image of a big frame is a
+    read-only view into ``data``, not a copy (the codec's tail-array path)."""
+    from appliance.bus.codec import decode
+
+    return decode(data, "camera_frame")
