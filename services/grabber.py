@@ -89,7 +89,7 @@ from appliance.bus import keys
 from appliance.capture.frame import Frame
 from appliance.capture.opencv_source import CaptureError
 from appliance.capture.sources import make_source
-from appliance.capture.transport import frame_message_parts, jpeg_encode
+from appliance.capture.transport import jpeg_encode, publish_frame
 from appliance.capture.trigger import TriggerClock
 from appliance.capture.trigger_box import seq_from_box
 from appliance.errors import ConfigError
@@ -251,10 +251,7 @@ class Grabber(Service):
         if trigger_count is not None:
             body["trigger_count"] = int(trigger_count)
         body["image"] = image
-        if image.nbytes >= 1 << 16:
-            self.pub.put_parts(frame_message_parts(body))     # the image copied once, into SHM
-        else:
-            self.pub.put(body)
+        publish_frame(self.pub, body)          # a big image is copied once, into shared memory
         self._published += 1
         self._delay = self.reopen_s      # delivering again: the next failure retries quickly
 

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from appliance.bus import keys
+from appliance.capture.transport import publish_frame
 from appliance.errors import ConfigError, DataFormatError
 from appliance.geometry import CameraGroup
 from appliance.service.base import Service, main, wait_for_settings
@@ -121,8 +122,8 @@ class SimGrabber(Service):
     def _publish(self, seq: int, frame: int, t_trigger_ns: int) -> None:
         t0 = time.perf_counter()
         image = self.load_image(frame)
-        self.pub.put({"camera": self.camera, "seq": int(seq), "t_trigger_ns": int(t_trigger_ns),
-                      "t_host_ns": time.time_ns(), "encoding": "rgb8", "image": image})
+        publish_frame(self.pub, {"camera": self.camera, "seq": int(seq), "t_trigger_ns": int(t_trigger_ns),
+                                 "t_host_ns": time.time_ns(), "encoding": "rgb8", "image": image})
         self._published += 1
         lat = time.perf_counter() - t0
         self._lat_sum += lat

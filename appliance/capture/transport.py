@@ -67,3 +67,12 @@ def decode_camera_frame(data: bytes) -> dict:
     from appliance.bus.codec import decode
 
     return decode(data, "camera_frame")
+
+
+def publish_frame(pub, body: dict) -> None:
+    """Publish a ``camera_frame`` body (image last) on ``pub`` (appliance.service.base.Publisher):
+    big images through :func:`frame_message_parts` (one copy), others through the codec."""
+    if body["image"].nbytes >= 1 << 16 and hasattr(pub, "put_parts"):
+        pub.put_parts(frame_message_parts(body))
+    else:
+        pub.put(body)
