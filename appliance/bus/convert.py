@@ -176,3 +176,39 @@ def skeletons_record(body: dict) -> dict:
                 joints.append([round(float(x), 6), round(float(y), 6), round(float(z), 6), round(float(c), 6)])
         people.append({"id": int(person["id"]), "joints": joints})
     return {"frame": int(body["frame"]), "people": people}
+
+
+def fitting_observations(skeletons: dict, hands: dict | None, faces: dict | None, camera_names: list[str]):
+    """One frame's ``skeletons`` (+ ``hand_associations``, ``face_associations`` of the same
+    frame, or None) -> list of :class:`appliance.fitting.observations.PersonObservation`.
+    Views of cameras not in ``camera_names`` are skipped."""
+    from appliance.fitting.observations import FaceView, HandObservation, HandView, PersonObservation
+
+    index = {n: i for i, n in enumerate(camera_names)}
+    people = {}
+    for p in skeletons["people"]:
+        people[int(p["id"])] = PersonObservation(int(p["id"]), np.asarray(p["joints"], np.float64).reshape(25, 4))
+    for h in (hands or {}).get("hands", []):
+        person = people.get(int(h["id"]))
+        if person is None:
+            continue
+        views = [HandView(index[v["camera"]], np.asarray(v["keypoints"], np.float64), float(v["zeta"]),
+                          float(v["xi"]), None if v.get("joints_2d") is None else np.asarray(v["joints_2d"], np.float64))
+                 for v in h["views"] if v["camera"] in index]
+        reg = h.get("pose")
+        person.hands[h["side"]] = HandObservation(h["side"], views, None if reg is None else np.asarray(reg, np.float64))
+    for f in (faces or {}).get("faces", []):
+        person = people.get(int(f["id"]))
+        if person is None:
+            continue
+        person.face = [FaceView(index[v["camera"]], np.asarray(v["keypoints"], np.float64))
+                       for v in f["views"] if v["camera"] in index]
+    return list(people.values())
+
+
+def smplx_body(frame: int, timestamp_ns: int, rig: str, backend: str, labels: tuple[str, str], people: list[dict]) -> dict:
+    """``smplx`` body from person records (:func:`appliance.fitting.stream.person_record`)."""
+    import time
+
+    return {"frame": int(frame), "timestamp_ns": int(timestamp_ns), "publish_ns": time.time_ns(), "rig": rig,
+            "backend": backend, "shape_labels": labels[0], "expression_labels": labels[1], "people": people}

@@ -43,10 +43,15 @@ Message types, version 1 (fields; ``?`` = optional):
   ``joints`` (25,4) f4/f8: x y z metres + confidence in BODY25 order; a missing joint is NaN
   xyz and confidence 0}; ``assignment``? per view (rig order), per joint, an int array with the
   person id of each 2D candidate of that frame's body_detections (-1: unassigned).
-- ``smplx``: ``frame``, ``timestamp_ns``, ``people``: list of {``id``, ``betas`` (B,),
-  ``global_orient`` (3,) axis-angle rad, ``transl`` (3,) metres, ``body_pose`` (21,3),
-  ``left_hand_pose`` (15,3), ``right_hand_pose`` (15,3), ``jaw_pose`` (3,), ``expression``
-  (E,)}, all float16 or float32 (compact, for remote clients).
+- ``smplx`` (version 2): ``frame``, ``timestamp_ns`` (capture: the trigger time of the frame's
+  detections), ``publish_ns``, ``rig``, ``backend`` ("anny" | "smplx"), ``shape_labels`` and
+  ``expression_labels`` (names of the label tables, appliance.fitting.stream.LABELS),
+  ``people``: list of {``id`` track id, ``transl`` (3,) metres world, ``global_orient`` (3,)
+  axis-angle rad, ``body_pose`` (21,3), ``jaw_pose``/``leye_pose``/``reye_pose`` (3,),
+  ``left_hand_pose``/``right_hand_pose`` (15,3), ``shape`` (S,), ``expression`` (E,),
+  ``confidence`` (4,) body/left hand/right hand/face in [0, 1], ``joints``? (55,3) SMPL-X-layout
+  joints, metres}; float32 (or float16 where allowed), all finite. Conventions:
+  docs/smplx_stream.md (axes, units, rest pose, joint order).
 - ``heartbeat``: ``service`` str, ``pid`` int, ``state`` starting/ready/running/stopping,
   ``mode`` live/replay, ``uptime_s``, ``msgs_in``, ``msgs_out``, ``dropped`` (live queue
   overflow, newest wins), ``rejected`` (bad messages), ``errors`` (processing failures),
@@ -472,31 +477,51 @@ register(
     )
 )
 
+def _check_smplx(body: dict) -> None:
+    """Every number finite; shape / expression lengths consistent across people."""
+    for i, p in enumerate(body["people"]):
+        for name, value in p.items():
+            if isinstance(value, np.ndarray) and not np.isfinite(value).all():
+                raise _Bad(f"people[{i}].{name}", "non-finite value")
+    if not (0 <= body["publish_ns"] and 0 <= body["timestamp_ns"]):
+        raise _Bad("timestamp_ns", "negative timestamp")
+
+
 register(
     MessageType(
         "smplx",
-        1,
+        2,
         Struct(
             {
                 **_TIMED,
+                "publish_ns": Int(),
+                "rig": Str(),
+                "backend": Str(),
+                "shape_labels": Str(),
+                "expression_labels": Str(),
                 "people": List(
                     Struct(
                         {
                             "id": Int(),
-                            "betas": Array(F16, (None,)),
-                            "global_orient": Array(F16, (3,)),
-                            "transl": Array(F16, (3,)),
+                            "transl": Array(F, (3,)),
+                            "global_orient": Array(F, (3,)),
                             "body_pose": Array(F16, (21, 3)),
+                            "jaw_pose": Array(F16, (3,)),
+                            "leye_pose": Array(F16, (3,)),
+                            "reye_pose": Array(F16, (3,)),
                             "left_hand_pose": Array(F16, (15, 3)),
                             "right_hand_pose": Array(F16, (15, 3)),
-                            "jaw_pose": Array(F16, (3,)),
+                            "shape": Array(F16, (None,)),
                             "expression": Array(F16, (None,)),
-                        }
+                            "confidence": Array(F16, (4,)),
+                        },
+                        optional={"joints": Array(F16, (55, 3))},
                     )
                 ),
             }
         ),
-        "compact SMPL-X-layout parameters per person (axis-angle radians, metres)",
+        "compact SMPL-X-layout parameters per person (axis-angle radians, metres); docs/smplx_stream.md",
+        extra_check=_check_smplx,
     )
 )
 

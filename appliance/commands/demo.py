@@ -112,6 +112,9 @@ def studio_config(dataset: Path, jsonl: Path, rrd: Path | None, base: str | Path
         raise ApplianceError(f"{base}: the demo needs exactly one recorder service (has {recorders})")
     services[recorders[0]]["out"] = str(jsonl)
     services[recorders[0]]["stats_out"] = str(jsonl.with_name(jsonl.name + ".stats.json"))
+    for name, sec in services.items():
+        if sec.get("module", name) == "stream_recorder":
+            sec["out"] = str(jsonl.with_suffix(".msgpack"))
     for name in loggers:
         if rrd is None:
             del services[name]

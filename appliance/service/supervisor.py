@@ -407,12 +407,12 @@ def until_done_config(cfg: dict, config_path: str | Path = "config") -> dict:
                           f"({' or '.join(SOURCE_MODULES)}); none in [services.*]")
     others = [n for n, m in module.items() if m != "router" and n not in sources]
     assoc = [n for n, m in module.items() if m == "association"]
-    boot = [n for n, m in module.items() if m == "bootstrap"]
+    boot = [n for n, m in module.items() if m in ("bootstrap", "fitting")]
     detectors = [n for n, m in module.items() if m in DETECTOR_MODULES]
     for name in sources:
         services[name].setdefault("wait_for", others)
     for name, m in module.items():
-        if m == "recorder":
+        if m in ("recorder", "stream_recorder"):
             services[name].setdefault("eos_from", assoc + boot)
             services[name].setdefault("sink", True)
         elif m == "rerun_logger":

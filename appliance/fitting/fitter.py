@@ -1,0 +1,501 @@
+"""Two-stage total fitting of tracked people (the paper's section "Two-stage Parametric Fitting").
+
+Per frame and person, warm-started from the person's previous frame:
+
+- **Stage 1, local initialization**: body pose, global orientation and translation from the
+  tracked 3D skeleton (E_b3d + E_pri + temporal); each hand's finger pose is set to the pose
+  regression of the view with the highest zeta + xi (the bootstrap picks it). The shape is
+  estimated from the skeleton's bone lengths over the track's first frames, then held
+  (:mod:`appliance.fitting.shape`).
+- **Stage 2, total optimization**: E_b3d + E_h2d + E_f2d + E_pri + E_theta,h + E_eps +
+  temporal over every parameter; the 2D terms are summed over every view where the part was
+  associated, hands weighted per view by (zeta + xi) / 2 and each keypoint by its score; the
+  face landmarks drive the head, and the expression (anny: jaw opening and the other ARKit
+  blendshapes).
+
+Both stages are Levenberg-Marquardt on the Gauss-Newton normal equations with analytic
+Jacobians (:mod:`appliance.fitting.kinematics`), robust (Cauchy) residual weights, batched
+over the people of the frame. Everything is arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from appliance.fitting.config import FittingConfig
+from appliance.fitting.kinematics import BodyShape, Kinematics, ShapeBatch, matrix_to_rotvec
+from appliance.fitting.layout import ParamLayout, make_layout
+from appliance.fitting.observations import FitResult, PersonObservation
+from appliance.skeletons import body25 as B25
+
+#: landmark blocks of the fitter's landmark set, in order
+BLOCKS = (("body25", 25), ("left_hand", 21), ("right_hand", 21), ("face68", 68))
+
+
+def landmark_set(model):
+    """BODY25 + left hand 21 + right hand 21 + face 68 as one regressor over the model's points."""
+    from appliance.bodymodels.landmarks import concat
+
+    regs = model_regressors(model)
+    return concat([regs[name] for name, _ in BLOCKS])
+
+
+def model_regressors(model) -> dict:
+    """The landmark regressors of a backend: body25, left_hand, right_hand, face68, smplx55."""
+    if hasattr(model, "regressors"):
+        return model.regressors()
+    from appliance.skeletons.face68 import face68_regressor
+    from appliance.skeletons.hand21 import hand21_regressor
+    from appliance.skeletons.smplx_layout import body25_regressor, smplx_regressor
+
+    return {"body25": body25_regressor(model), "left_hand": hand21_regressor(model, "L"),
+            "right_hand": hand21_regressor(model, "R"), "face68": face68_regressor(model),
+            "smplx55": smplx_regressor(model)}
+
+
+def _block_slices() -> dict[str, slice]:
+    out, start = {}, 0
+    for name, n in BLOCKS:
+        out[name] = slice(start, start + n)
+        start += n
+    return out
+
+
+BLOCK = _block_slices()
+NUM_LANDMARKS = sum(n for _, n in BLOCKS)
+
+
+@dataclass
+class TrackState:
+    shape: BodyShape
+    shape_out: BodyShape
+    x: np.ndarray
+    last_frame: int
+    frames: int = 0
+    shape_final: bool = False
+    #: collected bone lengths (frames x pairs) for the shape estimate
+    lengths: list = field(default_factory=list)
+
+
+class Cameras2D:
+    """Per-camera projection data of the ideal pinhole (undistorted) cameras."""
+
+    def __init__(self, cameras):
+        self.cameras = list(cameras)
+        self.R = np.stack([c.R for c in self.cameras]).astype(np.float64)
+        self.t = np.stack([np.asarray(c.t, dtype=np.float64).reshape(3) for c in self.cameras])
+        self.K = np.stack([c.K for c in self.cameras]).astype(np.float64)
+
+    def undistort(self, v: int, uv: np.ndarray) -> np.ndarray:
+        return self.cameras[v].undistort_pixels(uv)
+
+
+@dataclass
+class _Obs2D:
+    """Flat 2D observations of a batch: person, landmark, camera, ideal pixel, weight, scale."""
+
+    b: np.ndarray
+    l: np.ndarray
+    v: np.ndarray
+    uv: np.ndarray
+    w: np.ndarray
+
+    @classmethod
+    def empty(cls):
+        z = np.zeros(0, dtype=np.int64)
+        return cls(z, z, z, np.zeros((0, 2)), np.zeros(0))
+
+
+class TotalFitter:
+    """Fits every tracked person of each frame (see module docstring).
+
+    ``cameras``: a :class:`appliance.geometry.camera.CameraGroup` (or list of cameras);
+    ``config``: :class:`appliance.fitting.config.FittingConfig`; ``model``: a body-model
+    backend (default: anny, :func:`appliance.bodymodels.anny_model.load_anny_model`).
+    """
+
+    def __init__(self, cameras, config: FittingConfig | None = None, model=None):
+        from appliance.fitting.shape import ShapeEstimator
+
+        if model is None:
+            from appliance.bodymodels.anny_model import load_anny_model
+
+            model = load_anny_model()
+        self.model = model
+        self.config = config or FittingConfig()
+        has_jaw = "jaw" in model.bone_labels
+        self.layout: ParamLayout = make_layout(len(model.expression_labels), has_jaw)
+        regs = model_regressors(model)
+        from appliance.bodymodels.landmarks import concat
+
+        self.kin = Kinematics(model, concat([regs[n] for n, _ in BLOCKS]), self.layout)
+        self.kin_out = Kinematics(model, regs["smplx55"], self.layout)
+        from appliance.fitting.kinematics import plan_blocks
+
+        self.blocks = dict(zip((n for n, _ in BLOCKS),
+                               plan_blocks(self.kin, [np.r_[BLOCK[n]] for n, _ in BLOCKS])))
+        self.shapes = ShapeEstimator(model, self.kin, self.config.lambda_beta)
+        self.cams = Cameras2D(cameras)
+        self.tracks: dict[int, TrackState] = {}
+        self._prior_w = self._prior_weights()
+
+    # ------------------------------------------------------------------ set-up
+    def set_cameras(self, cameras) -> None:
+        self.cams = Cameras2D(cameras)
+
+    def _prior_weights(self) -> np.ndarray:
+        """Per-parameter weight of the zero-mean pose prior and expression prior."""
+        c, lay = self.config, self.layout
+        w = np.zeros(lay.size)
+        body = np.full((21, 3), c.lambda_pri / c.prior_sigma_rad ** 2)
+        from appliance.fitting.layout import BODY_JOINTS
+
+        for i, name in enumerate(BODY_JOINTS):
+            if name.endswith("collar"):
+                body[i] = c.lambda_pri / c.collar_sigma_rad ** 2
+            if name.endswith("_foot"):
+                body[i] = 1.0  # not estimated: held at zero
+        w[lay.slice("body_pose")] = body.reshape(-1)
+        w[lay.slice("leye_pose")] = c.lambda_pri
+        w[lay.slice("reye_pose")] = c.lambda_pri
+        w[lay.slice("expression")] = c.lambda_eps
+        if lay.has_jaw:
+            w[lay.slice("jaw_pose")] = c.lambda_pri
+        return w
+
+    def _new_track(self, obs: PersonObservation, frame: int) -> TrackState:
+        rest = self.shapes.default_rest()
+        shape = self.kin.body_shape(rest)
+        st = TrackState(shape, self.kin_out.body_shape(rest), np.zeros(self.layout.size), frame)
+        st.x = self._initial_params(st.shape, obs.joints)
+        return st
+
+    def _initial_params(self, shape: BodyShape, joints: np.ndarray) -> np.ndarray:
+        """Root orientation (yaw from the hips or shoulders) and translation of a new track."""
+        x = np.zeros(self.layout.size)
+        J = B25.JOINT_INDEX
+        ok = np.isfinite(joints[:, :3]).all(1) & (joints[:, 3] > self.config.min_joint_confidence)
+        left = None
+        for a, b in (("l_hip", "r_hip"), ("l_shoulder", "r_shoulder")):
+            if ok[J[a]] and ok[J[b]]:
+                left = joints[J[a], :3] - joints[J[b], :3]
+                break
+        if left is not None:
+            left[2] = 0.0
+            left /= max(np.linalg.norm(left), 1e-9)
+            up = np.array([0.0, 0.0, 1.0])
+            R = np.stack([left, np.cross(up, left), up], 1)  # canonical x = left, -y forward
+            x[3:6] = matrix_to_rotvec(R)
+        else:
+            R = np.eye(3)
+        rest_pts = self.kin.points(ShapeBatch.stack([shape]), np.zeros((1, self.layout.size)))[0]
+        anchor = [J[n] for n in ("mid_hip", "neck", "l_hip", "r_hip") if ok[J[n]]]
+        if anchor:
+            a = anchor[0]
+            x[0:3] = joints[a, :3] - R @ rest_pts[a]
+        return x
+
+    # ------------------------------------------------------------------ per frame
+    def fit(self, frame: int, people: list[PersonObservation]) -> list[FitResult]:
+        """Fit the people of one frame; returns one :class:`FitResult` per person, in order."""
+        c = self.config
+        if not people:
+            self._forget(frame)
+            return []
+        states = []
+        for obs in people:
+            st = self.tracks.get(obs.track_id)
+            if st is None or frame - st.last_frame > c.forget_after_frames:
+                st = self._new_track(obs, frame)
+                self.tracks[obs.track_id] = st
+            states.append(st)
+        self._update_shapes(people, states)
+        shapes = ShapeBatch.stack([s.shape for s in states])
+        x_prev = np.stack([s.x for s in states])
+        fresh = np.array([s.frames == 0 for s in states])
+        x = x_prev.copy()
+        lay = self.layout
+        hand_prior = np.zeros((len(people), lay.size))
+        hand_w = np.zeros(lay.size)
+        for side in ("left", "right"):
+            sl = lay.slice(f"{side}_hand_pose")
+            hand_w[sl] = c.lambda_theta_h
+            for b, obs in enumerate(people):
+                h = obs.hands.get(side)
+                if c.mode != "keypoints_only" and h is not None and h.regression is not None:
+                    reg = np.asarray(h.regression, dtype=np.float64).reshape(-1)[:45]
+                    x[b, sl] = reg
+                    hand_prior[b, sl] = reg
+                else:
+                    hand_prior[b, sl] = x_prev[b, sl] if c.mode != "keypoints_only" else 0.0
+        # stage 1: body from the 3D skeleton
+        body_target, body_w = self._body_targets(people)
+        free1 = np.r_[0:lay.slice("body_pose").stop]
+        active1 = np.zeros(NUM_LANDMARKS, dtype=bool)
+        active1[BLOCK["body25"]] = True
+        iters1 = np.where(fresh, 3 * c.stage1_iterations, c.stage1_iterations)
+        x, e1, n1 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, _Obs2D.empty(), None,
+                                free1, active1, int(iters1.max()))
+        # stage 2: total
+        obs2d = self._obs_2d(people)
+        free2 = self._free_stage2()
+        active2 = np.zeros(NUM_LANDMARKS, dtype=bool)
+        active2[BLOCK["body25"]] = True
+        if c.hands:
+            active2[BLOCK["left_hand"]] = active2[BLOCK["right_hand"]] = True
+        if c.face:
+            active2[BLOCK["face68"]] = True
+        x, e2, n2 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d, (hand_prior, hand_w),
+                                free2, active2, c.stage2_iterations)
+        # results
+        pts = self.kin.points(shapes, x)
+        out_shapes = ShapeBatch.stack([s.shape_out for s in states])
+        joints55 = self.kin_out.points(out_shapes, x)
+        results = []
+        for b, (obs, st) in enumerate(zip(people, states)):
+            st.x = x[b].copy()
+            st.last_frame = frame
+            st.frames += 1
+            results.append(FitResult(
+                track_id=obs.track_id, params=lay.unpack(x[b].copy()), shape=st.shape.shape.copy(),
+                shape_final=st.shape_final, confidence=self._confidence(obs),
+                joints55=joints55[b], body25=pts[b, BLOCK["body25"]],
+                hands=np.stack([pts[b, BLOCK["left_hand"]], pts[b, BLOCK["right_hand"]]]),
+                face68=pts[b, BLOCK["face68"]],
+                energy={"stage1": float(e1[b]), "stage2": float(e2[b]), "iterations": [int(n1), int(n2)]},
+            ))
+        self._forget(frame)
+        return results
+
+    def _forget(self, frame: int) -> None:
+        old = [k for k, s in self.tracks.items() if frame - s.last_frame > self.config.forget_after_frames]
+        for k in old:
+            del self.tracks[k]
+
+    def _free_stage2(self) -> np.ndarray:
+        c, lay = self.config, self.layout
+        free = [np.r_[0:lay.slice("body_pose").stop]]
+        if c.face:
+            free.append(np.r_[lay.slice("expression")])
+        if c.hands:
+            free.append(np.r_[lay.slice("left_hand_pose")])
+            free.append(np.r_[lay.slice("right_hand_pose")])
+        if lay.has_jaw and c.face:
+            free.append(np.r_[lay.slice("jaw_pose")])
+        return np.concatenate(free)
+
+    def _confidence(self, obs: PersonObservation) -> dict:
+        j = np.asarray(obs.joints)
+        body = float(np.mean(np.where(np.isfinite(j[:, 3]), np.clip(j[:, 3], 0, 1), 0.0)))
+        out = {"body": body}
+        for side in ("left", "right"):
+            h = obs.hands.get(side)
+            if not self.config.hands or h is None or not h.views:
+                out[f"{side}_hand"] = 0.0
+            else:
+                out[f"{side}_hand"] = float(min(1.0, max(v.weight for v in h.views)))
+        out["face"] = float(min(1.0, len(obs.face) / 2.0)) if self.config.face else 0.0
+        return out
+
+    # ------------------------------------------------------------------ shape
+    def _update_shapes(self, people: list[PersonObservation], states: list[TrackState]) -> None:
+        n = self.config.shape_frames
+        for obs, st in zip(people, states):
+            if st.shape_final or n <= 0:
+                continue
+            lengths = self.shapes.bone_lengths(obs.joints, self.config.min_joint_confidence)
+            st.lengths.append(lengths)
+            k = len(st.lengths)
+            if k == 1 or k >= n:
+                rest = self.shapes.estimate(np.array(st.lengths))
+                st.shape = self.kin.body_shape(rest)
+                st.shape_out = self.kin_out.body_shape(rest)
+                if k >= n:
+                    st.shape_final = True
+                    st.lengths = []
+
+    # ------------------------------------------------------------------ terms
+    def _body_targets(self, people) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        X = np.zeros((len(people), 25, 3))
+        w = np.zeros((len(people), 25))
+        for b, obs in enumerate(people):
+            j = np.asarray(obs.joints, dtype=np.float64)
+            ok = np.isfinite(j[:, :3]).all(1) & np.isfinite(j[:, 3]) & (j[:, 3] > c.min_joint_confidence)
+            X[b, ok] = j[ok, :3]
+            w[b, ok] = c.lambda_b3d * np.clip(j[ok, 3], 0.0, 1.0)
+        return X, w
+
+    def _obs_2d(self, people) -> _Obs2D:
+        """Every 2D hand keypoint and face landmark of the frame, undistorted (one call per camera)."""
+        c = self.config
+        bs, ls, vs, kps, ws = [], [], [], [], []
+
+        def add(b, first, kp, v, weight):
+            kp = np.asarray(kp, dtype=np.float64)
+            ok = np.isfinite(kp).all(1) & (kp[:, 2] >= c.min_keypoint_score)
+            if not ok.any() or weight <= 0:
+                return
+            idx = np.nonzero(ok)[0]
+            bs.append(np.full(len(idx), b))
+            ls.append(first + idx)
+            vs.append(np.full(len(idx), v))
+            kps.append(kp[idx, :2])
+            ws.append(weight * kp[idx, 2])
+
+        for b, obs in enumerate(people):
+            if c.hands:
+                for side in ("left", "right"):
+                    h = obs.hands.get(side)
+                    if h is None:
+                        continue
+                    first = BLOCK[f"{side}_hand"].start
+                    for hv in h.views:
+                        if c.mode == "regression_only":
+                            if hv.joints_2d is None:
+                                continue
+                            kp = np.concatenate([np.asarray(hv.joints_2d, float), np.ones((21, 1))], 1)
+                        else:
+                            kp = hv.keypoints
+                        add(b, first, kp, hv.camera, c.lambda_h2d * hv.weight)
+            if c.face:
+                for fv in obs.face:
+                    add(b, BLOCK["face68"].start, fv.keypoints, fv.camera, c.lambda_f2d)
+        if not bs:
+            return _Obs2D.empty()
+        v = np.concatenate(vs)
+        raw = np.concatenate(kps)
+        uv = np.empty_like(raw)
+        for cam in np.unique(v):
+            sel = v == cam
+            uv[sel] = self.cams.undistort(int(cam), raw[sel])
+        return _Obs2D(np.concatenate(bs), np.concatenate(ls), v, uv, np.concatenate(ws))
+
+    # ------------------------------------------------------------------ solver
+    def _energy_terms(self, L, body_target, body_w, obs: _Obs2D, x, x_prev, fresh, hand):
+        """Per person energy, and the per-landmark information (Lambda, g3) of the data terms."""
+        c = self.config
+        B, K = L.shape[:2]
+        E = np.zeros(B)
+        Lam = np.zeros((B, K, 3, 3))
+        g3 = np.zeros((B, K, 3))
+        # 3D body joints (Cauchy in metres)
+        r = L[:, :25] - body_target
+        s2 = c.robust_m ** 2
+        d2 = (r ** 2).sum(-1)
+        E += (body_w * s2 * np.log1p(d2 / s2)).sum(1)
+        wr = body_w / (1.0 + d2 / s2)
+        Lam[:, :25] += wr[..., None, None] * np.eye(3)
+        g3[:, :25] += wr[..., None] * r
+        # 2D keypoints (Cauchy in pixels)
+        if len(obs.b):
+            P = L[obs.b, obs.l]
+            Xc = np.einsum("nij,nj->ni", self.cams.R[obs.v], P) + self.cams.t[obs.v]
+            z = np.maximum(Xc[:, 2], 1e-3)
+            Kv = self.cams.K[obs.v]
+            fx, fy = Kv[:, 0, 0], Kv[:, 1, 1]
+            u = fx * Xc[:, 0] / z + Kv[:, 0, 2]
+            v = fy * Xc[:, 1] / z + Kv[:, 1, 2]
+            e = np.stack([u, v], 1) - obs.uv
+            sp2 = c.robust_px ** 2
+            d2 = (e ** 2).sum(1)
+            np.add.at(E, obs.b, obs.w * sp2 * np.log1p(d2 / sp2))
+            w = obs.w / (1.0 + d2 / sp2)
+            A = np.zeros((len(z), 2, 3))
+            A[:, 0, 0] = fx / z
+            A[:, 0, 2] = -fx * Xc[:, 0] / z ** 2
+            A[:, 1, 1] = fy / z
+            A[:, 1, 2] = -fy * Xc[:, 1] / z ** 2
+            A = A @ self.cams.R[obs.v]
+            lam = w[:, None, None] * np.swapaxes(A, 1, 2) @ A
+            g = w[:, None] * np.einsum("nji,nj->ni", A, e)
+            flat = obs.b * K + obs.l
+            Lam_f = Lam.reshape(B * K, 9)
+            g_f = g3.reshape(B * K, 3)
+            for i in range(9):
+                Lam_f[:, i] += np.bincount(flat, lam.reshape(-1, 9)[:, i], minlength=B * K)
+            for i in range(3):
+                g_f[:, i] += np.bincount(flat, g[:, i], minlength=B * K)
+        # priors (quadratic)
+        pw = self._prior_w
+        tw = np.full(x.shape[1], c.lambda_temporal)
+        dt = np.where(fresh[:, None], 0.0, x - x_prev)
+        E += (pw * x ** 2).sum(1) + (tw * dt ** 2).sum(1)
+        if hand is not None:
+            hp, hw = hand
+            E += (hw * (x - hp) ** 2).sum(1)
+        return E, Lam, g3
+
+    def _normal_equations(self, blocks, Js, Lam, g3, N):
+        """Gauss-Newton H (B, N, N) and gradient g (B, N) of the data terms, block by block."""
+        B = Lam.shape[0]
+        H = np.zeros((B, N, N))
+        g = np.zeros((B, N))
+        for blk, Jb in zip(blocks, Js):
+            k, n = Jb.shape[1], Jb.shape[3]
+            M = Lam[:, blk.rows] @ Jb
+            Hb = np.swapaxes(Jb.reshape(B, 3 * k, n), 1, 2) @ M.reshape(B, 3 * k, n)
+            gb = (np.swapaxes(Jb.reshape(B, 3 * k, n), 1, 2) @ g3[:, blk.rows].reshape(B, 3 * k, 1))[..., 0]
+            H[:, blk.cols[:, None], blk.cols[None, :]] += Hb
+            g[:, blk.cols] += gb
+        return H, g
+
+    def _solve(self, shapes, x, x_prev, fresh, body_target, body_w, obs, hand, free, active, iterations):
+        """Levenberg-Marquardt over the ``free`` parameters (indices) with the landmarks
+        ``active``; returns (x, energy per person, iterations run)."""
+        from appliance.fitting.kinematics import block_jacobians
+
+        c = self.config
+        B = x.shape[0]
+        N = self.layout.size
+        blocks = [self.blocks[n] for n, _ in BLOCKS if active[BLOCK[n]].all()]
+        mu = np.full(B, 1e-3)
+        pw = self._prior_w[free]
+        tw = np.where(fresh[:, None], 0.0, c.lambda_temporal) * np.ones((B, len(free)))
+        if hand is not None:
+            hp, hw = hand
+            hwf = hw[free]
+        L, Js = block_jacobians(self.kin, shapes, x, blocks)
+        E, Lam, g3 = self._energy_terms(L, body_target, body_w, obs, x, x_prev, fresh, hand)
+        n_run = 0
+        done = np.zeros(B, dtype=bool)
+        eye = np.eye(len(free))
+        for it in range(iterations):
+            n_run = it + 1
+            Hfull, gfull = self._normal_equations(blocks, Js, Lam, g3, N)
+            H = Hfull[:, free][:, :, free]
+            g = gfull[:, free]
+            xf = x[:, free]
+            diag = pw + tw
+            g = g + pw * xf + tw * (xf - x_prev[:, free])
+            if hand is not None:
+                diag = diag + hwf
+                g = g + hwf * (xf - hp[:, free])
+            H[:, np.arange(len(free)), np.arange(len(free))] += diag
+            pending = ~done
+            dg = np.diagonal(H, axis1=1, axis2=2)[:, :, None] + 1e-9
+            for _ in range(6):
+                step = -np.linalg.solve(H + mu[:, None, None] * eye * dg, g[..., None])[..., 0]
+                step[~pending] = 0.0
+                xn = x.copy()
+                xn[:, free] += step
+                En, _, _ = self._energy_terms(self.kin.points(shapes, xn), body_target, body_w, obs, xn,
+                                              x_prev, fresh, hand)
+                better = pending & (En < E)
+                rel = (E - En) / np.maximum(E, 1e-12)
+                x[better] = xn[better]
+                done |= better & (rel < c.tolerance)
+                E = np.where(better, En, E)
+                mu = np.where(better, mu * 0.3, np.where(pending, mu * 10.0, mu))
+                pending &= ~better
+                if not pending.any():
+                    break
+            done |= pending  # no step lowered the energy: converged
+            if done.all():
+                break
+            L, Js = block_jacobians(self.kin, shapes, x, blocks)
+            E, Lam, g3 = self._energy_terms(L, body_target, body_w, obs, x, x_prev, fresh, hand)
+        return x, E, n_run

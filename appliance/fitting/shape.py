@@ -1,0 +1,117 @@
+"""Shape of a tracked person from the bone lengths of its 3D skeleton.
+
+The skeleton's limb lengths (BODY25 joint-centre pairs, :data:`BONE_PAIRS`) do not depend on
+the pose, so the shape is fitted to their medians over the track's first frames and then
+held. For anny the shape is the 6-value phenotype in [0, 1]; the lengths of the model's rest
+BODY25 landmarks are linearised around the default phenotype by finite differences (7 rest
+bodies, computed once per process), then one Gauss-Newton refinement at the solution;
+E_beta = lambda_beta |phenotype - 0.5|^2 keeps unobserved directions at the default.
+Lengths in metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from appliance.skeletons import body25 as B25
+
+_J = B25.JOINT_INDEX
+#: pose-independent BODY25 segments: limbs, shoulder and hip width, trunk, head, feet
+BONE_PAIRS: tuple[tuple[int, int], ...] = tuple((_J[a], _J[b]) for a, b in (
+    ("r_shoulder", "r_elbow"), ("r_elbow", "r_wrist"), ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"),
+    ("r_hip", "r_knee"), ("r_knee", "r_ankle"), ("l_hip", "l_knee"), ("l_knee", "l_ankle"),
+    ("r_shoulder", "l_shoulder"), ("r_hip", "l_hip"), ("neck", "mid_hip"), ("r_shoulder", "r_hip"),
+    ("l_shoulder", "l_hip"), ("nose", "neck"), ("r_ear", "l_ear"), ("r_ankle", "r_bigtoe"),
+    ("l_ankle", "l_bigtoe"), ("r_ankle", "r_heel"), ("l_ankle", "l_heel"),
+))
+#: weight of each segment's squared length error (limbs count most)
+PAIR_WEIGHTS = np.array([1.0] * 8 + [1.0, 0.5, 1.0, 0.5, 0.5, 0.5, 0.3, 0.3, 0.3, 0.3, 0.3])
+_FD_STEP = 0.1
+
+
+class ShapeEstimator:
+    """Phenotype (anny) or betas from skeleton bone lengths; see module docstring."""
+
+    def __init__(self, model, kin, lambda_beta: float = 0.01):
+        self.model = model
+        self.kin = kin
+        self.lambda_beta = float(lambda_beta)
+        self.dim = len(model.phenotype_labels)
+        self.default = self._default()
+        self._basis = None
+        from appliance.fitting.fitter import model_regressors
+
+        self._body25 = model_regressors(model)["body25"]
+
+    def _default(self) -> np.ndarray:
+        if self.model.name == "anny":
+            from appliance.bodymodels.anny_model import DEFAULT_PHENOTYPE
+
+            return np.array(DEFAULT_PHENOTYPE, dtype=np.float64)
+        return np.zeros(self.dim)
+
+    def warm_up(self) -> None:
+        """Build the finite-difference basis now (about 7 rest bodies; anny is imported)."""
+        if self._basis is None:
+            self._basis = self._jacobian(self.default)
+
+    def _bounds(self):
+        return (0.0, 1.0) if self.model.name == "anny" else (-3.0, 3.0)
+
+    def rest(self, shape: np.ndarray):
+        return self.model.rest(torch.tensor(np.asarray(shape, dtype=np.float32)[None]))
+
+    def default_rest(self):
+        return self.rest(self.default)
+
+    def model_lengths(self, shape: np.ndarray) -> np.ndarray:
+        """(pairs,) segment lengths of the rest body of ``shape`` (metres)."""
+        pts = self._body25.apply(self.rest(shape).points()[0].numpy().astype(np.float64))
+        a, b = np.array(BONE_PAIRS).T
+        return np.linalg.norm(pts[a] - pts[b], axis=1)
+
+    @staticmethod
+    def bone_lengths(joints: np.ndarray, min_confidence: float = 0.05) -> np.ndarray:
+        """(pairs,) segment lengths of one (25, 4) skeleton; NaN where a joint is missing."""
+        j = np.asarray(joints, dtype=np.float64)
+        ok = np.isfinite(j[:, :3]).all(1) & (np.nan_to_num(j[:, 3]) > min_confidence)
+        a, b = np.array(BONE_PAIRS).T
+        d = np.linalg.norm(j[a, :3] - j[b, :3], axis=1)
+        return np.where(ok[a] & ok[b], d, np.nan)
+
+    def _jacobian(self, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        base = self.model_lengths(at)
+        lo, hi = self._bounds()
+        cols = []
+        for i in range(self.dim):
+            step = _FD_STEP if at[i] + _FD_STEP <= hi else -_FD_STEP
+            p = at.copy()
+            p[i] += step
+            cols.append((self.model_lengths(p) - base) / step)
+        return base, np.stack(cols, 1)
+
+    def estimate(self, lengths: np.ndarray):
+        """Rest body (P = 1) whose BODY25 segments best match ``lengths`` ((frames, pairs), NaN
+        allowed: the median over frames of each observed segment is used)."""
+        lengths = np.atleast_2d(np.asarray(lengths, dtype=np.float64))
+        with np.errstate(all="ignore"):
+            target = np.nanmedian(lengths, axis=0) if np.isfinite(lengths).any() else np.full(lengths.shape[1], np.nan)
+        ok = np.isfinite(target)
+        if ok.sum() < 3:
+            return self.default_rest()
+        if self._basis is None:
+            self._basis = self._jacobian(self.default)
+        lo, hi = self._bounds()
+        phen = self.default.copy()
+        base, Jl = self._basis
+        for it in range(2):
+            w = PAIR_WEIGHTS[ok]
+            A = Jl[ok] * w[:, None] ** 0.5
+            r = (target[ok] - base[ok]) * w ** 0.5
+            H = A.T @ A + self.lambda_beta * np.eye(self.dim)
+            g = A.T @ r - self.lambda_beta * (phen - self.default)
+            phen = np.clip(phen + np.linalg.solve(H, g), lo, hi)
+            if it == 0:
+                base, Jl = self._jacobian(phen)
+        return self.rest(phen)

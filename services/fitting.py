@@ -1,0 +1,185 @@
+"""Fitting: tracked skeletons + associated hands and faces in, SMPL-X-layout parameters out.
+
+Thin wrapper of the library's two-stage fitter (appliance.fitting.TotalFitter): for every
+frame it gathers the frame's ``skeletons``, ``hand_associations`` and ``face_associations``,
+fits every tracked person (stage 1 from the 3D skeleton and the hand pose regression, stage 2
+with the 2D hand keypoints and face landmarks of every view) and publishes one ``smplx``
+message with every person (docs/smplx_stream.md).
+
+Inputs:
+    mocap/<rig>/calibration           calibration (subscription; at start-up also queried)
+    mocap/<rig>/skeletons             skeletons (BODY25, metres, track ids)
+    mocap/<rig>/hands                 hand_associations (with hands = true)
+    mocap/<rig>/faces                 face_associations (with faces = true)
+    mocap/<rig>/control/eos           end_of_stream of the inputs -> forwarded for smplx
+Outputs:
+    mocap/<rig>/smplx                 smplx: per person transl, global_orient, body_pose,
+                                      jaw/eye poses, hand poses, shape, expression, confidence
+    mocap/<rig>/control/eos           end_of_stream (stream = smplx key)
+Settings ([services.fitting]):
+    hands = true                      wait for the frame's hand_associations (false: body and
+                                      face only; hands are then not fitted)
+    faces = true                      wait for the frame's face_associations
+    part_timeout_s = 0.2              live mode: fit a frame without the parts that have not
+                                      come this long after its skeletons
+    max_pending = 8                   live mode: frames waiting for their parts; older ones are
+                                      dropped (counted)
+    publish_joints = false            add the 55 fitted joints to each person (+660 bytes)
+  and the top-level ``[fitting]`` table (appliance.fitting.FittingConfig, configs/fitting.toml).
+Live mode fits only the newest complete frame: frames overtaken by a newer complete one are
+dropped and counted, so latency stays bounded. Replay mode fits every frame, in order.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import OrderedDict
+
+from appliance.bus import keys
+from appliance.bus.convert import cameras_from_body, fitting_observations, smplx_body
+from appliance.bus.schemas import MessageError
+from appliance.fitting import FittingConfig, TotalFitter
+from appliance.fitting.stream import label_names, person_record
+from appliance.service.base import Service, main
+
+
+class FittingService(Service):
+    """Two-stage total fitting of the tracked people; publishes the smplx stream."""
+
+    def configure(self, s):
+        self.want = {"hands": s.get("hands", True, bool), "faces": s.get("faces", True, bool)}
+        self.part_timeout_s = s.get("part_timeout_s", 0.2, float)
+        self.max_pending = max(1, s.get("max_pending", 8, int))
+        self.publish_joints = s.get("publish_joints", False, bool)
+        table = dict(self.config.get("fitting", {}))
+        if not self.want["hands"]:
+            table.setdefault("hands", False)
+        if not self.want["faces"]:
+            table.setdefault("face", False)
+        self.fit_config = FittingConfig.from_table(table)
+        self.fitter = None
+        self.cameras = None
+        self._pending: OrderedDict[int, dict] = OrderedDict()
+        self._last_frame = -1
+        self._published = 0
+        self._ended: set[str] = set()
+        self.fit_seconds = 0.0
+        self.person_frames = 0
+
+    def setup(self):
+        rig = self.rig
+        from appliance.bodymodels.anny_model import load_anny_model
+
+        self.model = load_anny_model()
+        self.labels = label_names(self.model)
+        self.subscribe_calibration(self.on_calibration)
+        self.subscribe(keys.skeletons(rig), "skeletons", lambda b, k: self._on_part(b, "skeletons"))
+        if self.want["hands"]:
+            self.subscribe(keys.hand_associations(rig), "hand_associations", lambda b, k: self._on_part(b, "hands"))
+        if self.want["faces"]:
+            self.subscribe(keys.face_associations(rig), "face_associations", lambda b, k: self._on_part(b, "faces"))
+        self.pub = self.publisher(keys.smplx(rig), "smplx")
+        self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
+
+    def on_calibration(self, body, key):
+        self.cameras = cameras_from_body(body)
+        if self.fitter is None:
+            self.fitter = TotalFitter(self.cameras, self.fit_config, self.model)
+            self.fitter.shapes.warm_up()
+        else:
+            self.fitter.set_cameras(self.cameras)
+        self._fit_ready()
+
+    # -- gathering ----------------------------------------------------------------------
+    def _needed(self) -> set[str]:
+        return {"skeletons"} | {k for k, on in self.want.items() if on and k not in self._ended}
+
+    def _on_part(self, body, kind: str):
+        frame = int(body["frame"])
+        if frame <= self._last_frame:
+            if self.mode == "live":
+                self.dropped += 1
+                return
+            raise MessageError(kind, "frame", f"frame {frame} came after frame {self._last_frame} was fitted")
+        entry = self._pending.setdefault(frame, {"t": time.monotonic()})
+        entry[kind] = body
+        while self.mode == "live" and len(self._pending) > self.max_pending:
+            self._pending.popitem(last=False)
+            self.dropped += 1
+        self._fit_ready()
+
+    def _ready(self, entry: dict, now: float) -> bool:
+        if "skeletons" not in entry:
+            return False
+        if self._needed() <= entry.keys():
+            return True
+        return self.mode == "live" and now - entry["t"] >= self.part_timeout_s
+
+    def _fit_ready(self) -> None:
+        if self.cameras is None:
+            return
+        now = time.monotonic()
+        if self.mode == "replay":
+            while self._pending:
+                frame, entry = next(iter(self._pending.items()))
+                if not self._ready(entry, now):
+                    break
+                self._pending.popitem(last=False)
+                self._fit(frame, entry)
+            return
+        ready = [f for f, e in self._pending.items() if self._ready(e, now)]
+        if not ready:
+            return
+        newest = ready[-1]
+        for f in list(self._pending):
+            if f > newest:
+                break
+            entry = self._pending.pop(f)
+            if f != newest:
+                self.dropped += 1
+            else:
+                self._fit(f, entry)
+
+    def tick(self) -> bool:
+        if self.mode == "live" and self._pending:
+            self._fit_ready()
+        return False
+
+    def _fit(self, frame: int, entry: dict) -> None:
+        skel = entry["skeletons"]
+        people = fitting_observations(skel, entry.get("hands"), entry.get("faces"), self.cameras.names)
+        t0 = time.perf_counter()
+        results = self.fitter.fit(frame, people)
+        self.fit_seconds += time.perf_counter() - t0
+        self.person_frames += len(people)
+        records = [person_record(r, self.model.expression_labels, self.publish_joints) for r in results]
+        self.pub.put(smplx_body(frame, skel["timestamp_ns"], self.rig, self.model.name, self.labels, records))
+        self._last_frame = frame
+        self._published += 1
+
+    # -- end of stream --------------------------------------------------------------------
+    def on_end_of_stream(self, body):
+        stream = body["stream"]
+        kinds = {keys.skeletons(self.rig): "skeletons", keys.hand_associations(self.rig): "hands",
+                 keys.face_associations(self.rig): "faces"}
+        kind = kinds.get(stream)
+        if kind is None:
+            return
+        self._ended.add(kind)
+        self._fit_ready()
+        if "skeletons" in self._ended and self._needed() == {"skeletons"}:
+            for frame in list(self._pending):  # whatever is left: fit with what came
+                entry = self._pending.pop(frame)
+                if "skeletons" in entry:
+                    self._fit(frame, entry)
+            self.pub_eos.put({"source": self.section, "stream": self.pub.key, "frames": self._published})
+
+    def teardown(self):
+        if self.person_frames:
+            self.log.info("%d frames, %.1f ms per person-frame", self._published,
+                          1000 * self.fit_seconds / self.person_frames)
+
+
+if __name__ == "__main__":
+    sys.exit(main(FittingService))

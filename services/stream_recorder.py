@@ -1,0 +1,82 @@
+"""Stream recorder: appends chosen bus streams to one recording file (appliance.bus.recording).
+
+Every message of the configured streams is written as it arrives (validated, re-encoded
+exactly as on the bus), with its key and receive time; the file is flushed every
+``flush_s`` seconds, so a killed recorder loses at most that much, and the file can be read
+while it grows.
+
+Inputs:
+    the streams named in ``streams`` (mocap/<rig>/...)
+    mocap/<rig>/control/eos           with eos_from = [...]: exit 0 once those ended
+Outputs: the file only (and the heartbeat).
+Settings ([services.stream_recorder]):
+    out = "out/recording.msgpack"     output file (folders are created; replaced at start)
+    streams = ["smplx"]               stream names: skeletons, hand_associations,
+                                      face_associations, smplx, body_detections, calibration
+    flush_s = 0.5                     flush interval (seconds): the most a crash can lose
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from appliance.bus import keys
+from appliance.bus.codec import encode
+from appliance.bus.recording import write_record
+from appliance.errors import ConfigError
+from appliance.service.base import Service, main
+
+STREAM_KEYS = {
+    "skeletons": (keys.skeletons, "skeletons"),
+    "hand_associations": (keys.hand_associations, "hand_associations"),
+    "face_associations": (keys.face_associations, "face_associations"),
+    "smplx": (keys.smplx, "smplx"),
+    "body_detections": (keys.body_detections, "body_detections"),
+    "calibration": (keys.calibration, "calibration"),
+}
+
+
+class StreamRecorder(Service):
+    """Append the configured streams to a recording file."""
+
+    def configure(self, s):
+        self.out_path = Path(s.get("out", "out/recording.msgpack", str))
+        self.streams = list(s.get("streams", ["smplx"], list))
+        bad = [n for n in self.streams if n not in STREAM_KEYS]
+        if bad:
+            raise ConfigError(f"[services.{self.section}] streams: unknown {bad} (known: {sorted(STREAM_KEYS)})")
+        self.flush_s = s.get("flush_s", 0.5, float)
+        self._file = None
+        self._last_flush = time.monotonic()
+        self.records = 0
+
+    def setup(self):
+        self.out_path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.out_path.open("wb")
+        for name in self.streams:
+            key_fn, type_name = STREAM_KEYS[name]
+            key = key_fn(self.rig)
+            self.subscribe(key, type_name, lambda body, k, _t=type_name: self._write(k, _t, body))
+
+    def _write(self, key: str, type_name: str, body: dict) -> None:
+        write_record(self._file, key, type_name, time.time_ns(), encode(type_name, body))
+        self.records += 1
+        self.msgs_out += 1
+        self.tick()
+
+    def tick(self) -> bool:
+        if self._file is not None and time.monotonic() - self._last_flush >= self.flush_s:
+            self._file.flush()
+            self._last_flush = time.monotonic()
+        return False
+
+    def teardown(self):
+        if self._file is not None:
+            self._file.close()
+            self.log.info("%s: %d records", self.out_path, self.records)
+
+
+if __name__ == "__main__":
+    sys.exit(main(StreamRecorder))
