@@ -41,7 +41,7 @@ class FittingConfig:
     stage1_iterations: int = 10
     stage2_iterations: int = 20
     #: stop when the relative decrease of the energy falls below this
-    tolerance: float = 1e-3
+    tolerance: float = 3e-3
     #: robust (Cauchy) scales of the residuals: 3D joints (metres), 2D keypoints (pixels)
     robust_m: float = 0.05
     robust_px: float = 8.0

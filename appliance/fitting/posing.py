@@ -19,7 +19,7 @@ from appliance.fitting.stream import params_from_record
 class Poser:
     """Joints and meshes of stream people for one backend (default: anny)."""
 
-    def __init__(self, model=None, max_shapes: int = 64):
+    def __init__(self, model=None, max_shapes: int = 64, landmarks: str = "smplx55"):
         if model is None:
             from appliance.bodymodels.anny_model import load_anny_model
 
@@ -28,7 +28,15 @@ class Poser:
 
         self.model = model
         self.layout = make_layout(len(model.expression_labels), "jaw" in model.bone_labels)
-        self.kin = Kinematics(model, model_regressors(model)["smplx55"], self.layout)
+        if landmarks == "smplx55":
+            reg = model_regressors(model)["smplx55"]
+        elif landmarks == "fitting":  # BODY25 + hands + face68, the fitter's landmarks
+            from appliance.fitting.fitter import landmark_set
+
+            reg = landmark_set(model)
+        else:
+            raise ValueError(f"landmarks must be 'smplx55' or 'fitting', got {landmarks!r}")
+        self.kin = Kinematics(model, reg, self.layout)
         self._rest: dict[bytes, tuple] = {}
         self.max_shapes = max_shapes
 
@@ -48,7 +56,8 @@ class Poser:
         return self.layout.pack(params_from_record(person, self.layout.has_jaw))
 
     def joints(self, person: dict) -> np.ndarray:
-        """(55, 3) SMPL-X-layout joints (metres, world) of one stream person."""
+        """(55, 3) SMPL-X-layout joints (metres, world) of one stream person (with
+        ``landmarks="fitting"``: (135, 3) BODY25, left hand 21, right hand 21, face 68)."""
         _, shape = self._shape(person["shape"])
         return self.kin.points(ShapeBatch.stack([shape]), self.vector(person)[None])[0]
 
