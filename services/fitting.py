@@ -17,14 +17,14 @@ Outputs:
                                       jaw/eye poses, hand poses, shape, expression, confidence
     mocap/<rig>/control/eos           end_of_stream (stream = smplx key)
 Settings ([services.fitting]):
-    hands = true                      wait for the frame's hand_associations (false: body and
-                                      face only; hands are then not fitted)
-    faces = true                      wait for the frame's face_associations
-    part_timeout_s = 0.2              live mode: fit a frame without the parts that have not
-                                      come this long after its skeletons
-    max_pending = 8                   live mode: frames waiting for their parts; older ones are
-                                      dropped (counted)
-    publish_joints = false            add the 55 fitted joints to each person (+660 bytes)
+    hands = true            wait for the frame's hand_associations (false: body and face only; hands
+                            are then not fitted)
+    faces = true            wait for the frame's face_associations
+    part_timeout_s = 0.2    live mode: fit a frame without the parts that have not come this long
+                            after its skeletons [0.0..10.0]
+    max_pending = 8         live mode: frames waiting for their parts; older ones are dropped
+                            (counted) [>= 1]
+    publish_joints = false  add the 55 fitted joints to each person (+660 bytes)
   and the top-level ``[fitting]`` table (appliance.fitting.FittingConfig, configs/fitting.toml).
 Live mode fits only the newest complete frame: frames overtaken by a newer complete one are
 dropped and counted, so latency stays bounded. Replay mode fits every frame, in order.
@@ -42,16 +42,28 @@ from appliance.bus.schemas import MessageError
 from appliance.fitting import FittingConfig, TotalFitter
 from appliance.fitting.stream import label_names, person_record
 from appliance.service.base import Service, main
+from appliance.service.config import Setting
 
 
 class FittingService(Service):
     """Two-stage total fitting of the tracked people; publishes the smplx stream."""
 
+    SETTINGS = (
+        Setting("hands", True, "wait for the frame's hand_associations (false: body and face only; hands are "
+                "then not fitted)"),
+        Setting("faces", True, "wait for the frame's face_associations"),
+        Setting("part_timeout_s", 0.2, "live mode: fit a frame without the parts that have not come this long "
+                "after its skeletons", min=0.0, max=10.0),
+        Setting("max_pending", 8, "live mode: frames waiting for their parts; older ones are dropped (counted)",
+                min=1),
+        Setting("publish_joints", False, "add the 55 fitted joints to each person (+660 bytes)"),
+    )
+
     def configure(self, s):
-        self.want = {"hands": s.get("hands", True, bool), "faces": s.get("faces", True, bool)}
-        self.part_timeout_s = s.get("part_timeout_s", 0.2, float)
-        self.max_pending = max(1, s.get("max_pending", 8, int))
-        self.publish_joints = s.get("publish_joints", False, bool)
+        self.want = {"hands": s.get("hands"), "faces": s.get("faces")}
+        self.part_timeout_s = s.get("part_timeout_s")
+        self.max_pending = s.get("max_pending")
+        self.publish_joints = s.get("publish_joints")
         table = dict(self.config.get("fitting", {}))
         if not self.want["hands"]:
             table.setdefault("hands", False)

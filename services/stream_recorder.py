@@ -10,10 +10,10 @@ Inputs:
     mocap/<rig>/control/eos           with eos_from = [...]: exit 0 once those ended
 Outputs: the file only (and the heartbeat).
 Settings ([services.stream_recorder]):
-    out = "out/recording.msgpack"     output file (folders are created; replaced at start)
-    streams = ["smplx"]               stream names: skeletons, hand_associations,
-                                      face_associations, smplx, body_detections, calibration
-    flush_s = 0.5                     flush interval (seconds): the most a crash can lose
+    out = "out/recording.msgpack"  output file (folders are created; replaced at start)
+    streams = ["smplx"]            stream names: skeletons, hand_associations, face_associations,
+                                   smplx, body_detections, calibration
+    flush_s = 0.5                  flush interval (seconds): the most a crash can lose [0.01..60.0]
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from appliance.bus.codec import encode
 from appliance.bus.recording import write_record
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
+from appliance.service.config import Setting
 
 STREAM_KEYS = {
     "skeletons": (keys.skeletons, "skeletons"),
@@ -41,13 +42,20 @@ STREAM_KEYS = {
 class StreamRecorder(Service):
     """Append the configured streams to a recording file."""
 
+    SETTINGS = (
+        Setting("out", "out/recording.msgpack", "output file (folders are created; replaced at start)"),
+        Setting("streams", ["smplx"], "stream names: skeletons, hand_associations, face_associations, smplx, "
+                "body_detections, calibration", items=str),
+        Setting("flush_s", 0.5, "flush interval (seconds): the most a crash can lose", min=0.01, max=60.0),
+    )
+
     def configure(self, s):
-        self.out_path = Path(s.get("out", "out/recording.msgpack", str))
-        self.streams = list(s.get("streams", ["smplx"], list))
+        self.out_path = Path(s.get("out"))
+        self.streams = list(s.get("streams"))
         bad = [n for n in self.streams if n not in STREAM_KEYS]
         if bad:
             raise ConfigError(f"[services.{self.section}] streams: unknown {bad} (known: {sorted(STREAM_KEYS)})")
-        self.flush_s = s.get("flush_s", 0.5, float)
+        self.flush_s = s.get("flush_s")
         self._file = None
         self._last_flush = time.monotonic()
         self.records = 0

@@ -76,7 +76,7 @@ class TrackState:
     last_frame: int
     frames: int = 0
     shape_final: bool = False
-    #: collected bone lengths (frames x pairs) for the shape estimate
+    #: collected (stage-1 parameters, skeleton joints, weights) of the first frames, for the shape
     lengths: list = field(default_factory=list)
 
 
@@ -137,7 +137,7 @@ class TotalFitter:
 
         self.blocks = dict(zip((n for n, _ in BLOCKS),
                                plan_blocks(self.kin, [np.r_[BLOCK[n]] for n, _ in BLOCKS])))
-        self.shapes = ShapeEstimator(model, self.kin, self.config.lambda_beta)
+        self.shapes = ShapeEstimator(model, self.kin, self.config.lambda_beta, self.config.lambda_b3d)
         self.cams = Cameras2D(cameras)
         self.tracks: dict[int, TrackState] = {}
         self._prior_w = self._prior_weights()
@@ -200,7 +200,14 @@ class TotalFitter:
 
     # ------------------------------------------------------------------ per frame
     def fit(self, frame: int, people: list[PersonObservation]) -> list[FitResult]:
-        """Fit the people of one frame; returns one :class:`FitResult` per person, in order."""
+        """Fit the people of one frame; returns one :class:`FitResult` per person, in order.
+        (BLAS runs single-threaded meanwhile: the matrices are small.)"""
+        from appliance.fitting.threads import single_threaded_blas
+
+        with single_threaded_blas():
+            return self._fit(frame, people)
+
+    def _fit(self, frame: int, people: list[PersonObservation]) -> list[FitResult]:
         c = self.config
         if not people:
             self._forget(frame)
@@ -225,7 +232,7 @@ class TotalFitter:
             hand_w[sl] = c.lambda_theta_h
             for b, obs in enumerate(people):
                 h = obs.hands.get(side)
-                if c.mode != "keypoints_only" and h is not None and h.regression is not None:
+                if c.hands and c.mode != "keypoints_only" and h is not None and h.regression is not None:
                     reg = np.asarray(h.regression, dtype=np.float64).reshape(-1)[:45]
                     x[b, sl] = reg
                     hand_prior[b, sl] = reg
@@ -239,6 +246,8 @@ class TotalFitter:
         iters1 = np.where(fresh, 3 * c.stage1_iterations, c.stage1_iterations)
         x, e1, n1 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, _Obs2D.empty(), None,
                                 free1, active1, int(iters1.max()))
+        if self._collect_shape_frames(people, states, x, body_target, body_w):
+            shapes = ShapeBatch.stack([s.shape for s in states])
         # stage 2: total
         obs2d = self._obs_2d(people)
         free2 = self._free_stage2()
@@ -302,20 +311,33 @@ class TotalFitter:
 
     # ------------------------------------------------------------------ shape
     def _update_shapes(self, people: list[PersonObservation], states: list[TrackState]) -> None:
+        """Shape from the bone lengths at a track's first frame, then from its first
+        ``shape_frames`` fitted frames (poses held, :meth:`ShapeEstimator.estimate_posed`)."""
         n = self.config.shape_frames
         for obs, st in zip(people, states):
+            if st.shape_final or n <= 0 or st.frames > 0:
+                continue
+            rest = self.shapes.estimate(self.shapes.bone_lengths(obs.joints, self.config.min_joint_confidence))
+            st.shape = self.kin.body_shape(rest)
+            st.shape_out = self.kin_out.body_shape(rest)
+
+    def _collect_shape_frames(self, people, states, x, body_target, body_w) -> bool:
+        """Collect the frame for the shape estimate; True when a track's shape changed."""
+        n = self.config.shape_frames
+        changed = False
+        for b, st in enumerate(states):
             if st.shape_final or n <= 0:
                 continue
-            lengths = self.shapes.bone_lengths(obs.joints, self.config.min_joint_confidence)
-            st.lengths.append(lengths)
-            k = len(st.lengths)
-            if k == 1 or k >= n:
-                rest = self.shapes.estimate(np.array(st.lengths))
+            st.lengths.append((x[b].copy(), body_target[b].copy(), body_w[b].copy()))
+            if len(st.lengths) >= n:
+                xs, X, w = (np.stack(v) for v in zip(*st.lengths))
+                rest = self.shapes.estimate_posed(xs, X, w, start=st.shape.shape)
                 st.shape = self.kin.body_shape(rest)
                 st.shape_out = self.kin_out.body_shape(rest)
-                if k >= n:
-                    st.shape_final = True
-                    st.lengths = []
+                st.shape_final = True
+                st.lengths = []
+                changed = True
+        return changed
 
     # ------------------------------------------------------------------ terms
     def _body_targets(self, people) -> tuple[np.ndarray, np.ndarray]:

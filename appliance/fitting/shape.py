@@ -33,10 +33,13 @@ _FD_STEP = 0.1
 class ShapeEstimator:
     """Phenotype (anny) or betas from skeleton bone lengths; see module docstring."""
 
-    def __init__(self, model, kin, lambda_beta: float = 0.01):
+    def __init__(self, model, kin, lambda_beta: float = 0.01, lambda_b3d: float = 10.0, iterations: int = 3):
         self.model = model
         self.kin = kin
         self.lambda_beta = float(lambda_beta)
+        #: the length residuals are weighted like the 3D joint term (metres^2)
+        self.lambda_b3d = float(lambda_b3d)
+        self.iterations = int(iterations)
         self.dim = len(model.phenotype_labels)
         self.default = self._default()
         self._basis = None
@@ -105,13 +108,60 @@ class ShapeEstimator:
         lo, hi = self._bounds()
         phen = self.default.copy()
         base, Jl = self._basis
-        for it in range(2):
-            w = PAIR_WEIGHTS[ok]
+        for it in range(self.iterations):
+            w = self.lambda_b3d * PAIR_WEIGHTS[ok]
             A = Jl[ok] * w[:, None] ** 0.5
             r = (target[ok] - base[ok]) * w ** 0.5
             H = A.T @ A + self.lambda_beta * np.eye(self.dim)
             g = A.T @ r - self.lambda_beta * (phen - self.default)
             phen = np.clip(phen + np.linalg.solve(H, g), lo, hi)
-            if it == 0:
+            if it + 1 < self.iterations:
                 base, Jl = self._jacobian(phen)
+        return self.rest(phen)
+
+    # ------------------------------------------------------------------ posed estimate
+    def _posed_points(self, phen: np.ndarray, xs: np.ndarray) -> np.ndarray:
+        from appliance.fitting.kinematics import ShapeBatch
+
+        shape = self.kin.body_shape(self.rest(phen))
+        return self.kin.points(ShapeBatch.stack([shape] * len(xs)), xs)[:, :25]
+
+    def estimate_posed(self, xs: np.ndarray, targets: np.ndarray, weights: np.ndarray, start: np.ndarray | None = None):
+        """Rest body (P = 1) whose posed BODY25 joints best match a track's skeletons.
+
+        ``xs`` (T, N) the frames' fitted parameters (poses held), ``targets`` (T, 25, 3) the
+        skeleton joints (metres), ``weights`` (T, 25) their E_b3d weights (0 = missing). Each
+        frame's root translation is re-solved with the shape (pose-independent shape changes
+        move the root). Gauss-Newton over the phenotype with finite differences, E_beta prior."""
+        lo, hi = self._bounds()
+        phen = (self.default if start is None else np.asarray(start, dtype=np.float64)).copy()
+        T = len(xs)
+        w = np.sqrt(np.asarray(weights, dtype=np.float64))[..., None]  # (T, 25, 1)
+        if (w > 0).sum() < 6:
+            return self.rest(phen)
+        xs = np.asarray(xs, dtype=np.float64).copy()
+        for it in range(self.iterations):
+            base = self._posed_points(phen, xs)
+            cols = []
+            for i in range(self.dim):
+                step = _FD_STEP if phen[i] + _FD_STEP <= hi else -_FD_STEP
+                p = phen.copy()
+                p[i] += step
+                cols.append((self._posed_points(p, xs) - base) / step)
+            Jp = np.stack(cols, -1)  # (T, 25, 3, S)
+            # unknowns: phenotype step (S) and one translation step per frame (3T)
+            A = np.zeros((T, 25, 3, self.dim + 3 * T))
+            A[..., : self.dim] = Jp
+            for t in range(T):
+                A[t, :, :, self.dim + 3 * t: self.dim + 3 * t + 3] = np.eye(3)
+            A = (A * w[..., None]).reshape(-1, self.dim + 3 * T)
+            r = ((targets - base) * w).reshape(-1)
+            H = A.T @ A
+            H[: self.dim, : self.dim] += self.lambda_beta * np.eye(self.dim)
+            H[self.dim:, self.dim:] += 1e-9 * np.eye(3 * T)
+            g = A.T @ r
+            g[: self.dim] -= self.lambda_beta * (phen - self.default)
+            step = np.linalg.solve(H, g)
+            phen = np.clip(phen + step[: self.dim], lo, hi)
+            xs[:, 0:3] += step[self.dim:].reshape(T, 3)
         return self.rest(phen)

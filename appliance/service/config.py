@@ -57,6 +57,7 @@ _MISSING = object()
 LIBRARY_TABLES: dict[str, str] = {
     "association": "appliance.association.config:AssociationConfig.from_dict",
     "sim": "appliance.sim.config:sim_config_from_dict",
+    "fitting": "appliance.fitting.config:FittingConfig.from_table",
 }
 
 

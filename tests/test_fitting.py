@@ -1,0 +1,163 @@
+"""Two-stage fitting: a noiseless fit recovers the generating pose and shape; missing parts still
+give a body fit; body-only fitting; settings; the smplx stream record."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from appliance.errors import ConfigError
+from appliance.fitting import FittingConfig, PersonObservation, TotalFitter
+from appliance.fitting.fitter import BLOCK
+from appliance.fitting.kinematics import ShapeBatch
+from appliance.fitting.observations import FaceView, HandObservation, HandView
+from appliance.geometry import CameraGroup
+from appliance.sim.rig import make_rig
+
+PHENOTYPE = np.array([0.3, 0.7, 0.6, 0.4, 0.65, 0.45])
+
+
+@pytest.fixture(scope="module")
+def fitter_parts():
+    from appliance.bodymodels.anny_model import load_anny_model
+
+    model = load_anny_model()
+    rig = CameraGroup(list(make_rig(6, seed=0)))
+    return model, rig
+
+
+def _true_motion(layout, frames: int, rng):
+    """A smooth synthetic motion: parameters (frames, N) of the SMPL-X layout."""
+    x = np.zeros((frames, layout.size))
+    base = rng.normal(0, 0.25, layout.size)
+    base[layout.slice("body_pose")] = rng.normal(0, 0.2, 63)
+    for name in ("left_hand_pose", "right_hand_pose"):
+        base[layout.slice(name)] = np.abs(rng.normal(0, 0.4, 45)) * np.tile([1.0, 0.2, 0.2], 15)
+    base[layout.slice("expression")] = 0.0
+    # feet (not estimated) at rest, collars nearly (the prior holds them stiffly)
+    fixed = [layout.slice("body_pose").start + 3 * i + k for i in (9, 10) for k in range(3)]
+    base[fixed] = 0.0
+    collars = [layout.slice("body_pose").start + 3 * i + k for i in (12, 13) for k in range(3)]
+    base[collars] *= 0.2
+    for t in range(frames):
+        x[t] = base
+        x[t, 0:3] = [0.2 + 0.01 * t, -0.3, 0.95]
+        x[t, 3:6] = [0.0, 0.0, 0.3 + 0.02 * t]
+        e = np.zeros(layout.slice("expression").stop - layout.slice("expression").start)
+        e[24] = 0.5 + 0.4 * np.sin(0.3 * t)  # jawOpen
+        e[43] = 0.6  # mouthSmileLeft
+        x[t, layout.slice("expression")] = e
+    return x
+
+
+def _observe(fitter, shape, x, rig, track_id=0, hands=True, face=True):
+    """Noiseless observations of one person posed by ``x``."""
+    pts = fitter.kin.points(ShapeBatch.stack([shape]), x[None])[0]
+    joints = np.ones((25, 4))
+    joints[:, :3] = pts[BLOCK["body25"]]
+    obs = PersonObservation(track_id, joints)
+    if hands:
+        for side in ("left", "right"):
+            views = [HandView(v, np.concatenate([cam.project(pts[BLOCK[f"{side}_hand"]]), np.ones((21, 1))], 1))
+                     for v, cam in enumerate(rig)]
+            reg = x[fitter.layout.slice(f"{side}_hand_pose")] + 0.05
+            obs.hands[side] = HandObservation(side, views, reg)
+    if face:
+        obs.face = [FaceView(v, np.concatenate([cam.project(pts[BLOCK["face68"]]), np.ones((68, 1))], 1))
+                    for v, cam in enumerate(rig)]
+    return obs, pts
+
+
+def test_noiseless_fit_recovers_pose_and_shape(fitter_parts):
+    model, rig = fitter_parts
+    fitter = TotalFitter(rig, FittingConfig(), model)
+    true_rest = model.rest(torch.tensor(PHENOTYPE[None], dtype=torch.float32))
+    true_shape = fitter.kin.body_shape(true_rest)
+    rng = np.random.default_rng(0)
+    xs = _true_motion(fitter.layout, 16, rng)
+    for t, x in enumerate(xs):
+        obs, pts = _observe(fitter, true_shape, x, rig)
+        res = fitter.fit(t, [obs])[0]
+    err = {part: np.linalg.norm(np.concatenate([res.body25, res.hands[0], res.hands[1], res.face68])
+                                [BLOCK[part]] - pts[BLOCK[part]], axis=1).max() for part in BLOCK}
+    assert err["body25"] < 0.008 and err["left_hand"] < 0.005 and err["right_hand"] < 0.005, err
+    assert err["face68"] < 0.003, err
+    mean_body = np.linalg.norm(res.body25 - pts[BLOCK["body25"]], axis=1).mean()
+    assert mean_body < 0.004
+    assert res.shape_final
+    # the shape: the same bone lengths as the true body (phenotype directions that do not change
+    # lengths are not observable, so compare what is)
+    est = fitter.shapes.model_lengths(res.shape)
+    true = fitter.shapes.model_lengths(PHENOTYPE)
+    assert np.abs(est - true)[:8].max() < 0.005  # arm and leg segments
+    assert np.abs(est - true).max() < 0.015
+    # the pose: the well-observed joints' rotations come back
+    p = res.params
+    true_p = fitter.layout.unpack(xs[-1])
+    from appliance.fitting.kinematics import matrix_to_rotvec, rotvec_to_matrix
+
+    assert np.abs(p["transl"] - true_p["transl"]).max() < 0.02
+    # the pelvis pitch trades off against the hips and spine (the joints hardly move): the
+    # heading is what the data fix
+    rel = rotvec_to_matrix(p["global_orient"]).T @ rotvec_to_matrix(true_p["global_orient"])
+    assert np.linalg.norm(matrix_to_rotvec(rel)) < 0.15
+    fwd = lambda v: (rotvec_to_matrix(v) @ [0.0, -1.0, 0.0])[:2]  # noqa: E731
+    assert fwd(p["global_orient"]) @ fwd(true_p["global_orient"]) / (
+        np.linalg.norm(fwd(p["global_orient"])) * np.linalg.norm(fwd(true_p["global_orient"]))) > np.cos(0.05)
+    # twists about a limb's own axis trade off along the chain (elbow vs shoulder vs wrist);
+    # the finger curls and the mouth are seen directly
+    for side in ("left_hand_pose", "right_hand_pose"):
+        assert np.abs(p[side] - true_p[side]).mean() < 0.1, side
+    jaw = model.expression_labels.index("jawOpen")
+    assert abs(p["expression"][jaw] - true_p["expression"][jaw]) < 0.1
+
+
+def test_a_person_never_seen_by_hands_or_face_still_gets_a_body_fit(fitter_parts):
+    model, rig = fitter_parts
+    fitter = TotalFitter(rig, FittingConfig(), model)
+    shape = fitter.kin.body_shape(fitter.shapes.default_rest())
+    x = _true_motion(fitter.layout, 1, np.random.default_rng(3))[0]
+    seen, _ = _observe(fitter, shape, x, rig, track_id=1)
+    unseen, pts = _observe(fitter, shape, x + np.r_[1.5, 0, 0, np.zeros(fitter.layout.size - 3)], rig,
+                           track_id=2, hands=False, face=False)
+    for t in range(4):
+        res = {r.track_id: r for r in fitter.fit(t, [seen, unseen])}
+    r = res[2]
+    assert np.linalg.norm(r.body25 - pts[BLOCK["body25"]], axis=1).mean() < 0.02
+    assert r.confidence["left_hand"] == 0.0 and r.confidence["face"] == 0.0
+    assert res[1].confidence["face"] > 0.0
+    assert np.isfinite(r.joints55).all() and r.joints55.shape == (55, 3)
+
+
+def test_body_only_fitting_ignores_hands_and_faces(fitter_parts):
+    model, rig = fitter_parts
+    fitter = TotalFitter(rig, FittingConfig(hands=False, face=False), model)
+    shape = fitter.kin.body_shape(fitter.shapes.default_rest())
+    x = _true_motion(fitter.layout, 1, np.random.default_rng(4))[0]
+    obs, pts = _observe(fitter, shape, x, rig)
+    for v in obs.hands["left"].views:  # garbage hand keypoints must not matter
+        v.keypoints[:, :2] += 300.0
+    for t in range(3):
+        res = fitter.fit(t, [obs])[0]
+    assert np.linalg.norm(res.body25 - pts[BLOCK["body25"]], axis=1).mean() < 0.01
+    assert np.abs(res.params["left_hand_pose"]).max() == 0.0  # never fitted, never set
+    assert res.confidence["left_hand"] == 0.0
+
+
+def test_config_checks_keys_types_and_modes(tmp_path):
+    import tomllib
+    from pathlib import Path
+
+    with pytest.raises(ConfigError, match="did you mean 'lambda_b3d'"):
+        FittingConfig.from_table({"lambda_b3": 1.0})
+    with pytest.raises(ConfigError, match="expected float"):
+        FittingConfig.from_table({"lambda_b3d": "10"})
+    with pytest.raises(ConfigError, match="mode"):
+        FittingConfig.from_table({"mode": "three_stage"})
+    with pytest.raises(ConfigError, match=">= 0"):
+        FittingConfig.from_table({"stage2_iterations": -1})
+    # configs/fitting.toml documents exactly the defaults
+    table = tomllib.loads((Path(__file__).resolve().parents[1] / "configs" / "fitting.toml").read_text())["fitting"]
+    assert FittingConfig.from_table(table) == FittingConfig()
+    assert set(table) == set(FittingConfig.__dataclass_fields__)
