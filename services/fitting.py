@@ -25,6 +25,8 @@ Settings ([services.fitting]):
     max_pending = 8         live mode: frames waiting for their parts; older ones are dropped
                             (counted) [>= 1]
     publish_joints = false  add the 55 fitted joints to each person (+660 bytes)
+    stats_out = ""          at exit write JSON figures here: frames, person_frames,
+                            ms_per_person_frame
   and the top-level ``[fitting]`` table (appliance.fitting.FittingConfig, configs/fitting.toml).
 Live mode fits only the newest complete frame: frames overtaken by a newer complete one are
 dropped and counted, so latency stays bounded. Replay mode fits every frame, in order.
@@ -57,6 +59,7 @@ class FittingService(Service):
         Setting("max_pending", 8, "live mode: frames waiting for their parts; older ones are dropped (counted)",
                 min=1),
         Setting("publish_joints", False, "add the 55 fitted joints to each person (+660 bytes)"),
+        Setting("stats_out", "", "at exit write JSON figures here: frames, person_frames, ms_per_person_frame"),
     )
 
     def configure(self, s):
@@ -64,6 +67,7 @@ class FittingService(Service):
         self.part_timeout_s = s.get("part_timeout_s")
         self.max_pending = s.get("max_pending")
         self.publish_joints = s.get("publish_joints")
+        self.stats_out = s.get("stats_out")
         table = dict(self.config.get("fitting", {}))
         if not self.want["hands"]:
             table.setdefault("hands", False)
@@ -188,9 +192,15 @@ class FittingService(Service):
             self.pub_eos.put({"source": self.section, "stream": self.pub.key, "frames": self._published})
 
     def teardown(self):
+        ms = 1000 * self.fit_seconds / self.person_frames if self.person_frames else 0.0
         if self.person_frames:
-            self.log.info("%d frames, %.1f ms per person-frame", self._published,
-                          1000 * self.fit_seconds / self.person_frames)
+            self.log.info("%d frames, %.1f ms per person-frame", self._published, ms)
+        if self.stats_out:
+            import json
+            from pathlib import Path
+
+            Path(self.stats_out).write_text(json.dumps({"frames": self._published, "person_frames": self.person_frames,
+                                                        "ms_per_person_frame": ms}))
 
 
 if __name__ == "__main__":

@@ -28,9 +28,12 @@ def test_until_done_config_of_the_studio():
     grabbers = [n for n, sec in s.items() if sec.get("module") == "sim_grabber"]
     assert len(grabbers) == 6
     for g in grabbers:
-        assert set(s[g]["wait_for"]) == {"sim_detector", "association", "bootstrap", "recorder", "rerun_logger"}
-    assert s["recorder"]["eos_from"] == ["association", "bootstrap"] and s["recorder"]["sink"] is True
-    assert s["rerun_logger"]["eos_from"] == ["sim_detector", "association", "bootstrap"] and s["rerun_logger"]["sink"]
+        assert set(s[g]["wait_for"]) == {"sim_detector", "association", "bootstrap", "fitting", "recorder",
+                                         "stream_recorder", "rerun_logger"}
+    assert s["recorder"]["eos_from"] == ["association", "bootstrap", "fitting"] and s["recorder"]["sink"] is True
+    assert s["stream_recorder"]["eos_from"] == ["association", "bootstrap", "fitting"] and s["stream_recorder"]["sink"]
+    assert s["rerun_logger"]["eos_from"] == ["sim_detector", "association", "bootstrap", "fitting"]
+    assert s["rerun_logger"]["sink"]
     assert "wait_for" not in live["services"]["grabber_0"]          # the input is not modified
     with pytest.raises(ConfigError, match="source that ends"):
         until_done_config({"services": {"association": {}, "recorder": {}}})
@@ -55,6 +58,11 @@ def test_demo_on_a_short_studio_scene(tmp_path, capsys):
     faces = res["face_associations"]
     assert faces["messages"] == 30 and 30 <= faces["faces"] <= 60 and faces["views_per_face"] >= 1
     assert res["errors"] == 0 and res["dropped"] == 0 and res["pipeline_fps"] > 0
+    fit = res["fitting"]
+    assert fit["frames"] == 30 and fit["person_frames"] >= 55 and fit["ms_per_person_frame"] > 0
+    assert fit["mpjpe_mm"]["body"] < 40 and fit["mpjpe_mm"]["head"] < 30
+    assert fit["mpjpe_mm"]["left_hand"] < 30 and fit["mpjpe_mm"]["right_hand"] < 30
+    assert fit["hand_assignment_pct"] > 95
     assert set(res["latency_ms"]) >= {"sim_detector", "association", "bootstrap", "recorder"}
     jsonl, rrd = out / "studio.jsonl", out / "studio.rrd"
     assert Path(res["jsonl"]) == jsonl and rrd.stat().st_size > 1000

@@ -115,6 +115,8 @@ def studio_config(dataset: Path, jsonl: Path, rrd: Path | None, base: str | Path
     for name, sec in services.items():
         if sec.get("module", name) == "stream_recorder":
             sec["out"] = str(jsonl.with_suffix(".msgpack"))
+        if sec.get("module", name) == "fitting":
+            sec["stats_out"] = str(jsonl.with_name(jsonl.name + ".fitting.json"))
     for name in loggers:
         if rrd is None:
             del services[name]
@@ -229,7 +231,31 @@ def run_studio(args, out_dir: Path) -> tuple[int, dict, Path, Path, Path | None]
         "errors": sum(r["errors"] for r in report.values()),
     }
     figures.update(counter.figures())
+    figures["fitting"] = _fitting_figures(cfg, dataset, jsonl.with_suffix(".msgpack"))
     return code, figures, dataset, jsonl, rrd
+
+
+def _fitting_figures(cfg: dict, dataset: Path, recording: Path) -> dict:
+    """What the fitting service did: smplx frames, ms per person-frame (its own clock) and,
+    against the scene's ground truth, MPJPE per part and the hand figures (eval sim's scoring)."""
+    fit = [s for n, s in cfg["services"].items() if s.get("module", n) == "fitting"]
+    if not fit:
+        return {"enabled": False}
+    out: dict = {"enabled": True}
+    stats = Path(fit[0].get("stats_out", ""))
+    if stats.is_file():
+        out.update(json.loads(stats.read_text()))
+        stats.unlink()
+    if recording.exists() and (dataset / "groundtruth.npz").exists():
+        from appliance.commands.eval_sim import evaluate
+
+        try:
+            scores, _, _ = evaluate(dataset, recording, ablation=False)
+        except ApplianceError as exc:
+            return {**out, "error": str(exc)}
+        out.update({k: scores[k] for k in ("mpjpe_mm", "hand_reprojection_px_median", "hand_assignment_pct")})
+        out["recording"] = str(recording)
+    return out
 
 
 def run(args) -> int:

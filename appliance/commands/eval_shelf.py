@@ -38,6 +38,9 @@ def register(sub, groups) -> None:
     p.add_argument("--actors", choices=("auto", "shelf", "all"), default="auto",
                    help="who is scored: shelf (GT ids 0-2 = Actors 1-3, the Shelf protocol), all (every GT "
                         "id), auto (default: all for appliance sim datasets, else shelf)")
+    p.add_argument("--fitted", action="store_true",
+                   help="score the body-only fitted model's BODY25 joints (appliance.fitting, hand and face "
+                        "terms off) instead of the skeletons; in-process runs only")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -137,6 +140,36 @@ def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0)
     return preds, ms
 
 
+def fit_body_only(data: str, preds: list[dict], drop_cameras=()) -> tuple[list[dict], float]:
+    """Replace every frame's skeletons by the BODY25 joints of the body-only fitted model
+    (same ids; confidence 1 where the skeleton had the joint, else 0.5). Returns the new
+    predictions and the fitting time in ms per person-frame."""
+    import numpy as np
+
+    from appliance.fitting import FittingConfig, PersonObservation, TotalFitter
+    from appliance.geometry import CameraGroup
+
+    cams = CameraGroup.load(Path(data) / "calibration.json")
+    cams = CameraGroup([c for c in cams if c.name not in set(drop_cameras)])
+    fitter = TotalFitter(cams, FittingConfig(hands=False, face=False))
+    fitter.shapes.warm_up()
+    out, seconds, n = [], 0.0, 0
+    for t, frame in enumerate(preds):
+        people = [PersonObservation(int(pid), np.asarray(j, dtype=np.float64)) for pid, j in frame.items()]
+        t0 = time.perf_counter()
+        res = fitter.fit(t, people)
+        seconds += time.perf_counter() - t0
+        n += len(people)
+        fitted = {}
+        for obs, r in zip(people, res):
+            j = np.ones((25, 4))
+            j[:, :3] = r.body25
+            j[:, 3] = np.where(np.nan_to_num(obs.joints[:, 3]) > 0, 1.0, 0.5)
+            fitted[obs.track_id] = j
+        out.append(fitted)
+    return out, (1000.0 * seconds / n if n else 0.0)
+
+
 def run(args) -> int:
     from appliance.commands._common import print_figures
     from appliance.datasets.groundtruth import read_skeleton_file
@@ -154,6 +187,12 @@ def run(args) -> int:
         preds, _ = run_associator(args.data, load_association_config(args.config), args.drop_camera,
                                   args.max_frames)
         source = "in-process Associator" + (f" without cameras {args.drop_camera}" if args.drop_camera else "")
+    fit_ms = None
+    if args.fitted:
+        if args.pred:
+            raise ApplianceError("--fitted fits the in-process Associator's skeletons; it does not take --pred")
+        preds, fit_ms = fit_body_only(args.data, preds, args.drop_camera)
+        source += " + body-only fitting"
     if args.max_frames:
         gt = gt[: args.max_frames]
     head_rule = choose_head_rule(args.data, args.head_rule)
@@ -162,6 +201,8 @@ def run(args) -> int:
         actors = "all" if head_rule == "studio" else "shelf"
     res = evaluate_pcp(preds, gt, head_rule=head_rule, actors=scored_actors(gt, actors))
     figures = {"pcp": res["pcp"], "pcp_strict": res["pcp_strict"], "head_rule": head_rule}
+    if fit_ms is not None:
+        figures["fit_ms_per_person_frame"] = fit_ms
     if not args.json:
         print(f"Shelf PCP of {source} over {len(gt)} frames ({args.data}); head rule {head_rule}")
         print("lenient = 4D Association protocol (unmatched GT person drops out); strict = it scores 0")
