@@ -84,6 +84,8 @@ class Associator:
         self._limb_template = limb_fit.template_array()
         self.tracker = Tracker(cfg)
         self._last = None
+        #: figures of the last step: ``bundles`` proposed, ``capped`` enumerations (greedy cover)
+        self.stats: dict = {}
 
     def reset(self) -> None:
         """Forget all tracks (ids restart at 0)."""
@@ -162,7 +164,7 @@ class Associator:
         pn, ptrk, alive, owner = solver.solve_bundles(
             T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, self._pairs, self._j2p_off, self._j2o, E, temp,
             self._params, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles), track_valid,
-            cfg.fragment_max_joints)
+            cfg.fragment_max_joints, cfg.max_bundles, self.stats)
         scores = np.ascontiguousarray(uv[:, 2])
         X, conf, used = triangulation.triangulate_persons(pn, alive, node_view, rays, self._centers, scores,
                                                           cfg.min_views, cfg.triangulate_thresh)

@@ -39,6 +39,10 @@ class AssociationConfig:
     #: 1: propose only maximal bundles (sub-bundles come back when a view conflicts; much
     #: faster); 0: propose every sub-bundle as well, as the public C++ release does.
     maximal_bundles: int = 1
+    #: With maximal bundles: one limb pair's enumeration (per track, and untracked) that finds
+    #: more than this many bundles is replaced by a greedy cover (at most one bundle per limb
+    #: candidate), so that crowded frames stay bounded; 0: no cap.
+    max_bundles: int = 256
     # -- assignment --------------------------------------------------------------------
     #: A bundle touching no assigned node joins an existing person only with at least this
     #: many consistent parsing / cross-view edges to that person (else a new person starts).
@@ -130,7 +134,7 @@ class AssociationConfig:
         if self.fragment_max_joints < -1:
             raise ConfigError(f"[association] fragment_max_joints must be >= -1, got {self.fragment_max_joints}")
         for key in ("max_limb_partners", "min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
-                    "death_frames", "hold_frames", "limb_fit", "limb_fit_sweeps", "feedback"):
+                    "death_frames", "hold_frames", "limb_fit", "limb_fit_sweeps", "feedback", "max_bundles"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")
         if not 0.0 <= self.single_view_confidence <= 1.0:

@@ -89,110 +89,244 @@ def _grow(cq, cap, V):
     return new
 
 
+#: Bits used per int64 word of the candidate bitsets (63: the sign bit stays clear).
+_WB = 63
+
+
+@njit(cache=True, inline="always")
+def _popcount(x):
+    c = 0
+    while x:
+        x &= x - 1
+        c += 1
+    return c
+
+
+@njit(cache=True, inline="always")
+def _bit_index(low):
+    """Index of the single set bit of ``low`` (0 < low < 2**63)."""
+    i = 0
+    while (low >> i) != 1:
+        i += 1
+    return i
+
+
 @njit(cache=True)
-def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params, maximal_only):
+def _emit(cq, cap, K, V, p, t, picks):
+    """Append bundle row ``[p, t, picks...]``; returns (cq, cap, K)."""
+    if K == cap:
+        cq = _grow(cq, cap, V)
+        cap *= 2
+    cq[K, 0] = p
+    cq[K, 1] = t
+    cq[K, 2:] = picks
+    return cq, cap, K + 1
+
+
+@njit(cache=True)
+def _emit_set(cq, cap, K, V, p, t, members, m, b0, bone_a, node_view, picks):
+    """Append the bundle of limb candidates ``b0 + members[:m]`` (one per view)."""
+    for v in range(V):
+        picks[v] = -1
+    for i in range(m):
+        u = members[i]
+        picks[node_view[bone_a[b0 + u]]] = b0 + u
+    return _emit(cq, cap, K, V, p, t, picks)
+
+
+@njit(cache=True)
+def _greedy_bundles(cq, cap, K, V, p, t, nb, W, adj, allowed, b0, bone_a, bone_paf, node_view, picks,
+                    members, pset, covered, deg):
+    """Greedy fallback when a pair's maximal bundles exceed the cap: one maximal bundle per
+    uncovered seed, seeds by decreasing degree (ties: PAF score), each grown by the
+    candidate with most neighbours left (ties: PAF score). At most ``nb`` bundles."""
+    for i in range(nb):
+        if (allowed[i // _WB] >> (i % _WB)) & 1:
+            c = 0
+            for w in range(W):
+                c += _popcount(adj[i, w] & allowed[w])
+            deg[i] = c + bone_paf[b0 + i] * 1e-3
+        else:
+            deg[i] = -1.0
+    order = np.argsort(-deg[:nb])
+    for w in range(W):
+        covered[w] = 0
+    for oi in range(nb):
+        s = order[oi]
+        if deg[s] < 0.0:
+            break
+        if (covered[s // _WB] >> (s % _WB)) & 1:
+            continue
+        members[0] = s
+        m = 1
+        any_left = False
+        for w in range(W):
+            pset[w] = allowed[w] & adj[s, w]
+            if pset[w]:
+                any_left = True
+        while any_left:
+            best_u = -1
+            best_c = -1.0
+            for w in range(W):
+                x = pset[w]
+                while x:
+                    low = x & -x
+                    x &= ~low
+                    u = w * _WB + _bit_index(low)
+                    c = 0
+                    for w2 in range(W):
+                        c += _popcount(pset[w2] & adj[u, w2])
+                    score = c + bone_paf[b0 + u] * 1e-3
+                    if score > best_c:
+                        best_c = score
+                        best_u = u
+            members[m] = best_u
+            m += 1
+            any_left = False
+            for w in range(W):
+                pset[w] &= adj[best_u, w]
+                if pset[w]:
+                    any_left = True
+        for i in range(m):
+            u = members[i]
+            covered[u // _WB] |= 1 << (u % _WB)
+        cq, cap, K = _emit_set(cq, cap, K, V, p, t, members, m, b0, bone_a, node_view, picks)
+    return cq, cap, K
+
+
+@njit(cache=True)
+def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params, maximal_only,
+                      max_bundles=0):
     """Bundles of every PAF pair.
 
-    Returns ``(cq, score)``: ``cq`` (K, V + 2) int rows ``[pair, track, pick_0 .. pick_{V-1}]``
-    (pick = global limb-candidate index or -1) and ``score`` (K,).
+    Returns ``(cq, score, n_capped)``: ``cq`` (K, V + 2) int rows ``[pair, track, pick_0 ..
+    pick_{V-1}]`` (pick = global limb-candidate index or -1), ``score`` (K,), and the number
+    of (pair, track) enumerations that hit the cap.
 
-    With ``maximal_only`` only maximal bundles are listed (Bron-Kerbosch with pivoting on
-    bitsets over the <= 63 limb candidates of a pair; pairs with more candidates use an
-    exhaustive depth-first search with a maximality test). Otherwise every bundle is listed
-    (exhaustive depth-first search), as the public C++ release does.
+    With ``maximal_only`` only maximal bundles are listed: Bron-Kerbosch with pivoting on
+    bitsets over the pair's limb candidates (one bit each, any number of them), per track
+    over the candidates with temporal edges to it and once untracked over all of them. When
+    one such enumeration finds more than ``max_bundles`` (> 0) bundles it is dropped and
+    replaced by a greedy cover of at most one bundle per limb candidate (see
+    :func:`_greedy_bundles`), so no frame's cost explodes in a crowd. Otherwise every bundle
+    is listed (exhaustive depth-first search), as the public C++ release does.
     """
     P = boff.shape[0]
     cap = 512
     cq = np.empty((cap, V + 2), np.int64)
     K = 0
-    adj = np.zeros(64, np.int64)
+    n_capped = 0
     picks = np.full(V, -1, np.int64)
     it = np.empty(V, np.int64)
-    sR = np.zeros(V + 2, np.int64)
-    sP = np.zeros(V + 2, np.int64)
-    sX = np.zeros(V + 2, np.int64)
-    sC = np.zeros(V + 2, np.int64)
+    nb_max = 1
+    for p in range(P):
+        nb_max = max(nb_max, boff[p, V] - boff[p, 0])
+    Wm = (nb_max + _WB - 1) // _WB
+    adj = np.zeros((nb_max, Wm), np.int64)
+    allowed = np.zeros(Wm, np.int64)
+    sP = np.zeros((V + 2, Wm), np.int64)
+    sX = np.zeros((V + 2, Wm), np.int64)
+    sC = np.zeros((V + 2, Wm), np.int64)
+    rv = np.zeros(V + 2, np.int64)
+    members = np.zeros(V + 2, np.int64)
+    pset = np.zeros(Wm, np.int64)
+    covered = np.zeros(Wm, np.int64)
+    deg = np.zeros(nb_max)
     for p in range(P):
         b0 = boff[p, 0]
         nb = boff[p, V] - b0
         if nb == 0:
             continue
-        use_bk = maximal_only and nb <= 63
-        if use_bk:
+        if maximal_only:
+            W = (nb + _WB - 1) // _WB
             for i in range(nb):
-                m = 0
+                for w in range(W):
+                    adj[i, w] = 0
                 vi = node_view[bone_a[b0 + i]]
                 for k in range(nb):
                     if k != i and node_view[bone_a[b0 + k]] != vi:
                         if _bone_epi(E, bone_a, bone_b, b0 + i, b0 + k) >= 0.0:
-                            m |= 1 << k
-                adj[i] = m
-        for t in range(-1, T):
-            if use_bk:
-                allowed = 0
+                            adj[i, k // _WB] |= 1 << (k % _WB)
+            for t in range(-1, T):
+                n_allowed = 0
+                for w in range(W):
+                    allowed[w] = 0
                 for i in range(nb):
                     if t < 0 or _bone_temp(temp, t, bone_a, bone_b, b0 + i) >= 0.0:
-                        allowed |= 1 << i
-                if allowed == 0:
+                        allowed[i // _WB] |= 1 << (i % _WB)
+                        n_allowed += 1
+                if n_allowed == 0:
                     continue
+                K0 = K
+                found = 0
+                capped = False
                 lvl = 0
-                sR[0] = 0
-                sP[0] = allowed
-                sX[0] = 0
+                for w in range(W):
+                    sP[0, w] = allowed[w]
+                    sX[0, w] = 0
                 new_level = True
                 while lvl >= 0:
                     if new_level:
-                        # pivot: vertex of P | X with most neighbours in P
-                        ux = sP[lvl] | sX[lvl]
-                        best_u = 0
+                        # pivot: the vertex of P | X with most neighbours in P
+                        best_u = -1
                         best_c = -1
-                        for u in range(nb):
-                            if (ux >> u) & 1:
-                                x = sP[lvl] & adj[u]
+                        for w in range(W):
+                            x = sP[lvl, w] | sX[lvl, w]
+                            while x:
+                                low = x & -x
+                                x &= ~low
+                                u = w * _WB + _bit_index(low)
                                 c = 0
-                                while x:
-                                    x &= x - 1
-                                    c += 1
+                                for w2 in range(W):
+                                    c += _popcount(sP[lvl, w2] & adj[u, w2])
                                 if c > best_c:
                                     best_c = c
                                     best_u = u
-                        sC[lvl] = sP[lvl] & ~adj[best_u]
+                        for w in range(W):
+                            sC[lvl, w] = sP[lvl, w] & ~adj[best_u, w]
                         new_level = False
-                    if sC[lvl] == 0:
+                    ww = -1
+                    for w in range(W):
+                        if sC[lvl, w]:
+                            ww = w
+                            break
+                    if ww < 0:
                         lvl -= 1
                         continue
-                    low = sC[lvl] & -sC[lvl]
-                    sC[lvl] &= ~low
-                    vtx = 0
-                    while (low >> vtx) != 1:
-                        vtx += 1
-                    nR = sR[lvl] | low
-                    nP = sP[lvl] & adj[vtx]
-                    nX = sX[lvl] & adj[vtx]
-                    sP[lvl] &= ~low
-                    sX[lvl] |= low
-                    if nP == 0:
-                        if nX == 0:
-                            for v in range(V):
-                                picks[v] = -1
-                            for u in range(nb):
-                                if (nR >> u) & 1:
-                                    picks[node_view[bone_a[b0 + u]]] = b0 + u
-                            if K == cap:
-                                cq = _grow(cq, cap, V)
-                                cap *= 2
-                            cq[K, 0] = p
-                            cq[K, 1] = t
-                            cq[K, 2:] = picks
-                            K += 1
+                    low = sC[lvl, ww] & -sC[lvl, ww]
+                    sC[lvl, ww] &= ~low
+                    vtx = ww * _WB + _bit_index(low)
+                    rv[lvl] = vtx
+                    emptyP = True
+                    emptyX = True
+                    for w in range(W):
+                        sP[lvl + 1, w] = sP[lvl, w] & adj[vtx, w]
+                        sX[lvl + 1, w] = sX[lvl, w] & adj[vtx, w]
+                        if sP[lvl + 1, w]:
+                            emptyP = False
+                        if sX[lvl + 1, w]:
+                            emptyX = False
+                    sP[lvl, ww] &= ~low
+                    sX[lvl, ww] |= low
+                    if emptyP:
+                        if emptyX:
+                            found += 1
+                            if max_bundles > 0 and found > max_bundles:
+                                capped = True
+                                break
+                            cq, cap, K = _emit_set(cq, cap, K, V, p, t, rv, lvl + 1, b0, bone_a, node_view,
+                                                   picks)
                         continue
                     lvl += 1
-                    sR[lvl] = nR
-                    sP[lvl] = nP
-                    sX[lvl] = nX
                     new_level = True
-                continue
-            # exhaustive depth-first search over views
+                if capped:
+                    n_capped += 1
+                    K = K0
+                    cq, cap, K = _greedy_bundles(cq, cap, K, V, p, t, nb, W, adj, allowed, b0, bone_a, bone_paf,
+                                                 node_view, picks, members, pset, covered, deg)
+            continue
+        for t in range(-1, T):
+            # every bundle: exhaustive depth-first search over views
             d = 0
             it[0] = -2
             while d >= 0:
@@ -223,33 +357,13 @@ def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, 
                     if picks[u] >= 0:
                         anyp = True
                         break
-                if anyp and maximal_only:
-                    for u in range(V):
-                        if picks[u] >= 0 or not anyp:
-                            continue
-                        for ku in range(boff[p, u], boff[p, u + 1]):
-                            okk = t < 0 or _bone_temp(temp, t, bone_a, bone_b, ku) >= 0.0
-                            if okk:
-                                for u2 in range(V):
-                                    if picks[u2] >= 0 and _bone_epi(E, bone_a, bone_b, picks[u2], ku) < 0.0:
-                                        okk = False
-                                        break
-                            if okk:
-                                anyp = False
-                                break
                 if anyp:
-                    if K == cap:
-                        cq = _grow(cq, cap, V)
-                        cap *= 2
-                    cq[K, 0] = p
-                    cq[K, 1] = t
-                    cq[K, 2:] = picks
-                    K += 1
+                    cq, cap, K = _emit(cq, cap, K, V, p, t, picks)
     cq = cq[:K]
     score = np.empty(K)
     for i in range(K):
         score[i] = clique_score(cq[i, 0], cq[i, 1], cq[i, 2:], bone_a, bone_b, bone_paf, E, temp, params)
-    return cq, score
+    return cq, score, n_capped
 
 
 # --------------------------------------------------------------------------------------
@@ -286,19 +400,25 @@ def _joint_compat(pn, P, v, j, n, j2p_off, j2o, E):
 
 
 @njit(cache=True)
-def _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fragment_max):
-    """-1 if persons M < S cannot be merged in view v, else the number of supporting edges.
+def _person_compat_view_counts(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fragment_max):
+    """Evidence for merging persons M < S in view v: ``(supports, parsing_misses)``, or
+    ``(-1, 0)`` on a hard conflict (two nodes of one joint, a broken temporal edge, a track
+    pair neither of which is a fragment).
 
     Two tracked persons merge only when one of their tracks is a fragment (at most
-    ``fragment_max`` valid joints); tracked joints must keep their temporal edges.
+    ``fragment_max`` valid joints); tracked joints must keep their temporal edges. A PAF pair
+    whose two joints M and S hold in this view without a parsing edge between them is a
+    *miss*, not a conflict: short limbs (mid-hip to hip spans 6-30 px at a few metres) often
+    have no PAF score in some views.
     """
     if S < T and min(tsize[ptrk[M]] if ptrk[M] >= 0 else 0, tsize[ptrk[S]] if ptrk[S] >= 0 else 0) > fragment_max:
-        return -1
+        return -1, 0
     J = pn.shape[1]
     count = 0
+    misses = 0
     for j in range(J):
         if pn[M, j, v] != -1 and pn[S, j, v] != -1 and pn[M, j, v] != pn[S, j, v]:
-            return -1
+            return -1, 0
     for side in range(2):
         tr = ptrk[M] if side == 0 else ptrk[S]
         other = S if side == 0 else M
@@ -310,7 +430,7 @@ def _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fra
                 if temp[tr, n] > 0.0:
                     count += 1
                 else:
-                    return -1
+                    return -1, 0
     for p in range(pairs.shape[0]):
         a = pairs[p, 0]
         b = pairs[p, 1]
@@ -325,20 +445,32 @@ def _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fra
                 if E[na, nb] > 0.0:
                     count += 1
                 else:
-                    return -1
-    return count
+                    misses += 1
+    return count, misses
+
+
+@njit(cache=True)
+def _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fragment_max):
+    """-1 if persons M < S cannot be merged in view v (a hard conflict), else the number of
+    supporting edges (parsing misses are weighed over all views by :func:`_person_compat`)."""
+    return _person_compat_view_counts(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fragment_max)[0]
 
 
 @njit(cache=True)
 def _person_compat(pn, ptrk, M, S, T, pairs, E, temp, tvalid, tsize, fragment_max):
+    """-1 if persons M < S cannot be merged, else the number of supporting edges: no hard
+    conflict in any view (see :func:`_person_compat_view_counts`), every cross-view pair of
+    their nodes of one joint joined by an edge, and fewer parsing misses than supports."""
     J = pn.shape[1]
     V = pn.shape[2]
     count = 0
+    misses = 0
     for v in range(V):
-        c = _person_compat_view(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fragment_max)
+        c, m = _person_compat_view_counts(pn, ptrk, M, S, v, T, pairs, E, temp, tvalid, tsize, fragment_max)
         if c < 0:
             return -1
         count += c
+        misses += m
     for j in range(J):
         for v1 in range(V):
             n1 = pn[M, j, v1]
@@ -354,6 +486,8 @@ def _person_compat(pn, ptrk, M, S, T, pairs, E, temp, tvalid, tsize, fragment_ma
                     count += 1
                 else:
                     return -1
+    if misses >= count:
+        return -1
     return count
 
 
@@ -496,10 +630,20 @@ def _votes(picks, bone_a, bone_b, owner, exclude0, n_ex0, exclude1, n_ex1, out):
 
 
 def solve_bundles(T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, pairs, j2p_off, j2o, E, temp, params,
-                  min_check_count, min_assign_count, maximal_only, tvalid, fragment_max):
-    """Enumerate bundles and assign 2D nodes to persons (see :func:`assign_bundles`)."""
+                  min_check_count, min_assign_count, maximal_only, tvalid, fragment_max, max_bundles=0,
+                  stats=None):
+    """Enumerate bundles and assign 2D nodes to persons (see :func:`assign_bundles`).
+
+    ``max_bundles``: cap of one (pair, track) enumeration (see :func:`enumerate_cliques`;
+    0 = none). ``stats``: optional dict that receives ``bundles`` (how many were proposed)
+    and ``capped`` (how many enumerations fell back to the greedy cover).
+    """
     V = boff.shape[1] - 1
-    cq, score = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params, maximal_only)
+    cq, score, n_capped = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params,
+                                            maximal_only, max_bundles)
+    if stats is not None:
+        stats["bundles"] = int(len(score))
+        stats["capped"] = int(n_capped)
     order = np.argsort(-score, kind="stable")  # numpy's sort is much faster than numba's
     tsize = tvalid.sum(axis=1).astype(np.int64) if T else np.zeros(0, np.int64)
     return assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E, temp, params,

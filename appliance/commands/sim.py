@@ -51,7 +51,7 @@ def register(sub, groups) -> None:
 def build(args):
     """(sequence, rig) for the arguments."""
     from appliance.sim.rig import make_rig
-    from appliance.sim.scenes import SCENES, build_scene
+    from appliance.sim.scenes import SCENES, build_scene, rig_radius
 
     if args.scene not in SCENES:
         raise ApplianceError(f"--scene {args.scene!r}: unknown scene (known: {', '.join(sorted(SCENES))})")
@@ -63,7 +63,9 @@ def build(args):
     if args.people is not None and args.people < 1:
         raise ApplianceError(f"--people {args.people}: must be at least 1")
     seq = build_scene(args.scene, args.frames, args.seed, num_people=args.people, fps=args.fps)
-    rig = make_rig(num_cameras=cameras, width=args.width, height=args.height, seed=args.seed)
+    # a crowd of more than six gets a larger room, the cameras move out with it
+    rig = make_rig(num_cameras=cameras, width=args.width, height=args.height, seed=args.seed,
+                   radius=rig_radius(args.scene, len(seq.person_ids)))
     return seq, rig
 
 

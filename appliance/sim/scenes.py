@@ -3,7 +3,10 @@
 >>> seq = build_scene("studio", num_frames=300, seed=0)
 
 World frame: metres, z up, floor at z = 0, people inside a ~4 m x 4 m capture area centred
-at the origin (pelvis paths stay within +-1.6 m). Same (name, num_frames, seed, num_people,
+at the origin (pelvis paths stay within +-1.6 m). A ``crowd`` of more than
+:data:`CROWD_PEOPLE_PER_ROOM` people gets a larger square room, of the same floor area per
+person (:func:`room_half_extent`: +-1.85 m for 8 people, +-2.26 m for 12, +-2.61 m for 16);
+``appliance sim`` moves the cameras out with it (:func:`rig_radius`). Same (name, num_frames, seed, num_people,
 fps) -> the same arrays, byte for byte.
 
 :class:`SceneSequence` fields (T frames, P people, V = 13718 vertices, F = 27420 faces):
@@ -58,13 +61,32 @@ SCENES: dict[str, dict] = {
     "duo_close": {"description": "two people within 0.5 m of each other: handshake, high five, "
                                  "passing an object, standing shoulder to shoulder (hand contact)",
                   "num_people": 2, "num_cameras": 6},
-    "crowd": {"description": "five or more people walking and gesturing, keeping >= 1 m apart",
+    "crowd": {"description": "five or more people walking and gesturing, keeping >= 1 m apart (more than six: "
+                       "a larger room, the same floor area per person)",
               "num_people": 6, "num_cameras": 6},
     "studio": {"description": "the default: two people walking with turns and gesturing (wave, point, reach, count, fist) >= 1 m apart, then walking up to each other for a handshake, then parting",
                "num_people": 2, "num_cameras": 6},
 }
 
 HALF_EXTENT_M = 1.6
+#: People the default room (+-HALF_EXTENT_M) holds in the crowd scene; more get a larger room.
+CROWD_PEOPLE_PER_ROOM = 6
+#: Camera circle radius (metres) of the default room (appliance.sim.rig.RigConfig.radius).
+ROOM_RIG_RADIUS_M = 3.0
+
+
+def room_half_extent(name: str, num_people: int) -> float:
+    """Half side (metres) of the square the scene's pelvis paths stay in: HALF_EXTENT_M, or
+    for a crowd of more than CROWD_PEOPLE_PER_ROOM people a room of the same floor area per
+    person (HALF_EXTENT_M * sqrt(people / CROWD_PEOPLE_PER_ROOM))."""
+    if name == "crowd" and num_people > CROWD_PEOPLE_PER_ROOM:
+        return HALF_EXTENT_M * float(np.sqrt(num_people / CROWD_PEOPLE_PER_ROOM))
+    return HALF_EXTENT_M
+
+
+def rig_radius(name: str, num_people: int) -> float:
+    """Camera circle radius (metres) for the scene's room: ROOM_RIG_RADIUS_M scaled with the room."""
+    return ROOM_RIG_RADIUS_M * room_half_extent(name, num_people) / HALF_EXTENT_M
 
 
 @dataclass
@@ -190,8 +212,8 @@ def _arm_length(model, person_rest_heads, bi) -> float:
 # ----------------------------------------------------------------------------- scene motion
 
 
-def _walk_scene(rng, T, fps, people, heads, bi, labels, walk_prob, clearance, starts):
-    plan = M.plan_walks(rng, T, fps, starts, half_extent=HALF_EXTENT_M, clearance_m=clearance,
+def _walk_scene(rng, T, fps, people, heads, bi, labels, walk_prob, clearance, starts, half=HALF_EXTENT_M):
+    plan = M.plan_walks(rng, T, fps, starts, half_extent=half, clearance_m=clearance,
                         walk_prob=walk_prob)
     ctrls = []
     for p, person in enumerate(people):
@@ -206,13 +228,20 @@ def _walk_scene(rng, T, fps, people, heads, bi, labels, walk_prob, clearance, st
 
 
 def _spread_starts(rng, count, min_dist, half=HALF_EXTENT_M * 0.85):
-    pts = []
-    tries = 0
+    """``count`` random points in the square +-half, at least ``min_dist`` apart; when random
+    placement jams, it starts over (at most 20 times) before accepting a too-close point."""
+    for attempt in range(20):
+        pts = []
+        tries = 0
+        while len(pts) < count and tries <= 5000:
+            q = rng.uniform(-half, half, 2)
+            tries += 1
+            if all(np.linalg.norm(q - r) >= min_dist for r in pts):
+                pts.append(q)
+        if len(pts) == count:
+            return np.array(pts)
     while len(pts) < count:
-        q = rng.uniform(-half, half, 2)
-        tries += 1
-        if all(np.linalg.norm(q - r) >= min_dist for r in pts) or tries > 5000:
-            pts.append(q)
+        pts.append(rng.uniform(-half, half, 2))
     return np.array(pts)
 
 
@@ -461,8 +490,9 @@ def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
         ctrls = _walk_scene(rng, T, fps, people, heads, bi, labels, 1.0, 1.0,
                             rng.uniform(-1.0, 1.0, (1, 2)))
     elif name == "crowd":
+        half = room_half_extent(name, P)
         ctrls = _walk_scene(rng, T, fps, people, heads, bi, labels, 0.5, 1.0,
-                            _spread_starts(rng, P, 1.2))
+                            _spread_starts(rng, P, 1.2, half * 0.85), half)
     else:  # studio
         ctrls, contact = _studio_scene(rng, T, fps, people, heads, bi, labels)
 
