@@ -8,8 +8,8 @@ the counterpart of the public release's skeleton solver); the tracks keep the tr
 joints, so the fit never changes what is associated.
 
 Inputs: :class:`~appliance.datasets.detections.ViewDetections` per camera (pixels,
-OpenCV convention, raw PAF scores). Rays come from :meth:`Camera.pixels_to_normalized`,
-so lens distortion is honoured. Output: :class:`Person3D` (world metres).
+OpenCV convention, raw PAF scores). Rays undo lens distortion as
+:meth:`Camera.pixels_to_normalized` does (the same iteration, compiled). Output: :class:`Person3D` (world metres).
 Works with any number of cameras, people and image sizes.
 """
 
@@ -63,8 +63,7 @@ class Associator:
         # distortion; the (identical) inverse-K map, compiled, for those without
         self._Kinv = np.ascontiguousarray(np.stack([np.linalg.inv(c.K) for c in cameras]))
         self._distorted = np.array([c.has_distortion for c in cameras], np.bool_)
-        self._any_distorted = bool(self._distorted.any())
-        self._empty_xy = np.zeros((1, 2))
+        self._dist = np.ascontiguousarray(np.stack([np.asarray(c.dist, np.float64) for c in cameras]))
         pairs = body25.paf_pairs_array()
         self._paf_a = np.ascontiguousarray(pairs[:, 0])
         self._paf_b = np.ascontiguousarray(pairs[:, 1])
@@ -83,6 +82,7 @@ class Associator:
         self._limb_chains = limb_fit.chains_array()
         self._limb_template = limb_fit.template_array()
         self.tracker = Tracker(cfg)
+        self._edges = edges.EdgeMatrixBuffer()
         self._last = None
         #: figures of the last step: ``bundles`` proposed, ``capped`` enumerations (greedy cover)
         self.stats: dict = {}
@@ -119,15 +119,8 @@ class Associator:
         uv = np.ascontiguousarray(uv, dtype=np.float64)
         if not np.isfinite(uv).all():
             raise DataFormatError("detections: non-finite joint coordinates or scores")
-        xy_dist = self._empty_xy
-        if self._any_distorted:
-            xy_dist = np.zeros((len(uv), 2))
-            starts = np.concatenate([[0], np.cumsum(cnt.sum(axis=1))])
-            for v in np.nonzero(self._distorted)[0]:
-                s0, s1 = starts[v], starts[v + 1]
-                xy_dist[s0:s1] = self.cameras[v].pixels_to_normalized(uv[s0:s1, :2])
         off, node_view, node_joint, rays, paf_flat, paf_off = edges.prepare_nodes(
-            uv, cnt, paf_raw, paf_sizes, self.config.paf_power, self._Kinv, self._R, self._distorted, xy_dist)
+            uv, cnt, paf_raw, paf_sizes, self.config.paf_power, self._Kinv, self._R, self._distorted, self._dist)
         return cnt, off, uv, rays, node_view, node_joint, paf_flat, paf_off
 
     def step(self, frame: MultiViewDetections, visibility=None) -> list[Person3D]:
@@ -146,7 +139,7 @@ class Associator:
         T = track_joints.shape[0]
         bone_a, bone_b, bone_paf, boff = edges.limb_nodes(off, cnt, paf_flat, paf_off, self._paf_a,
                                                           self._paf_b, self._min_paf, cfg.max_limb_partners)
-        E = edges.edge_matrix(off, cnt, rays, self._centers, cfg.max_epi_dist, bone_a, bone_b, bone_paf)
+        E = self._edges.compute(off, cnt, rays, self._centers, cfg.max_epi_dist, bone_a, bone_b, bone_paf)
         temp = edges.temporal_edges(node_view, node_joint, rays, self._centers, track_joints, track_valid,
                                     cfg.max_temp_dist)
         if T and (visibility is not None or cfg.feedback):
@@ -164,7 +157,7 @@ class Associator:
         pn, ptrk, alive, owner = solver.solve_bundles(
             T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, self._pairs, self._j2p_off, self._j2o, E, temp,
             self._params, cfg.min_check_count, cfg.min_assign_count, bool(cfg.maximal_bundles), track_valid,
-            cfg.fragment_max_joints, cfg.max_bundles, self.stats)
+            cfg.fragment_max_joints, cfg.max_bundles, cfg.track_claim, self.stats)
         scores = np.ascontiguousarray(uv[:, 2])
         X, conf, used = triangulation.triangulate_persons(pn, alive, node_view, rays, self._centers, scores,
                                                           cfg.min_views, cfg.triangulate_thresh)

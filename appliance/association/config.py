@@ -43,6 +43,10 @@ class AssociationConfig:
     #: more than this many bundles is replaced by a greedy cover (at most one bundle per limb
     #: candidate), so that crowded frames stay bounded; 0: no cap.
     max_bundles: int = 256
+    #: With maximal bundles: a limb candidate whose temporal weight to some track reaches this
+    #: (both joints; 0.5 = rays within max_temp_dist / 2 of the track's joints) is left to
+    #: the tracks' bundles and kept out of the untracked enumeration; 0: every candidate.
+    track_claim: float = 0.5
     # -- assignment --------------------------------------------------------------------
     #: A bundle touching no assigned node joins an existing person only with at least this
     #: many consistent parsing / cross-view edges to that person (else a new person starts).
@@ -139,6 +143,8 @@ class AssociationConfig:
                 raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")
         if not 0.0 <= self.single_view_confidence <= 1.0:
             raise ConfigError(f"[association] single_view_confidence must be in [0, 1], got {self.single_view_confidence}")
+        if not 0.0 <= self.track_claim <= 1.0:
+            raise ConfigError(f"[association] track_claim must be in [0, 1], got {self.track_claim}")
         if not 0.0 <= self.hold_confidence <= 1.0:
             raise ConfigError(f"[association] hold_confidence must be in [0, 1], got {self.hold_confidence}")
 

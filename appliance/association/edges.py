@@ -24,8 +24,12 @@ import numpy as np
 from numba import njit
 
 
+#: Fixed-point iterations of the lens undistortion (as Camera.undistort_normalized).
+UNDISTORT_ITERATIONS = 8
+
+
 @njit(cache=True)
-def prepare_nodes(uv, cnt, paf_raw, paf_sizes, paf_power, Kinv, R, distorted, xy_distorted):
+def prepare_nodes(uv, cnt, paf_raw, paf_sizes, paf_power, Kinv, R, distorted, dist):
     """Flat node layout, normalized coordinates, world rays and powered PAF scores.
 
     Args:
@@ -33,8 +37,9 @@ def prepare_nodes(uv, cnt, paf_raw, paf_sizes, paf_power, Kinv, R, distorted, xy
         cnt: (V, J) candidate counts. paf_raw: all PAF matrices raveled back to back
         (view-major, pair order); paf_sizes: (V * P,) their sizes.
         Kinv: (V, 3, 3) inverse intrinsics; R: (V, 3, 3) rotations.
-        distorted: (V,) bool; xy_distorted: (N, 2) undistorted normalized coordinates
-        computed by the Camera API for the candidates of distorted views (ignored elsewhere).
+        distorted: (V,) bool; dist: (V, 5) OpenCV k1, k2, p1, p2, k3 of each camera, inverted
+        for the distorted views by the fixed-point iteration of
+        :meth:`appliance.geometry.Camera.undistort_normalized` (same formulas, compiled).
 
     Returns:
         off (V, J), node_view (N,), node_joint (N,), rays (N, 3) unit world directions,
@@ -56,12 +61,17 @@ def prepare_nodes(uv, cnt, paf_raw, paf_sizes, paf_power, Kinv, R, distorted, xy
     rays = np.empty((N, 3))
     for i in range(N):
         v = node_view[i]
+        x = Kinv[v, 0, 0] * uv[i, 0] + Kinv[v, 0, 1] * uv[i, 1] + Kinv[v, 0, 2]
+        y = Kinv[v, 1, 0] * uv[i, 0] + Kinv[v, 1, 1] * uv[i, 1] + Kinv[v, 1, 2]
         if distorted[v]:
-            x = xy_distorted[i, 0]
-            y = xy_distorted[i, 1]
-        else:
-            x = Kinv[v, 0, 0] * uv[i, 0] + Kinv[v, 0, 1] * uv[i, 1] + Kinv[v, 0, 2]
-            y = Kinv[v, 1, 0] * uv[i, 0] + Kinv[v, 1, 1] * uv[i, 1] + Kinv[v, 1, 2]
+            k1, k2, p1, p2, k3 = dist[v, 0], dist[v, 1], dist[v, 2], dist[v, 3], dist[v, 4]
+            xd, yd = x, y
+            for _ in range(UNDISTORT_ITERATIONS):
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                x, y = (xd - dx) / radial, (yd - dy) / radial
         dx = R[v, 0, 0] * x + R[v, 1, 0] * y + R[v, 2, 0]
         dy = R[v, 0, 1] * x + R[v, 1, 1] * y + R[v, 2, 1]
         dz = R[v, 0, 2] * x + R[v, 1, 2] * y + R[v, 2, 2]
@@ -102,16 +112,9 @@ def _line_line_dist(c1, d1, c2, d2):
 
 
 @njit(cache=True)
-def edge_matrix(off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf):
-    """Dense node-to-node edges (N, N).
-
-    ``E[n1, n2]`` is the cross-view weight between candidates of the same joint in two
-    views, the PAF score (already raised to ``paf_power``) between the two candidates of a
-    kept limb candidate (see :func:`limb_nodes`), and 0 otherwise.
-    """
+def fill_edge_matrix(E, off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf):
+    """Write the edges of :func:`edge_matrix` into ``E`` (N, N), which must be all zero."""
     V, J = cnt.shape
-    N = rays.shape[0]
-    E = np.zeros((N, N), np.float32)
     for j in range(J):
         for v1 in range(V):
             for c1 in range(cnt[v1, j]):
@@ -128,7 +131,65 @@ def edge_matrix(off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf)
     for k in range(bone_a.shape[0]):
         E[bone_a[k], bone_b[k]] = bone_paf[k]
         E[bone_b[k], bone_a[k]] = bone_paf[k]
+
+
+@njit(cache=True)
+def clear_edge_matrix(E, off, cnt, bone_a, bone_b):
+    """Zero every entry that :func:`fill_edge_matrix` may have written for this node layout
+    (same-joint pairs of different views, limb candidates): O(edges), not O(N^2)."""
+    V, J = cnt.shape
+    for j in range(J):
+        for v1 in range(V):
+            for c1 in range(cnt[v1, j]):
+                n1 = off[v1, j] + c1
+                for v2 in range(v1 + 1, V):
+                    for c2 in range(cnt[v2, j]):
+                        n2 = off[v2, j] + c2
+                        E[n1, n2] = 0.0
+                        E[n2, n1] = 0.0
+    for k in range(bone_a.shape[0]):
+        E[bone_a[k], bone_b[k]] = 0.0
+        E[bone_b[k], bone_a[k]] = 0.0
+
+
+@njit(cache=True)
+def edge_matrix(off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf):
+    """Dense node-to-node edges (N, N).
+
+    ``E[n1, n2]`` is the cross-view weight between candidates of the same joint in two
+    views, the PAF score (already raised to ``paf_power``) between the two candidates of a
+    kept limb candidate (see :func:`limb_nodes`), and 0 otherwise.
+    """
+    N = rays.shape[0]
+    E = np.zeros((N, N), np.float32)
+    fill_edge_matrix(E, off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf)
     return E
+
+
+class EdgeMatrixBuffer:
+    """The (N, N) edge matrix of :func:`edge_matrix`, kept from frame to frame.
+
+    A fresh N x N float32 matrix costs its page faults every frame (24 MB at 16 people and
+    8 cameras); this one is allocated once (grown when a frame has more nodes) and only the
+    entries written in the previous frame are cleared, so a frame costs O(edges).
+    """
+
+    def __init__(self):
+        self._buf = np.zeros(0, np.float32)
+        self._prev = None  # (N, off, cnt, bone_a, bone_b) of the matrix last handed out
+
+    def compute(self, off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf) -> np.ndarray:
+        """Edge matrix (N, N) float32 of this frame (a view into the buffer, valid until the next call)."""
+        N = rays.shape[0]
+        if N * N > self._buf.size:
+            self._buf = np.zeros(max(N * N, int(1.5 * self._buf.size)), np.float32)
+        elif self._prev is not None:
+            n0, off0, cnt0, a0, b0 = self._prev
+            clear_edge_matrix(self._buf[: n0 * n0].reshape(n0, n0), off0, cnt0, a0, b0)
+        E = self._buf[: N * N].reshape(N, N)
+        fill_edge_matrix(E, off, cnt, rays, centers, max_epi_dist, bone_a, bone_b, bone_paf)
+        self._prev = (N, off, cnt, bone_a, bone_b)
+        return E
 
 
 @njit(cache=True)

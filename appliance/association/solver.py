@@ -196,7 +196,7 @@ def _greedy_bundles(cq, cap, K, V, p, t, nb, W, adj, allowed, b0, bone_a, bone_p
 
 @njit(cache=True)
 def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params, maximal_only,
-                      max_bundles=0):
+                      max_bundles=0, claim=0.0):
     """Bundles of every PAF pair.
 
     Returns ``(cq, score, n_capped)``: ``cq`` (K, V + 2) int rows ``[pair, track, pick_0 ..
@@ -232,6 +232,7 @@ def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, 
     pset = np.zeros(Wm, np.int64)
     covered = np.zeros(Wm, np.int64)
     deg = np.zeros(nb_max)
+    members_all = np.zeros(nb_max, np.int64)
     for p in range(P):
         b0 = boff[p, 0]
         nb = boff[p, V] - b0
@@ -239,24 +240,42 @@ def enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, 
             continue
         if maximal_only:
             W = (nb + _WB - 1) // _WB
-            for i in range(nb):
-                for w in range(W):
-                    adj[i, w] = 0
-                vi = node_view[bone_a[b0 + i]]
-                for k in range(nb):
-                    if k != i and node_view[bone_a[b0 + k]] != vi:
-                        if _bone_epi(E, bone_a, bone_b, b0 + i, b0 + k) >= 0.0:
-                            adj[i, k // _WB] |= 1 << (k % _WB)
             for t in range(-1, T):
                 n_allowed = 0
                 for w in range(W):
                     allowed[w] = 0
                 for i in range(nb):
-                    if t < 0 or _bone_temp(temp, t, bone_a, bone_b, b0 + i) >= 0.0:
+                    if t >= 0:
+                        ok = _bone_temp(temp, t, bone_a, bone_b, b0 + i) >= 0.0
+                    else:
+                        # untracked: only the limb candidates that no track explains
+                        ok = True
+                        if claim > 0.0:
+                            for t2 in range(T):
+                                if _bone_temp(temp, t2, bone_a, bone_b, b0 + i) >= claim:
+                                    ok = False
+                                    break
+                    if ok:
                         allowed[i // _WB] |= 1 << (i % _WB)
                         n_allowed += 1
                 if n_allowed == 0:
                     continue
+                # adjacency among the allowed candidates only: O(allowed^2), not O(nb^2)
+                n_list = 0
+                for i in range(nb):
+                    if (allowed[i // _WB] >> (i % _WB)) & 1:
+                        members_all[n_list] = i
+                        n_list += 1
+                for ii in range(n_list):
+                    i = members_all[ii]
+                    for w in range(W):
+                        adj[i, w] = 0
+                    vi = node_view[bone_a[b0 + i]]
+                    for kk in range(ii):
+                        k = members_all[kk]
+                        if node_view[bone_a[b0 + k]] != vi and _bone_epi(E, bone_a, bone_b, b0 + i, b0 + k) >= 0.0:
+                            adj[i, k // _WB] |= 1 << (k % _WB)
+                            adj[k, i // _WB] |= 1 << (i % _WB)
                 K0 = K
                 found = 0
                 capped = False
@@ -624,6 +643,28 @@ def _votes(picks, bone_a, bone_b, owner, exclude0, n_ex0, exclude1, n_ex1, out):
         out[6 + i] = sec_c
 
 
+@njit(cache=True)
+def _grow_persons(pn, ptrk, alive, ex0, ex1, mark, cand):
+    """The per-person arrays of :func:`assign_bundles` with twice the room."""
+    P = pn.shape[0]
+    P2 = 2 * P
+    pn2 = np.full((P2, pn.shape[1], pn.shape[2]), -1, np.int64)
+    pn2[:P] = pn
+    ptrk2 = np.full(P2, -1, np.int64)
+    ptrk2[:P] = ptrk
+    alive2 = np.zeros(P2, np.bool_)
+    alive2[:P] = alive
+    ex02 = np.empty(P2, np.int64)
+    ex02[:P] = ex0
+    ex12 = np.empty(P2, np.int64)
+    ex12[:P] = ex1
+    mark2 = np.zeros(P2, np.int64)
+    mark2[:P] = mark
+    cand2 = np.empty(P2, np.int64)
+    cand2[:P] = cand
+    return pn2, ptrk2, alive2, ex02, ex12, mark2, cand2
+
+
 # --------------------------------------------------------------------------------------
 # the solver
 # --------------------------------------------------------------------------------------
@@ -631,7 +672,7 @@ def _votes(picks, bone_a, bone_b, owner, exclude0, n_ex0, exclude1, n_ex1, out):
 
 def solve_bundles(T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, pairs, j2p_off, j2o, E, temp, params,
                   min_check_count, min_assign_count, maximal_only, tvalid, fragment_max, max_bundles=0,
-                  stats=None):
+                  claim=0.0, stats=None):
     """Enumerate bundles and assign 2D nodes to persons (see :func:`assign_bundles`).
 
     ``max_bundles``: cap of one (pair, track) enumeration (see :func:`enumerate_cliques`;
@@ -640,7 +681,7 @@ def solve_bundles(T, off, cnt, boff, bone_a, bone_b, bone_paf, node_view, pairs,
     """
     V = boff.shape[1] - 1
     cq, score, n_capped = enumerate_cliques(V, T, boff, bone_a, bone_b, bone_paf, node_view, E, temp, params,
-                                            maximal_only, max_bundles)
+                                            maximal_only, max_bundles, claim)
     if stats is not None:
         stats["bundles"] = int(len(score))
         stats["capped"] = int(n_capped)
@@ -670,7 +711,7 @@ def assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E
     hsize = 0
     R = 0
 
-    Pcap = T + N + 1
+    Pcap = T + 32  # grows with the persons started (see _grow_persons)
     pn = np.full((Pcap, J, V), -1, np.int64)
     ptrk = np.full(Pcap, -1, np.int64)
     alive = np.zeros(Pcap, np.bool_)
@@ -826,6 +867,10 @@ def assign_bundles(T, off, cnt, bone_a, bone_b, bone_paf, pairs, j2p_off, j2o, E
                             best_c = c_tot
                             best_p = P
                     if best_p < 0:
+                        if n_persons == Pcap:
+                            pn, ptrk, alive, ex0, ex1, mark, cand = _grow_persons(pn, ptrk, alive, ex0, ex1, mark,
+                                                                                   cand)
+                            Pcap = pn.shape[0]
                         best_p = n_persons
                         n_persons += 1
                         alive[best_p] = True
