@@ -170,6 +170,26 @@ def fit_body_only(data: str, preds: list[dict], drop_cameras=()) -> tuple[list[d
     return out, (1000.0 * seconds / n if n else 0.0)
 
 
+def _tracking_figures(data: str, preds, max_frames: int = 0) -> dict | None:
+    """MPJPE, false / missed person-frames and identity switches against the full ground
+    truth (``groundtruth.npz`` of ``appliance sim`` datasets; None where there is none)."""
+    import numpy as np
+
+    from appliance.evaluation.tracking_metrics import tracking_metrics
+
+    path = Path(data) / "groundtruth.npz"
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as npz:
+            joints, present = npz["joints_body25"], npz["present"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise ApplianceError(f"{path}: cannot read joints_body25 / present ({exc})") from exc
+    if max_frames:
+        joints, present = joints[:max_frames], present[:max_frames]
+    return tracking_metrics(preds, joints, present)
+
+
 def run(args) -> int:
     from appliance.commands._common import print_figures
     from appliance.datasets.groundtruth import read_skeleton_file
@@ -203,13 +223,20 @@ def run(args) -> int:
     figures = {"pcp": res["pcp"], "pcp_strict": res["pcp_strict"], "head_rule": head_rule}
     if fit_ms is not None:
         figures["fit_ms_per_person_frame"] = fit_ms
+    tracking = _tracking_figures(args.data, preds, args.max_frames)
     if not args.json:
         print(f"Shelf PCP of {source} over {len(gt)} frames ({args.data}); head rule {head_rule}")
         print("lenient = 4D Association protocol (unmatched GT person drops out); strict = it scores 0")
         for name in [k for k in res["pcp"] if k != "average"] + ["average"]:
             print(f"  {name:8s} PCP {res['pcp'][name]:6.2f}   strict {res['pcp_strict'][name]:6.2f}")
+        if tracking:
+            print(f"  against groundtruth.npz: MPJPE {tracking['mpjpe_mm']:.1f} mm, false person-frames "
+                  f"{tracking['false_person_frames']} of {tracking['true_person_frames']}, missed "
+                  f"{tracking['missed_person_frames']}, identity switches {tracking['identity_switches']}")
         return 0
     figures["frames_scored"] = res["frames_scored"]
     figures["pcp_head"] = {a: parts["head"] for a, parts in res["pcp_parts"].items()}
+    if tracking:
+        figures["tracking"] = tracking
     print_figures(figures, True)
     return 0
