@@ -11,8 +11,9 @@ Inputs:
     mocap/<rig>/cam/*/frame           camera_frame (if log_images): every image_every-th frame
                                       set, JPEG, on the frame timeline at its trigger ``seq``
                                       (the detections' ``frame``); blank (uniform) frames are
-                                      skipped. Read on a second bus session: in replay the
-                                      grabbers wait for the logger, and nothing else does.
+                                      skipped. Read on a second bus session into a bounded
+                                      queue (image_queue, image_wait_s): frames the encoder
+                                      cannot take are dropped and counted, nothing else waits.
     mocap/<rig>/detections/body       body_detections (if log_detections)
     mocap/<rig>/skeletons             skeletons (with ``assignment``: 2D candidates coloured per person)
     mocap/<rig>/hands, .../faces      hand_associations, face_associations (if log_parts): boxes
@@ -39,6 +40,9 @@ Settings ([services.rerun_logger]):
     image_idle_s = 3.0                  at the end of a finite run (eos_from), wait for the camera
                                         frames still arriving until each camera's end_of_stream
                                         count is reached or none came for this long [>= 0.0]
+    image_queue = 12                    camera frames waiting for the JPEG encoder, at most [>= 1]
+    image_wait_s = 0.1                  how long a camera frame may wait for room in that queue
+                                        before it is dropped (counted) [>= 0.0]
     blueprint = true                    send the layout (a 3D view over a strip of camera views)
                                         with the recording
     fps = 30.0                          playback rate the layout sets for the frame timeline [>=
@@ -47,6 +51,7 @@ Settings ([services.rerun_logger]):
 
 from __future__ import annotations
 
+import queue
 import sys
 import threading
 import time
@@ -79,6 +84,9 @@ class RerunLogger(Service):
         Setting("image_idle_s", 3.0, "at the end of a finite run (eos_from), wait for the camera frames "
                 "still arriving until each camera's end_of_stream count is reached or none came for this long",
                 min=0.0),
+        Setting("image_queue", 12, "camera frames waiting for the JPEG encoder, at most", min=1),
+        Setting("image_wait_s", 0.1, "how long a camera frame may wait for room in that queue before it is "
+                "dropped (counted)", min=0.0),
         Setting("blueprint", True, "send the layout (a 3D view over a strip of camera views) with the recording"),
         Setting("fps", 30.0, "playback rate the layout sets for the frame timeline", min=1.0),
     )
@@ -103,7 +111,11 @@ class RerunLogger(Service):
         self.images_logged = 0
         self.images_blank = 0
         self._image_sub = None
-        self._images_closed = False
+        self._image_thread = None
+        self._image_queue = None
+        self.images_dropped = 0
+        self.image_queue = s.get("image_queue")
+        self.image_wait_s = s.get("image_wait_s")
         self.image_idle_s = s.get("image_idle_s")
         self._image_arrived: dict[str, int] = {}   # camera frame key -> frames arrived
         self._image_expected: dict[str, int] = {}  # camera frame key -> frames its end_of_stream announced
@@ -129,13 +141,16 @@ class RerunLogger(Service):
         rig = self.rig
         self.subscribe(keys.calibration(rig), "calibration", self.on_calibration, lossless=True)
         if self.log_images:
-            # Not through the service queue: a raw frame is megabytes, and queued frames would
-            # pile up without bound when the grabbers run ahead (replay). Each frame is encoded
-            # and logged on arrival on the bus thread of a session of its own, so a slow encode
-            # holds back the camera frames only (the grabbers, in replay), never the skeletons.
+            # Not through the service queue: a raw frame is megabytes. The frames come on a bus
+            # session of their own into a small queue that one thread encodes (JPEG) and logs;
+            # when it is full the bus thread waits up to image_wait_s, then drops the frame
+            # (counted). So a slow encoder slows the grabbers a little in replay, and never
+            # holds back the skeletons or grows memory.
             from appliance.bus.session import open_session
 
-            self._image_lock = threading.Lock()
+            self._image_queue = queue.Queue(maxsize=self.image_queue)
+            self._image_thread = threading.Thread(target=self._image_worker, name="images", daemon=True)
+            self._image_thread.start()
             self._image_session = open_session(self.bus, self.session_mode)
             self._image_sub = self._image_session.declare_subscriber(keys.camera_frames(rig), self._on_image_sample)
         if self.log_detections:
@@ -155,23 +170,37 @@ class RerunLogger(Service):
     # -- camera frames (their own session and thread) ----------------------------------------
     def _on_image_sample(self, sample) -> None:
         key = str(sample.key_expr)
+        try:
+            self._image_queue.put((key, sample.payload.to_bytes()), timeout=self.image_wait_s)
+        except queue.Full:
+            self.images_dropped += 1
+            self._image_seen(key)
+            if self.images_dropped in (1, 10, 100) or self.images_dropped % 1000 == 0:
+                self.log.warning("%d camera frame(s) not logged: the JPEG encoder is behind", self.images_dropped)
+
+    def _image_seen(self, key: str) -> None:
         self._image_arrived[key] = self._image_arrived.get(key, 0) + 1
         self._image_last_t = time.monotonic()
-        try:
-            body = decode(sample.payload.to_bytes(), "camera_frame")
-        except MessageError as exc:
-            self.rejected += 1
-            self.last_error = f"rejected on {key}: {exc}"
-            if self.rejected <= 10:
-                self.log.warning("rejected camera frame on %s: %s", key, exc)
-            return
-        with self._image_lock:
-            if self._images_closed:
+
+    def _image_worker(self) -> None:
+        while True:
+            item = self._image_queue.get()
+            if item is None:
                 return
+            key, data = item
             try:
-                self.on_image(body, key)
-            except Exception as exc:  # noqa: BLE001 - a service never dies from one message
-                self.record_error(f"camera frame on {key}", exc)
+                body = decode(data, "camera_frame")
+            except MessageError as exc:
+                self.rejected += 1
+                self.last_error = f"rejected on {key}: {exc}"
+                if self.rejected <= 10:
+                    self.log.warning("rejected camera frame on %s: %s", key, exc)
+            else:
+                try:
+                    self.on_image(body, key)
+                except Exception as exc:  # noqa: BLE001 - a service never dies from one message
+                    self.record_error(f"camera frame on {key}", exc)
+            self._image_seen(key)
 
     def on_image(self, body, key):
         """Log one camera frame (JPEG) at its trigger ``seq`` (every image_every-th)."""
@@ -206,7 +235,8 @@ class RerunLogger(Service):
         if self._drain_since is None:
             return False
         done = all(self._image_arrived.get(k, 0) >= n for k, n in self._image_expected.items())
-        idle = time.monotonic() - max(self._image_last_t, self._drain_since) > self.image_idle_s
+        idle = (time.monotonic() - max(self._image_last_t, self._drain_since) > self.image_idle_s
+                and self._image_queue is not None and self._image_queue.empty())
         if not self._image_arrived or (done and self._image_expected) or idle:
             self.stop(0)
         return False
@@ -259,13 +289,14 @@ class RerunLogger(Service):
 
     def teardown(self):
         if self._image_sub is not None:
-            with self._image_lock:
-                self._images_closed = True
             self._image_sub.undeclare()
             self._image_session.close()
-            self.log.info("camera frames: %d arrived, %d logged, %d blank ones skipped, %d announced",
+        if self._image_thread is not None:
+            self._image_queue.put(None)  # after the frames still queued
+            self._image_thread.join(timeout=30.0)
+            self.log.info("camera frames: %d arrived, %d logged, %d blank ones skipped, %d dropped, %d announced",
                           sum(self._image_arrived.values()), self.images_logged, self.images_blank,
-                          sum(self._image_expected.values()))
+                          self.images_dropped, sum(self._image_expected.values()))
         if self.viz is not None:
             for frame in list(self._recent):
                 self._log_views(frame, self._recent.pop(frame), None)

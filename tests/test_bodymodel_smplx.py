@@ -52,7 +52,7 @@ def test_loads_the_interface_the_fitter_uses(official):
     assert m.name == "smplx" and m.num_vertices == 10475 and m.num_bones == 55
     assert m.bone_labels == list(smplx_layout.JOINT_NAMES) and m.bone_parents == list(smplx_layout.PARENTS)
     assert m.phenotype_labels == [f"beta{i}" for i in range(10)]
-    assert m.expression_labels == [f"expr{i}" for i in range(10)]  # < 400 components: 10 + 10
+    assert m.expression_labels == [f"expression{i}" for i in range(10)]  # < 400 components: 10 + 10
     assert m.faces.shape[1] == 3 and m.faces.dtype == torch.int64
     np.testing.assert_array_equal(m.reference_orientations.numpy(), np.broadcast_to(np.eye(3), (55, 3, 3)))
     assert m.point_weights.shape[0] == m.num_points == 10475 + 55
@@ -122,7 +122,7 @@ def test_skinning_follows_the_joints(official):
 def test_pose_correctives_are_optional_and_linear_in_the_rotations(small_path):
     plain = load_smplx_model(small_path)
     corr = load_smplx_model(small_path, pose_correctives=True)
-    assert plain.expression_labels == [f"expr{i}" for i in range(10)] and not plain.pose_correctives
+    assert plain.expression_labels == [f"expression{i}" for i in range(10)] and not plain.pose_correctives
     rest = corr.rest(torch.zeros((1, 10)))
     Re = _rot([0, 0, 1], 60)
     T, _ = _pose(corr, rest, {"left_elbow": Re, "pelvis": _rot([1, 0, 0], 20)})

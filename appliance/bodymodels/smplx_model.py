@@ -37,7 +37,7 @@ identity; ``forward_kinematics`` takes per-joint *local* rotations in the parent
 t_0 = ``root_translation``, the posed pelvis joint). That is anny's ``local-ref`` scheme with
 identity reference orientations, so :func:`appliance.bodymodels.anny_model.local_ref_fk` does
 the work. ``bone_labels`` are the 55 SMPL-X joint names, ``phenotype_labels`` ``beta0``..,
-``expression_labels`` ``expr0``..
+``expression_labels`` ``expression0``..
 
 Pose correctives (``posedirs``) are off by default: linear blend skinning of the shaped
 rest mesh, exactly what the fitter's landmark kinematics model. With
@@ -142,7 +142,7 @@ class SmplxBodyModel:
         self.num_bones = J
         self.bone_index = {n: i for i, n in enumerate(self.bone_labels)}
         self.phenotype_labels = [f"beta{i}" for i in range(shape_dirs.shape[2])]
-        self.expression_labels = [f"expr{i}" for i in range(expr_dirs.shape[2])]
+        self.expression_labels = [f"expression{i}" for i in range(expr_dirs.shape[2])]
         self.reference_orientations = torch.eye(3, dtype=DTYPE).expand(J, 3, 3).contiguous()
         self._chain = kinematic_chain(self.bone_parents)
         self._v_template = torch.as_tensor(v_template, dtype=DTYPE)
