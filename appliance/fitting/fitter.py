@@ -76,7 +76,7 @@ class TrackState:
     last_frame: int
     frames: int = 0
     shape_final: bool = False
-    #: collected (stage-1 parameters, skeleton joints, weights) of the first frames, for the shape
+    #: bone lengths of the first frames (frames x pairs), for the shape
     lengths: list = field(default_factory=list)
 
 
@@ -246,8 +246,6 @@ class TotalFitter:
         iters1 = np.where(fresh, 3 * c.stage1_iterations, c.stage1_iterations)
         x, e1, n1 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, _Obs2D.empty(), None,
                                 free1, active1, int(iters1.max()))
-        if self._collect_shape_frames(people, states, x, body_target, body_w):
-            shapes = ShapeBatch.stack([s.shape for s in states])
         # stage 2: total
         obs2d = self._obs_2d(people)
         free2 = self._free_stage2()
@@ -311,33 +309,21 @@ class TotalFitter:
 
     # ------------------------------------------------------------------ shape
     def _update_shapes(self, people: list[PersonObservation], states: list[TrackState]) -> None:
-        """Shape from the bone lengths at a track's first frame, then from its first
-        ``shape_frames`` fitted frames (poses held, :meth:`ShapeEstimator.estimate_posed`)."""
+        """Shape from the median bone lengths of a track's skeletons: at its first frame, then
+        over its first ``shape_frames`` frames, then held (:meth:`ShapeEstimator.estimate`)."""
         n = self.config.shape_frames
         for obs, st in zip(people, states):
-            if st.shape_final or n <= 0 or st.frames > 0:
-                continue
-            rest = self.shapes.estimate(self.shapes.bone_lengths(obs.joints, self.config.min_joint_confidence))
-            st.shape = self.kin.body_shape(rest)
-            st.shape_out = self.kin_out.body_shape(rest)
-
-    def _collect_shape_frames(self, people, states, x, body_target, body_w) -> bool:
-        """Collect the frame for the shape estimate; True when a track's shape changed."""
-        n = self.config.shape_frames
-        changed = False
-        for b, st in enumerate(states):
             if st.shape_final or n <= 0:
                 continue
-            st.lengths.append((x[b].copy(), body_target[b].copy(), body_w[b].copy()))
-            if len(st.lengths) >= n:
-                xs, X, w = (np.stack(v) for v in zip(*st.lengths))
-                rest = self.shapes.estimate_posed(xs, X, w, start=st.shape.shape)
+            st.lengths.append(self.shapes.bone_lengths(obs.joints, self.config.min_joint_confidence))
+            k = len(st.lengths)
+            if k == 1 or k >= n:
+                rest = self.shapes.estimate(np.array(st.lengths))
                 st.shape = self.kin.body_shape(rest)
                 st.shape_out = self.kin_out.body_shape(rest)
-                st.shape_final = True
-                st.lengths = []
-                changed = True
-        return changed
+                if k >= n:
+                    st.shape_final = True
+                    st.lengths = []
 
     # ------------------------------------------------------------------ terms
     def _body_targets(self, people) -> tuple[np.ndarray, np.ndarray]:

@@ -1,8 +1,9 @@
 """Shape of a tracked person from the bone lengths of its 3D skeleton.
 
-The skeleton's limb lengths (BODY25 joint-centre pairs, :data:`BONE_PAIRS`) do not depend on
-the pose, so the shape is fitted to their medians over the track's first frames and then
-held. For anny the shape is the 6-value phenotype in [0, 1]; the lengths of the model's rest
+The skeleton's limb lengths (BODY25 joint-centre pairs, :data:`BONE_PAIRS`: limbs, shoulder,
+hip and ear width, feet; no trunk segment, whose length changes as the spine bends) do not
+depend on the pose, so the shape is fitted to their medians over the track's first frames
+and then held. For anny the shape is the 6-value phenotype in [0, 1]; the lengths of the model's rest
 BODY25 landmarks are linearised around the default phenotype by finite differences (7 rest
 bodies, computed once per process), then one Gauss-Newton refinement at the solution;
 E_beta = lambda_beta |phenotype - 0.5|^2 keeps unobserved directions at the default.
@@ -21,12 +22,11 @@ _J = B25.JOINT_INDEX
 BONE_PAIRS: tuple[tuple[int, int], ...] = tuple((_J[a], _J[b]) for a, b in (
     ("r_shoulder", "r_elbow"), ("r_elbow", "r_wrist"), ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"),
     ("r_hip", "r_knee"), ("r_knee", "r_ankle"), ("l_hip", "l_knee"), ("l_knee", "l_ankle"),
-    ("r_shoulder", "l_shoulder"), ("r_hip", "l_hip"), ("neck", "mid_hip"), ("r_shoulder", "r_hip"),
-    ("l_shoulder", "l_hip"), ("nose", "neck"), ("r_ear", "l_ear"), ("r_ankle", "r_bigtoe"),
+    ("r_shoulder", "l_shoulder"), ("r_hip", "l_hip"), ("r_ear", "l_ear"), ("r_ankle", "r_bigtoe"),
     ("l_ankle", "l_bigtoe"), ("r_ankle", "r_heel"), ("l_ankle", "l_heel"),
 ))
 #: weight of each segment's squared length error (limbs count most)
-PAIR_WEIGHTS = np.array([1.0] * 8 + [1.0, 0.5, 1.0, 0.5, 0.5, 0.5, 0.3, 0.3, 0.3, 0.3, 0.3])
+PAIR_WEIGHTS = np.array([1.0] * 8 + [1.0, 0.5, 0.3, 0.3, 0.3, 0.3, 0.3])
 _FD_STEP = 0.1
 
 
@@ -117,51 +117,4 @@ class ShapeEstimator:
             phen = np.clip(phen + np.linalg.solve(H, g), lo, hi)
             if it + 1 < self.iterations:
                 base, Jl = self._jacobian(phen)
-        return self.rest(phen)
-
-    # ------------------------------------------------------------------ posed estimate
-    def _posed_points(self, phen: np.ndarray, xs: np.ndarray) -> np.ndarray:
-        from appliance.fitting.kinematics import ShapeBatch
-
-        shape = self.kin.body_shape(self.rest(phen))
-        return self.kin.points(ShapeBatch.stack([shape] * len(xs)), xs)[:, :25]
-
-    def estimate_posed(self, xs: np.ndarray, targets: np.ndarray, weights: np.ndarray, start: np.ndarray | None = None):
-        """Rest body (P = 1) whose posed BODY25 joints best match a track's skeletons.
-
-        ``xs`` (T, N) the frames' fitted parameters (poses held), ``targets`` (T, 25, 3) the
-        skeleton joints (metres), ``weights`` (T, 25) their E_b3d weights (0 = missing). Each
-        frame's root translation is re-solved with the shape (pose-independent shape changes
-        move the root). Gauss-Newton over the phenotype with finite differences, E_beta prior."""
-        lo, hi = self._bounds()
-        phen = (self.default if start is None else np.asarray(start, dtype=np.float64)).copy()
-        T = len(xs)
-        w = np.sqrt(np.asarray(weights, dtype=np.float64))[..., None]  # (T, 25, 1)
-        if (w > 0).sum() < 6:
-            return self.rest(phen)
-        xs = np.asarray(xs, dtype=np.float64).copy()
-        for it in range(self.iterations):
-            base = self._posed_points(phen, xs)
-            cols = []
-            for i in range(self.dim):
-                step = _FD_STEP if phen[i] + _FD_STEP <= hi else -_FD_STEP
-                p = phen.copy()
-                p[i] += step
-                cols.append((self._posed_points(p, xs) - base) / step)
-            Jp = np.stack(cols, -1)  # (T, 25, 3, S)
-            # unknowns: phenotype step (S) and one translation step per frame (3T)
-            A = np.zeros((T, 25, 3, self.dim + 3 * T))
-            A[..., : self.dim] = Jp
-            for t in range(T):
-                A[t, :, :, self.dim + 3 * t: self.dim + 3 * t + 3] = np.eye(3)
-            A = (A * w[..., None]).reshape(-1, self.dim + 3 * T)
-            r = ((targets - base) * w).reshape(-1)
-            H = A.T @ A
-            H[: self.dim, : self.dim] += self.lambda_beta * np.eye(self.dim)
-            H[self.dim:, self.dim:] += 1e-9 * np.eye(3 * T)
-            g = A.T @ r
-            g[: self.dim] -= self.lambda_beta * (phen - self.default)
-            step = np.linalg.solve(H, g)
-            phen = np.clip(phen + step[: self.dim], lo, hi)
-            xs[:, 0:3] += step[self.dim:].reshape(T, 3)
         return self.rest(phen)
