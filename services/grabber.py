@@ -44,6 +44,10 @@ Settings ([services.<name>], module = "grabber"):
     address = ""            v4l2: /dev/videoN or N; video: file path; aravis: camera IP (GigE)
     serial = ""             aravis: USB3 Vision camera serial (no address), or the serial the GigE
                             camera at ``address`` must have
+    usb_vendor = ""         aravis, USB3 Vision: the camera's USB manufacturer string (with
+                            usb_model: opened by vendor, model and serial; else by serial / device
+                            id)
+    usb_model = ""          aravis, USB3 Vision: the camera's USB product string
     interface_address = ""  aravis: this host's address on the camera network ("": 127.0.0.1 for a
                             loopback camera, else any)
     pixel_format = ""       aravis: Mono8 / RGB8 / BayerRG8 / BayerBG8 / BayerGB8 / BayerGR8 ("":
@@ -107,6 +111,9 @@ class Grabber(Service):
         Setting("address", "", "v4l2: /dev/videoN or N; video: file path; aravis: camera IP (GigE)"),
         Setting("serial", "", "aravis: USB3 Vision camera serial (no address), or the serial the GigE camera at "
                 "``address`` must have"),
+        Setting("usb_vendor", "", "aravis, USB3 Vision: the camera's USB manufacturer string (with usb_model: "
+                "opened by vendor, model and serial; else by serial / device id)"),
+        Setting("usb_model", "", "aravis, USB3 Vision: the camera's USB product string"),
         Setting("interface_address", "", 'aravis: this host\'s address on the camera network ("": 127.0.0.1 '
                 "for a loopback camera, else any)"),
         Setting("pixel_format", "", 'aravis: Mono8 / RGB8 / BayerRG8 / BayerBG8 / BayerGB8 / BayerGR8 ("": '

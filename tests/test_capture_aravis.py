@@ -90,6 +90,9 @@ def test_no_camera_at_the_address_is_a_clear_error():
 
     with pytest.raises(ConfigError, match="expected an IP address"):
         _source(address="my-camera")
+    # a USB3 Vision camera by serial: USB enumeration only (the GigE interface is disabled first)
+    with pytest.raises(CaptureError, match=r"aravis://usb#NOPE-123: cannot open the camera .*not found"):
+        _source(address="", serial="NOPE-123").open()
 
 
 class _Capture:

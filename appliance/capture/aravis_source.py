@@ -2,8 +2,11 @@
 
 Opened without discovery broadcasts: a GigE camera by its IP ``address`` (a unicast control
 connection from ``interface_address``, the host's address on the camera network; 127.0.0.1 for
-the loopback fake camera), a USB3 Vision camera by its ``serial`` (USB enumeration, no
-network). With both, the GigE camera's serial number is checked against ``serial``.
+the loopback fake camera), a USB3 Vision camera by its ``serial`` (USB enumeration only, the
+GigE interface disabled first: no network; with ``usb_vendor`` and ``usb_model``, the USB
+manufacturer and product strings, it is opened by those three directly). With an address and
+a serial, the GigE camera's serial number is checked against ``serial``. (The USB3 Vision path
+has no camera to be tested against here.)
 
 Settings applied on open and read back (:meth:`AravisSource.readback`): ``pixel_format``
 (``Mono8``, ``RGB8``, ``BayerRG8``/``BayerBG8``/``BayerGB8``/``BayerGR8``), ``width`` / ``height``
@@ -89,7 +92,8 @@ class AravisSource:
                  pixel_format: str = "Mono8", width: int = 0, height: int = 0, offset_x: int = 0, offset_y: int = 0,
                  exposure_us: float = 0.0, gain_db: float | None = None, fps: float = 0.0,
                  trigger: str = "free_run", trigger_line: str = "Line0", buffers: int = 8,
-                 timeout_s: float = 0.2, lost_after_s: float = 2.0, packet_size: int = 0):
+                 timeout_s: float = 0.2, lost_after_s: float = 2.0, packet_size: int = 0,
+                 usb_vendor: str = "", usb_model: str = ""):
         if not address and not serial:
             raise CaptureError("aravis camera: set address (GigE IP) or serial (USB3 Vision)")
         if address and not _is_ip(address):
@@ -100,6 +104,7 @@ class AravisSource:
         if trigger not in TRIGGERS:
             raise CaptureError(f"aravis camera {address or serial}: trigger {trigger!r}: expected one of {TRIGGERS}")
         self.address, self.serial = str(address), str(serial)
+        self.usb_vendor, self.usb_model = str(usb_vendor), str(usb_model)
         self.interface_address = interface_address or ("127.0.0.1" if address and ipaddress.ip_address(address).is_loopback
                                                         else "0.0.0.0")
         self.pixel_format = pixel_format
@@ -128,7 +133,11 @@ class AravisSource:
         if self.address:
             return Aravis.GvDevice.new(Gio.InetAddress.new_from_string(self.interface_address),
                                        Gio.InetAddress.new_from_string(self.address))
-        return Aravis.UvDevice.new(None, None, self.serial)
+        if self.usb_vendor and self.usb_model:
+            return Aravis.UvDevice.new(self.usb_vendor, self.usb_model, self.serial)
+        # by device id / serial over USB only: the GigE interface off, so nothing is broadcast
+        Aravis.disable_interface("GigEVision")
+        return Aravis.open_device(self.serial)
 
     def open(self) -> None:
         Aravis, Gio = load_aravis()

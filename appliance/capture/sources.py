@@ -48,6 +48,7 @@ def make_source(s, where: str):
             offset_y=s.get("offset_y", 0, int), exposure_us=s.get("exposure_us", 0.0, float),
             gain_db=None if gain < 0 else gain, fps=fps, trigger=s.get("trigger", "free_run", str),
             trigger_line=s.get("trigger_line", "Line0", str), buffers=s.get("buffers", 8, int),
-            lost_after_s=s.get("lost_after_s", 2.0, float), packet_size=s.get("packet_size", 0, int))
+            lost_after_s=s.get("lost_after_s", 2.0, float), packet_size=s.get("packet_size", 0, int),
+            usb_vendor=s.get("usb_vendor", "", str), usb_model=s.get("usb_model", "", str))
     except CaptureError as exc:
         raise ConfigError(f"[{where}] {exc}") from None
