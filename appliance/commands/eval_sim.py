@@ -51,6 +51,10 @@ def register(sub, groups) -> None:
     p.add_argument("--out", default="out/eval_sim", help="folder for the dataset, recording and joints "
                                                          "(default out/eval_sim)")
     p.add_argument("--no-ablation", action="store_true", help="skip the in-process ablation refits")
+    p.add_argument("--picture", default=None, metavar="PNG",
+                   help="also render the fitted people of one frame (--picture-frame, default the middle) "
+                        "into three views")
+    p.add_argument("--picture-frame", type=int, default=None)
     p.add_argument("--timeout", type=float, default=900.0, help="give up on the pipeline after this many seconds")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
@@ -278,5 +282,15 @@ def run(args) -> int:
     path = out_dir / f"{args.scene}-joints.jsonl"
     write_joints(path, fits, gt)
     figures["joints_jsonl"] = str(path)
+    if args.picture:
+        from appliance.sim.export import load_sim_dataset
+        from appliance.viz.fitted_sheet import fitted_sheet
+
+        frames = read_frames(recording)
+        t = args.picture_frame if args.picture_frame is not None else sorted(frames)[len(frames) // 2]
+        if t not in frames or "smplx" not in frames[t]:
+            raise ApplianceError(f"--picture-frame {t}: no smplx message for that frame")
+        figures["picture"] = str(fitted_sheet(frames[t]["smplx"]["people"], load_sim_dataset(dataset).cameras,
+                                              args.picture))
     print_figures(_finite(figures), args.json, title=f"eval sim: {args.scene}, seed {args.seed}, {args.frames} frames")
     return 0
