@@ -51,6 +51,8 @@ class EngineConfig:
     threads: intra-op threads per session (0: ONNX Runtime's default, one per core).
     max_batch: largest batch (TensorRT profile max); trt_cache: engine cache folder.
     fp16: TensorRT fp16 kernels.
+    spin: let ONNX Runtime's worker threads busy-wait between ops (faster on an idle machine,
+    CPU burnt for nothing on a shared one; off by default).
     """
 
     providers: str | list[str] = "auto"
@@ -58,6 +60,7 @@ class EngineConfig:
     max_batch: int = 32
     trt_cache: str = ".cache/trt"
     fp16: bool = True
+    spin: bool = False
 
 
 def available_providers() -> list[str]:
@@ -146,6 +149,7 @@ class Model:
         so.log_severity_level = 3
         if self.cfg.threads:
             so.intra_op_num_threads = int(self.cfg.threads)
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.cfg.spin else "0")
         asked = resolve_providers(self.cfg)
         try:
             probe = ort.InferenceSession(str(self.path), sess_options=so, providers=["CPUExecutionProvider"])

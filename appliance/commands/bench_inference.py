@@ -1,0 +1,115 @@
+"""``appliance bench inference``: the networks' cost per role and batch, and per frame set.
+
+Per role, the median time of one run against the batch size (random inputs of the role's
+input size, on the providers this onnxruntime has); then the time of all inference for one
+frame set: a rendered studio frame set (``--data DIR`` of ``appliance sim --images``, else 2
+frames of the studio -- 2 people, 6 views, 1024x1024 -- rendered into a temporary folder),
+body crops from the skeletons, faces from the body crops, hand RoIs of both hands of both
+people, refinement pass included: what the inference service runs per frame set. Wall-clock
+and process CPU time are both reported (the CPU time says what an unloaded machine would
+take when the machine is shared). ``--json`` keys: ``providers``, ``frame_set_ms_median``,
+``frame_set_cpu_ms_median``, ``crops`` (per role, per frame set), ``roles`` {role: {batch: ms}},
+``device``.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub, groups) -> None:
+    p = groups["bench"].add_parser("inference", help="per-role batch timings and one 2-person 6-view frame set",
+                                   description=__doc__)
+    p.add_argument("--data", default=None, help="dataset with images (default: render 2 studio frames)")
+    p.add_argument("--repeat", type=int, default=5, help="frame sets timed (default 5)")
+    p.add_argument("--batches", default="1,2,4,8,12,24", help="batch sizes per role (default 1,2,4,8,12,24)")
+    p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,cpu")
+    p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    p.set_defaults(func=run)
+
+
+def _device() -> str:
+    try:
+        import onnxruntime as ort
+
+        dev = ort.get_device()
+    except Exception:  # noqa: BLE001
+        dev = "?"
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, onnxruntime device {dev}"
+
+
+def run(args) -> int:
+    from appliance.bootstrap.rois import hand_rois_for_view
+    from appliance.commands._common import print_figures
+    from appliance.inference.engine import EngineConfig
+    from appliance.inference.frameset import FrameSetInference, load_role_models
+    from appliance.sim.export import load_sim_dataset
+
+    cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads)
+    models = load_role_models(cfg)
+    roles = {}
+    for role, m in models.items():
+        c, h, w = m.input_chw
+        roles[role] = {}
+        for b in (int(x) for x in args.batches.split(",")):
+            x = np.random.default_rng(0).uniform(0, 1, (b, c, h, w)).astype(np.float32)
+            m.run(x)
+            ts = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                m.run(x)
+                ts.append(1e3 * (time.perf_counter() - t0))
+            roles[role][str(b)] = round(float(np.median(ts)), 2)
+    tmp = None
+    if args.data is None:
+        from appliance.commands.sim import generate
+
+        tmp = tempfile.TemporaryDirectory(prefix="appliance-bench-inference-")
+        generate("studio", tmp.name, frames=2, seed=0, images=True)
+        data_dir = Path(tmp.name)
+    else:
+        data_dir = Path(args.data)
+    import cv2
+
+    data = load_sim_dataset(data_dir)
+    cams = list(data.cameras)
+    gt = data.groundtruth
+    t = 1
+    images = [np.ascontiguousarray(cv2.imread(str(data_dir / "images" / c.name / f"{t:06d}.jpg"))[..., ::-1])
+              for c in cams]
+    present = np.asarray(gt["present"][t], bool)
+    ids = np.asarray(gt["person_ids"])[present]
+    j_prev = np.asarray(gt["joints_body25"][t - 1], float)[present]
+    j_now = np.asarray(gt["joints_body25"][t], float)[present]
+    infer = FrameSetInference(models)
+    rois = [hand_rois_for_view(c, j_now, ids) for c in cams]
+    wall, cpu, crops = [], [], {}
+    for k in range(args.repeat + 1):
+        infer.set_skeletons(j_prev, ids)
+        for m in models.values():
+            m.times.ms.clear()
+        t0, c0 = time.perf_counter(), time.process_time()
+        bodies = infer.body(images, cams)
+        infer.faces(images, bodies)
+        infer.hands(images, rois, bodies)
+        if k:                                    # the first one warms up
+            wall.append(1e3 * (time.perf_counter() - t0))
+            cpu.append(1e3 * (time.process_time() - c0))
+        crops = {role: int(sum(int(b) * len(v) for b, v in m.times.ms.items())) for role, m in models.items()}
+    if tmp is not None:
+        tmp.cleanup()
+    res = {"providers": sorted({m.provider for m in models.values()}),
+           "frame_set_ms_median": round(float(np.median(wall)), 1),
+           "frame_set_cpu_ms_median": round(float(np.median(cpu)), 1),
+           "frame_set": {"people": int(present.sum()), "views": len(cams),
+                         "image": f"{cams[0].width}x{cams[0].height}"},
+           "crops": crops, "roles": roles, "device": _device()}
+    print_figures(res, args.json, title=None if args.json else "bench inference")
+    return 0
