@@ -23,8 +23,8 @@ def register(sub, groups) -> None:
     p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,cpu")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
     p.add_argument("--pictures", default=None, help="write annotated first/last frames of camera 0 here")
-    p.add_argument("--fit-offsets", action="store_true",
-                   help="also print the BODY25 / hand offset tables fitted on this dataset (use another seed than the scored one)")
+    p.add_argument("--fit-mapping", action="store_true",
+                   help="also print the BODY25 / hand regressor tables fitted on this dataset (fit on another seed than the scored one)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -47,14 +47,15 @@ def run(args) -> int:
     rep = evaluate(data, images, frames, FrameSetInference(models), Path(args.pictures) if args.pictures else None)
     res = rep.summary()
     res["providers"] = {role: m.provider for role, m in models.items()}
-    if args.fit_offsets:
-        from appliance.inference.body import BODY25_OFFSETS
-        from appliance.inference.hands import HAND_OFFSETS
+    if args.fit_mapping:
+        from appliance.skeletons import body25, hand21
 
-        res["offsets"] = rep.fitted_offsets(BODY25_OFFSETS, HAND_OFFSETS)
+        body_reg, hand_reg = rep.fitted_mapping()
+        res["mapping"] = {"body": {"weights": body_reg.weights, "offsets": body_reg.offsets.round(4).tolist()},
+                          "hands": {"weights": hand_reg.weights, "offsets": hand_reg.offsets.round(4).tolist()}}
         if not args.json:
-            for name, table in res["offsets"].items():
-                print(f"{name} = np.array({table})")
+            print("BODY25 regressor (sources, weights, offsets):\n" + body_reg.table(body25.JOINT_NAMES))
+            print("hand regressor (sources, weights, offsets):\n" + hand_reg.table(hand21.JOINT_NAMES))
     if args.json:
         print_figures(res, True)
         return 0

@@ -37,17 +37,17 @@ class AccuracyReport:
     person_px: list = field(default_factory=list)
     hand_px: list = field(default_factory=list)
     frames: int = 0
-    body_resid: list = field(default_factory=list)     # (25, 2) per scored person-view, NaN = unseen
-    hand_resid: list = field(default_factory=list)     # (21, 2)
+    body_samples: list = field(default_factory=list)   # (points, axes, scale, targets, valid) per person-view
+    hand_samples: list = field(default_factory=list)
 
-    def fitted_offsets(self, body_now: np.ndarray, hand_now: np.ndarray) -> dict:
-        """Offset tables (current + median residual) for body.BODY25_OFFSETS / hands.HAND_OFFSETS."""
-        out = {}
-        for name, now, res in (("BODY25_OFFSETS", body_now, self.body_resid), ("HAND_OFFSETS", hand_now, self.hand_resid)):
-            r = np.array(res) if res else np.full((1,) + now.shape, np.nan)
-            med = np.nan_to_num(np.nanmedian(r, axis=0))
-            out[name] = np.round(now + med, 4).tolist()
-        return out
+    def fitted_mapping(self):
+        """(body, hand) PointRegressors fitted on the scored samples (appliance.inference.regressor)."""
+        from appliance.inference import body, hands
+        from appliance.inference.regressor import fit_point_regressor
+
+        return (fit_point_regressor(self.body_samples, body.BODY25_SOURCES, defaults=body.BODY25_MAPPING),
+                fit_point_regressor(self.hand_samples, hands.HAND_SOURCES, fit_x_offset=False,
+                                    defaults=hands.HAND_MAPPING))
 
     def summary(self) -> dict:
         def pct(a, t):
@@ -123,9 +123,7 @@ def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | 
                     if best_lm is not None and np.median(best) < 0.1 * size:
                         from appliance.inference.body import crop_axes
 
-                        res = ((uv - best_lm.body25[:, :2]) @ crop_axes(best_lm.crop).T) / best_lm.crop.size
-                        res[~vb] = np.nan
-                        rep.body_resid.append(res)
+                        rep.body_samples.append((best_lm.points, crop_axes(best_lm.crop), best_lm.crop.size, uv, vb))
                     rep.body_err.extend(e.tolist())
                     rep.body_rel.extend((e / size).tolist())
                     rep.body_joint.extend(np.flatnonzero(vb).tolist())
@@ -143,9 +141,7 @@ def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | 
                         if np.median(e) < 0.3 * hs:
                             from appliance.inference.body import crop_axes
 
-                            res = ((huv - r.keypoints[:, :2]) @ crop_axes(r.crop).T) / max(r.side_px, 1e-6)
-                            res[~vh] = np.nan
-                            rep.hand_resid.append(res)
+                            rep.hand_samples.append((r.raw, crop_axes(r.crop), max(r.side_px, 1e-6), huv, vh))
                     else:
                         e = np.full(vh.sum(), np.inf)
                     rep.hand_err.extend(e.tolist())

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from appliance.inference.crops import Crop
+from appliance.inference.regressor import PointRegressor
 from appliance.skeletons import body25
 
 #: BlazePose point names (33), MediaPipe order.
@@ -47,38 +48,87 @@ BLAZEPOSE_TO_BODY25: tuple[tuple[int, ...], ...] = (
     (32,), (32,), (30,),   # r_bigtoe, r_smalltoe, r_heel
 )
 
-#: Per BODY25 joint, the offset (x, y; fraction of the crop side, crop axes) from the point
-#: BlazePose marks to the body model's joint (joint definitions differ: e.g. BlazePose's
-#: shoulders and hips sit on the surface, anny's BODY25 joints at the bone heads). Median over
-#: the rendered studio, scene seed 1 (`appliance eval inference --data DIR --fit-offsets`,
-#: frames 0-19): evaluation runs use seed 0, so the table is not fitted to what it is scored on.
-BODY25_OFFSETS = np.array([
-    (-0.0014, -0.0014),   # nose
-    (-0.0022, -0.0160),   # neck
-    (+0.0001, +0.0094),   # r_shoulder
-    (-0.0008, +0.0039),   # r_elbow
-    (-0.0022, -0.0027),   # r_wrist
-    (-0.0021, +0.0074),   # l_shoulder
-    (-0.0005, +0.0039),   # l_elbow
-    (-0.0037, -0.0020),   # l_wrist
-    (-0.0052, -0.0069),   # mid_hip
-    (-0.0041, -0.0033),   # r_hip
-    (-0.0033, -0.0034),   # r_knee
-    (-0.0021, +0.0056),   # r_ankle
-    (-0.0048, -0.0060),   # l_hip
-    (-0.0016, -0.0097),   # l_knee
-    (-0.0023, +0.0090),   # l_ankle
-    (-0.0005, -0.0024),   # r_eye
-    (-0.0004, -0.0025),   # l_eye
-    (-0.0092, -0.0003),   # r_ear
-    (-0.0063, +0.0000),   # l_ear
-    (+0.0090, -0.0018),   # l_bigtoe
-    (-0.0018, -0.0048),   # l_smalltoe
-    (-0.0002, +0.0002),   # l_heel
-    (+0.0007, +0.0043),   # r_bigtoe
-    (-0.0075, +0.0011),   # r_smalltoe
-    (-0.0001, -0.0034),   # r_heel
-])
+#: Source BlazePose points of each BODY25 joint for its regressor (the mapped point(s) of
+#: :data:`BLAZEPOSE_TO_BODY25` first, then skeleton neighbours), see
+#: :mod:`appliance.inference.regressor`.
+BODY25_SOURCES: tuple[tuple[int, ...], ...] = (
+    (0, 2, 5, 9, 10), (11, 12, 0, 9, 10), (12, 11, 14, 24), (14, 12, 16), (16, 14, 18, 20, 22),
+    (11, 12, 13, 23), (13, 11, 15), (15, 13, 17, 19, 21), (23, 24, 11, 12, 25, 26), (24, 23, 26, 12),
+    (26, 24, 28), (28, 26, 30, 32), (23, 24, 25, 11), (25, 23, 27), (27, 25, 29, 31), (5, 4, 6, 0),
+    (2, 1, 3, 0), (8, 5, 0, 12), (7, 2, 0, 11), (31, 29, 27), (31, 29, 27), (29, 27, 31), (32, 30, 28),
+    (32, 30, 28), (30, 28, 32),
+)
+
+
+def _mapping_weights() -> tuple[tuple[float, ...], ...]:
+    out = []
+    for src, mapped in zip(BODY25_SOURCES, BLAZEPOSE_TO_BODY25):
+        out.append(tuple(1.0 / len(mapped) if s in mapped else 0.0 for s in src))
+    return tuple(out)
+
+
+#: The plain mapping table as a regressor (no offsets).
+BODY25_MAPPING = PointRegressor(BODY25_SOURCES, _mapping_weights(), np.zeros((25, 2)))
+#: The default BODY25 regressor: weights and offsets (fraction of the crop side, crop axes)
+#: fitted on the rendered studio, scene seed 1, frames 0-19 (`appliance eval inference --data
+#: DIR --fit-mapping`): evaluation runs use seed 0, so it is not fitted to what it is scored on.
+BODY25_REGRESSOR = PointRegressor(
+    BODY25_SOURCES,
+    (
+        (+1.0228, -0.0070, -0.0025, -0.0084, -0.0049,),   # nose
+        (+0.5048, +0.5077, -0.0050, -0.0039, -0.0036,),   # neck
+        (+0.9203, -0.0277, +0.0750, +0.0324,),   # r_shoulder
+        (+1.0156, -0.0561, +0.0405,),   # r_elbow
+        (+1.0391, -0.0165, +0.0100, -0.0104, -0.0222,),   # r_wrist
+        (+1.0582, -0.0095, -0.0306, -0.0181,),   # l_shoulder
+        (+1.0750, -0.0861, +0.0111,),   # l_elbow
+        (+1.0171, -0.0046, +0.0074, -0.0028, -0.0170,),   # l_wrist
+        (+0.3918, +0.4828, +0.0549, +0.0144, +0.0087, +0.0474,),   # mid_hip
+        (+0.9489, -0.0789, +0.0837, +0.0462,),   # r_hip
+        (+1.0452, -0.0076, -0.0376,),   # r_knee
+        (+1.0104, -0.0296, +0.0141, +0.0052,),   # r_ankle
+        (+1.0404, -0.0543, -0.0234, +0.0374,),   # l_hip
+        (+0.9927, +0.0162, -0.0089,),   # l_knee
+        (+0.9362, +0.0539, +0.0215, -0.0116,),   # l_ankle
+        (+0.9860, +0.0014, -0.0022, +0.0147,),   # r_eye
+        (+1.0068, -0.0059, +0.0058, -0.0067,),   # l_eye
+        (+0.9838, -0.0495, -0.0736, +0.1392,),   # r_ear
+        (+0.9764, -0.0496, -0.0905, +0.1637,),   # l_ear
+        (+1.1505, -0.0818, -0.0687,),   # l_bigtoe
+        (+0.9959, -0.0025, +0.0066,),   # l_smalltoe
+        (+1.0022, +0.0095, -0.0118,),   # l_heel
+        (+1.1056, -0.0599, -0.0457,),   # r_bigtoe
+        (+0.9725, +0.0420, -0.0144,),   # r_smalltoe
+        (+0.9983, +0.0034, -0.0017,),   # r_heel
+    ),
+    np.array([
+        (-0.0015, -0.0010),   # nose
+        (-0.0019, -0.0172),   # neck
+        (+0.0005, -0.0082),   # r_shoulder
+        (-0.0014, -0.0087),   # r_elbow
+        (-0.0018, -0.0046),   # r_wrist
+        (-0.0013, +0.0158),   # l_shoulder
+        (-0.0014, -0.0066),   # l_elbow
+        (-0.0033, -0.0020),   # l_wrist
+        (-0.0032, +0.0003),   # mid_hip
+        (-0.0034, -0.0065),   # r_hip
+        (-0.0027, +0.0001),   # r_knee
+        (-0.0011, +0.0008),   # r_ankle
+        (-0.0051, +0.0082),   # l_hip
+        (-0.0019, -0.0031),   # l_knee
+        (+0.0001, +0.0163),   # l_ankle
+        (-0.0009, -0.0032),   # r_eye
+        (-0.0019, -0.0021),   # l_eye
+        (-0.0034, -0.0138),   # r_ear
+        (-0.0036, -0.0161),   # l_ear
+        (+0.0054, -0.0076),   # l_bigtoe
+        (+0.0025, -0.0045),   # l_smalltoe
+        (+0.0006, -0.0002),   # l_heel
+        (-0.0033, +0.0015),   # r_bigtoe
+        (-0.0071, +0.0020),   # r_smalltoe
+        (-0.0008, -0.0038),   # r_heel
+    ]),
+)
 
 # -- person detector (pose_detection, 224x224) -------------------------------------------------
 DET_SIZE = 224
@@ -223,10 +273,10 @@ def crop_axes(crop: Crop) -> np.ndarray:
 
 
 def decode_landmarks(outputs: dict[str, np.ndarray], crops: list[Crop], refine: bool = True,
-                     offsets: np.ndarray | None = None) -> list[BodyLandmarks]:
+                     regressor: PointRegressor | None = None) -> list[BodyLandmarks]:
     """BodyLandmarks of a batch of pose_landmark_full outputs (outputs in the model's order);
-    BODY25 joints corrected by ``offsets`` (default :data:`BODY25_OFFSETS`)."""
-    offsets = BODY25_OFFSETS if offsets is None else np.asarray(offsets, float)
+    BODY25 joints from ``regressor`` (default :data:`BODY25_REGRESSOR`)."""
+    regressor = BODY25_REGRESSOR if regressor is None else regressor
     lm = outputs["Identity"].reshape(len(crops), 39, 5)
     flag = outputs["Identity_1"].reshape(-1)
     xy = lm[:, :, :2].astype(np.float64)
@@ -237,10 +287,9 @@ def decode_landmarks(outputs: dict[str, np.ndarray], crops: list[Crop], refine: 
         pts = crop.to_image(xy[k, :33], LM_SIZE)
         vis = _sigmoid(lm[k, :33, 3])
         j = np.zeros((25, 3))
+        j[:, :2] = regressor.apply(pts, crop_axes(crop), crop.size)
         for b, src in enumerate(BLAZEPOSE_TO_BODY25):
-            j[b, :2] = pts[list(src)].mean(axis=0)
             j[b, 2] = vis[list(src)].min()
-        j[:, :2] += (offsets * crop.size) @ crop_axes(crop)
         res.append(BodyLandmarks(pts, vis, float(flag[k]), crop, j))
     return res
 

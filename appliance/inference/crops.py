@@ -18,12 +18,14 @@ import numpy as np
 
 @dataclass
 class Crop:
-    """center (2,) px, size px (side), angle radians; ``tag`` is free for the caller."""
+    """center (2,) px, size px (side), angle radians; ``mirror``: the crop is flipped left-right
+    (after the rotation; for test-time flips of user models); ``tag`` is free for the caller."""
 
     center: np.ndarray
     size: float
     angle: float = 0.0
     tag: object = None
+    mirror: bool = False
 
     def matrix(self, S: int) -> np.ndarray:
         """(2, 3) affine map image px -> crop input px (``S x S``)."""
@@ -31,6 +33,8 @@ class Crop:
         c, si = np.cos(self.angle), np.sin(self.angle)
         # rotate image points about the centre by +angle (y down: this turns the crop's up to the image's up)
         R = np.array([[c, -si], [si, c]]) * s
+        if self.mirror:
+            R = np.array([[-1.0, 0.0], [0.0, 1.0]]) @ R
         t = np.array([S / 2.0, S / 2.0]) - R @ np.asarray(self.center, float)
         return np.hstack([R, t[:, None]])
 

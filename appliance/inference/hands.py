@@ -34,36 +34,49 @@ from dataclasses import dataclass
 import numpy as np
 
 from appliance.inference.crops import Crop, angle_up
+from appliance.inference.regressor import PointRegressor
 
 LM_SIZE = 224
-#: Per keypoint, the offset (x, y; fraction of the hand's longer side, crop axes: fingers up)
-#: from MediaPipe's landmark to the body model's hand joint (bone heads vs MediaPipe's
-#: annotation). Median over the rendered studio, scene seed 1 (`appliance eval inference
-#: --fit-offsets`); evaluation runs use seed 0. Only the component along the fingers is kept:
-#: the across component changes sign between left and right hands (the crop is not mirrored).
-HAND_OFFSETS = np.array([
-    (0.0, +0.1141),   # wrist
-    (0.0, -0.0363),   # thumb_cmc
-    (0.0, +0.0549),   # thumb_mcp
-    (0.0, +0.0048),   # thumb_ip
-    (0.0, -0.0573),   # thumb_tip
-    (0.0, -0.0530),   # index_mcp
-    (0.0, -0.0066),   # index_pip
-    (0.0, -0.0183),   # index_dip
-    (0.0, -0.0154),   # index_tip
-    (0.0, -0.0485),   # middle_mcp
-    (0.0, -0.0196),   # middle_pip
-    (0.0, -0.0399),   # middle_dip
-    (0.0, -0.0504),   # middle_tip
-    (0.0, -0.0540),   # ring_mcp
-    (0.0, -0.0218),   # ring_pip
-    (0.0, -0.0413),   # ring_dip
-    (0.0, -0.0298),   # ring_tip
-    (0.0, -0.0566),   # pinky_mcp
-    (0.0, -0.0208),   # pinky_pip
-    (0.0, -0.0061),   # pinky_dip
-    (0.0, -0.0039),   # pinky_tip
-])
+#: Source landmarks of each keypoint's regressor (the same-named landmark first, then its
+#: neighbours; the wrist also looks at the knuckles), see :mod:`appliance.inference.regressor`.
+HAND_SOURCES: tuple[tuple[int, ...], ...] = ((0, 5, 9, 17),) + tuple(
+    (k, k - 1 if k % 4 != 1 else 0) + ((k + 1,) if k % 4 != 0 else ()) for k in range(1, 21))
+#: The identity mapping (MediaPipe's 21 landmarks are in OpenPose hand order).
+HAND_MAPPING = PointRegressor(HAND_SOURCES, tuple((1.0,) + (0.0,) * (len(s) - 1) for s in HAND_SOURCES),
+                              np.zeros((21, 2)))
+#: The default regressor: the identity mapping plus per-keypoint offsets (fraction of the
+#: hand's longer side, crop axes: fingers up), the median residual on the rendered studio,
+#: scene seed 1; evaluation runs use seed 0. Only the component along the fingers is kept: the
+#: across component changes sign between left and right hands (the crop is not mirrored).
+#: A fitted linear map over neighbouring landmarks (``--fit-mapping``) scored worse on seed 0
+#: (72.7 % vs 75.9 % of keypoints within 5 px), so the hands use offsets only.
+HAND_REGRESSOR = PointRegressor(
+    HAND_SOURCES,
+    HAND_MAPPING.weights,
+    np.array([
+        (0.0, +0.1141),   # wrist
+        (0.0, -0.0363),   # thumb_cmc
+        (0.0, +0.0549),   # thumb_mcp
+        (0.0, +0.0048),   # thumb_ip
+        (0.0, -0.0573),   # thumb_tip
+        (0.0, -0.0530),   # index_mcp
+        (0.0, -0.0066),   # index_pip
+        (0.0, -0.0183),   # index_dip
+        (0.0, -0.0154),   # index_tip
+        (0.0, -0.0485),   # middle_mcp
+        (0.0, -0.0196),   # middle_pip
+        (0.0, -0.0399),   # middle_dip
+        (0.0, -0.0504),   # middle_tip
+        (0.0, -0.0540),   # ring_mcp
+        (0.0, -0.0218),   # ring_pip
+        (0.0, -0.0413),   # ring_dip
+        (0.0, -0.0298),   # ring_tip
+        (0.0, -0.0566),   # pinky_mcp
+        (0.0, -0.0208),   # pinky_pip
+        (0.0, -0.0061),   # pinky_dip
+        (0.0, -0.0039),   # pinky_tip
+    ]),
+)
 #: Box of the keypoints grown by this fraction of its side on each side.
 BOX_MARGIN = 0.1
 #: BlazePose (wrist, pinky, index) of the left and right hand.
@@ -102,7 +115,8 @@ def crop_from_keypoints(kp: np.ndarray, scale: float = 2.0, shift_y: float = -0.
 class HandResult:
     """One hand crop's outputs (image px): keypoints (21, 3) x, y, presence; box (4,); score;
     right_prob: probability that it is the person's right hand; world (21, 3) metres; the
-    crop; side_px: the longer side of the keypoints' box in crop axes (image px)."""
+    crop; side_px: the longer side of the keypoints' box in crop axes (image px); raw: the
+    network's 21 landmarks (image px) before :data:`HAND_REGRESSOR`."""
 
     keypoints: np.ndarray
     box: np.ndarray
@@ -111,6 +125,7 @@ class HandResult:
     world: np.ndarray
     crop: Crop
     side_px: float = 0.0
+    raw: np.ndarray | None = None
 
 
 def hand_side(xy_crop: np.ndarray) -> float:
@@ -118,11 +133,11 @@ def hand_side(xy_crop: np.ndarray) -> float:
     return float(max(np.ptp(xy_crop[:, 0]), np.ptp(xy_crop[:, 1]), 1e-6))
 
 
-def decode_hands(outputs: dict[str, np.ndarray], crops: list[Crop], offsets: np.ndarray | None = None
+def decode_hands(outputs: dict[str, np.ndarray], crops: list[Crop], regressor: PointRegressor | None = None
                  ) -> list[HandResult]:
-    """HandResults of a batch of hand_landmark_full outputs; keypoints corrected by ``offsets``
-    (default :data:`HAND_OFFSETS`)."""
-    offsets = HAND_OFFSETS if offsets is None else np.asarray(offsets, float)
+    """HandResults of a batch of hand_landmark_full outputs; keypoints from ``regressor``
+    (default :data:`HAND_REGRESSOR`)."""
+    regressor = HAND_REGRESSOR if regressor is None else regressor
     lm = outputs["Identity"].reshape(len(crops), 21, 3)
     presence = outputs["Identity_1"].reshape(-1)
     handed = outputs["Identity_2"].reshape(-1)
@@ -130,13 +145,14 @@ def decode_hands(outputs: dict[str, np.ndarray], crops: list[Crop], offsets: np.
     res = []
     for k, crop in enumerate(crops):
         side_img = hand_side(lm[k, :, :2]) * crop.size / LM_SIZE
-        xy = crop.to_image(lm[k, :, :2], LM_SIZE) + (offsets * side_img) @ _axes(crop)
+        raw = crop.to_image(lm[k, :, :2], LM_SIZE)
+        xy = regressor.apply(raw, _axes(crop), side_img)
         kp = np.concatenate([xy, np.full((21, 1), float(presence[k]))], axis=1)
         lo, hi = xy.min(axis=0), xy.max(axis=0)
         m = BOX_MARGIN * (hi - lo)
         # the network's handedness is that of a mirrored image: > 0.5 = the person's left hand here
         res.append(HandResult(kp, np.concatenate([lo - m, hi + m]), float(presence[k]), float(handed[k]),
-                              world[k].astype(np.float64), crop, side_img))
+                              world[k].astype(np.float64), crop, side_img, raw))
     return res
 
 
