@@ -4,7 +4,8 @@
 Uses appliance.viz.rerun_log (entity layout and layout documented there): a large 3D view
 above a strip of camera views; cameras as posed pinholes showing their frames; BODY25
 candidates as points (coloured per person once associated); each tracked skeleton in 3D and
-reprojected into every view, labelled "person N"; joint names on hover.
+reprojected into every view, labelled "person N"; joint names on hover; the fitted bodies
+(smplx stream) as meshes.
 
 Inputs:
     mocap/<rig>/calibration           calibration (logged once, static; sends the layout)
@@ -18,6 +19,9 @@ Inputs:
     mocap/<rig>/skeletons             skeletons (with ``assignment``: 2D candidates coloured per person)
     mocap/<rig>/hands, .../faces      hand_associations, face_associations (if log_parts): boxes
                                       and keypoints per view, coloured per track
+    mocap/<rig>/smplx                 smplx (if log_meshes): every mesh_every-th frame, each
+                                      person posed with its parameters (appliance.fitting.posing)
+                                      and logged as a mesh, decimated (mesh_decimate_m)
     mocap/<rig>/control/eos           with eos_from = [...]: flush and exit 0 at the end
 Outputs: an .rrd file or a viewer (and the heartbeat).
 Settings ([services.rerun_logger]):
@@ -43,6 +47,14 @@ Settings ([services.rerun_logger]):
     image_queue = 12                    camera frames waiting for the JPEG encoder, at most [>= 1]
     image_wait_s = 0.1                  how long a camera frame may wait for room in that queue
                                         before it is dropped (counted) [>= 0.0]
+    log_meshes = true                   log the fitted bodies of the smplx stream as meshes
+    mesh_every = 2                      log the meshes of every N-th smplx frame (they stay shown in
+                                        between) [>= 1]
+    mesh_decimate_m = 0.02              vertex-clustering cell of the logged meshes, metres (0: full
+                                        meshes; 0.02 keeps about 3400 of anny's 13718 vertices) [>=
+                                        0.0]
+    smplx_path = ""                     the SMPLX_*.npz to pose smplx-backend streams with ("":
+                                        their meshes are not logged)
     blueprint = true                    send the layout (a 3D view over a strip of camera views)
                                         with the recording
     fps = 30.0                          playback rate the layout sets for the frame timeline [>=
@@ -87,6 +99,12 @@ class RerunLogger(Service):
         Setting("image_queue", 12, "camera frames waiting for the JPEG encoder, at most", min=1),
         Setting("image_wait_s", 0.1, "how long a camera frame may wait for room in that queue before it is "
                 "dropped (counted)", min=0.0),
+        Setting("log_meshes", True, "log the fitted bodies of the smplx stream as meshes"),
+        Setting("mesh_every", 2, "log the meshes of every N-th smplx frame (they stay shown in between)", min=1),
+        Setting("mesh_decimate_m", 0.02, "vertex-clustering cell of the logged meshes, metres (0: full meshes; "
+                "0.02 keeps about 3400 of anny's 13718 vertices)", min=0.0),
+        Setting("smplx_path", "", "the SMPLX_*.npz to pose smplx-backend streams with (\"\": their meshes "
+                "are not logged)"),
         Setting("blueprint", True, "send the layout (a 3D view over a strip of camera views) with the recording"),
         Setting("fps", 30.0, "playback rate the layout sets for the frame timeline", min=1.0),
     )
@@ -107,6 +125,12 @@ class RerunLogger(Service):
         self.image_every = s.get("image_every")
         self.image_quality = s.get("image_quality")
         self.blueprint = s.get("blueprint")
+        self.log_meshes = s.get("log_meshes")
+        self.mesh_every = s.get("mesh_every")
+        self.mesh_decimate_m = s.get("mesh_decimate_m")
+        self.smplx_path = s.get("smplx_path")
+        self._posers: dict = {}
+        self.meshes_logged = 0
         self.fps = s.get("fps")
         self.images_logged = 0
         self.images_blank = 0
@@ -159,6 +183,8 @@ class RerunLogger(Service):
         if self.log_parts:
             self.subscribe(keys.hand_associations(rig), "hand_associations", self.on_hands)
             self.subscribe(keys.face_associations(rig), "face_associations", self.on_faces)
+        if self.log_meshes:
+            self.subscribe(keys.smplx(rig), "smplx", self.on_smplx)
 
     def on_calibration(self, body, key):
         names = [c["name"] for c in body["cameras"]]
@@ -281,6 +307,45 @@ class RerunLogger(Service):
         parts = [(f["id"], v["camera"], f"{person_label(f['id'])} face (xi {v['xi']:.2f})", v["box"], v["keypoints"])
                  for f in body["faces"] for v in f["views"]]
         self._log_parts("faces", body, parts)
+
+    def on_smplx(self, body, key):
+        """Every mesh_every-th frame: each person posed with the stream's parameters
+        (appliance.fitting.posing.Poser, what a client does), logged as a mesh."""
+        frame = int(body["frame"])
+        if frame % self.mesh_every:
+            return
+        poser = self._poser(body["backend"])
+        if poser is None:
+            return
+        meshes, faces = [], None
+        for person in body["people"]:
+            verts, faces = poser.mesh(person)
+            meshes.append((person["id"], verts))
+        if faces is None:
+            faces = poser.model.faces.numpy()
+        self.viz.set_frame(frame)
+        self.viz.log_meshes(meshes, faces, self.mesh_decimate_m)
+        self.meshes_logged += len(meshes)
+
+    def _poser(self, backend: str):
+        """The Poser of a stream backend (built once); None (warned once) when it cannot be."""
+        if backend in self._posers:
+            return self._posers[backend]
+        from appliance.fitting.posing import Poser
+
+        poser = None
+        if backend == "anny":
+            poser = Poser()
+        elif backend == "smplx" and self.smplx_path:
+            from appliance.bodymodels.smplx_model import load_body_model
+
+            poser = Poser(load_body_model({"body_model": "smplx", "smplx_path": self.smplx_path},
+                                          where=f"services.{self.section}"))
+        else:
+            self.log.warning("smplx stream of backend %r: no meshes logged (%s)", backend,
+                             "set smplx_path" if backend == "smplx" else "unknown backend")
+        self._posers[backend] = poser
+        return poser
 
     def _log_parts(self, kind: str, body: dict, parts: list) -> None:
         cameras = self._rig_logged or sorted({p[1] for p in parts})

@@ -1,5 +1,6 @@
 """A real rerun_logger process: camera frames become images (blank ones skipped, bad ones
-rejected), skeletons are reprojected into each view, labels say "person N", the layout is saved."""
+rejected), skeletons are reprojected into each view, labels say "person N", fitted bodies
+(smplx stream) become meshes, the layout is saved."""
 
 from __future__ import annotations
 
@@ -31,6 +32,18 @@ def _frame(camera: str, seq: int, image: np.ndarray) -> dict:
     return {"camera": camera, "seq": seq, "t_trigger_ns": seq, "t_host_ns": seq, "encoding": "rgb8", "image": image}
 
 
+def _smplx_message(rig: str) -> dict:
+    """One anny-backend smplx message: person 7 standing at (0, 0, 1) in the rest pose."""
+    f2, f4 = np.float16, np.float32
+    person = {"id": 7, "transl": np.array([0.0, 0.0, 1.0], f4), "global_orient": np.zeros(3, f4),
+              "body_pose": np.zeros((21, 3), f2), "jaw_pose": np.zeros(3, f2), "leye_pose": np.zeros(3, f2),
+              "reye_pose": np.zeros(3, f2), "left_hand_pose": np.zeros((15, 3), f2),
+              "right_hand_pose": np.zeros((15, 3), f2), "shape": np.full(6, 0.5, f2),
+              "expression": np.zeros(52, f2), "confidence": np.ones(4, f2)}
+    return {"frame": 0, "timestamp_ns": 0, "publish_ns": 0, "rig": rig, "backend": "anny",
+            "shape_labels": "anny_phenotype", "expression_labels": "arkit52", "people": [person]}
+
+
 def test_rerun_logger_logs_frames_reprojected_skeletons_and_labels(tmp_path):
     settings = BusSettings(rig="t", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
     rrd = tmp_path / "t.rrd"
@@ -56,7 +69,8 @@ def test_rerun_logger_logs_frames_reprojected_skeletons_and_labels(tmp_path):
             probe.put(keys.hand_associations(rig), encode("hand_associations", {"frame": 0, "timestamp_ns": 0, "hands": [
                 {"id": 7, "side": "left", "views": [{"camera": "0", "box": np.array([10.0, 10, 40, 40]),
                                                     "keypoints": rng.random((21, 3)) * 30, "zeta": 0.9, "xi": 0.6}]}]}))
-            probe.wait_heartbeat("rerun_logger", lambda hb: hb["msgs_in"] >= 3 and hb["rejected"] >= 1, timeout=30)
+            probe.put(keys.smplx(rig), encode("smplx", _smplx_message(rig)))
+            probe.wait_heartbeat("rerun_logger", lambda hb: hb["msgs_in"] >= 4 and hb["rejected"] >= 1, timeout=60)
             time.sleep(0.5)
         finally:
             proc.send_signal(signal.SIGINT)
@@ -75,6 +89,7 @@ def test_rerun_logger_logs_frames_reprojected_skeletons_and_labels(tmp_path):
     assert not has("/world/cams/1/image", "EncodedImage"), "a blank (uniform) frame was logged"
     assert has("/world/cams/0/skeletons", "LineStrips2D") and has("/world/cams/1/skeletons", "LineStrips2D")
     assert has("/viewport", "ViewportBlueprint")
+    assert has("/world/fitted/person_7", "Mesh3D"), "the fitted body was not logged as a mesh"
     verbose = subprocess.run([str(RERUN), "rrd", "print", "-vvv", str(rrd)], capture_output=True, text=True,
                              timeout=120).stdout
     assert "person 7 left hand (zeta+xi 1.50)" in verbose
