@@ -8,7 +8,9 @@ publishes for real images. Hands are answered the way the paper's bootstrapping 
 them: for every tracked skeleton (``skeletons``), coarse RoIs are projected around each
 hand and the simulated hand detector answers them (several boxes per RoI when hands are
 close; pose regressed for the RoI's chirality), so downstream cannot tell it from the real
-service. The scene frame of trigger ``seq`` is ``seq mod frames``.
+service. The scene frame of trigger ``seq`` is ``seq mod frames``. Frame sets come from the
+frame-set synchronizer (appliance.capture.sync; incomplete sets are dropped, counted in the
+heartbeat's ``dropped`` and ``frame_sets`` {complete, partial, dropped, late, gaps}).
 
 Inputs:
     mocap/<rig>/cam/<camera>/frame    camera_frame, every camera of the dataset (one queue each)
@@ -242,6 +244,13 @@ class SimDetector(Service):
             self.log.info("end of stream after %d frame sets", self.n_body)
             return True
         return False
+
+    def heartbeat_body(self) -> dict:
+        body = super().heartbeat_body()
+        st = self.sync.stats
+        body["frame_sets"] = {"complete": st.complete, "partial": st.partial, "dropped": st.dropped,
+                              "late": st.late, "gaps": st.gaps}
+        return body
 
     def on_streams_ended(self) -> None:
         """Everything answered: announce the end of the hand stream and idle (like a source, the

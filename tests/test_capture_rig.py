@@ -148,6 +148,11 @@ def test_grabber_heartbeats_show_in_appliance_listen():
     assert summary["services"]["grabber_c0"]["capture"]["reconnects"] == 1
     assert summary["services"]["grabber_c0"]["dropped"] == 4
     assert "cameras 1/2 up, 5 skipped, 2 reconnects" in _line(summary)
+    det = dict(hb, service="sim_detector", frame_sets={"complete": 90, "partial": 3, "dropped": 1, "late": 0,
+                                                       "gaps": 2})
+    del det["capture"]
+    li._on_heartbeat(sample(det))
+    assert "sim_detector sets 90 complete / 3 partial / 1 dropped, 2 gaps" in _line(li.summary())
 
 
 @pytest.mark.parametrize("name", ["capture.toml", "rig_gige.toml"])

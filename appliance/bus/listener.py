@@ -120,6 +120,6 @@ class Listener:
                 "rejected": self.rejected,
                 "services": {n: {"state": hb["state"], "fps": hb["fps"], "errors": hb["errors"],
                                  "rejected": hb["rejected"], "dropped": hb["dropped"],
-                                 **({"capture": hb["capture"]} if isinstance(hb.get("capture"), dict) else {})}
+                                 **{k: hb[k] for k in ("capture", "frame_sets") if isinstance(hb.get(k), dict)}}
                              for n, hb in sorted(self.services.items())},
             }

@@ -10,7 +10,9 @@ parameters and heartbeats (appliance.bus.listener), and prints once a second::
 ``--seconds N`` stops after N seconds (default: Ctrl-C); with ``--json`` the last line is
 ``{"seconds", "streams": {name: {messages, fps, latency_ms_mean, items_per_message,
 last_frame}}, "rejected", "services": {name: {state, fps, errors, rejected, dropped,
-capture?}}}`` (``capture``: a grabber's camera figures -- open, frames, reconnects, skipped).
+capture?, frame_sets?}}}`` (``capture``: a grabber's camera figures -- open, frames, reconnects,
+skipped; ``frame_sets``: a frame-set synchronizer's complete / partial / dropped sets, late
+frames, gaps).
 """
 
 from __future__ import annotations
@@ -52,6 +54,11 @@ def _line(summary: dict) -> str:
         down = sum(1 for c in cams if not c.get("open", True))
         parts.append(f"cameras {len(cams) - down}/{len(cams)} up, {sum(c.get('skipped', 0) for c in cams)} "
                      f"skipped, {sum(c.get('reconnects', 0) for c in cams)} reconnects")
+    for name, sv in svc.items():                                      # frame-set synchronizers
+        fs = sv.get("frame_sets")
+        if fs:
+            parts.append(f"{name} sets {fs.get('complete', 0)} complete / {fs.get('partial', 0)} partial / "
+                         f"{fs.get('dropped', 0)} dropped, {fs.get('gaps', 0)} gaps")
     return "listen: " + " | ".join(parts) + f" | {len(svc)} services, {errors} errors, {summary['rejected']} rejected"
 
 
