@@ -128,3 +128,20 @@ def test_a_file_plays_as_a_live_camera_on_the_trigger_grid(video):
     period = round(1e9 / 200)
     assert all(f["t_trigger_ns"] == f["seq"] * period for f in g.pub.bodies)
     np.testing.assert_allclose(g.pub.bodies[N]["image"].reshape(-1, 3).mean(axis=0), COLORS[0], atol=12)
+
+
+def test_source_kinds_from_the_camera_table_settings(video):
+    """``source = "video"`` / ``"v4l2"`` with ``address`` (the rig table's form) take the same
+    OpenCV code path as the older ``source = PATH``."""
+    from appliance.errors import ConfigError
+
+    g = _grabber("video", address=str(video), fps=30.0)
+    assert g.kind == "video" and g.source.uri == str(video)
+    for _ in range(N + 2):
+        g.tick()
+    assert [f["seq"] for f in g.pub.bodies] == list(range(N))
+    dev = _grabber("v4l2", mode="live", address="/dev/video57")
+    assert dev.kind == "v4l2" and dev.source.is_device
+    assert dev.tick() is False and "cannot open the V4L2 device" in dev.last_error
+    with pytest.raises(ConfigError, match="is not a V4L2 device"):
+        _grabber("v4l2", mode="live", address=str(video))
