@@ -256,7 +256,7 @@ class FrameSetInference:
         # from the previous frame lags the motion; one from the body points is loose)
         for _ in range(int(self.s.hand_refine)):
             for k, (v, _, _) in enumerate(slots):
-                batch.submit(images[v], H.crop_from_keypoints(results[k].keypoints, self.s.hand_track_scale), None)
+                batch.submit(images[v], H.crop_from_keypoints(results[k].crop_points, self.s.hand_track_scale), None)
             results = batch.run()
         out = [[(roi, []) for roi in rois] for rois in rois_per_view]
         for (v, ri, _), r in zip(slots, results):

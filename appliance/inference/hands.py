@@ -44,13 +44,12 @@ HAND_SOURCES: tuple[tuple[int, ...], ...] = ((0, 5, 9, 17),) + tuple(
 #: The identity mapping (MediaPipe's 21 landmarks are in OpenPose hand order).
 HAND_MAPPING = PointRegressor(HAND_SOURCES, tuple((1.0,) + (0.0,) * (len(s) - 1) for s in HAND_SOURCES),
                               np.zeros((21, 2)))
-#: The default regressor: the identity mapping plus per-keypoint offsets (fraction of the
+#: The crop regressor: the identity mapping plus per-keypoint offsets (fraction of the
 #: hand's longer side, crop axes: fingers up), the median residual on the rendered studio,
 #: scene seed 1; evaluation runs use seed 0. Only the component along the fingers is kept: the
 #: across component changes sign between left and right hands (the crop is not mirrored).
-#: A fitted linear map over neighbouring landmarks (``--fit-mapping``) scored worse on seed 0
-#: (72.7 % vs 75.9 % of keypoints within 5 px), so the hands use offsets only.
-HAND_REGRESSOR = PointRegressor(
+#: Re-crops are made from these points.
+HAND_CROP_REGRESSOR = PointRegressor(
     HAND_SOURCES,
     HAND_MAPPING.weights,
     np.array([
@@ -75,6 +74,59 @@ HAND_REGRESSOR = PointRegressor(
         (0.0, -0.0208),   # pinky_pip
         (0.0, -0.0061),   # pinky_dip
         (0.0, -0.0039),   # pinky_tip
+    ]),
+)
+
+#: The output regressor: per keypoint, the fitted linear map over its neighbours where it scored
+#: better on seed 1 than the offsets alone (``--fit-mapping``), else the offsets (the wrist, the
+#: pinky tip and ties); the crops of the refinement pass use :data:`HAND_CROP_REGRESSOR`.
+HAND_REGRESSOR = PointRegressor(
+    HAND_SOURCES,
+    (
+        (+1.0000, +0.0000, +0.0000, +0.0000,),   # wrist
+        (+0.6976, +0.3181, -0.0157,),   # thumb_cmc
+        (+0.4142, +0.3313, +0.2545,),   # thumb_mcp
+        (+0.9966, -0.1322, +0.1356,),   # thumb_ip
+        (+1.3066, -0.3066,),   # thumb_tip
+        (+1.3964, -0.1577, -0.2386,),   # index_mcp
+        (+0.8188, +0.3231, -0.1419,),   # index_pip
+        (+0.7215, +0.2433, +0.0351,),   # index_dip
+        (+1.3352, -0.3352,),   # index_tip
+        (+1.2749, -0.0163, -0.2585,),   # middle_mcp
+        (+1.0000, +0.0000, +0.0000,),   # middle_pip
+        (+1.0000, +0.0000, +0.0000,),   # middle_dip
+        (+1.4750, -0.4750,),   # middle_tip
+        (+1.4024, -0.1515, -0.2509,),   # ring_mcp
+        (+1.1017, +0.0619, -0.1636,),   # ring_pip
+        (+1.0000, +0.0000, +0.0000,),   # ring_dip
+        (+1.5745, -0.5745,),   # ring_tip
+        (+1.3004, -0.1525, -0.1479,),   # pinky_mcp
+        (+1.0604, +0.0164, -0.0769,),   # pinky_pip
+        (+1.0000, +0.0000, +0.0000,),   # pinky_dip
+        (+1.0000, +0.0000,),   # pinky_tip
+    ),
+    np.array([
+        (+0.0000, +0.1141),   # wrist
+        (+0.0000, -0.0237),   # thumb_cmc
+        (+0.0000, +0.0907),   # thumb_mcp
+        (+0.0000, +0.0772),   # thumb_ip
+        (+0.0000, -0.0058),   # thumb_tip
+        (+0.0000, +0.0031),   # index_mcp
+        (+0.0000, -0.0963),   # index_pip
+        (+0.0000, -0.0407),   # index_dip
+        (+0.0000, -0.0071),   # index_tip
+        (+0.0000, -0.0972),   # middle_mcp
+        (+0.0000, -0.0196),   # middle_pip
+        (+0.0000, -0.0399),   # middle_dip
+        (+0.0000, -0.0457),   # middle_tip
+        (+0.0000, -0.0085),   # ring_mcp
+        (+0.0000, -0.0553),   # ring_pip
+        (+0.0000, -0.0413),   # ring_dip
+        (+0.0000, -0.0255),   # ring_tip
+        (+0.0000, +0.0108),   # pinky_mcp
+        (+0.0000, -0.0250),   # pinky_pip
+        (+0.0000, -0.0061),   # pinky_dip
+        (+0.0000, -0.0039),   # pinky_tip
     ]),
 )
 #: Box of the keypoints grown by this fraction of its side on each side.
@@ -116,7 +168,8 @@ class HandResult:
     """One hand crop's outputs (image px): keypoints (21, 3) x, y, presence; box (4,); score;
     right_prob: probability that it is the person's right hand; world (21, 3) metres; the
     crop; side_px: the longer side of the keypoints' box in crop axes (image px); raw: the
-    network's 21 landmarks (image px) before :data:`HAND_REGRESSOR`."""
+    network's 21 landmarks (image px) before :data:`HAND_REGRESSOR`; crop_points: the
+    landmarks through :data:`HAND_CROP_REGRESSOR` (what re-crops are made from)."""
 
     keypoints: np.ndarray
     box: np.ndarray
@@ -126,6 +179,7 @@ class HandResult:
     crop: Crop
     side_px: float = 0.0
     raw: np.ndarray | None = None
+    crop_points: np.ndarray | None = None
 
 
 def hand_side(xy_crop: np.ndarray) -> float:
@@ -147,12 +201,13 @@ def decode_hands(outputs: dict[str, np.ndarray], crops: list[Crop], regressor: P
         side_img = hand_side(lm[k, :, :2]) * crop.size / LM_SIZE
         raw = crop.to_image(lm[k, :, :2], LM_SIZE)
         xy = regressor.apply(raw, _axes(crop), side_img)
+        for_crops = HAND_CROP_REGRESSOR.apply(raw, _axes(crop), side_img)
         kp = np.concatenate([xy, np.full((21, 1), float(presence[k]))], axis=1)
         lo, hi = xy.min(axis=0), xy.max(axis=0)
         m = BOX_MARGIN * (hi - lo)
         # the network's handedness is that of a mirrored image: > 0.5 = the person's left hand here
         res.append(HandResult(kp, np.concatenate([lo - m, hi + m]), float(presence[k]), float(handed[k]),
-                              world[k].astype(np.float64), crop, side_img, raw))
+                              world[k].astype(np.float64), crop, side_img, raw, for_crops))
     return res
 
 
