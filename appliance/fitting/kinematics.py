@@ -35,21 +35,35 @@ from appliance.fitting.layout import BoneDrive, ParamLayout, bone_drive
 
 def skew(v: np.ndarray) -> np.ndarray:
     """(..., 3) -> (..., 3, 3) cross-product matrices [v]_x."""
-    z = np.zeros_like(v[..., 0])
-    x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def _so3_coefficients(v: np.ndarray, small: float):
+    th2 = (v * v).sum(-1)
+    th = np.sqrt(th2)
+    tiny = th < small
+    ths = np.where(tiny, 1.0, th)
+    return th, th2, tiny, ths
 
 
 def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vectors (radians) -> (..., 3, 3) rotation matrices (Rodrigues)."""
+    """(..., 3) rotation vectors (radians) -> (..., 3, 3) rotation matrices (Rodrigues:
+    R = I + a [v]_x + b [v]_x^2 with a = sin(t)/t, b = (1 - cos(t))/t^2, t = |v|)."""
     v = np.asarray(v, dtype=np.float64)
-    th = np.linalg.norm(v, axis=-1)[..., None, None]
+    th, th2, tiny, ths = _so3_coefficients(v, 1e-8)
+    a = np.where(tiny, 1.0, np.sin(ths) / ths)[..., None, None]
+    b = np.where(tiny, 0.5, (1.0 - np.cos(ths)) / ths ** 2)[..., None, None]
     K = skew(v)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
-    return np.eye(3) + a * K + b * (K @ K)
+    # [v]_x^2 = v v^T - |v|^2 I
+    K2 = v[..., :, None] * v[..., None, :] - th2[..., None, None] * np.eye(3)
+    return np.eye(3) + a * K + b * K2
 
 
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
@@ -62,13 +76,11 @@ def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
 def left_jacobian(v: np.ndarray) -> np.ndarray:
     """(..., 3) -> (..., 3, 3) left Jacobian of SO(3): exp(v + d) ~ exp(J_l(v) d) exp(v)."""
     v = np.asarray(v, dtype=np.float64)
-    th = np.linalg.norm(v, axis=-1)[..., None, None]
-    K = skew(v)
-    small = th < 1e-6
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
-    b = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths ** 3)
-    return np.eye(3) + a * K + b * (K @ K)
+    th, th2, tiny, ths = _so3_coefficients(v, 1e-6)
+    a = np.where(tiny, 0.5, (1.0 - np.cos(ths)) / ths ** 2)[..., None, None]
+    b = np.where(tiny, 1.0 / 6.0, (ths - np.sin(ths)) / ths ** 3)[..., None, None]
+    K2 = v[..., :, None] * v[..., None, :] - th2[..., None, None] * np.eye(3)
+    return np.eye(3) + a * skew(v) + b * K2
 
 
 # ----------------------------------------------------------------------------- shapes
