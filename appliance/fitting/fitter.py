@@ -56,6 +56,14 @@ def model_regressors(model) -> dict:
             "smplx55": smplx_regressor(model)}
 
 
+def canonical_axes(model) -> tuple[tuple[str, float], ...]:
+    """What the body model's canonical x, y, z axes point at: anny x = own left, y = back,
+    z = up; SMPL-X x = own left, y = up, z = forward."""
+    if model.name == "anny":
+        return (("left", 1.0), ("forward", -1.0), ("up", 1.0))
+    return (("left", 1.0), ("up", 1.0), ("forward", 1.0))
+
+
 def _block_slices() -> dict[str, slice]:
     out, start = {}, 0
     for name, n in BLOCKS:
@@ -187,7 +195,11 @@ class TotalFitter:
             left[2] = 0.0
             left /= max(np.linalg.norm(left), 1e-9)
             up = np.array([0.0, 0.0, 1.0])
-            R = np.stack([left, np.cross(up, left), up], 1)  # canonical x = left, -y forward
+            world = {"left": left, "up": up, "forward": np.cross(left, up)}
+            # the canonical frame's axes in the person's terms (anny: x left, y back, z up;
+            # SMPL-X: x left, y up, z forward) -> the rotation taking them into the world
+            axes = canonical_axes(self.model)
+            R = np.stack([sign * world[name] for name, sign in axes], 1)
             x[3:6] = matrix_to_rotvec(R)
         else:
             R = np.eye(3)
