@@ -224,3 +224,33 @@ def test_kinematic_chain_orders_levels():
     assert parent == [0, 0, 0, 1, 3, 2]
     # local: index of the parent inside the previous level
     assert local == [0, 0, 0, 0, 1, 0]
+
+
+def test_the_fitter_fits_the_synthetic_smplx_body(official):
+    """The two-stage fitter (body terms) runs on this backend: a posed synthetic SMPL-X body's
+    BODY25 joints are fitted back (the pose prior and the made-up geometry keep it from exact)."""
+    from appliance.fitting.fitter import TotalFitter
+    from appliance.fitting.observations import PersonObservation
+    from appliance.geometry import Camera, CameraGroup
+
+    m = official
+    cams = CameraGroup([Camera("0", [[500, 0, 320], [0, 500, 240], [0, 0, 1]], np.eye(3), [0, 0, 3.0], 640, 480)])
+    fitter = TotalFitter(cams, model=m)
+    rest = m.rest(torch.zeros((1, 10)))
+    T, _ = _pose(m, rest, {"pelvis": _rot([0, 0, 1], 30) @ _rot([1, 0, 0], 90), "left_knee": _rot([1, 0, 0], 40),
+                           "right_shoulder": _rot([0, 0, 1], -30)}, transl=(0.2, 0.1, 1.0))
+    pts = m.skin(rest.points(), torch.arange(m.num_points), T)[0].numpy()
+    b25 = m.regressors()["body25"].apply(pts)
+    obs = PersonObservation(1, np.hstack([b25, np.ones((25, 1))]))
+    for frame in range(3):
+        (res,) = fitter.fit(frame, [obs])
+    err = np.linalg.norm(res.body25 - b25, axis=1)
+    assert np.median(err) < 0.015 and err.max() < 0.04, err
+    assert res.joints55.shape == (55, 3) and len(res.shape) == 10
+    # a client posing this backend with the stream's record gets the fitted joints back
+    from appliance.fitting.posing import Poser
+    from appliance.fitting.stream import person_record
+
+    record = person_record(res, m.expression_labels)
+    joints = Poser(m).joints(record)
+    assert np.abs(joints - res.joints55).max() < 0.002
