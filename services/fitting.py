@@ -85,9 +85,9 @@ class FittingService(Service):
 
     def setup(self):
         rig = self.rig
-        from appliance.bodymodels.anny_model import load_anny_model
+        from appliance.bodymodels.smplx_model import load_body_model
 
-        self.model = load_anny_model()
+        self.model = load_body_model(self.fit_config.body_model_table(), "fitting")
         self.labels = label_names(self.model)
         self.subscribe_calibration(self.on_calibration)
         self.subscribe(keys.skeletons(rig), "skeletons", lambda b, k: self._on_part(b, "skeletons"))

@@ -254,3 +254,15 @@ def test_the_fitter_fits_the_synthetic_smplx_body(official):
     record = person_record(res, m.expression_labels)
     joints = Poser(m).joints(record)
     assert np.abs(joints - res.joints55).max() < 0.002
+
+
+def test_the_fitting_config_selects_the_backend(tmp_path):
+    from appliance.fitting.config import FittingConfig
+
+    path = write_synthetic_smplx(tmp_path / "m.npz", num_vertices=330, landmarks=False)
+    cfg = FittingConfig.from_table({"body_model": "smplx", "smplx_path": str(path), "smplx_betas": 6})
+    m = load_body_model(cfg.body_model_table())
+    assert m.name == "smplx" and len(m.phenotype_labels) == 6
+    assert load_body_model(FittingConfig().body_model_table()).name == "anny"
+    with pytest.raises(ConfigError, match="body_model = 'smpl'"):
+        FittingConfig.from_table({"body_model": "smpl"})

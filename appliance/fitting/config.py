@@ -59,6 +59,14 @@ class FittingConfig:
     mode: str = "two_stage"
     #: forget a track not seen for this many frames
     forget_after_frames: int = 90
+    #: body model: "anny" (free, embedded) or "smplx" (your own SMPLX_*.npz at smplx_path,
+    #: non-commercial licence; appliance.bodymodels.smplx_model), with its numbers of shape and
+    #: expression components and whether full meshes add its pose correctives
+    body_model: str = "anny"
+    smplx_path: str = ""
+    smplx_betas: int = 10
+    smplx_expressions: int = 10
+    smplx_pose_correctives: bool = False
 
     @classmethod
     def from_table(cls, table: dict | None, where: str = "[fitting]") -> "FittingConfig":
@@ -88,7 +96,15 @@ class FittingConfig:
         cfg.check(where)
         return cfg
 
+    def body_model_table(self) -> dict:
+        """The body-model keys, for :func:`appliance.bodymodels.smplx_model.load_body_model`."""
+        from appliance.bodymodels.smplx_model import BODY_MODEL_SETTINGS
+
+        return {k: getattr(self, k) for k in BODY_MODEL_SETTINGS}
+
     def check(self, where: str = "[fitting]") -> None:
+        if self.body_model not in ("anny", "smplx"):
+            raise ConfigError(f'{where} body_model = {self.body_model!r}: expected "anny" or "smplx"')
         if self.mode not in MODES:
             raise ConfigError(f"{where} mode = {self.mode!r}: expected one of {', '.join(MODES)}")
         for f in fields(self):
