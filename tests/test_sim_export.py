@@ -134,3 +134,21 @@ def test_appliance_sim_command_on_a_real_scene_is_deterministic(tmp_path):
     det = data.body[0][0]
     near = [np.min(np.linalg.norm(uv[:, j] - c[:2], axis=1)) for j in range(25) for c in det.joints[j]]
     assert len(near) > 20 and np.median(near) < 3.0
+
+
+def test_sim_rrd_has_the_recording_layout(exported, tmp_path):
+    """`appliance sim --rrd`: ground-truth skeletons, candidates and the layout of the appliance's recordings."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from appliance.sim.export import write_rrd
+
+    rig, seq, (root, _) = exported
+    rrd = write_rrd(seq, rig, tmp_path / "sim.rrd", dataset_dir=root)
+    rerun = Path(sys.executable).with_name("rerun")
+    assert subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True, timeout=120).returncode == 0
+    printed = subprocess.run([str(rerun), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120).stdout
+    for entity in ("/viewport", "/world/skeletons/people", f"/world/cams/{rig.names[0]}/skeletons",
+                   f"/world/cams/{rig.names[0]}/detections"):
+        assert f"- {entity} -" in printed, entity

@@ -310,25 +310,17 @@ def contact_sheet(seq, cameras, t: int, path: str | Path, scale: float = 0.5) ->
 
 def write_rrd(seq, cameras, path: str | Path, dataset_dir: str | Path | None = None, max_frames: int | None = None,
               fps: float = 30.0) -> Path:
-    """A rerun recording of the scene: cameras, ground-truth 3D skeletons, 2D detections.
-
-    Entity paths: ``world/cameras/<cam>`` (pinhole + pose), ``world/gt/<person>`` (3D limbs),
-    ``world/cameras/<cam>/image/body`` (detected BODY25 candidates, from ``dataset_dir``),
-    ``world/cameras/<cam>/image`` (the frames, when the dataset has images). Timeline ``frame``.
-    """
-    import rerun as rr
-
+    """A rerun recording of the scene, in the layout and entities of :mod:`appliance.viz.rerun_log`:
+    the cameras, the ground-truth BODY25 skeletons (``world/skeletons``, "person N", reprojected
+    into every view), the detected BODY25 candidates and the frames (from ``dataset_dir``, when
+    it has them). Timeline ``frame``."""
     from appliance.datasets.fourda import load_dataset
+    from appliance.viz.rerun_log import RerunLog
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("appliance_sim")
-    rec.save(str(path))
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    for cam in cameras:
-        ent = f"world/cameras/{cam.name}"
-        rec.log(ent, rr.Transform3D(translation=cam.center, mat3x3=cam.R.T), static=True)
-        rec.log(ent + "/image", rr.Pinhole(image_from_camera=cam.K, width=cam.width, height=cam.height), static=True)
+    log = RerunLog("appliance_sim", rrd_path=str(path), fps=fps)
+    log.log_rig(cameras)
     frames = None
     if dataset_dir is not None and (Path(dataset_dir) / "detection").is_dir():
         frames = load_dataset(dataset_dir).frames
@@ -337,19 +329,17 @@ def write_rrd(seq, cameras, path: str | Path, dataset_dir: str | Path | None = N
         T = min(T, int(max_frames))
     ids = np.asarray(seq.person_ids)
     for t in range(T):
-        rec.set_time("frame", sequence=t)
+        log.set_frame(t)
         joints = np.asarray(seq.joints_body25[t], dtype=np.float64)
-        for p in np.flatnonzero(np.asarray(seq.present[t], dtype=bool)):
-            strips = [joints[p, [a, b]] for a, b in _DRAW_LIMBS]
-            rec.log(f"world/gt/{int(ids[p])}", rr.LineStrips3D(strips, colors=[_PALETTE[int(ids[p]) % len(_PALETTE)]]))
+        present = np.flatnonzero(np.asarray(seq.present[t], dtype=bool))
+        log.log_skeletons([(int(ids[p]), np.hstack([joints[p], np.ones((len(joints[p]), 1))])) for p in present])
         if frames is not None:
             for v, cam in enumerate(cameras):
-                pts = np.concatenate([c[:, :2] for c in frames[t][v].joints]) if frames[t][v].joints else np.zeros((0, 2))
-                rec.log(f"world/cameras/{cam.name}/image/body", rr.Points2D(pts, radii=3.0))
+                log.log_detections(cam.name, frames[t][v])
                 img = Path(dataset_dir) / "images" / cam.name / f"{t:06d}.{IMAGE_EXT}"
                 if img.exists():
-                    rec.log(f"world/cameras/{cam.name}/image", rr.EncodedImage(path=img))
-    rec.flush()
+                    log.log_image(cam.name, img.read_bytes())
+    log.close()
     return path
 
 
