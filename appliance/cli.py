@@ -52,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except IsADirectoryError as exc:
+        print(f"appliance: error: {exc.filename}: is a folder, expected a file", file=sys.stderr)
+        return 2
     except BrokenPipeError:
         # the reader went away (`appliance ... | head`): stop quietly, as Unix tools do
         import os

@@ -32,6 +32,7 @@ import numpy as np
 
 from appliance.bus import keys
 from appliance.bus.convert import skeletons_record
+from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
 from appliance.skeletons import body25
@@ -57,8 +58,12 @@ class Recorder(Service):
         self._lat_ms: list[float] = []
 
     def setup(self):
-        self.out_path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.out_path.open("w")
+        try:
+            self.out_path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = self.out_path.open("w")
+        except OSError as exc:
+            raise ConfigError(f"[services.{self.section}] out = {str(self.out_path)!r}: cannot write "
+                              f"({exc.strerror}{'; it is a folder' if self.out_path.is_dir() else ''})") from None
         self._file.write(json.dumps({"joint_names": list(body25.JOINT_NAMES)}) + "\n")
         self._file.flush()
         self.subscribe(keys.skeletons(self.rig), "skeletons", self.on_skeletons)

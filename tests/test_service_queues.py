@@ -12,8 +12,13 @@ from appliance.errors import ConfigError
 from appliance.service.base import Service, _Subscription
 
 
+class _Payload(bytes):
+    def to_bytes(self) -> bytes:
+        return bytes(self)
+
+
 def fake_sample(key: str, data: bytes):
-    return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data), key_expr=key)
+    return SimpleNamespace(payload=_Payload(data), key_expr=key)
 
 
 def make(mode: str, queue_size: int = 2) -> Service:
@@ -27,11 +32,16 @@ def add_sub(svc: Service, key: str, lossless: bool = False) -> _Subscription:
     return sub
 
 
+def msg(i: int) -> bytes:
+    """A valid message (end_of_stream) told apart by ``i``."""
+    return encode("end_of_stream", {"source": "s", "stream": "x", "frames": i})
+
+
 def drain(svc: Service):
     out = []
     while (item := svc._pop()) is not None:
-        sub, (_, _, key, data) = item
-        out.append((key, data))
+        sub, (_, _, key, body) = item
+        out.append((key, body["frames"]))
     return out
 
 
@@ -40,13 +50,13 @@ def test_live_queue_keeps_the_newest_and_counts_drops():
     data = add_sub(svc, "d")
     control = add_sub(svc, "c", lossless=True)
     for i in range(5):
-        svc._on_sample(data, fake_sample("d", bytes([i])))
+        svc._on_sample(data, fake_sample("d", msg(i)))
     for i in range(4):
-        svc._on_sample(control, fake_sample("c", bytes([i])))
+        svc._on_sample(control, fake_sample("c", msg(i)))
     assert svc.dropped == 3
     got = drain(svc)
-    assert [d for k, d in got if k == "d"] == [bytes([3]), bytes([4])]
-    assert [d for k, d in got if k == "c"] == [bytes([i]) for i in range(4)]
+    assert [d for k, d in got if k == "d"] == [3, 4]
+    assert [d for k, d in got if k == "c"] == list(range(4))
 
 
 def test_replay_mode_is_lossless_and_in_arrival_order():
@@ -55,8 +65,8 @@ def test_replay_mode_is_lossless_and_in_arrival_order():
     order = []
     for i in range(50):
         sub, key = (a, "a") if i % 3 else (b, "b")
-        svc._on_sample(sub, fake_sample(key, bytes([i])))
-        order.append((key, bytes([i])))
+        svc._on_sample(sub, fake_sample(key, msg(i)))
+        order.append((key, i))
     assert svc.dropped == 0
     assert drain(svc) == order
 
@@ -72,6 +82,26 @@ def test_bad_message_is_rejected_and_counted_not_raised():
         svc._handle(*item)
     assert svc.rejected == 1 and svc.msgs_in == 1 and len(seen) == 1
     assert "rejected on k" in svc.last_error
+
+
+def test_garbage_is_rejected_before_it_takes_a_queue_slot_and_logged_rate_limited(caplog):
+    svc = make("live", queue_size=2)
+    svc.max_message_bytes = 1000
+    data = add_sub(svc, "d")
+    svc._on_sample(data, fake_sample("d", msg(1)))
+    with caplog.at_level("WARNING"):
+        for _ in range(2000):
+            svc._on_sample(data, fake_sample("d", b"\x93junk"))
+        svc._on_sample(data, fake_sample("d", b"x" * (svc.max_message_bytes + 1)))  # oversized
+    svc._on_sample(data, fake_sample("d", msg(2)))
+    assert svc.rejected == 2001 and svc.dropped == 0       # rejected, apart from dropped
+    assert drain(svc) == [("d", 1), ("d", 2)]              # the valid ones were not evicted
+    logged = [r for r in caplog.records if "rejected message" in r.getMessage()]
+    assert len(logged) == 1                                # once per log_every_s, not per message
+    svc.log_every_s = 0.0
+    with caplog.at_level("WARNING"):
+        svc._on_sample(data, fake_sample("d", b"\x93junk"))
+    assert "(+2000 more like this" in caplog.records[-1].getMessage()
 
 
 def test_heartbeat_body_fits_the_schema():

@@ -9,7 +9,13 @@ optional exact length), ``Struct`` (required + optional fields), ``Nullable``.
 Units: pixels are OpenCV image coordinates of the named camera; 3D is the rig's world frame in
 metres (z up); times are integer nanoseconds (``time.time_ns()`` clock of the publishing host).
 
-Message types, version 1 (fields; ``?`` = optional):
+Message types, version 1 (fields; ``?`` = optional). Beyond types and shapes, values are
+checked too (a message failing them is rejected): times in ``[0, MAX_TIME_NS)``; calibration
+cameras finite, K a camera matrix, R a rotation, plausible image sizes, unique names; camera
+frames' image shape fitting the encoding; detections' joints and PAFs finite; skeletons
+without infinities.
+
+Message types:
 
 - ``calibration``: ``cameras``: list of {``name`` str, ``K`` (3,3) f8 px, ``R`` (3,3) f8
   world->camera, ``t`` (3,) f8 metres, ``width``/``height`` int px, ``dist`` (5,) f8 OpenCV
@@ -471,7 +477,7 @@ register(
         1,
         Struct(
             {**_TIMED, "people": List(Struct({"id": Int(), "joints": Array(F, (25, 4))}))},
-            optional={"assignment": List(List(Array(("int32", "int64"), (None,)), length=25))},
+            optional={"assignment": List(List(Array(("int32", "int64"), (None,)), length=25)), "epoch": Int()},
         ),
         "tracked 3D BODY25 skeletons, metres, world frame, per-joint confidence",
     )
@@ -575,3 +581,106 @@ register(
         "the trigger box's last pulse: its number and host-clock time (services/trigger_box.py)",
     )
 )
+
+# -- plausible values (beyond types and shapes) -------------------------------------------------
+#: timestamps (integer ns since the epoch, or since the start of a replay) lie in [0, MAX_TIME_NS)
+MAX_TIME_NS = 4 * 10**18  # the year 2096
+#: image width / height, pixels
+MAX_IMAGE_SIDE = 32768
+#: |t| of a camera, metres
+MAX_CAMERA_DISTANCE_M = 10_000.0
+
+
+def _chain(type_name: str, check: Callable[[dict], None]) -> None:
+    """Add ``check`` after the type's existing extra_check."""
+    mt = REGISTRY[type_name]
+    prev = mt.extra_check
+
+    def both(body, _prev=prev, _check=check):
+        if _prev is not None:
+            _prev(body)
+        _check(body)
+
+    mt.extra_check = both
+
+
+def _time(body: dict, name: str) -> None:
+    v = body[name]
+    if not 0 <= v < MAX_TIME_NS:
+        raise _Bad(name, f"{v} ns is not a plausible time (0 <= t < {MAX_TIME_NS:.0e})")
+
+
+def _finite(arr, path: str) -> None:
+    if arr.size and not np.isfinite(arr).all():
+        raise _Bad(path, "has NaN or infinite values")
+
+
+def check_camera_values(c: dict, path: str = "") -> None:
+    """A calibration camera that can be used: finite, a camera matrix K (fx, fy > 0, last row
+    0 0 1), a rotation R (R^T R = I, det +1), |t| <= 10 km, plausible image size."""
+    p = f"{path}." if path else ""
+    for k in ("K", "R", "t", "dist"):
+        _finite(np.asarray(c[k]), p + k)
+    K = np.asarray(c["K"], np.float64)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], (0.0, 0.0, 1.0), atol=1e-9) and K[1, 0] == 0):
+        raise _Bad(p + "K", "not a camera matrix (needs fx > 0, fy > 0, last row 0 0 1)")
+    R = np.asarray(c["R"], np.float64)
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+        raise _Bad(p + "R", "not a rotation (needs R^T R = I and det R = +1)")
+    if np.abs(np.asarray(c["t"])).max() > MAX_CAMERA_DISTANCE_M:
+        raise _Bad(p + "t", f"more than {MAX_CAMERA_DISTANCE_M:.0f} m from the origin")
+    for k in ("width", "height"):
+        if not 1 <= c[k] <= MAX_IMAGE_SIDE:
+            raise _Bad(p + k, f"{c[k]} px is not a plausible image size (1..{MAX_IMAGE_SIDE})")
+
+
+def _calibration_values(body: dict) -> None:
+    seen = set()
+    for i, c in enumerate(body["cameras"]):
+        if c["name"] in seen:
+            raise _Bad(f"cameras[{i}].name", f"camera {c['name']!r} appears twice")
+        seen.add(c["name"])
+        check_camera_values(c, f"cameras[{i}]")
+
+
+_PLANAR = ("mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8")
+
+
+def _camera_frame_values(body: dict) -> None:
+    _time(body, "t_trigger_ns")
+    _time(body, "t_host_ns")
+    if body["seq"] < 0:
+        raise _Bad("seq", f"{body['seq']} is negative")
+    img, enc = body["image"], body["encoding"]
+    want = 1 if enc == "jpeg" else 2 if enc in _PLANAR else 3
+    if img.ndim != want:
+        raise _Bad("image", f"shape {img.shape} does not fit encoding {enc}")
+    if enc != "jpeg" and not all(1 <= s <= MAX_IMAGE_SIDE for s in img.shape[:2]):
+        raise _Bad("image", f"shape {img.shape} is not a plausible image size (1..{MAX_IMAGE_SIDE} px)")
+    if enc == "jpeg" and img.size == 0:
+        raise _Bad("image", "empty JPEG")
+
+
+def _detections_values(body: dict) -> None:
+    _time(body, "timestamp_ns")
+    for v, view in enumerate(body["views"]):
+        for j, arr in enumerate(view["joints"]):
+            _finite(arr, f"views[{v}].joints[{j}]")
+        for p, arr in enumerate(view["pafs"]):
+            _finite(arr, f"views[{v}].pafs[{p}]")
+
+
+def _skeletons_values(body: dict) -> None:
+    _time(body, "timestamp_ns")
+    for i, person in enumerate(body["people"]):
+        j = np.asarray(person["joints"])
+        if np.isinf(j).any() or not np.isfinite(j[:, 3]).all():
+            raise _Bad(f"people[{i}].joints", "infinite values or a non-finite confidence (a missing joint is NaN xyz, confidence 0)")
+
+
+_chain("calibration", _calibration_values)
+_chain("camera_frame", _camera_frame_values)
+_chain("body_detections", _detections_values)
+_chain("skeletons", _skeletons_values)
+for _name in ("hand_detections", "face_detections", "hand_associations", "face_associations"):
+    _chain(_name, lambda body: _time(body, "timestamp_ns"))

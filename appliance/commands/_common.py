@@ -3,12 +3,30 @@
 from __future__ import annotations
 
 import json
+import math
+
+
+def _finite(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if hasattr(value, "item") and hasattr(value, "dtype") and getattr(value, "ndim", 1) == 0:  # numpy scalar
+        return _finite(value.item())
+    return value
+
+
+def strict_json(figures) -> str:
+    """JSON that any parser reads: NaN and infinities become null (never ``NaN``)."""
+    return json.dumps(_finite(figures), sort_keys=False, allow_nan=False)
 
 
 def print_figures(figures: dict, as_json: bool, title: str | None = None) -> None:
     """Print ``figures``; with ``as_json`` the last line is one JSON object with them."""
     if as_json:
-        print(json.dumps(figures, sort_keys=False))
+        print(strict_json(figures))
         return
     if title:
         print(title)

@@ -86,8 +86,8 @@ class _Tokens:
 
     def count(self, what: str) -> int:
         v = self.take(1, what)[0]
-        if v < 0 or v != int(v) or v > 10000:
-            raise DataFormatError(f"{self.path}: frame {self.frame}: bad {what} {v!r}")
+        if not np.isfinite(v) or v < 0 or v != int(v) or v > 10000:
+            raise DataFormatError(f"{self.path}: frame {self.frame}: bad {what} {float(v):g}")
         return int(v)
 
 

@@ -50,6 +50,8 @@ def load_dataset(root: str | Path, max_frames: int | None = None) -> FourDADatas
         detail = ", ".join(f"{c.name}: {len(v)}" for c, v in zip(cameras, per_view))
         raise DataFormatError(f"{root / 'detection'}: cameras have different frame counts ({detail})")
     n = counts.pop()
+    if n == 0:
+        raise DataFormatError(f"{root / 'detection'}: the detection files hold no frames (frame count 0)")
     if max_frames is not None:
         n = min(n, max_frames)
     frames = [[v[f] for v in per_view] for f in range(n)]

@@ -209,6 +209,8 @@ def read_replay_jsonl(path: str | Path) -> list[dict[int, np.ndarray]]:
         lines = path.read_text().splitlines()
     except OSError as exc:
         raise DataFormatError(f"{path}: cannot read replay output ({exc.strerror})") from exc
+    except UnicodeDecodeError:
+        raise DataFormatError(f"{path}: not a text file (expected the JSON lines of appliance replay)") from None
     lines = [(n + 1, s) for n, s in enumerate(lines) if s.strip()]
     if not lines:
         raise DataFormatError(f"{path}: empty replay output")

@@ -270,6 +270,8 @@ def _camera_from_4da(path: Path, name: str, entry) -> Camera:
         return arr
 
     K = numbers("K", (9,)).reshape(3, 3)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], (0.0, 0.0, 1.0)) and abs(np.linalg.det(K)) > 1e-9):
+        raise DataFormatError(f"{where}: 'K' is not a camera matrix (needs fx > 0, fy > 0, last row 0 0 1)")
     if "RT" in entry:
         RT = numbers("RT", (12,)).reshape(3, 4)
         R, t = RT[:, :3], RT[:, 3]
@@ -282,7 +284,7 @@ def _camera_from_4da(path: Path, name: str, entry) -> Camera:
         else:
             R = r.reshape(3, 3)
         t = numbers("T", (3,))
-    if abs(np.linalg.det(R) - 1.0) > 1e-3:
+    if abs(np.linalg.det(R) - 1.0) > 1e-3 or np.abs(R.T @ R - np.eye(3)).max() > 1e-3:
         raise DataFormatError(f"{where}: rotation is not orthonormal (det {np.linalg.det(R):.4f})")
     size = numbers("imgSize", (2,))
     if np.any(size <= 0):

@@ -83,6 +83,10 @@ COMMON_SETTINGS = (
     Setting("eos_from", [], "end (exit 0) once these services sent end_of_stream", items=str),
     Setting("restart", True, "supervisor: restart the service when it crashes (live mode)"),
     Setting("sink", False, "supervisor (replay): the run ends once every sink has exited"),
+    Setting("max_message_mb", 256.0, "a message bigger than this is rejected before it is decoded (MiB)",
+            min=0.001),
+    Setting("log_every_s", 5.0, "repeated errors of one kind are logged once per this many seconds, with "
+            "the count of those held back", min=0.0),
     Setting("log_level", "INFO", "DEBUG, INFO, WARNING or ERROR",
             choices=("DEBUG", "INFO", "WARNING", "ERROR", "debug", "info", "warning", "error")),
 )
@@ -221,6 +225,10 @@ class Service:
         self.queue_size = s.get("queue_size")
         self.heartbeat_s = s.get("heartbeat_s")
         self.eos_from = list(s.get("eos_from"))
+        self.max_message_bytes = int(s.get("max_message_mb") * 2**20)
+        self.log_every_s = s.get("log_every_s")
+        self._log_lock = threading.Lock()
+        self._log_state: dict[str, tuple[float, int]] = {}
         for name in ("module", "restart", "sink", "log_level"):
             s.get(name)
         self.log = logging.getLogger(section)
@@ -381,19 +389,31 @@ class Service:
         """Count a processing error, log it (with traceback for the first few) and go on."""
         self.errors += 1
         self.last_error = what if exc is None else f"{what}: {exc}"
-        self.log.error("%s", self.last_error, exc_info=exc if self.errors <= 3 else None)
+        self.log_limited(logging.ERROR, f"error {what}", "%s", self.last_error,
+                         exc_info=exc if self.errors <= 3 else None)
 
     # -- machinery --------------------------------------------------------------------------
     def _on_sample(self, sub: _Subscription, sample) -> None:
-        data = sample.payload.to_bytes()
+        """Zenoh's callback: decode and validate first (a bad message is rejected here and
+        never takes a queue slot, so garbage cannot evict valid messages), then queue."""
         key = str(sample.key_expr)
         t = time.perf_counter()
+        try:
+            if len(sample.payload) > self.max_message_bytes:
+                raise MessageError(sub.type_name, "", f"{len(sample.payload)} bytes, more than max_message_mb "
+                                   f"= {self.max_message_bytes / 2**20:g}")
+            body = decode(sample.payload.to_bytes(), sub.type_name)
+        except MessageError as exc:
+            with self._cond:
+                self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
+                self._reject(key, exc)
+            return
         with self._cond:
             self._seq += 1
             if not sub.lossless and len(sub.queue) >= sub.capacity:
                 sub.queue.popleft()
                 self.dropped += 1
-            sub.queue.append((self._seq, t, key, data))
+            sub.queue.append((self._seq, t, key, body))
             self._cond.notify()
 
     def _pop(self):
@@ -407,19 +427,16 @@ class Service:
             return best, best.queue.popleft()
 
     def _handle(self, sub: _Subscription, item) -> None:
-        _, t_recv, key, data = item
-        self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
-        try:
-            body = decode(data, sub.type_name)
-        except MessageError as exc:
-            self._reject(key, exc)
-            return
+        _, t_recv, key, body = item
+        with self._cond:
+            self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
         if sub.counted:
             self.msgs_in += 1
         try:
             sub.handler(body, key)
         except MessageError as exc:  # well-formed but unusable (e.g. wrong number of views)
-            self._reject(key, exc)
+            with self._cond:
+                self._reject(key, exc)
         except ApplianceError as exc:
             self.record_error(f"message on {key}", exc)
         except Exception as exc:  # noqa: BLE001 - a service never dies from one message
@@ -432,10 +449,26 @@ class Service:
         self._lat_max = max(self._lat_max, lat)
 
     def _reject(self, key: str, exc: MessageError) -> None:
+        """Count a rejected message (call with ``self._cond`` held) and log it, rate-limited."""
         self.rejected += 1
         self.last_error = f"rejected on {key}: {exc}"
-        if self.rejected <= 10 or self.rejected % 100 == 0:
-            self.log.warning("rejected message #%d on %s: %s", self.rejected, key, exc)
+        self.log_limited(logging.WARNING, f"reject {key}", "rejected message #%d on %s: %s", self.rejected, key, exc)
+
+    def log_limited(self, level: int, kind: str, msg: str, *args, exc_info=None) -> bool:
+        """Log ``msg`` unless one of the same ``kind`` was logged in the last ``log_every_s``
+        seconds; the next one that is logged says how many were held back. Returns whether
+        it logged."""
+        now = time.monotonic()
+        with self._log_lock:
+            last, held = self._log_state.get(kind, (-1e18, 0))
+            if now - last < self.log_every_s:
+                self._log_state[kind] = (last, held + 1)
+                return False
+            self._log_state[kind] = (now, 0)
+        if held:
+            msg += f" (+{held} more like this in the last {now - last:.0f} s)"
+        self.log.log(level, msg, *args, exc_info=exc_info)
+        return True
 
     def _subscribes_to(self, stream_key: str) -> bool:
         import zenoh

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from appliance.bus.session import free_local_port
+from appliance.errors import ApplianceError
 from appliance.service.supervisor import Supervisor
 
 
@@ -88,6 +89,8 @@ def run_replay(
     """Run the replay pipeline; the services' messages (``log_level`` and up) go to stderr."""
     t0 = time.perf_counter()
     out = Path(out)
+    if out.is_dir():
+        raise ApplianceError(f"{out}: is a folder; give the output file's path (e.g. {out / 'skeletons.jsonl'})")
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists():
         out.unlink()

@@ -3,11 +3,23 @@
 ``appliance up --config configs/<name>.toml`` runs :meth:`Supervisor.run_live`: a router
 (services/router.py: the config's ``module = "router"`` service, or else an implicit one
 named ``router``; none with ``[supervisor] router = false``, for an external router), then every ``[services.<name>]`` in file order, each as
-``python -m services.<module> --config FILE --section <name>``. A service that dies is
-restarted after a backoff (``restart_backoff_s`` doubling up to ``restart_backoff_max_s``;
-reset once it has run ``stable_after_s``), and counted. Ctrl-C / SIGTERM stops all (SIGTERM,
-then SIGKILL after ``stop_timeout_s``). A one-line status (fps, latency, drops, rejects,
-restarts per service, from their heartbeats) is shown on stderr every ``status_interval_s``.
+``python -m services.<module> --config FILE --section <name>``.
+
+- Start-up never hangs: the whole config is checked first; an endpoint where a router
+  already answers is refused (one appliance per endpoint; ``join = true`` uses that router
+  instead), as is one held by another program; the router must accept connections within
+  ``start_timeout_s``, else ``up`` stops naming the endpoint and the router's reason.
+- Restart policy: a service that exits with a configuration or data error (exit code 78,
+  appliance.service.base.EXIT_FATAL) is not restarted: ``up`` stops, naming the service
+  and the reason. A crash is restarted after a backoff (``restart_backoff_s`` doubling up
+  to ``restart_backoff_max_s``; reset once it has run ``stable_after_s``), and counted; more
+  than ``max_restarts`` restarts of one service within ``restart_window_s`` is a crash loop:
+  ``up`` gives up and says so (exit code 1).
+- Ctrl-C / SIGTERM stops everything within ``stop_timeout_s`` (+ about a second), in every
+  state: SIGTERM to the services, the router last, SIGKILL to whatever is left at the deadline.
+- A one-line status (fps, latency, drops, rejects, errors, restarts per service and the
+  router, from their heartbeats) is shown on stderr every ``status_interval_s``; on a terminal
+  it fits the width, worst services first.
 
 :meth:`Supervisor.run_replay` (``appliance replay``, ``appliance up --until-done``,
 ``appliance demo``) runs the same processes without restarts and returns when every service
@@ -18,7 +30,8 @@ to extra ``taps`` (key expression, callback(sample)) for the caller's own figure
 processing latency over the run. :func:`until_done_config` turns a live config (e.g.
 configs/studio.toml) into that lossless, self-ending form.
 
-Children get ``APPLIANCE_SUPERVISOR_PID`` so they die with the supervisor (Linux prctl).
+Children get ``APPLIANCE_SUPERVISOR_PID`` so they die with the supervisor, even when it is
+killed with -9 (Linux PR_SET_PDEATHSIG and a parent-pid watchdog, appliance.service.base).
 
 The whole config is checked (appliance.service.config_check) before any process starts.
 
@@ -44,18 +57,21 @@ Settings ([supervisor]):
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from appliance.bus import keys
 from appliance.bus.codec import decode
-from appliance.bus.session import BusSettings, open_session
-from appliance.errors import ConfigError
+from appliance.bus.session import BusError, BusSettings, endpoint_listening, open_session
+from appliance.errors import ApplianceError, ConfigError
 from appliance.service.config import Setting, check_table
 
 #: the ``[supervisor]`` table
@@ -96,16 +112,28 @@ class Managed:
     #: processing latency summed over the run (ms x messages) and the messages it covers
     latency_ms_sum: float = 0.0
     latency_msgs: int = 0
+    #: monotonic times of the recent restarts (crash-loop window)
+    restart_times: deque = field(default_factory=deque)
+    #: why it will not be restarted (configuration/data error, crash loop); "" while fine
+    given_up: str = ""
+
+
+class SupervisorStop(ApplianceError):
+    """The live run cannot go on (a fatal service error, a crash loop); names the service."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
 
 
 class Supervisor:
     def __init__(self, config: dict, config_path: str | Path, replay: bool = False, python: str = sys.executable):
+        from appliance.service.config_check import check_config
+
         self.config = config
         self.config_path = str(config_path)
         self.replay = replay
         self.python = python
-        from appliance.service.config_check import check_config
-
         check_config(config, str(config_path))
         sup = check_table(config.get("supervisor", {}), SUPERVISOR_SETTINGS, "supervisor")
         self.settings = sup
@@ -125,25 +153,40 @@ class Supervisor:
             module = sec.get("module", name)
             if not (Path(__file__).resolve().parents[2] / "services" / f"{module}.py").exists():
                 raise ConfigError(f"{config_path}: [services.{name}] module {module!r}: no services/{module}.py")
+            if module == "router" and not sup["router"]:
+                continue  # an external router
             restart = bool(sec.get("restart", not replay))
             self.services.append(Managed(name, module, restart and not replay, bool(sec.get("sink", False))))
         # the router first
         self.services.sort(key=lambda m: m.module != "router")
         self._stop = threading.Event()
         self._status_len = 0
+        self._reason_dir = tempfile.mkdtemp(prefix="appliance-sup-")
+        self.stop_reason = ""
 
     # -- processes ---------------------------------------------------------------------
     def _spawn(self, m: Managed) -> None:
-        env = dict(os.environ, APPLIANCE_SUPERVISOR_PID=str(os.getpid()))
+        from appliance.service.base import REASON_DIR_ENV
+
+        env = dict(os.environ, APPLIANCE_SUPERVISOR_PID=str(os.getpid()), **{REASON_DIR_ENV: self._reason_dir})
         cmd = [self.python, "-m", f"services.{m.module}", "--config", self.config_path, "--section", m.name]
+        Path(self._reason_dir, f"{m.name}.reason").unlink(missing_ok=True)
         m.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
         m.started_at = time.monotonic()
         m.next_start = None
         m.exit_code = None
 
+    def reason(self, m: Managed) -> str:
+        """What a service said when it stopped on an error ("" if it said nothing)."""
+        try:
+            return Path(self._reason_dir, f"{m.name}.reason").read_text().strip()
+        except OSError:
+            return ""
+
     def start_all(self) -> None:
         for m in self.services:
-            self._spawn(m)
+            if m.proc is None:
+                self._spawn(m)
 
     def pid(self, name: str) -> int | None:
         m = self._get(name)
@@ -156,7 +199,12 @@ class Supervisor:
         raise KeyError(name)
 
     def poll(self) -> list[Managed]:
-        """Reap exited services, schedule/perform restarts; returns those that exited now."""
+        """Reap exited services, schedule/perform restarts; returns those that exited now.
+
+        A service exiting with EXIT_FATAL (or a crash loop) gets ``given_up`` set and is not
+        restarted; :meth:`run_live` then stops."""
+        from appliance.service.base import EXIT_FATAL
+
         now = time.monotonic()
         exited = []
         for m in self.services:
@@ -169,14 +217,26 @@ class Supervisor:
                 m.exit_code = code
                 m.proc = None
                 exited.append(m)
-                if m.restart and not self._stop.is_set():
-                    m.failures_in_row += 1
-                    delay = min(
-                        self.settings["restart_backoff_max_s"],
-                        self.settings["restart_backoff_s"] * 2 ** (m.failures_in_row - 1),
-                    )
-                    m.next_start = now + delay
-                    self._print(f"supervisor: {m.name} exited with code {code}; restart in {delay:.1f} s")
+                if self._stop.is_set() or not m.restart:
+                    continue
+                if code == EXIT_FATAL:
+                    m.given_up = f"{m.name} stopped on a configuration or data error: {self.reason(m) or 'see its log above'}"
+                    continue
+                window, limit = self.settings["restart_window_s"], self.settings["max_restarts"]
+                while m.restart_times and now - m.restart_times[0] > window:
+                    m.restart_times.popleft()
+                if limit and len(m.restart_times) >= limit:
+                    m.given_up = (f"{m.name} crashed {len(m.restart_times) + 1} times within {window:.0f} s "
+                                  f"(last exit code {code}); giving up (max_restarts = {limit})")
+                    continue
+                m.failures_in_row += 1
+                delay = min(
+                    self.settings["restart_backoff_max_s"],
+                    self.settings["restart_backoff_s"] * 2 ** (m.failures_in_row - 1),
+                )
+                m.next_start = now + delay
+                m.restart_times.append(now)
+                self._print(f"supervisor: {m.name} exited with code {code}; restart in {delay:.1f} s")
             elif m.next_start is not None and now >= m.next_start and not self._stop.is_set():
                 m.restarts += 1
                 self._spawn(m)
@@ -197,29 +257,46 @@ class Supervisor:
         return out
 
     def stop_all(self) -> None:
-        """SIGTERM every service (live: the router after the others), then SIGKILL after stop_timeout_s."""
+        """Stop every service within ``stop_timeout_s``: SIGTERM to the services, then (live)
+        to the router once they are gone or a second before the deadline; SIGKILL at the deadline."""
         if os.environ.get("APPLIANCE_CPU_REPORT"):
             self._print("supervisor: CPU s per running service: " + ", ".join(f"{k} {v:.2f}" for k, v in self.cpu_seconds().items()))
         self._stop.set()
+        timeout = self.settings["stop_timeout_s"]
+        deadline = time.monotonic() + timeout
         procs = [m for m in self.services if m.proc is not None]
-        order = [m for m in procs if m.module != "router"] + [m for m in procs if m.module == "router"]
-        for m in order:
-            if m.module == "router" and not self.replay:
-                # let the others close their sessions first
-                t_end = time.monotonic() + self.settings["stop_timeout_s"]
-                while time.monotonic() < t_end and any(o.proc.poll() is None for o in order if o is not m):
-                    time.sleep(0.02)
+        routers = [m for m in procs if m.module == "router"]
+        others = [m for m in procs if m.module != "router"]
+
+        def term(ms):
+            for m in ms:
+                try:
+                    m.proc.send_signal(signal.SIGTERM)
+                except (ProcessLookupError, OSError):
+                    pass
+
+        term(others)
+        if self.replay:
+            term(routers)
+        else:
+            # let the others close their sessions first, but leave the router time to stop too
+            router_at = deadline - min(1.0, timeout / 2)
+            while time.monotonic() < router_at and any(m.proc.poll() is None for m in others):
+                time.sleep(0.02)
+            term(routers)
+        for m in others + routers:
             try:
-                m.proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        deadline = time.monotonic() + self.settings["stop_timeout_s"]
-        for m in order:
-            try:
-                m.proc.wait(max(0.05, deadline - time.monotonic()))
+                m.proc.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                pass
+        for m in others + routers:
+            if m.proc.poll() is None:
                 m.proc.kill()
-                m.proc.wait()
+        for m in others + routers:
+            try:
+                m.proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                pass
             m.exit_code = m.proc.returncode
             m.proc = None
 
@@ -255,28 +332,57 @@ class Supervisor:
             }
         return out
 
-    def status_line(self) -> str:
+    def _status_parts(self) -> list[tuple[int, str]]:
+        """(badness, "name: state") per service and the router."""
         parts = []
-        for m in self.services:
-            if m.module == "router":
-                continue
+        now = time.monotonic()
+        for i, m in enumerate(self.services):
             hb = m.heartbeat
-            if m.proc is None:
-                state = "DOWN"
-            elif not hb:
-                state = "start"
+            bad = 0
+            if m.given_up:
+                state, bad = "GAVE UP", 5
+            elif m.proc is None:
+                state, bad = "DOWN", 4
+            elif not hb or hb.get("pid") != m.proc.pid:
+                state, bad = "start", 3
+            elif now - hb.get("received", now) > 3 * max(1.0, self.settings["status_interval_s"]):
+                state, bad = "silent", 3
+            elif m.module == "router":
+                state = "up"
             else:
                 state = f"{hb['fps']:.1f}fps {hb['latency_ms']:.1f}ms"
                 if hb["dropped"]:
                     state += f" drop{hb['dropped']}"
                 if hb["rejected"]:
                     state += f" rej{hb['rejected']}"
+                    bad = max(bad, 1)
                 if hb["errors"]:
                     state += f" err{hb['errors']}"
+                    bad = max(bad, 2)
             if m.restarts:
                 state += f" restarts{m.restarts}"
-            parts.append(f"{m.name}: {state}")
-        return " | ".join(parts)
+                bad = max(bad, 1)
+            parts.append((bad, i, f"{m.name}: {state}"))
+        return [(bad, text) for bad, _, text in sorted(parts, key=lambda p: (-p[0], p[1]))]
+
+    def status_line(self, width: int | None = None) -> str:
+        """Every service and the router, worst first; with ``width`` cut to fit it, whole
+        entries only, ending with how many (healthy) ones were left out."""
+        parts = [text for _, text in self._status_parts()]
+        line = " | ".join(parts)
+        if width is None or len(line) <= width:
+            return line
+        shown: list[str] = []
+        for i, text in enumerate(parts):
+            rest = len(parts) - i - 1
+            more = f" | +{rest} more" if rest else ""
+            candidate = " | ".join(shown + [text])
+            if len(candidate + more) > width:
+                left = len(parts) - len(shown)
+                out = " | ".join(shown + [f"+{left} more"]) if shown else f"+{left} more"
+                return out[:width]
+            shown.append(text)
+        return " | ".join(shown)[:width]
 
     def _print(self, text: str) -> None:
         if self._status_len and sys.stderr.isatty():
@@ -285,19 +391,62 @@ class Supervisor:
         print(text, file=sys.stderr, flush=True)
 
     def _show_status(self) -> None:
-        line = self.status_line()
         if sys.stderr.isatty():
-            width = 160
-            line = line[:width]
+            width = max(20, shutil.get_terminal_size((160, 24)).columns - 1)
+            line = self.status_line(width)
             sys.stderr.write("\r" + line.ljust(self._status_len))
             sys.stderr.flush()
             self._status_len = len(line)
         else:
-            print(line, file=sys.stderr, flush=True)
+            print(self.status_line(), file=sys.stderr, flush=True)
+
+    # -- start-up ---------------------------------------------------------------------------
+    def _check_endpoint(self) -> None:
+        """One appliance per endpoint: refuse (BusError) when something already listens on
+        the endpoint we are to start a router on, unless ``join`` (then start no router)."""
+        if not any(m.module == "router" for m in self.services):
+            return
+        if not endpoint_listening(self.bus):
+            return
+        try:
+            with open_session(self.bus, "client", connect_timeout_s=2.0):
+                router = True
+        except BusError:
+            router = False
+        if router and self.settings["join"]:
+            self._print(f"supervisor: joining the router already running on {self.bus.endpoint} (join = true)")
+            self.services = [m for m in self.services if m.module != "router"]
+            return
+        if router:
+            raise BusError(f"{self.bus.endpoint}: a router already runs there (another appliance?); "
+                           "stop it, pick another [bus] endpoint, or set [supervisor] join = true to join it")
+        raise BusError(f"{self.bus.endpoint}: the port is held by another program (not a Zenoh router); "
+                       "pick another [bus] endpoint")
+
+    def _wait_router(self) -> None:
+        """Wait until the endpoint accepts connections (our router, or an external one)."""
+        timeout = self.settings["start_timeout_s"]
+        deadline = time.monotonic() + timeout
+        router = next((m for m in self.services if m.module == "router"), None)
+        while not self._stop.is_set():
+            if endpoint_listening(self.bus, 0.2):
+                return
+            if router is not None and router.proc is not None and router.proc.poll() is not None:
+                code = router.proc.returncode
+                why = self.reason(router) or f"exit code {code}"
+                raise BusError(f"the router could not listen on {self.bus.endpoint}: {why}")
+            if time.monotonic() > deadline:
+                what = "the router did not" if router is not None else \
+                    "no external router (router = false) did"
+                raise BusError(f"{what} accept connections on {self.bus.endpoint} within {timeout:.0f} s")
+            self._stop.wait(0.05)
 
     # -- run modes -------------------------------------------------------------------------
     def run_live(self) -> int:
-        """Run until SIGINT/SIGTERM; returns 0."""
+        """Run until SIGINT/SIGTERM (returns 0), a service's fatal error (78) or a crash loop
+        (1). Raises BusError (before starting any service) when the endpoint is taken."""
+        from appliance.service.base import EXIT_FATAL
+
         prev = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
         def on_signal(signum, _frame):
@@ -305,16 +454,30 @@ class Supervisor:
 
         for s in prev:
             signal.signal(s, on_signal)
-        self.start_all()
+        code = 0
         try:
+            self._check_endpoint()
+            routers = [m for m in self.services if m.module == "router"]
+            for m in routers:
+                self._spawn(m)
+            self._wait_router()
+            if self._stop.is_set():
+                return 0
+            self.start_all()
             with open_session(self.bus, "client") as session:
                 sub = session.declare_subscriber(keys.heartbeats(self.bus.rig), self._on_heartbeat)
                 next_status = time.monotonic() + self.settings["status_interval_s"]
                 while not self._stop.is_set():
                     self.poll()
+                    gave_up = [m for m in self.services if m.given_up]
+                    if gave_up:
+                        m = gave_up[0]
+                        self.stop_reason = m.given_up
+                        code = EXIT_FATAL if m.exit_code == EXIT_FATAL else 1
+                        break
                     if self.settings["status"] and time.monotonic() >= next_status:
                         self._show_status()
-                        next_status += self.settings["status_interval_s"]
+                        next_status = max(next_status + self.settings["status_interval_s"], time.monotonic())
                     self._stop.wait(0.05)
                 if self.settings["status"]:
                     self._show_status()  # the final state (restart counts included) before stopping
@@ -325,7 +488,11 @@ class Supervisor:
                 signal.signal(s, h)
             if self._status_len:
                 print(file=sys.stderr)
-        return 0
+                self._status_len = 0
+            if self.stop_reason:
+                self._print(f"supervisor: {self.stop_reason}; stopped")
+            shutil.rmtree(self._reason_dir, ignore_errors=True)
+        return code
 
     def run_replay(self, timeout_s: float = 600.0, monitor: bool = False, taps=()) -> int:
         """Run until all sinks exited 0 (returns 0), a service failed (its code) or timeout (124).
@@ -335,7 +502,11 @@ class Supervisor:
         sinks = [m for m in self.services if m.sink]
         if not sinks:
             raise ConfigError(f"{self.config_path}: replay needs at least one service with sink = true")
-        self.start_all()
+        try:
+            self.start_all()
+        except BaseException:
+            self.stop_all()
+            raise
         session = None
         if monitor:
             try:
@@ -354,6 +525,7 @@ class Supervisor:
             if session is not None:
                 # the services' last heartbeats (sent as they exit) are in by now
                 session.close()
+            shutil.rmtree(self._reason_dir, ignore_errors=True)
 
     def _replay_loop(self, sinks: list[Managed], timeout_s: float) -> int:
         deadline = time.monotonic() + timeout_s
@@ -362,7 +534,9 @@ class Supervisor:
             while True:
                 for m in self.poll():
                     if m.exit_code != 0:
-                        self._print(f"supervisor: {m.name} failed (exit code {m.exit_code}); stopping")
+                        why = self.reason(m)
+                        self._print(f"supervisor: {m.name} failed (exit code {m.exit_code})"
+                                    f"{': ' + why if why else ''}; stopping")
                         code = m.exit_code if m.exit_code and m.exit_code > 0 else 1
                         return code
                     if not m.sink:
