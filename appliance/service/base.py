@@ -32,16 +32,20 @@ reads them in :meth:`Service.configure` with ``s.get(name)``; the common setting
 come with every service.
 
 Settings ([services.<name>], common to every service):
-    module = ""         services/<module>.py to run (default: the table's name)
-    mode = "live"       live (bounded queues, newest wins) or replay (lossless); default: the top-
-                        level mode [one of "live", "replay"]
-    queue_size = 2      live mode: messages kept per input queue [1..100000]
-    heartbeat_s = 1.0   seconds between heartbeats [0.01..3600.0]
-    eos_from = []       end (exit 0) once these services sent end_of_stream
-    restart = true      supervisor: restart the service when it crashes (live mode)
-    sink = false        supervisor (replay): the run ends once every sink has exited
-    log_level = "INFO"  DEBUG, INFO, WARNING or ERROR [one of "DEBUG", "INFO", "WARNING", "ERROR",
-                        "debug", "info", "warning", "error"]
+    module = ""             services/<module>.py to run (default: the table's name)
+    mode = "live"           live (bounded queues, newest wins) or replay (lossless); default: the
+                            top-level mode [one of "live", "replay"]
+    queue_size = 2          live mode: messages kept per input queue [1..100000]
+    heartbeat_s = 1.0       seconds between heartbeats [0.01..3600.0]
+    eos_from = []           end (exit 0) once these services sent end_of_stream
+    restart = true          supervisor: restart the service when it crashes (live mode)
+    sink = false            supervisor (replay): the run ends once every sink has exited
+    max_message_mb = 256.0  a message bigger than this is rejected before it is decoded (MiB) [>=
+                            0.001]
+    log_every_s = 5.0       repeated errors of one kind are logged once per this many seconds, with
+                            the count of those held back [>= 0.0]
+    log_level = "INFO"      DEBUG, INFO, WARNING or ERROR [one of "DEBUG", "INFO", "WARNING",
+                            "ERROR", "debug", "info", "warning", "error"]
 """
 
 from __future__ import annotations
