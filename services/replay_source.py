@@ -71,7 +71,7 @@ class ReplaySource(Service):
 
     def setup(self):
         rig = self.rig
-        self._calib_bytes = encode("calibration", calibration_body(self.dataset.cameras))
+        self._calib_bytes = encode("calibration", dict(calibration_body(self.dataset.cameras), source=self.section))
         self._calib_key = keys.calibration(rig)
         self._calib_queryable = self.session.declare_queryable(
             self._calib_key, lambda q: q.reply(self._calib_key, self._calib_bytes)
@@ -118,7 +118,7 @@ class ReplaySource(Service):
         return True
 
     def calibration_message(self) -> dict:
-        return calibration_body(self.dataset.cameras)
+        return dict(calibration_body(self.dataset.cameras), source=self.section)
 
     def _record_latency(self, seconds: float) -> None:
         self._lat_sum += seconds

@@ -150,10 +150,10 @@ class SimDetector(Service):
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
         if self.publish_calibration:
             calib_key = keys.calibration(rig)
-            self._calib_bytes = encode("calibration", calibration_body(self.data.cameras))
+            self._calib_bytes = encode("calibration", dict(calibration_body(self.data.cameras), source=self.section))
             self._calib_q = self.session.declare_queryable(calib_key, lambda q: q.reply(calib_key, self._calib_bytes))
             self.pub_calib = self.publisher(calib_key, "calibration", control=True)
-            self.pub_calib.put(calibration_body(self.data.cameras))
+            self.pub_calib.put(dict(calibration_body(self.data.cameras), source=self.section))
         self._calib_sent_at = time.monotonic()
         self._calib_before_first = self.publish_calibration
         for name in self.names:
@@ -180,7 +180,7 @@ class SimDetector(Service):
             # again right before the first detections: services that subscribed after start-up
             # (and missed the queryable) get the rig before they get detections
             self._calib_before_first = False
-            self.pub_calib.put(calibration_body(self.data.cameras))
+            self.pub_calib.put(dict(calibration_body(self.data.cameras), source=self.section))
         t_trigger = min(entry.values())
         k = seq % self.T
         self._frames_of_seq[seq] = (k, t_trigger)
@@ -231,7 +231,7 @@ class SimDetector(Service):
         now = time.monotonic()
         if self.mode == "live" and self.publish_calibration and now - self._calib_sent_at > 2.0:
             self._calib_sent_at = now
-            self.pub_calib.put(calibration_body(self.data.cameras))
+            self.pub_calib.put(dict(calibration_body(self.data.cameras), source=self.section))
         if self.mode == "live":
             self._emit(self.sync.poll(now))
         if (not self._body_eos_sent and self.grabbers and set(self.grabbers) <= self._ended

@@ -195,3 +195,25 @@ def test_a_crash_loop_gives_up_and_says_so(tmp_path):
     took, err = finish(proc, 30)
     assert proc.returncode == 1, err
     assert "recorder crashed 3 times within 600 s" in err and "giving up" in err
+
+
+def test_status_line_fits_the_width_worst_first_router_included():
+    from types import SimpleNamespace
+
+    from appliance.service.supervisor import Supervisor
+
+    services = {f"rec_{i}": {"module": "recorder", "out": f"out/x{i}.jsonl"} for i in range(12)}
+    sup = Supervisor({"bus": {"rig": "s"}, "services": services}, "s.toml")
+    now = time.monotonic()
+    for i, m in enumerate(sup.services):
+        m.proc = SimpleNamespace(pid=1000 + i, poll=lambda: None)
+        m.heartbeat = {"pid": 1000 + i, "fps": 30.0, "latency_ms": 2.0, "dropped": 0, "rejected": 0, "errors": 0,
+                       "received": now}
+    sup._get("rec_7").heartbeat["errors"] = 4
+    sup._get("rec_9").proc = None
+    full = sup.status_line()
+    assert full.startswith("rec_9: DOWN | rec_7: ") and "router: up" in full
+    for width in (40, 80, 120):
+        line = sup.status_line(width)
+        assert len(line) <= width and line.startswith("rec_9: DOWN")
+        assert "more" in line

@@ -5,15 +5,19 @@ the bootstrapping's hand and face associations, the SMPL-X parameters, and every
 heartbeat, over one Zenoh client session to the appliance's router (``[bus] endpoint``).
 Messages are decoded and validated like the services do; a bad one is counted as rejected.
 
-Per stream: messages, rate (messages per second since the first one), mean latency (host
-clock now minus the message's ``timestamp_ns``, milliseconds; meaningful on the capture PC
-itself) and items per message (people, hands or faces).
+Per stream: messages, rate (messages per second since the first one; ``fps_window``: over
+the last ``WINDOW_S`` seconds), mean latency (host clock now minus the message's
+``timestamp_ns``, milliseconds; meaningful on the capture PC itself), items per message
+(people, hands or faces) and the skeletons' session ``epoch`` (a change means the track ids
+started again). Per service (from the heartbeats): state, fps, errors, rejected, dropped and
+restarts (times its process id changed while listening).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from appliance.bus import keys
@@ -29,6 +33,10 @@ STREAMS = {
 }
 
 
+#: seconds of the windowed rate
+WINDOW_S = 5.0
+
+
 @dataclass
 class StreamFigures:
     messages: int = 0
@@ -37,10 +45,19 @@ class StreamFigures:
     t_first: float | None = None
     t_last: float | None = None
     last_frame: int | None = None
+    epoch: int | None = None
+    epochs: int = 0
+    recent: deque = field(default_factory=deque)
 
     def add(self, body: dict, item_key: str) -> None:
         now = time.time_ns()
         t = time.monotonic()
+        self.recent.append(t)
+        while self.recent and t - self.recent[0] > WINDOW_S:
+            self.recent.popleft()
+        if "epoch" in body and body["epoch"] != self.epoch:
+            self.epoch = body["epoch"]
+            self.epochs += 1
         self.t_first = self.t_first if self.t_first is not None else t
         self.t_last = t
         self.messages += 1
@@ -51,7 +68,12 @@ class StreamFigures:
     def summary(self) -> dict:
         n = self.messages
         span = (self.t_last - self.t_first) if n > 1 else 0.0
+        t = time.monotonic()
+        recent = [x for x in self.recent if t - x <= WINDOW_S]
+        window = min(WINDOW_S, t - self.t_first) if self.t_first is not None else 0.0
         return {"messages": n, "fps": (n - 1) / span if span > 0 else 0.0,
+                "fps_window": len(recent) / window if window > 0.5 else 0.0,
+                "epoch": self.epoch, "epochs": self.epochs,
                 "latency_ms_mean": self.latency_ms_sum / n if n else 0.0,
                 "items_per_message": self.items / n if n else 0.0, "last_frame": self.last_frame}
 
@@ -111,7 +133,11 @@ class Listener:
                 self.rejected += 1
             return
         with self._lock:
-            self.services[hb["service"]] = hb
+            old = self.services.get(hb["service"])
+            restarts = old["restarts"] if old else 0
+            if old and old["pid"] != hb["pid"]:
+                restarts += 1
+            self.services[hb["service"]] = dict(hb, restarts=restarts)
 
     def summary(self) -> dict:
         with self._lock:
@@ -119,7 +145,7 @@ class Listener:
                 "streams": {n: f.summary() for n, f in self.figures.items()},
                 "rejected": self.rejected,
                 "services": {n: {"state": hb["state"], "fps": hb["fps"], "errors": hb["errors"],
-                                 "rejected": hb["rejected"], "dropped": hb["dropped"],
+                                 "rejected": hb["rejected"], "dropped": hb["dropped"], "restarts": hb["restarts"],
                                  **{k: hb[k] for k in ("capture", "frame_sets") if isinstance(hb.get(k), dict)}}
                              for n, hb in sorted(self.services.items())},
             }

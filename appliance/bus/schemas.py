@@ -19,7 +19,7 @@ Message types:
 
 - ``calibration``: ``cameras``: list of {``name`` str, ``K`` (3,3) f8 px, ``R`` (3,3) f8
   world->camera, ``t`` (3,) f8 metres, ``width``/``height`` int px, ``dist`` (5,) f8 OpenCV
-  k1 k2 p1 p2 k3}.
+  k1 k2 p1 p2 k3}; ``source``? str: the publishing service (``[bus] calibration_from``).
 - ``camera_frame``: ``camera`` str, ``seq`` int (hardware trigger sequence number, the same for
   all cameras of one exposure), ``t_trigger_ns`` int, ``t_host_ns`` int (host receive time),
   ``encoding`` one of rgb8/bgr8/mono8/bayer_rggb8/bayer_bggr8/bayer_gbrg8/bayer_grbg8/jpeg,
@@ -297,7 +297,8 @@ register(
                     ),
                     min_length=1,
                 )
-            }
+            },
+            optional={"source": Str()},
         ),
         "the rig's cameras (pixels, metres, world->camera)",
     )

@@ -22,6 +22,8 @@ Settings ([bus], all optional):
                                      127.0.0.0/8, [::1] or localhost)
     shm = true                       shared-memory transport for big payloads (camera frames)
     allow_non_loopback = false       accept an endpoint that is not loopback (exposes the bus)
+    calibration_from = ""            the service whose calibration messages the rig takes ("": any;
+                                     either way one that does not fit the running rig is rejected)
     connect_timeout_s = 10.0         a client session fails if no router answers by then (s)
                                      [0.1..600.0]
 
@@ -54,6 +56,8 @@ BUS_SETTINGS = (
             "127.0.0.0/8, [::1] or localhost)"),
     Setting("shm", True, "shared-memory transport for big payloads (camera frames)"),
     Setting("allow_non_loopback", False, "accept an endpoint that is not loopback (exposes the bus)"),
+    Setting("calibration_from", "", "the service whose calibration messages the rig takes (\"\": any; "
+            "either way one that does not fit the running rig is rejected)"),
     Setting("connect_timeout_s", 10.0, "a client session fails if no router answers by then (s)",
             min=0.1, max=600.0),
 )
@@ -96,6 +100,7 @@ class BusSettings:
     endpoint: str = DEFAULT_ENDPOINT
     shm: bool = True
     allow_non_loopback: bool = False
+    calibration_from: str = ""
     connect_timeout_s: float = 10.0
 
     @classmethod

@@ -4,15 +4,19 @@ Connects a Zenoh client to the appliance's router (``[bus]`` of ``--config``, or
 ``--endpoint`` / ``--rig``), subscribes to the skeletons, hand and face associations, SMPL-X
 parameters and heartbeats (appliance.bus.listener), and prints once a second::
 
-    listen: skeletons 30.0 fps 2.0/msg 41 ms | hands 30.0 fps 4.0/msg | faces ... | 11 services, 0 errors
+    listen: skeletons 30.0 fps 2.0/msg 41 ms | hands 30.0 fps 4.0/msg | faces ... | 11 services: 0 errors,
+            3 rejected, 1 restarts (association rej0 err0 restarts1, ...); 0 rejected here
+
+(rates over the last 5 s; the services' rejects, errors and restarts -- process id changes --
+from their heartbeats; "rejected here": messages this client could not decode.)
 
 ``--out FILE.jsonl`` writes the skeleton stream in the replay format (joint names first).
 ``--seconds N`` stops after N seconds (default: Ctrl-C); with ``--json`` the last line is
-``{"seconds", "streams": {name: {messages, fps, latency_ms_mean, items_per_message,
-last_frame}}, "rejected", "services": {name: {state, fps, errors, rejected, dropped,
-capture?, frame_sets?}}}`` (``capture``: a grabber's camera figures -- open, frames, reconnects,
-skipped; ``frame_sets``: a frame-set synchronizer's complete / partial / dropped sets, late
-frames, gaps).
+``{"seconds", "streams": {name: {messages, fps, fps_window, epoch, epochs, latency_ms_mean,
+items_per_message, last_frame}}, "rejected", "services": {name: {state, fps, errors, rejected,
+dropped, restarts, capture?, frame_sets?}}}`` (``capture``: a grabber's camera figures -- open,
+frames, reconnects, skipped; ``frame_sets``: a frame-set synchronizer's complete / partial /
+dropped sets, late frames, gaps).
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ def _line(summary: dict) -> str:
     for name, f in summary["streams"].items():
         if f["messages"]:
             lat = f" {f['latency_ms_mean']:.0f} ms" if name == "skeletons" else ""
-            parts.append(f"{name} {f['fps']:.1f} fps {f['items_per_message']:.1f}/msg{lat}")
+            parts.append(f"{name} {f['fps_window']:.1f} fps {f['items_per_message']:.1f}/msg{lat}")
         else:
             parts.append(f"{name} -")
     svc = summary["services"]
@@ -59,7 +63,13 @@ def _line(summary: dict) -> str:
         if fs:
             parts.append(f"{name} sets {fs.get('complete', 0)} complete / {fs.get('partial', 0)} partial / "
                          f"{fs.get('dropped', 0)} dropped, {fs.get('gaps', 0)} gaps")
-    return "listen: " + " | ".join(parts) + f" | {len(svc)} services, {errors} errors, {summary['rejected']} rejected"
+    rejected = sum(s["rejected"] for s in svc.values())
+    restarts = sum(s["restarts"] for s in svc.values())
+    worst = sorted(((s["errors"] + s["rejected"] + 10 * s["restarts"], n) for n, s in svc.items()), reverse=True)
+    detail = ", ".join(f"{n} rej{svc[n]['rejected']} err{svc[n]['errors']} restarts{svc[n]['restarts']}"
+                       for score, n in worst[:3] if score)
+    return ("listen: " + " | ".join(parts) + f" | {len(svc)} services: {errors} errors, {rejected} rejected, "
+            f"{restarts} restarts" + (f" ({detail})" if detail else "") + f"; {summary['rejected']} rejected here")
 
 
 class _Entered:

@@ -341,14 +341,34 @@ class Service:
         """Subscribe to the rig's ``calibration`` (lossless) for ``handler(body, key)``. Until
         the first one arrives, live services also query the calibration queryable every 2 s
         (a service started after the source); the reply goes through the same queue, so the
-        handler always runs on the main thread."""
+        handler always runs on the main thread.
+
+        Guarded (:meth:`check_calibration`): a calibration from another source than ``[bus]
+        calibration_from``, or one that does not fit the running rig (other cameras or image
+        sizes), is rejected and counted and never reaches ``handler``; values that cannot be a
+        calibration (non-finite, singular K, non-rotation R) are rejected on decode."""
         def first(body, key):
+            self.check_calibration(body)
             self._calib_seen = True
+            self._rig_cameras = [(c["name"], int(c["width"]), int(c["height"])) for c in body["cameras"]]
             handler(body, key)
 
+        self._rig_cameras = None
         self._calib_seen = False
         self._calib_sub = self.subscribe(keys.calibration(self.rig), "calibration", first, lossless=True)
         return self._calib_sub
+
+    def check_calibration(self, body: dict) -> None:
+        """Raise MessageError unless ``body`` may replace the running rig's calibration."""
+        want = self.bus.calibration_from
+        source = body.get("source", "")
+        if want and source != want:
+            raise MessageError("calibration", "source", f"from {source or 'an unnamed publisher'!r}; this rig "
+                               f"takes its calibration only from {want!r} ([bus] calibration_from)")
+        cams = [(c["name"], int(c["width"]), int(c["height"])) for c in body["cameras"]]
+        if self._rig_cameras is not None and cams != self._rig_cameras:
+            raise MessageError("calibration", "cameras", f"cameras {cams} do not fit the running rig "
+                               f"{self._rig_cameras} (restart the services to change the rig)")
 
     def _request_calibration(self) -> None:
         if getattr(self, "_calib_sub", None) is None or self._calib_seen or self.mode != "live":

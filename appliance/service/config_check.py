@@ -86,6 +86,9 @@ def check_config(cfg: dict, path: str = "config") -> None:
         services = {}
     for name, table in services.items():
         attempt(_check_service, cfg, name, table)
+    src = (cfg.get("bus") or {}).get("calibration_from") if isinstance(cfg.get("bus"), dict) else None
+    if src and src not in services:
+        problems.append(f"[bus] calibration_from = {src!r}: no such service{did_you_mean(src, services)}")
     for name, spec in LIBRARY_TABLES.items():
         if name in cfg:
             attempt(lambda: _resolve(spec)(cfg[name]))
