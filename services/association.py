@@ -3,7 +3,14 @@
 Thin wrapper of the library Associator (appliance.association): per detection message it calls
 ``Associator.step`` and publishes every person's 3D skeleton (BODY25 order, metres, world
 frame, per-joint confidence, track id). The Associator is (re)built when the calibration
-changes; tracks persist otherwise.
+changes; its tracks carry over (a recalibration does not renumber anyone).
+
+Identity survives restarts: the tracker's state (tracks, next id) is saved after every frame
+that changed the id counter and at most every ``state_every_s`` otherwise (``state_file``; by
+default the supervisor's run folder); a restarted process resumes it, so no track id is ever
+handed to another person, and a track whose person is still near its last position keeps its
+id. Every skeletons message carries ``epoch``, the tracking session: it stays across resumed
+restarts and changes only when the ids start again (a fresh start, or a state too old).
 
 Inputs:
     mocap/<rig>/calibration           calibration (subscription; at start-up also queried)
@@ -20,6 +27,12 @@ Settings ([services.association]):
                                           content) configures the Associator
     publish_assignment = true             add Associator.last_assignment (person id of every 2D
                                           candidate) to the skeletons message
+    state_file = ""                       tracker state for restarts ("": the supervisor's run
+                                          folder in live mode, none otherwise; "none": never)
+    state_every_s = 0.2                   save the state at least this often while tracking (s) [>=
+                                          0.0]
+    state_max_age_s = 30.0                a saved state older than this is not resumed (a new epoch
+                                          starts) [>= 0.0]
   and the top-level ``[association]`` table of the config (overrides the file's values).
 A detection message whose views do not match the calibration is rejected (counted).
 """
@@ -39,6 +52,7 @@ from appliance.bus.schemas import MessageError
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting, load_config
+from appliance.service.state_file import default_path, load_state, save_state
 
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,6 +68,11 @@ class AssociationService(Service):
                 "configures the Associator"),
         Setting("publish_assignment", True, "add Associator.last_assignment (person id of every 2D candidate) "
                 "to the skeletons message"),
+        Setting("state_file", "", 'tracker state for restarts ("": the supervisor\'s run folder in live mode, '
+                'none otherwise; "none": never)'),
+        Setting("state_every_s", 0.2, "save the state at least this often while tracking (s)", min=0.0),
+        Setting("state_max_age_s", 30.0, "a saved state older than this is not resumed (a new epoch starts)",
+                min=0.0),
     )
 
     def configure(self, s):
@@ -85,6 +104,18 @@ class AssociationService(Service):
         self.publish_assignment = s.get("publish_assignment", True, bool)
         self.step_seconds = 0.0  # total time in Associator.step
         self._early: list[dict] = []  # replay: detections that overtook the calibration
+        state = s.get("state_file")
+        self.state_path = (None if state == "none" else Path(state) if state
+                           else default_path(self.section) if self.mode == "live" else None)
+        self.state_every_s = s.get("state_every_s")
+        self._saved_at = 0.0
+        self._saved_next_id = None
+        self._resume = load_state(self.state_path, s.get("state_max_age_s")) if self.state_path else None
+        if self._resume is not None:
+            self.epoch = int(self._resume[1]["epoch"])
+            self.log.info("resuming tracking epoch %d from %s", self.epoch, self.state_path)
+        else:
+            self.epoch = time.time_ns() // 1000  # a new tracking session (microseconds)
 
     def setup(self):
         rig = self.rig
@@ -98,8 +129,21 @@ class AssociationService(Service):
         sig += repr([(c["name"], c["width"], c["height"]) for c in body["cameras"]]).encode()
         if sig == self._calib_sig:
             return
+        old = tracker_state(self.associator) if self.associator is not None else None
         self.cameras = cameras_from_body(body)
         self.associator = self._associator_cls(self.cameras, config=self.assoc_config)
+        if old is not None:  # a recalibration: keep the tracks and their ids
+            restore_tracker(self.associator, old)
+        elif self._resume is not None:
+            arrays, meta = self._resume
+            self._resume = None
+            if meta.get("cameras") == list(self.cameras.names):
+                n = restore_tracker(self.associator, arrays)
+                self.log.info("resumed %d track(s), next id %s", n, arrays.get("next_id"))
+            else:
+                self.log.warning("saved tracker state is for cameras %s, not %s: starting a new epoch",
+                                 meta.get("cameras"), self.cameras.names)
+                self.epoch = time.time_ns() // 1000
         self._calib_sig = sig
         self.log.info("calibration: %d cameras %s", len(self.cameras), self.cameras.names)
         early, self._early = self._early, []
@@ -125,8 +169,27 @@ class AssociationService(Service):
         people = self.associator.step(frame)
         self.step_seconds += time.perf_counter() - t0
         assignment = getattr(self.associator, "last_assignment", None) if self.publish_assignment else None
-        self.pub_skel.put(skeletons_body(body["frame"], body["timestamp_ns"], people, assignment))
+        msg = skeletons_body(body["frame"], body["timestamp_ns"], people, assignment)
+        msg["epoch"] = self.epoch
+        self._save_state()  # before publishing: an id that went out is never handed out again
+        self.pub_skel.put(msg)
         self._published += 1
+
+    def _save_state(self) -> None:
+        if self.state_path is None:
+            return
+        tracker = getattr(self.associator, "tracker", None)
+        next_id = getattr(tracker, "next_id", None)
+        now = time.monotonic()
+        if next_id == self._saved_next_id and now - self._saved_at < self.state_every_s:
+            return
+        try:
+            save_state(self.state_path, tracker_state(self.associator),
+                       {"epoch": self.epoch, "cameras": list(self.cameras.names)})
+        except OSError as exc:
+            self.record_error(f"cannot write the tracker state {self.state_path}", exc)
+            return
+        self._saved_at, self._saved_next_id = now, next_id
 
     def teardown(self):
         if self._published:
@@ -137,6 +200,48 @@ class AssociationService(Service):
     def on_end_of_stream(self, body):
         if body["stream"] == keys.body_detections(self.rig):
             self.pub_eos.put({"source": self.section, "stream": self.pub_skel.key, "frames": self._published})
+
+
+def tracker_state(associator) -> dict[str, np.ndarray]:
+    """The tracker's arrays and counters (every numpy array / int attribute of
+    ``associator.tracker``), as arrays; {} for an Associator without a tracker."""
+    tracker = getattr(associator, "tracker", None)
+    if tracker is None:
+        return {}
+    out = {}
+    for name, value in vars(tracker).items():
+        if isinstance(value, np.ndarray) and value.dtype != object:
+            out[name] = value.copy()
+        elif isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            out[name] = np.asarray(int(value))
+    return out
+
+
+def restore_tracker(associator, arrays: dict[str, np.ndarray]) -> int:
+    """Put saved tracker state back (attributes whose kind and trailing shape still match);
+    returns the number of tracks restored."""
+    tracker = getattr(associator, "tracker", None)
+    if tracker is None:
+        return 0
+    current = vars(tracker)
+    fits = {}
+    for name, saved in arrays.items():
+        now = current.get(name)
+        if isinstance(now, np.ndarray) and saved.ndim == now.ndim and saved.shape[1:] == now.shape[1:]:
+            fits[name] = saved.astype(now.dtype, copy=True)
+        elif isinstance(now, (int, np.integer)) and not isinstance(now, bool) and saved.ndim == 0:
+            fits[name] = int(saved)
+    ids = fits.get("ids")
+    T = len(ids) if isinstance(ids, np.ndarray) and ids.ndim == 1 else -1
+    n_now = len(current.get("ids", ()))
+    per_track = [k for k, v in current.items() if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == n_now]
+    if T < 0 or any(k not in fits or fits[k].shape[0] != T for k in per_track):
+        # the saved tracks do not fit this tracker: keep only the counters (ids are still never reused)
+        fits = {k: v for k, v in fits.items() if not isinstance(v, np.ndarray)}
+        T = 0
+    for name, value in fits.items():
+        setattr(tracker, name, value)
+    return T
 
 
 if __name__ == "__main__":

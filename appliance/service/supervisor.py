@@ -169,6 +169,7 @@ class Supervisor:
         from appliance.service.base import REASON_DIR_ENV
 
         env = dict(os.environ, APPLIANCE_SUPERVISOR_PID=str(os.getpid()), **{REASON_DIR_ENV: self._reason_dir})
+        env["APPLIANCE_RUN_DIR"] = self._reason_dir  # per-run state (appliance.service.state_file)
         cmd = [self.python, "-m", f"services.{m.module}", "--config", self.config_path, "--section", m.name]
         Path(self._reason_dir, f"{m.name}.reason").unlink(missing_ok=True)
         m.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
