@@ -96,12 +96,12 @@ def test_garbage_is_rejected_before_it_takes_a_queue_slot_and_logged_rate_limite
     svc._on_sample(data, fake_sample("d", msg(2)))
     assert svc.rejected == 2001 and svc.dropped == 0       # rejected, apart from dropped
     assert drain(svc) == [("d", 1), ("d", 2)]              # the valid ones were not evicted
-    logged = [r for r in caplog.records if "rejected message" in r.getMessage()]
+    logged = [r for r in caplog.records if "not msgpack" in r.getMessage()]
     assert len(logged) == 1                                # once per log_every_s, not per message
     svc.log_every_s = 0.0
     with caplog.at_level("WARNING"):
         svc._on_sample(data, fake_sample("d", b"\x93junk"))
-    assert "(+2000 more like this" in caplog.records[-1].getMessage()
+    assert "(+1999 more like this" in caplog.records[-1].getMessage()
 
 
 def test_heartbeat_body_fits_the_schema():

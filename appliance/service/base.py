@@ -476,7 +476,10 @@ class Service:
         """Count a rejected message (call with ``self._cond`` held) and log it, rate-limited."""
         self.rejected += 1
         self.last_error = f"rejected on {key}: {exc}"
-        self.log_limited(logging.WARNING, f"reject {key}", "rejected message #%d on %s: %s", self.rejected, key, exc)
+        import re
+
+        kind = f"reject {key} {getattr(exc, 'field_path', '')} {re.sub(r'[0-9]+', '#', str(getattr(exc, 'reason', exc)))[:24]}"
+        self.log_limited(logging.WARNING, kind, "rejected message #%d on %s: %s", self.rejected, key, exc)
 
     def log_limited(self, level: int, kind: str, msg: str, *args, exc_info=None) -> bool:
         """Log ``msg`` unless one of the same ``kind`` was logged in the last ``log_every_s``
