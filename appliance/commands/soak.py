@@ -22,7 +22,7 @@ def register(sub, groups) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed of the faults")
     p.add_argument("--kill-every", type=float, default=20.0, help="mean seconds between kills (default 20)")
     p.add_argument("--garbage-rate", type=float, default=20.0, help="malformed messages per second (default 20)")
-    p.add_argument("--burst", type=int, default=500, help="malformed messages per burst (default 500)")
+    p.add_argument("--burst", type=int, default=2000, help="malformed messages per burst (default 2000)")
     p.add_argument("--burst-every", type=float, default=30.0, help="seconds between bursts (default 30)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)

@@ -6,10 +6,15 @@ rig name, outputs in a temporary folder, no rerun logger) and, while the stream 
 - kills a random service or the router (SIGKILL) every ``kill_every_s`` seconds and measures
   how long until it is back (a new process heartbeating) and the output stream flows again;
 - sends malformed messages (random bytes, truncated and wrong-type messages, calibrations that
-  do not fit the rig or hold NaN) at ``garbage_rate`` per second, a burst of ``burst`` of them
-  every ``burst_every_s`` seconds and an oversized one (more than the services'
-  ``max_message_mb``) every ``oversized_every_s`` seconds, on the services' input keys --
-  all on the loopback endpoint only, at these bounded rates;
+  do not fit the rig or hold NaN) at ``garbage_rate`` per second and an oversized one (more
+  than the services' ``max_message_mb``) every ``oversized_every_s`` seconds on the services'
+  input keys, and every ``burst_every_s`` seconds a burst of ``burst`` at once on the body
+  detections, after 1.5 s of quiet, measuring how many the association rejected
+  (``burst_rejected_pct_min``) and its output frames in the second after the burst against
+  the second before (``burst_frames_pct_min``) -- all on the loopback endpoint only, at these
+  bounded rates;
+- watches the track ids: an id that was gone for more than a second and comes back more than
+  a metre away is counted in ``ids_reused`` (per session ``epoch``);
 - samples the services' resident memory (RSS, /proc).
 
 It returns ``{"kills", "recovered", "max_recovery_s", "frames_lost_pct", "rejected",
@@ -32,7 +37,10 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from pathlib import Path
+
+import numpy as np
 
 from appliance.bus import keys
 from appliance.bus.codec import decode, encode
@@ -82,6 +90,10 @@ class _Monitor:
         self.lost = 0            # gaps in their frame numbers (a looping source wraps: no gap)
         self.last_frame: int | None = None
         self.last_frame_t = 0.0
+        self.frame_times: deque = deque(maxlen=2000)
+        self.tracks: dict[tuple, tuple[float, np.ndarray]] = {}   # (epoch, id) -> (last seen, position)
+        self.ids_reused = 0
+        self.epochs: set = set()
 
     def on_heartbeat(self, sample):
         try:
@@ -103,7 +115,27 @@ class _Monitor:
                 self.lost += f - self.last_frame - 1
             self.last_frame = f
             self.frames += 1
-            self.last_frame_t = time.monotonic()
+            now = time.monotonic()
+            self.last_frame_t = now
+            self.frame_times.append(now)
+            epoch = body.get("epoch")
+            self.epochs.add(epoch)
+            for person in body["people"]:
+                xyz = np.asarray(person["joints"])[:, :3]
+                ok = np.isfinite(xyz).all(axis=1)
+                if not ok.any():
+                    continue
+                pos = xyz[ok].mean(axis=0)
+                key = (epoch, int(person["id"]))
+                seen = self.tracks.get(key)
+                # an id that was gone for a while and comes back far away names another person
+                if seen is not None and now - seen[0] > 1.0 and np.linalg.norm(pos - seen[1]) > 1.0:
+                    self.ids_reused += 1
+                self.tracks[key] = (now, pos)
+
+    def frames_between(self, t0: float, t1: float) -> int:
+        with self.lock:
+            return sum(1 for t in self.frame_times if t0 <= t < t1)
 
 
 def _rss_kb(pid: int) -> int:
@@ -161,6 +193,8 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     figures = {"kills": 0, "recovered": 0, "max_recovery_s": 0.0, "frames_lost_pct": 0.0, "rejected": 0,
                "rss_growth_pct": 0.0, "stuck": 0}
     recoveries: list[float] = []
+    recovery_by: dict[str, float] = {}
+    bursts: list[dict] = []
     kills_by: dict[str, int] = {}
     rss: list[tuple[float, int]] = []
     sent = {"garbage": 0, "burst": 0, "oversized": 0}
@@ -206,14 +240,44 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
             next_big = t0 + oversized_every_s * rng.random()
             next_rss = t0
             pending = None  # (name, old pid, t_kill)
+            last_kill = t0
+            probe = None    # a burst probe: quiet, burst, measure
+            assoc = [n for n, sec in run_cfg["services"].items() if sec.get("module", n) == "association"]
+            det_key = keys.body_detections(bus.rig)
+
+            def assoc_rejected():
+                with mon.lock:
+                    return sum(v for (n, _), v in mon.rejected.items() if n in assoc)
+
             while time.monotonic() < t_end and up.poll() is None:
                 now = time.monotonic()
+                # burst probes: quiet 1.5 s, `burst` garbage messages on the detections at once, then
+                # (2.5 s later) how many the association rejected and how many frames came out in the
+                # second after the burst, against the second before it
+                if probe is None and now >= next_burst and pending is None and now - last_kill > 4.0 and assoc:
+                    probe = {"t": now + 1.5, "phase": "quiet"}
+                if probe is not None and probe["phase"] == "quiet" and now >= probe["t"]:
+                    probe.update(phase="sent", r0=assoc_rejected(), before=mon.frames_between(now - 1.0, now))
+                    for _ in range(burst):
+                        session.put(det_key, rng.randbytes(rng.randint(1, 200)))
+                    sent["burst"] += burst
+                    probe["t"] = now
+                if probe is not None and probe["phase"] == "sent" and now >= probe["t"] + 2.5:
+                    after = mon.frames_between(probe["t"], probe["t"] + 1.0)
+                    bursts.append({"rejected_pct": round(100.0 * (assoc_rejected() - probe["r0"]) / burst, 1),
+                                   "frames_pct": round(100.0 * after / probe["before"], 1) if probe["before"] else 0.0,
+                                   "frames_before": probe["before"], "frames_after": after})
+                    probe = None
+                    next_burst = now + burst_every_s
+                if probe is not None:
+                    time.sleep(0.05)
+                    continue
                 # garbage at a bounded rate
                 for _ in range(rng.randint(0, max(1, int(2 * garbage_rate * 0.05)))):
                     kind = rng.choice(("random", "truncated", "wrong_type", "calibration"))
                     session.put(calib_key if kind == "calibration" else rng.choice(targets), _garbage(rng, kind, valid))
                     sent["garbage"] += 1
-                if now >= next_burst:
+                if now >= next_burst and not assoc:
                     key = rng.choice(targets)
                     for _ in range(burst):
                         session.put(key, rng.randbytes(rng.randint(1, 200)))
@@ -234,6 +298,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     took = _recovered(mon, pending)
                     if took is not None:
                         recoveries.append(took)
+                        recovery_by[pending["name"]] = max(recovery_by.get(pending["name"], 0.0), round(took, 3))
                         figures["recovered"] += 1
                         pending = None
                     elif now - pending["t_kill"] > recover_timeout_s:
@@ -249,6 +314,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                             figures["kills"] += 1
                             kills_by[name] = kills_by.get(name, 0) + 1
                             pending = {"name": name, "pid": pid, "t_kill": time.monotonic(), "t_back": None}
+                            last_kill = pending["t_kill"]
                         except ProcessLookupError:
                             pass
                     next_kill = now + kill_every_s * (0.5 + rng.random())
@@ -259,6 +325,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 took = _recovered(mon, pending)  # the last kill: give it its time
                 if took is not None:
                     recoveries.append(took)
+                    recovery_by[pending["name"]] = max(recovery_by.get(pending["name"], 0.0), round(took, 3))
                     figures["recovered"] += 1
                     break
                 time.sleep(0.05)
@@ -301,6 +368,11 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
         late = sorted(v for _, v in rss[-q:])[q // 2]
         figures["rss_growth_pct"] = round(100.0 * (late - early) / early, 2)
     figures["frames_lost_pct"] = round(figures["frames_lost_pct"], 2)
+    figures.update({"ids_reused": mon.ids_reused, "epochs": len(mon.epochs - {None}),
+                    "bursts": len(bursts),
+                    "burst_rejected_pct_min": min((b["rejected_pct"] for b in bursts), default=None),
+                    "burst_frames_pct_min": min((b["frames_pct"] for b in bursts), default=None),
+                    "burst_detail": bursts[:20], "max_recovery_s_by_service": recovery_by})
     figures.update({"minutes": minutes, "kills_by_service": kills_by, "sent": sent,
                     "rss_mb_end": round(rss[-1][1] / 1024, 1) if rss else 0.0})
     return figures
