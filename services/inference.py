@@ -27,23 +27,26 @@ Settings ([services.inference]):
                                  projections of the skeletons)
     publish_calibration = false  publish it (true when no other service does, e.g. rendered frames)
     grabbers = []                grabber sections: their end_of_stream ends the input
-    providers = "auto"           "auto" (what this onnxruntime has: tensorrt, cuda, cpu) or a
-                                 list, demanded in order: start-up fails if one is missing
-    threads = 0                  intra-op threads per model (0: one per core)
-    max_batch = 32               largest batch per run (TensorRT profile maximum)
-    trt_cache = ".cache/trt"     TensorRT engine cache folder; fp16 = true: TensorRT fp16
-    models_dir = ""              installed models (default .cache/models, `appliance models install`)
+    providers = "auto"           "auto" (what this onnxruntime has: tensorrt, cuda, cpu) or a list,
+                                 demanded in order: start-up fails if one is missing
+    threads = 0                  intra-op threads per model (0: one per core) [>= 0]
+    max_batch = 32               largest batch per run (TensorRT profile maximum) [>= 1]
+    trt_cache = ".cache/trt"     TensorRT engine cache folder
+    fp16 = true                  TensorRT fp16
+    models_dir = ""              installed models (default .cache/models, `appliance models
+                                 install`)
     user_models = {}             per role {path = "x.onnx", sha256 = "..."} replacing a default
                                  (roles: person_detector, body, hand_keypoints, face_landmarks)
-    body_kind = "blazepose"      "openpose": the body model is an OpenPose BODY_25-style
-                                 bottom-up network (heatmaps + PAFs, appliance.inference.openpose)
-    window_ms = 50               live: a frame set still missing cameras this long after its
-                                 first frame is run with the views that came (the others empty)
-    keep_frames = 8              frame sets whose images are kept for the hand RoIs
+    body_kind = "blazepose"      "openpose": the body model is an OpenPose BODY_25-style bottom-up
+                                 network (heatmaps + PAFs, appliance.inference.openpose) [one of
+                                 "blazepose", "openpose"]
+    window_ms = 50.0             live: a frame set still missing cameras this long after its first
+                                 frame is run with the views that came (the others empty) [>= 0.0]
+    keep_frames = 8              frame sets whose images are kept for the hand RoIs [>= 1]
     detect_every = 30            run the person detector on every view every N frame sets (0: only
-                                 on views where tracking gives no body crop)
-    body_crop_scale = 1.0        side of a body crop / the projected skeleton's extent
-    hand_refine = 1              re-crop passes of each hand on its own keypoints
+                                 on views where tracking gives no body crop) [>= 0]
+    body_crop_scale = 1.0        side of a body crop / the projected skeleton's extent [>= 0.01]
+    hand_refine = 1              re-crop passes of each hand on its own keypoints [>= 0]
 """
 
 from __future__ import annotations
@@ -66,10 +69,36 @@ from appliance.inference.engine import EngineConfig
 from appliance.inference.frameset import FrameSetInference, InferenceSettings, load_role_models
 from appliance.inference.messages import body_view_body, face_view_body, hand_view_body
 from appliance.service.base import Service, main
+from appliance.service.config import Setting
 
 
 class InferenceService(Service):
     """Real networks per frame set; hand RoIs of the tracked skeletons."""
+
+    SETTINGS = (
+        Setting("calibration", "", "calibration.json of the rig (required: camera names and the projections of "
+                "the skeletons)"),
+        Setting("publish_calibration", False, "publish it (true when no other service does, e.g. rendered frames)"),
+        Setting("grabbers", [], "grabber sections: their end_of_stream ends the input", items=str),
+        Setting("providers", "auto", '"auto" (what this onnxruntime has: tensorrt, cuda, cpu) or a list, demanded '
+                "in order: start-up fails if one is missing", type=object),
+        Setting("threads", 0, "intra-op threads per model (0: one per core)", min=0),
+        Setting("max_batch", 32, "largest batch per run (TensorRT profile maximum)", min=1),
+        Setting("trt_cache", ".cache/trt", "TensorRT engine cache folder"),
+        Setting("fp16", True, "TensorRT fp16"),
+        Setting("models_dir", "", "installed models (default .cache/models, `appliance models install`)"),
+        Setting("user_models", {}, 'per role {path = "x.onnx", sha256 = "..."} replacing a default (roles: '
+                "person_detector, body, hand_keypoints, face_landmarks)"),
+        Setting("body_kind", "blazepose", '"openpose": the body model is an OpenPose BODY_25-style bottom-up '
+                "network (heatmaps + PAFs, appliance.inference.openpose)", choices=("blazepose", "openpose")),
+        Setting("window_ms", 50.0, "live: a frame set still missing cameras this long after its first frame is "
+                "run with the views that came (the others empty)", min=0.0),
+        Setting("keep_frames", 8, "frame sets whose images are kept for the hand RoIs", min=1),
+        Setting("detect_every", 30, "run the person detector on every view every N frame sets (0: only on views "
+                "where tracking gives no body crop)", min=0),
+        Setting("body_crop_scale", 1.0, "side of a body crop / the projected skeleton's extent", min=0.01),
+        Setting("hand_refine", 1, "re-crop passes of each hand on its own keypoints", min=0),
+    )
 
     idle_wait_s = 0.002
 

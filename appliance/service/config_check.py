@@ -72,7 +72,8 @@ def check_config(cfg: dict, path: str = "config") -> None:
     known_top = TOP_LEVEL | set(LIBRARY_TABLES)
     for key in sorted(set(cfg) - known_top, key=str):
         problems.append(f"unknown top-level key {key!r}{did_you_mean(key, known_top)} "
-                        f"(known: {', '.join(sorted(known_top))})")
+                        f"(known: {', '.join(sorted(known_top))}; a new library table goes into "
+                        "appliance.service.config.LIBRARY_TABLES)")
     mode = cfg.get("mode", "live")
     if mode not in ("live", "replay"):
         problems.append(f"mode = {mode!r}: expected 'live' or 'replay'")
