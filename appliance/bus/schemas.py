@@ -49,6 +49,9 @@ Message types:
   ``joints`` (25,4) f4/f8: x y z metres + confidence in BODY25 order; a missing joint is NaN
   xyz and confidence 0}; ``assignment``? per view (rig order), per joint, an int array with the
   person id of each 2D candidate of that frame's body_detections (-1: unassigned).
+  ``epoch``? int: the tracking session the ids belong to; it stays the same when a restarted
+  association resumes its tracks and changes when the ids start again (a client then forgets
+  the old ids).
 - ``smplx`` (version 2): ``frame``, ``timestamp_ns`` (capture: the trigger time of the frame's
   detections), ``publish_ns``, ``rig``, ``backend`` ("anny" | "smplx"), ``shape_labels`` and
   ``expression_labels`` (names of the label tables, appliance.fitting.stream.LABELS),
