@@ -404,7 +404,10 @@ class TotalFitter:
         g3 = np.zeros((B, K, 3))
         # 3D body joints (Cauchy in metres)
         r = L[:, :25] - body_target
-        s2 = c.robust_m ** 2
+        # a new track starts far from its pose: plain least squares first (a robust scale of
+        # 10 x robust_m), so that large residuals pull instead of being ignored
+        scale = np.where(fresh, 10.0 * c.robust_m, c.robust_m)
+        s2 = (scale ** 2)[:, None]
         d2 = (r ** 2).sum(-1)
         E += (body_w * s2 * np.log1p(d2 / s2)).sum(1)
         wr = body_w / (1.0 + d2 / s2)
