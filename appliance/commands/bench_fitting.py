@@ -6,7 +6,9 @@ skeletons with 1 cm noise, hand keypoints and face landmarks of every view that 
 all people of a frame batched, as the fitting service runs it. The studio dataset is made
 under ``--out`` once (detections only, ~30 s). Steady state: a track's first ``shape_frames``
 frames (shape estimation) are reported apart. ``--json``: ``{"ms_per_person_frame_median",
-"ms_per_person_frame_p95", "ms_per_person_frame_mean", "first_frames_ms_mean", "person_frames",
+"ms_per_person_frame_p95", "ms_per_person_frame_mean", "cpu_ms_per_person_frame_median" (this
+process's CPU time: what the wall figures would be on an idle machine, single-threaded),
+"first_frames_ms_mean", "person_frames",
 "iterations_mean": [stage 1, stage 2], "blas_threads"}``.
 """
 
@@ -44,25 +46,29 @@ def run(args) -> int:
     fitter = TotalFitter(ds.cameras, cfg)
     fitter.shapes.warm_up()
     rng = np.random.default_rng(args.seed)
-    steady, first, iters = [], [], []
+    steady, first, iters, cpu = [], [], [], []
     seen: dict[int, int] = {}
     with single_threaded_blas():
         for t in range(ds.num_frames):
             people = observations_from_groundtruth(ds, t, rng, body_noise_m=0.01, pixel_noise_px=1.0, pose_noise_rad=0.05)
             if not people:
                 continue
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = fitter.fit(t, people)
             ms = 1000.0 * (time.perf_counter() - t0) / len(people)
+            cpu_ms = 1000.0 * (time.process_time() - c0) / len(people)
             young = any(seen.get(p.track_id, 0) < cfg.shape_frames for p in people)
             for p in people:
                 seen[p.track_id] = seen.get(p.track_id, 0) + 1
             (first if young else steady).append(ms)
+            if not young:
+                cpu.append(cpu_ms)
             iters.extend(r.energy["iterations"] for r in res)
     figures = {
         "ms_per_person_frame_median": float(np.median(steady)) if steady else None,
         "ms_per_person_frame_p95": float(np.percentile(steady, 95)) if steady else None,
         "ms_per_person_frame_mean": float(np.mean(steady)) if steady else None,
+        "cpu_ms_per_person_frame_median": float(np.median(cpu)) if cpu else None,
         "first_frames_ms_mean": float(np.mean(first)) if first else None,
         "person_frames": int(sum(seen.values())),
         "iterations_mean": np.mean(iters, axis=0).round(2).tolist() if iters else None,
