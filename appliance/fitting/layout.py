@@ -74,9 +74,11 @@ for _side, _joints in HAND_JOINTS.items():
         ANNY_JOINT_BONES[_name] = ((_bone, 1.0),)
 
 #: Equivalent SMPL-X jaw rotation of anny's jaw expressions: radians per unit weight about
-#: the head's x (opening), z (sideways) axes (rest frame). Approximate, for SMPL-X clients.
-JAW_OPEN_RAD = np.radians(20.0)
-JAW_SIDE_RAD = np.radians(8.0)
+#: the head's x (opening), z (sideways) axes (rest frame), as the simulator's ground truth
+#: measures them on anny's default face (appliance.sim.face_motion.jaw_rotvec: ~28 degrees
+#: per unit jawOpen, ~3.4 degrees per unit jawLeft). Approximate, for SMPL-X clients.
+JAW_OPEN_RAD = np.radians(28.0)
+JAW_SIDE_RAD = np.radians(3.4)
 
 
 @dataclass(frozen=True)
