@@ -13,8 +13,12 @@ weighted mean of
 - hierarchy term: ``1 - (depth / max depth)^4`` of the limb in the kinematic tree.
 
 Maximal bundles are enumerated per pair and track (Bron-Kerbosch with pivoting on
-bitsets), sorted, and taken best first. A bundle joins the person that already owns its
-nodes (merging persons when its nodes belong to two compatible persons); conflicting
+multi-word bitsets), sorted, and taken best first. In crowds the enumeration stays bounded:
+the untracked enumeration leaves out the limb candidates a track claims (temporal weight >=
+``track_claim`` on both joints), and one that finds more than ``max_bundles`` bundles is
+replaced by a greedy cover (see :func:`enumerate_cliques`). A bundle joins the person that already owns its
+nodes (merging persons when its nodes belong to two compatible persons; a missing parsing
+edge between them counts against the supporting edges, it does not veto); conflicting
 views are split off and re-proposed as smaller bundles, in the spirit of Zhang et al.
 (CVPR 2020). Persons ``0 .. T-1`` are the tracks of the previous frame, in order.
 
