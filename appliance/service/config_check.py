@@ -54,8 +54,12 @@ def _resolve(spec: str):
     return obj
 
 
-def check_config(cfg: dict, path: str = "config") -> None:
-    """Raise one ConfigError (naming ``path``) listing every problem of ``cfg``."""
+def check_config(cfg: dict, path: str = "config", services_too: bool = True) -> None:
+    """Raise one ConfigError (naming ``path``) listing every problem of ``cfg``.
+
+    ``services_too = False``: only the quick part (top level, ``[bus]``, ``[supervisor]``,
+    library tables, service modules that exist, references between services), without
+    importing the service modules to check their own settings (:func:`check_services`)."""
     from appliance.bus.session import BusSettings
 
     problems: list[str] = []
@@ -86,7 +90,10 @@ def check_config(cfg: dict, path: str = "config") -> None:
         problems.append("[services] must be a table of service tables")
         services = {}
     for name, table in services.items():
-        attempt(_check_service, cfg, name, table)
+        attempt(_check_service_table, cfg, name, table)
+    if services_too:
+        for name, table in services.items():
+            attempt(_check_service, cfg, name, table)
     src = (cfg.get("bus") or {}).get("calibration_from") if isinstance(cfg.get("bus"), dict) else None
     if src and src not in services:
         problems.append(f"[bus] calibration_from = {src!r}: no such service{did_you_mean(src, services)}")
@@ -97,7 +104,20 @@ def check_config(cfg: dict, path: str = "config") -> None:
         raise ConfigError(f"{path}: {len(problems)} problem(s):\n  " + "\n  ".join(problems))
 
 
-def _check_service(cfg: dict, name: str, table) -> None:
+def check_services(cfg: dict, path: str = "config") -> None:
+    """The slow part of :func:`check_config`: every service table against its class's declared
+    settings (imports each service module). ConfigError listing every problem."""
+    problems = []
+    for name, table in cfg.get("services", {}).items():
+        try:
+            _check_service(cfg, name, table)
+        except ApplianceError as exc:
+            problems.append(str(exc))
+    if problems:
+        raise ConfigError(f"{path}: {len(problems)} problem(s):\n  " + "\n  ".join(problems))
+
+
+def _check_service_table(cfg: dict, name: str, table) -> str:
     from appliance.bus.keys import check_name
 
     where = f"services.{name}"
@@ -108,6 +128,12 @@ def _check_service(cfg: dict, name: str, table) -> None:
     if not isinstance(module, str) or not (SERVICES_DIR / f"{module}.py").exists():
         raise ConfigError(f"[{where}] module {module!r}: no services/{module}.py"
                           f"{did_you_mean(module, service_modules())}")
+    return module
+
+
+def _check_service(cfg: dict, name: str, table) -> None:
+    where = f"services.{name}"
+    module = _check_service_table(cfg, name, table)
     cls = service_class(module)
     own = cls.declared_settings()
     checked = check_table(table, own, where, allow_unknown=cls.SETTINGS is None and not _declares_any(cls))

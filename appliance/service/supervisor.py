@@ -134,7 +134,10 @@ class Supervisor:
         self.config_path = str(config_path)
         self.replay = replay
         self.python = python
-        check_config(config, str(config_path))
+        try:
+            check_config(config, str(config_path), services_too=False)  # the rest before any process starts
+        except ConfigError:
+            check_config(config, str(config_path))  # something is wrong: report every problem at once
         sup = check_table(config.get("supervisor", {}), SUPERVISOR_SETTINGS, "supervisor")
         self.settings = sup
         self.bus = BusSettings.from_dict(config.get("bus"))
@@ -402,6 +405,13 @@ class Supervisor:
             print(self.status_line(), file=sys.stderr, flush=True)
 
     # -- start-up ---------------------------------------------------------------------------
+    def check_services(self) -> None:
+        """Each service table against its class's declared settings (imports the service
+        modules, so it runs after the quick checks and the endpoint check)."""
+        from appliance.service.config_check import check_services
+
+        check_services(self.config, self.config_path)
+
     def _check_endpoint(self) -> None:
         """One appliance per endpoint: refuse (BusError) when something already listens on
         the endpoint we are to start a router on, unless ``join`` (then start no router)."""
@@ -457,7 +467,8 @@ class Supervisor:
             signal.signal(s, on_signal)
         code = 0
         try:
-            self._check_endpoint()
+            self._check_endpoint()   # quick: a second appliance is refused at once
+            self.check_services()
             routers = [m for m in self.services if m.module == "router"]
             for m in routers:
                 self._spawn(m)
@@ -503,6 +514,7 @@ class Supervisor:
         sinks = [m for m in self.services if m.sink]
         if not sinks:
             raise ConfigError(f"{self.config_path}: replay needs at least one service with sink = true")
+        self.check_services()
         try:
             self.start_all()
         except BaseException:
