@@ -58,8 +58,8 @@ def check_config(cfg: dict, path: str = "config", services_too: bool = True) -> 
     """Raise one ConfigError (naming ``path``) listing every problem of ``cfg``.
 
     ``services_too = False``: only the quick part (top level, ``[bus]``, ``[supervisor]``,
-    library tables, service modules that exist, references between services), without
-    importing the service modules to check their own settings (:func:`check_services`)."""
+    service modules that exist), without importing the service modules and library
+    packages to check the services' own settings and the library tables (:func:`check_services`)."""
     from appliance.bus.session import BusSettings
 
     problems: list[str] = []
@@ -97,9 +97,10 @@ def check_config(cfg: dict, path: str = "config", services_too: bool = True) -> 
     src = (cfg.get("bus") or {}).get("calibration_from") if isinstance(cfg.get("bus"), dict) else None
     if src and src not in services:
         problems.append(f"[bus] calibration_from = {src!r}: no such service{did_you_mean(src, services)}")
-    for name, spec in LIBRARY_TABLES.items():
-        if name in cfg:
-            attempt(lambda: _resolve(spec)(cfg[name]))
+    if services_too:
+        for name, spec in LIBRARY_TABLES.items():
+            if name in cfg:
+                attempt(lambda: _resolve(spec)(cfg[name]))
     if problems:
         raise ConfigError(f"{path}: {len(problems)} problem(s):\n  " + "\n  ".join(problems))
 
@@ -113,6 +114,12 @@ def check_services(cfg: dict, path: str = "config") -> None:
             _check_service(cfg, name, table)
         except ApplianceError as exc:
             problems.append(str(exc))
+    for name, spec in LIBRARY_TABLES.items():
+        if name in cfg:
+            try:
+                _resolve(spec)(cfg[name])
+            except ApplianceError as exc:
+                problems.append(str(exc))
     if problems:
         raise ConfigError(f"{path}: {len(problems)} problem(s):\n  " + "\n  ".join(problems))
 
