@@ -234,8 +234,10 @@ class SimDetector(Service):
             self.pub_calib.put(dict(calibration_body(self.data.cameras), source=self.section))
         if self.mode == "live":
             self._emit(self.sync.poll(now))
-        if (not self._body_eos_sent and self.grabbers and set(self.grabbers) <= self._ended
-                and all(self._handled_by_key.get(k, 0) >= n for k, n in self._announced.items())):
+        # on_end_of_stream comes once a grabber's announced frames were handled, or after the
+        # grace period when some never came: then the sets still open can never complete
+        if not self._body_eos_sent and self.grabbers and set(self.grabbers) <= self._ended:
+            self._emit(self.sync.flush())
             self._body_eos_sent = True
             for pub, n in ((self.pub_body, self.n_body), (self.pub_face, self.n_face)):
                 self.pub_eos.put({"source": self.section, "stream": pub.key, "frames": n})
