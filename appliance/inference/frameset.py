@@ -14,9 +14,10 @@
    previous landmarks of that person in that view), one ``face_landmark`` batch.
 3. ``hand_keypoints`` / ``hand_regression`` / ``hand_box``: for the skeleton hand RoIs of a
    frame (:meth:`hands`), a crop per hand found in the RoI (the wrists of this frame's body
-   landmarks inside the RoI; or the previous keypoints of that (person, side) in that view),
-   one ``hand_landmark_full`` batch, a second batch re-cropped on the first keypoints for
-   hands without a tracking crop (:mod:`appliance.inference.hands`).
+   landmarks inside the RoI, else the RoI square), one ``hand_landmark_full`` batch, then
+   ``hand_refine`` batches re-cropped on the previous pass's keypoints
+   (:mod:`appliance.inference.hands`). Crops from the previous frame's hands were tried and
+   scored worse on the studio (they lag the motion).
 
 Pixels are OpenCV pixels of each full camera image; 3D inputs are world metres.
 """
@@ -53,12 +54,11 @@ class InferenceSettings:
     min_joint_score: float = 0.05
     hand_pose_scale: float = 4.0
     hand_pose_shift: float = 1.0
-    hand_track_scale: float = 1.4
+    hand_crop_scale: float = 1.4
     hand_refine: int = 1
     face_pose_scale: float = 1.6
     face_track_scale: float = 1.5
     face_track: bool = False
-    track: bool = False
     max_batch: int = 32
     body_kind: str = "blazepose"
     user_models: dict = field(default_factory=dict)
@@ -104,7 +104,6 @@ class FrameSetInference:
         self.ranges = rng
         self._skeletons: tuple[np.ndarray, np.ndarray] | None = None   # (P, 25, 3) world m, ids
         self._frame_sets = 0
-        self._prev_hands: dict[tuple[int, int, int], np.ndarray] = {}   # (view, person, side) -> (21, 3)
         self._prev_faces: dict[tuple[int, int], np.ndarray] = {}        # (view, person) -> (68, 3)
         self._last_body: list[ViewBody] = []
         if self.s.body_kind == "openpose":
@@ -228,64 +227,59 @@ class FrameSetInference:
         model = self.models["hand_keypoints"]
         batch = RoleBatch(model, lambda o, c, m: H.decode_hands(o, c), self.ranges["hand_keypoints"],
                           self.s.max_batch)
-        slots = []          # (view, roi index, tracked?)
+        # one crop per hand: a wrist inside two RoIs (the person's two RoIs overlap when the hands
+        # are close, or another person's RoI) is run once and answers both
+        index: dict[tuple, int] = {}
+        crops: list[tuple[int, Crop]] = []
+        slots = []          # (view, roi index, crop index)
+
+        def crop_of(key, v, make) -> int:
+            if key not in index:
+                index[key] = len(crops)
+                crops.append((v, make()))
+            return index[key]
+
         for v, rois in enumerate(rois_per_view):
             lms = bodies[v].landmarks if v < len(bodies) else []
             for ri, roi in enumerate(rois):
-                prev = self._prev_hands.get((v, roi.person, roi.side)) if self.s.track else None
-                if prev is not None and roi.fraction_inside(_kp_box(prev)) > 0.5:
-                    batch.submit(images[v], H.crop_from_keypoints(prev, self.s.hand_track_scale), None)
-                    slots.append((v, ri, True))
-                    continue
                 found = False
-                for lm in lms:
+                for li, lm in enumerate(lms):
                     if lm.flag < self.s.min_pose_flag:
                         continue
                     for side in (0, 1):
                         w, pk, ix = (lm.points[i] for i in H.POSE_HAND_POINTS[side])
                         if np.all(np.abs(w - roi.center) <= roi.radius):
-                            batch.submit(images[v], H.crop_from_pose(w, pk, ix, self.s.hand_pose_scale,
-                                                                     self.s.hand_pose_shift), None)
-                            slots.append((v, ri, False))
+                            slots.append((v, ri, crop_of((v, li, side), v, lambda w=w, pk=pk, ix=ix: H.crop_from_pose(
+                                w, pk, ix, self.s.hand_pose_scale, self.s.hand_pose_shift))))
                             found = True
                 if not found:
-                    batch.submit(images[v], Crop(np.asarray(roi.center, float), 2.0 * roi.radius), None)
-                    slots.append((v, ri, False))
+                    slots.append((v, ri, crop_of((v, "roi", ri), v, lambda roi=roi: Crop(
+                        np.asarray(roi.center, float), 2.0 * roi.radius))))
+        for v, c in crops:
+            batch.submit(images[v], c)
         results = batch.run()
         # refinement passes: re-crop every hand on its own keypoints of this frame (a crop
         # from the previous frame lags the motion; one from the body points is loose)
         for _ in range(int(self.s.hand_refine)):
-            for k, (v, _, _) in enumerate(slots):
-                batch.submit(images[v], H.crop_from_keypoints(results[k].crop_points, self.s.hand_track_scale), None)
+            for (v, _), r in zip(crops, results):
+                batch.submit(images[v], H.crop_from_keypoints(r.crop_points, self.s.hand_crop_scale))
             results = batch.run()
         out = [[(roi, []) for roi in rois] for rois in rois_per_view]
-        for (v, ri, _), r in zip(slots, results):
-            out[v][ri][1].append(r)
-        self._prev_hands = {}
+        for v, ri, q in slots:
+            out[v][ri][1].append(results[q])
         for v, rois in enumerate(rois_per_view):
             for ri, roi in enumerate(rois):
-                hs = out[v][ri][1]
                 # drop duplicates (two crops on the same hand) and keep the best first
-                hs.sort(key=lambda r: -r.score)
                 kept = []
-                for r in hs:
+                for r in sorted(out[v][ri][1], key=lambda r: -r.score):
                     if all(_iou(r.box, q.box) < 0.5 for q in kept):
                         kept.append(r)
                 out[v][ri] = (roi, kept)
-                near = [r for r in kept if r.score > 0.5]
-                if near:
-                    best = min(near, key=lambda r: np.linalg.norm(r.keypoints[0, :2] - roi.center))
-                    self._prev_hands[(v, roi.person, roi.side)] = best.keypoints
         return out
 
     def timings(self) -> dict[str, dict[str, float]]:
         """{role: {batch size: median ms}} of the runs so far."""
         return {role: m.times.summary() for role, m in self.models.items()}
-
-
-def _kp_box(kp: np.ndarray) -> np.ndarray:
-    xy = np.asarray(kp, float)[:, :2]
-    return np.concatenate([xy.min(axis=0), xy.max(axis=0)])
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -146,9 +146,9 @@ def crop_from_pose(wrist: np.ndarray, pinky: np.ndarray, index: np.ndarray, scal
     return Crop(center=np.asarray(wrist, float) + shift * d, size=scale * span, angle=angle_up(d))
 
 
-def crop_from_keypoints(kp: np.ndarray, scale: float = 2.0, shift_y: float = -0.1) -> Crop:
-    """MediaPipe's tracking crop from 21 hand keypoints (px): rotated so the wrist -> middle
-    MCP points up, the rotated box of the keypoints, shifted ``shift_y`` of its height
+def crop_from_keypoints(kp: np.ndarray, scale: float = 1.4, shift_y: float = -0.1) -> Crop:
+    """Re-crop from 21 hand keypoints (px), as MediaPipe tracks a hand: rotated so the wrist ->
+    middle MCP points up, the rotated box of the keypoints, shifted ``shift_y`` of its height
     towards the fingers, side ``scale`` x its longer side."""
     kp = np.asarray(kp, float)[:, :2]
     d = kp[9] - kp[0]
