@@ -40,6 +40,8 @@ def register(sub, groups) -> None:
     p.add_argument("--warmup", type=float, default=15.0, help="seconds before measuring (default 15)")
     p.add_argument("--data", default=None, help="studio dataset (default: generated, 60 frames)")
     p.add_argument("--config", default=None, help="base config (default configs/studio.toml or studio_onnx.toml)")
+    p.add_argument("--stream", choices=("auto", "smplx", "hand_associations", "skeletons"), default="auto",
+                   help="the stream timed (auto: smplx when the config fits, else hand_associations)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -51,7 +53,7 @@ def _free_port() -> int:
 
 
 def bench_config(base: dict, data: str, cameras: list[str], port: int, detector: str) -> dict:
-    """The live studio config on ``data`` with one sim grabber per camera, no recorder or rerun logger."""
+    """The live studio config on ``data`` with one sim grabber per camera, no recorders or rerun logger."""
     import copy
 
     cfg = copy.deepcopy(base)
@@ -60,7 +62,7 @@ def bench_config(base: dict, data: str, cameras: list[str], port: int, detector:
     cfg.setdefault("supervisor", {})["status"] = False
     services = cfg["services"]
     template = next(s for s in services.values() if s.get("module") == "sim_grabber")
-    for name in [n for n, s in services.items() if s.get("module", n) in ("sim_grabber", "recorder", "rerun_logger")]:
+    for name in [n for n, s in services.items() if s.get("module", n) in ("sim_grabber", "recorder", "stream_recorder", "rerun_logger")]:
         del services[name]
     grabbers = []
     for cam in cameras:
@@ -73,8 +75,6 @@ def bench_config(base: dict, data: str, cameras: list[str], port: int, detector:
             s.update(dataset=data, grabbers=grabbers)
         elif mod == "inference":
             s.update(calibration=str(Path(data) / "calibration.json"), grabbers=grabbers)
-        elif mod == "fitting":
-            s.setdefault("dataset", data)
     return cfg
 
 
@@ -113,7 +113,7 @@ def run(args) -> int:
     port = _free_port()
     cfg = bench_config(base, data, cams, port, args.detector)
     fitting = any(s.get("module", n) == "fitting" for n, s in cfg["services"].items())
-    stream = "smplx" if fitting else "hand_associations"
+    stream = args.stream if args.stream != "auto" else ("smplx" if fitting else "hand_associations")
     cfg_path = Path(tmp.name) / "bench.json"
     cfg_path.write_text(json.dumps(cfg))
     lat, frames, pids = [], [], {}
@@ -142,11 +142,21 @@ def run(args) -> int:
     proc = subprocess.Popen([sys.executable, "-m", "appliance.cli", "up", "--config", str(cfg_path)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     bus = BusSettings.from_dict(cfg["bus"])
-    key = keys.smplx(bus.rig) if fitting else keys.hand_associations(bus.rig)
+    key = {"smplx": keys.smplx, "hand_associations": keys.hand_associations, "skeletons": keys.skeletons}[stream](bus.rig)
     cpu0, cpu1 = {}, {}
     try:
-        time.sleep(2.0)
-        with open_session(bus, connect_timeout_s=30.0) as z:
+        z = None
+        deadline = time.monotonic() + 180.0
+        while z is None:                     # the router comes up with the others (slow on a loaded machine)
+            time.sleep(2.0)
+            if proc.poll() is not None:
+                raise ApplianceError(f"the pipeline did not start: {proc.stderr.read()[-2000:]}")
+            try:
+                z = open_session(bus, connect_timeout_s=10.0)
+            except ApplianceError:
+                if time.monotonic() > deadline:
+                    raise
+        with z:
             z.declare_subscriber(key, on_last)
             z.declare_subscriber(keys.heartbeats(bus.rig), on_heartbeat)
             t_measure[0] = time.monotonic() + args.warmup
@@ -163,7 +173,9 @@ def run(args) -> int:
         try:
             os.killpg(proc.pid, signal.SIGINT)
             proc.wait(timeout=30)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
+        except ProcessLookupError:
+            pass
+        except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
         tmp.cleanup()
     span = t_measure[1] - t0
