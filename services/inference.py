@@ -181,6 +181,10 @@ class InferenceService(Service):
             self._pending.pop(old)
             self._first_seen.pop(old, None)
         self._done_seq = seq
+        if self.publish_calibration and not self.n_body:
+            # again right before the first detections: services that subscribed after start-up
+            # (and, in replay mode, do not query) get the rig before they get detections
+            self.pub_calib.put(calibration_body(self.cameras))
         t_trigger = min(t for _, t in entry.values())
         blank = None
         images = []
