@@ -9,8 +9,8 @@ which the machine's other load inflates less), bundles proposed per frame, PCP (
 people), and MPJPE, false person-frames and identity switches
 (:mod:`appliance.evaluation.tracking_metrics`).
 
-The default sweep is short (6 and 12 people, 8 cameras, 40 frames: about a minute); the
-README's cost curve is ``--people 2,6,8,10,12,14,16 --cameras 4,8,12 --frames 100``.
+The default sweep is short (6 and 12 people, 8 cameras, 40 frames: 1-2 minutes, mostly the
+simulation); the README's cost curve is ``--people 2,6,8,10,12,14,16 --cameras 4,8,12 --frames 100``.
 Timing starts after ``--warmup`` frames of each run (those are associated and scored too).
 """
 
