@@ -296,6 +296,27 @@ class Kinematics:
         posed = posed or self.forward(shapes, x)
         return self._landmark_sums(self._contributions(shapes, posed, x))
 
+    def _pair_jacobians(self, posed: Posed, S: np.ndarray, pl: np.ndarray, pf: np.ndarray) -> np.ndarray:
+        """(B, q, 3 param components, 3 rows): d landmark pl / d the rotation parameters of
+        driven bone pf, from the subtree sums S (B, q, 3) (see the module docstring)."""
+        d = self.drive
+        B, F = S.shape[0], len(d.bones)
+        # V_lf = sum over the subtree of f of C_lk - c_f * (subtree weight)
+        V = S - self.blend_sub[pl, pf][None, :, None] * posed.heads[:, d.bones[pf]]
+        # world -> parameter: M_f = Q_p J_l(s theta) s
+        par = self.parents[d.bones]
+        Q = np.empty((B, F, 3, 3))
+        root = par < 0
+        Q[:, root] = self.U[0].T
+        nr = ~root
+        Q[:, nr] = posed.rot[:, par[nr]] @ self.U[par[nr]][None].swapaxes(-1, -2)
+        M = (Q @ left_jacobian(posed.drive_rotvec)) * d.share[None, :, None, None]  # (B, F, 3, 3)
+        Mp = M[:, pf]
+        # -[V]_x M, row by row
+        v0, v1, v2 = (V[..., i, None] for i in range(3))
+        M0, M1, M2 = Mp[:, :, 0], Mp[:, :, 1], Mp[:, :, 2]
+        return np.stack([v2 * M1 - v1 * M2, v0 * M2 - v2 * M0, v1 * M0 - v0 * M1], -1)
+
     def points_and_jacobian(self, shapes: ShapeBatch, x: np.ndarray, active: np.ndarray | None = None
                             ) -> tuple[np.ndarray, np.ndarray]:
         """Landmarks (B, K, 3) and their Jacobian (B, K, 3, N) w.r.t. the parameters.
@@ -309,7 +330,6 @@ class Kinematics:
         K = self.num_landmarks
         J = self.num_bones
         d = self.drive
-        F = len(d.bones)
         pl, pf, pc = self._pairs
         n = C.shape[1]
         flat = np.ascontiguousarray(np.swapaxes(C, 0, 1).reshape(n, B * 3))
@@ -317,21 +337,7 @@ class Kinematics:
         if active is not None:
             keep = active[pl]
             pl, pf, pc, S = pl[keep], pf[keep], pc[keep], S[:, keep]
-        # V_lf = sum over the subtree of f of C_lk - c_f * (subtree weight)
-        V = S - self.blend_sub[pl, pf][None, :, None] * posed.heads[:, d.bones[pf]]  # (B, q, 3)
-        # world -> parameter: M_f = Q_p J_l(s theta) s
-        par = self.parents[d.bones]
-        Q = np.empty((B, F, 3, 3))
-        root = par < 0
-        Q[:, root] = self.U[0].T
-        nr = ~root
-        Q[:, nr] = posed.rot[:, par[nr]] @ self.U[par[nr]][None].swapaxes(-1, -2)
-        M = (Q @ left_jacobian(posed.drive_rotvec)) * d.share[None, :, None, None]  # (B, F, 3, 3)
-        Mp = M[:, pf]  # (B, q, 3, 3)
-        # d L / d theta per pair: -[V]_x M, row by row
-        v0, v1, v2 = (V[..., i, None] for i in range(3))
-        M0, M1, M2 = Mp[:, :, 0], Mp[:, :, 1], Mp[:, :, 2]
-        Jp = np.stack([v2 * M1 - v1 * M2, v0 * M2 - v2 * M0, v1 * M0 - v0 * M1], -1)  # (B, q, comp, row)
+        Jp = self._pair_jacobians(posed, S, pl, pf)  # (B, q, comp, row)
         Jac = np.zeros((B, K, self.layout.size, 3))
         first = ~pc
         li = np.repeat(pl[first], 3)
@@ -401,26 +407,12 @@ def block_jacobians(kin: Kinematics, shapes: ShapeBatch, x: np.ndarray, blocks: 
     C = kin._contributions(shapes, posed, x)
     L = kin._landmark_sums(C)
     B = x.shape[0]
-    d = kin.drive
-    F = len(d.bones)
     pl, pf, _ = kin._pairs
     need = np.unique(np.concatenate([b.pairs for b in blocks])) if blocks else np.zeros(0, np.int64)
     n = C.shape[1]
     flat = np.ascontiguousarray(np.swapaxes(C, 0, 1).reshape(n, B * 3))
     S = np.swapaxes((kin._sum_sub[need] @ flat).reshape(-1, B, 3), 0, 1)  # (B, q, 3)
-    pln, pfn = pl[need], pf[need]
-    V = S - kin.blend_sub[pln, pfn][None, :, None] * posed.heads[:, d.bones[pfn]]
-    par = kin.parents[d.bones]
-    Q = np.empty((B, F, 3, 3))
-    root = par < 0
-    Q[:, root] = kin.U[0].T
-    nr = ~root
-    Q[:, nr] = posed.rot[:, par[nr]] @ kin.U[par[nr]][None].swapaxes(-1, -2)
-    M = (Q @ left_jacobian(posed.drive_rotvec)) * d.share[None, :, None, None]
-    Mp = M[:, pfn]
-    v0, v1, v2 = (V[..., i, None] for i in range(3))
-    M0, M1, M2 = Mp[:, :, 0], Mp[:, :, 1], Mp[:, :, 2]
-    Jp = np.stack([v2 * M1 - v1 * M2, v0 * M2 - v2 * M0, v1 * M0 - v0 * M1], -1)  # (B, q, comp, row)
+    Jp = kin._pair_jacobians(posed, S, pl[need], pf[need])  # (B, q, comp, row)
     where = np.full(len(pl), -1, dtype=np.int64)
     where[need] = np.arange(len(need))
     J_all = kin.num_bones
