@@ -1,0 +1,1 @@
+"""Client side of the appliance: subscribe to a studio, pose people, drive avatars, export."""

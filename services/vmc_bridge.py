@@ -1,0 +1,99 @@
+"""VMC bridge: drives one avatar from the ``smplx`` stream over the VMC protocol (OSC over UDP).
+
+Follows one person (a track id, or the one closest to ``centre``, switching to the closest
+remaining person when they leave) and sends each fitted frame as one OSC bundle to a VMC
+receiver (VSeeFace, Warudo, EVMC4U, VMC4B): ``/VMC/Ext/OK``, ``/VMC/Ext/T``,
+``/VMC/Ext/Root/Pos``, ``/VMC/Ext/Bone/Pos`` per Unity HumanBodyBones bone (fingers
+included), ``/VMC/Ext/Blend/Val`` per ARKit expression weight and ``/VMC/Ext/Blend/Apply``
+(conversion and packets: appliance.client.vmc). Frames without the followed person send
+``/VMC/Ext/OK 0`` and the time only.
+
+Inputs:
+    mocap/<rig>/smplx                 smplx (the fitting service)
+    mocap/<rig>/control/eos           with eos_from = [...]: exit 0 once those ended
+Outputs: UDP packets to host:port (and the heartbeat).
+Settings ([services.vmc_bridge]):
+    host = "127.0.0.1"             the VMC receiver's address (loopback unless allow_non_loopback)
+    port = 39539                   the VMC receiver's UDP port (VMC's default 39539) [1..65535]
+    track_id = -1                  follow this track id; -1: the person closest to centre
+    centre = [0.0, 0.0]            x, y (metres, world floor plane) for track_id = -1
+    capitalize_blendshapes = false send EyeBlinkLeft instead of ARKit's eyeBlinkLeft
+    allow_non_loopback = false     allow a receiver on another host (sends over the network)
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from appliance.bus import keys
+from appliance.errors import ConfigError
+from appliance.service.base import Service, main
+from appliance.service.config import Setting
+
+
+class VmcBridge(Service):
+    """The ``smplx`` stream -> VMC packets for one person."""
+
+    SETTINGS = (
+        Setting("host", "127.0.0.1", "the VMC receiver's address (loopback unless allow_non_loopback)"),
+        Setting("port", 39539, "the VMC receiver's UDP port (VMC's default 39539)", min=1, max=65535),
+        Setting("track_id", -1, "follow this track id; -1: the person closest to centre"),
+        Setting("centre", [0.0, 0.0], "x, y (metres, world floor plane) for track_id = -1", items=float),
+        Setting("capitalize_blendshapes", False, "send EyeBlinkLeft instead of ARKit's eyeBlinkLeft"),
+        Setting("allow_non_loopback", False, "allow a receiver on another host (sends over the network)"),
+    )
+
+    def configure(self, s):
+        from appliance.client.vmc import PersonSelector, VmcSender
+
+        centre = list(s.get("centre"))
+        if len(centre) != 2:
+            raise ConfigError(f"[services.{self.section}] centre = {centre}: expected [x, y] metres")
+        try:
+            self.sender = VmcSender(s.get("host"), s.get("port"), s.get("allow_non_loopback"))
+        except ValueError as exc:
+            raise ConfigError(f"[services.{self.section}] host: {exc}") from None
+        self.selector = PersonSelector(s.get("track_id"), centre)
+        self.capitalize = s.get("capitalize_blendshapes")
+        self.converter = None
+        self.frames_sent = 0
+        self.bridge_ms = 0.0
+
+    def setup(self):
+        from appliance.client.vmc import PersonToVmc
+        from appliance.fitting.posing import Poser
+
+        self.converter = PersonToVmc(Poser())
+        self.subscribe(keys.smplx(self.rig), "smplx", self._on_smplx)
+
+    def _on_smplx(self, body: dict, key: str) -> None:
+        from appliance.client.vmc import blend_names
+        from appliance.fitting.stream import LABELS
+
+        t0 = time.perf_counter()
+        person = self.selector.pick(body["people"])
+        pose, blend = None, []
+        if person is not None:
+            if body["backend"] != self.converter.poser.model.name:
+                raise ConfigError(f"{key}: backend {body['backend']!r}, this bridge poses "
+                                  f"{self.converter.poser.model.name!r}")
+            pose = self.converter.pose(person)
+            labels = LABELS.get(body["expression_labels"], ())
+            values = np.asarray(person["expression"], np.float64).tolist()
+            blend = list(zip(blend_names(labels, self.capitalize), values))
+        self.sender.send(pose, blend, body["timestamp_ns"] * 1e-9)
+        self.frames_sent += 1
+        self.msgs_out += 1
+        self.bridge_ms += (time.perf_counter() - t0) * 1000.0
+
+    def teardown(self):
+        if self.frames_sent:
+            self.log.info("%d VMC frames sent, %.2f ms per frame, %d person switches", self.frames_sent,
+                          self.bridge_ms / self.frames_sent, self.selector.switched)
+
+
+if __name__ == "__main__":
+    sys.exit(main(VmcBridge))
