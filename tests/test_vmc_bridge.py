@@ -172,3 +172,12 @@ def test_bridge_service_drives_the_closest_person_and_switches(tmp_path, poser):
         err[JAW] = 0.0
         assert err.max() < 0.01
     assert frames[2]["ok"] == 0 and not frames[2]["bones"]
+
+
+def test_bench_vmc_prints_one_json_object(capsys):
+    from appliance.cli import main
+
+    assert main(["bench", "vmc", "--frames", "20", "--people", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["frames"] == 20 and 0 < out["cpu_ms_per_frame_median"] <= out["ms_per_frame_p95"] * 10
+    assert out["bundle_bytes"] > 55 * 40  # 55 bones of 7 floats each at least
