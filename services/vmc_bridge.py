@@ -13,12 +13,12 @@ Inputs:
     mocap/<rig>/control/eos           with eos_from = [...]: exit 0 once those ended
 Outputs: UDP packets to host:port (and the heartbeat).
 Settings ([services.vmc_bridge]):
-    host = "127.0.0.1"             the VMC receiver's address (loopback unless allow_non_loopback)
-    port = 39539                   the VMC receiver's UDP port (VMC's default 39539) [1..65535]
-    track_id = -1                  follow this track id; -1: the person closest to centre
-    centre = [0.0, 0.0]            x, y (metres, world floor plane) for track_id = -1
-    capitalize_blendshapes = false send EyeBlinkLeft instead of ARKit's eyeBlinkLeft
-    allow_non_loopback = false     allow a receiver on another host (sends over the network)
+    host = "127.0.0.1"              the VMC receiver's address (loopback unless allow_non_loopback)
+    port = 39539                    the VMC receiver's UDP port (VMC's default 39539) [1..65535]
+    track_id = -1                   follow this track id; -1: the person closest to centre
+    centre = [0.0, 0.0]             x, y (metres, world floor plane) for track_id = -1
+    capitalize_blendshapes = false  send EyeBlinkLeft instead of ARKit's eyeBlinkLeft
+    allow_non_loopback = false      allow a receiver on another host (sends over the network)
 """
 
 from __future__ import annotations
