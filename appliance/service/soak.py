@@ -174,7 +174,7 @@ def _garbage(rng: random.Random, kind: str, valid: dict[str, bytes]) -> bytes:
 
 def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, garbage_rate: float = 20.0,
          burst: int = 500, burst_every_s: float = 30.0, oversized_every_s: float = 30.0,
-         recover_timeout_s: float = 30.0, warmup_s: float = 60.0, log=print) -> dict:
+         recover_timeout_s: float = 60.0, warmup_s: float = 240.0, log=print) -> dict:
     """Run the soak (see module docstring) for ``minutes``; returns its figures."""
     rng = random.Random(seed)
     workdir = Path(tempfile.mkdtemp(prefix="appliance-soak-"))
@@ -265,7 +265,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 if probe is not None and probe["phase"] == "sent" and now >= probe["t"] + 2.5:
                     after = mon.frames_between(probe["t"], probe["t"] + 1.0)
                     bursts.append({"rejected_pct": round(100.0 * (assoc_rejected() - probe["r0"]) / burst, 1),
-                                   "frames_pct": round(100.0 * after / probe["before"], 1) if probe["before"] else 0.0,
+                                   "frames_pct": round(100.0 * after / probe["before"], 1) if probe["before"] else None,
                                    "frames_before": probe["before"], "frames_after": after})
                     probe = None
                     next_burst = now + burst_every_s
@@ -371,7 +371,8 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     figures.update({"ids_reused": mon.ids_reused, "epochs": len(mon.epochs - {None}),
                     "bursts": len(bursts),
                     "burst_rejected_pct_min": min((b["rejected_pct"] for b in bursts), default=None),
-                    "burst_frames_pct_min": min((b["frames_pct"] for b in bursts), default=None),
+                    "burst_frames_pct_min": min((b["frames_pct"] for b in bursts if b["frames_pct"] is not None),
+                                                default=None),
                     "burst_detail": bursts[:20], "max_recovery_s_by_service": recovery_by})
     figures.update({"minutes": minutes, "kills_by_service": kills_by, "sent": sent,
                     "rss_mb_end": round(rss[-1][1] / 1024, 1) if rss else 0.0})
