@@ -140,3 +140,61 @@ def test_calibrate_command_on_the_charuco_scene(tmp_path, last_json):
     assert compare_rigs(got, true)["center_error_mm_max"] < 30
     assert main(["calibrate", "--camera", f"0={data / 'images' / '0'}", "--out", str(out)]) == 2  # one camera
     assert main(["calibrate", "--camera", "0=/nonexistent", "--camera", "1=/nonexistent2", "--out", str(out)]) == 2
+
+
+def test_guided_capture_coverage_and_floor_frame():
+    from appliance.calibration.guided import GuidedCapture
+
+    rig = make_rig(num_cameras=3, width=640, height=640, seed=5)
+    clock = iter(np.arange(0, 100, 0.5))
+    g = GuidedCapture(BOARD, rig.names, min_views=5, min_cover=0.05, clock=lambda: next(clock))
+    assert not g.ready() and g.floor_frame is None
+    images: dict = {}
+    for f, v, img in render_sequence(rig, BOARD, CharucoSceneConfig(frames=30, seed=5)):
+        images[rig[v].name] = img
+        if len(images) == 3:
+            g.add(100 + f, images)
+            images = {}
+    assert g.floor_frame == 100  # the floor board: seen by every camera in the first seconds
+    assert g.ready() and all(len(g.detections[c]) >= 5 for c in rig.names)
+    lines = g.coverage_lines()
+    assert len(lines) == 9 and lines[0].startswith("0:") and any(ch in "".join(lines) for ch in ".o#")
+
+
+def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
+    import threading
+    import time
+
+    from appliance.bus import keys
+    from appliance.bus.codec import encode
+    from appliance.bus.session import BusSettings, free_local_port
+    from appliance.cli import main
+    from appliance.service.testing import BusProbe
+
+    rig = make_rig(num_cameras=4, width=640, height=640, seed=5)
+    sets: list[dict] = [{} for _ in range(70)]
+    for f, v, img in render_sequence(rig, BOARD, CharucoSceneConfig(frames=70, seed=5)):
+        sets[f][rig[v].name] = img
+    settings = BusSettings(rig="cal", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    out = tmp_path / "live.json"
+    codes = []
+    with BusProbe(settings) as probe:
+        t = threading.Thread(target=lambda: codes.append(main([
+            "calibrate", "--live", "--cameras", "0,1,2,3", "--endpoint", settings.endpoint, "--rig", "cal",
+            "--seconds", "8", "--interval", "0.01", "--min-views", "1000", "--out", str(out), "--json"])))
+        t.start()
+        time.sleep(1.0)
+        probe.put(keys.camera_frame("cal", "0"), b"\x00garbage")  # rejected, not fatal
+        for seq, images in enumerate(sets):
+            for name, img in images.items():
+                body = {"camera": name, "seq": seq, "t_trigger_ns": seq, "t_host_ns": time.time_ns(),
+                        "encoding": "mono8", "image": img}
+                probe.put(keys.camera_frame("cal", name), encode("camera_frame", body))
+            time.sleep(0.07)
+        t.join(timeout=60)
+    assert codes == [0]
+    rep = last_json()
+    assert rep["world"].startswith("floor board (frame 0)")
+    assert sum(c["views_detected"] for c in rep["cameras"].values()) > 80
+    got = __import__("appliance.geometry", fromlist=["CameraGroup"]).CameraGroup.load(out)
+    assert compare_rigs(got, rig)["center_error_mm_max"] < 30

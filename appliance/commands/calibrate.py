@@ -11,6 +11,14 @@ every camera must be the same instant. The board of frame ``--floor-frame`` (def
 face up on the floor at the capture centre and gives the world frame (origin, z up); ``none``:
 the world is the first camera's frame.
 
+Live (``--live``): a guided capture from the running appliance's grabbers (``--config`` an
+appliance config such as configs/studio.toml: its ``[bus]`` and the ``camera`` of its grabber
+services, or ``--cameras a,b,c``). Lay the board face up on the floor at the capture centre
+for the first seconds, then carry it through the volume; every ``--interval`` seconds the
+newest frame set all cameras delivered is searched for the board and a coverage grid per
+camera is printed (appliance.calibration.guided); it stops when every camera has
+``--min-views`` views covering half its image (or after ``--seconds``, or Ctrl-C) and calibrates.
+
 Output: the calibration in the format of ``--out``'s name (``.json`` 4D Association, ``.toml``
 Anipose/Pose2Sim, a folder or ``intri.yml`` EasyMocap; ``--format``/``--units`` to choose), a
 report (RMS per camera, views and corners used, camera graph, warnings) printed and, with
@@ -35,6 +43,13 @@ def register(sub, groups) -> None:
                                                   "(DIR/images/<camera> is used when it exists)")
     p.add_argument("--camera", action="append", default=[], metavar="NAME=PATH",
                    help="a camera's image folder or video file (repeatable)")
+    p.add_argument("--live", action="store_true", help="guided capture from the running grabbers (see above)")
+    p.add_argument("--cameras", default=None, help="live: camera names, comma-separated (default: the config's grabbers)")
+    p.add_argument("--endpoint", default=None, help="live: the router endpoint (default: the config's [bus])")
+    p.add_argument("--rig", default=None, help="live: the bus rig name (default: the config's [bus])")
+    p.add_argument("--seconds", type=float, default=300.0, help="live: stop after this long (default 300)")
+    p.add_argument("--interval", type=float, default=0.25, help="live: seconds between frame sets searched (default 0.25)")
+    p.add_argument("--min-views", type=int, default=40, help="live: views per camera to stop (default 40)")
     p.add_argument("--every", type=int, default=None, help="use one frame in N (default 1)")
     p.add_argument("--floor-frame", default=None, help="frame with the board on the floor (default 0; 'none')")
     p.add_argument("--fix-k3", choices=("yes", "no"), default=None, help="hold k3 at 0 (default yes)")
@@ -46,7 +61,7 @@ def register(sub, groups) -> None:
     p.set_defaults(func=run)
 
 
-def _load_config(path: str | None) -> dict:
+def _load_config(path: str | None, live: bool = False) -> dict:
     if path is None:
         return {}
     import tomllib
@@ -58,10 +73,15 @@ def _load_config(path: str | None) -> dict:
         raise ConfigError(f"{p}: cannot read ({exc.strerror})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML ({exc})") from exc
-    table = data.get("calibrate")
+    table = data.get("calibrate", {} if live else None)
     if not isinstance(table, dict):
         raise ConfigError(f"{p}: no [calibrate] table")
-    known = {"board", "cameras", "every", "floor_frame", "fix_k3", "max_view_angle_deg", "outlier_px",
+    table = dict(table)
+    if live:
+        table["_bus"] = data.get("bus", {})
+        table["_grabbers"] = [str(svc["camera"]) for svc in data.get("services", {}).values()
+                              if isinstance(svc, dict) and "camera" in svc]
+    known = {"_bus", "_grabbers", "board", "cameras", "every", "floor_frame", "fix_k3", "max_view_angle_deg", "outlier_px",
              "huber_px", "min_shared_views", "reference_camera"}
     unknown = set(table) - known
     if unknown:
@@ -108,9 +128,9 @@ def run(args) -> int:
     from appliance.calibration.sources import detect_recordings
     from appliance.commands._common import print_figures
 
-    table = _load_config(args.config)
+    table = _load_config(args.config, args.live)
     board = parse_board(args.board or table.get("board"))
-    sources = sources_from_args(args, table)
+    sources = None if args.live else sources_from_args(args, table)
     floor = args.floor_frame if args.floor_frame is not None else table.get("floor_frame", 0)
     if isinstance(floor, str):
         if floor.lower() == "none":
@@ -125,7 +145,11 @@ def run(args) -> int:
                                    "reference_camera") if k in table}
     settings = CalibrationSettings(fix_k3=fix_k3, floor_frame=floor, **extra)
     t0 = time.perf_counter()
-    detections, sizes, counts = detect_recordings(sources, board, every=args.every or table.get("every", 1))
+    if args.live:
+        detections, sizes, counts, floor = live_capture(args, table, board)
+        settings = CalibrationSettings(fix_k3=fix_k3, floor_frame=floor, **extra)
+    else:
+        detections, sizes, counts = detect_recordings(sources, board, every=args.every or table.get("every", 1))
     t_detect = time.perf_counter() - t0
     cal = calibrate(detections, sizes, board, settings)
     cal.seconds["detect"] = round(t_detect, 3)
@@ -144,3 +168,89 @@ def run(args) -> int:
         print(format_report(cal))
         print("wrote " + ", ".join(rep["out"]) + (f"; report in {args.report}" if args.report else ""))
     return 0
+
+
+def live_capture(args, table: dict, board):
+    """Guided capture from the bus: ``(detections, sizes, frame sets per camera, floor seq)``."""
+    import sys
+    import threading
+    import time
+
+    from appliance.bus import keys
+    from appliance.bus.codec import decode
+    from appliance.bus.session import BusSettings, open_session
+    from appliance.calibration.guided import GuidedCapture
+    from appliance.capture.frame import to_rgb
+    from appliance.errors import ApplianceError
+
+    bus = dict(table.get("_bus", {}))
+    if args.endpoint:
+        bus["endpoint"] = args.endpoint
+    if args.rig:
+        bus["rig"] = args.rig
+    settings = BusSettings.from_dict(bus)
+    cameras = [c for c in (args.cameras.split(",") if args.cameras else table.get("_grabbers", [])) if c]
+    if len(cameras) < 2:
+        raise ConfigError("calibrate --live: need at least two cameras (--cameras a,b or a config with grabbers)")
+    guided = GuidedCapture(board, cameras, min_views=args.min_views)
+    lock = threading.Lock()
+    frames: dict[str, dict[int, tuple[str, object]]] = {c: {} for c in cameras}
+    rejected = [0]
+
+    def on_frame(sample) -> None:
+        try:
+            body = decode(sample.payload.to_bytes(), "camera_frame")
+        except Exception:  # noqa: BLE001 - a bad message is counted, never fatal
+            rejected[0] += 1
+            return
+        cam = body["camera"]
+        if cam not in frames:
+            return
+        with lock:
+            buf = frames[cam]
+            buf[int(body["seq"])] = (body["encoding"], body["image"])
+            while len(buf) > 16:
+                buf.pop(min(buf))
+
+    tty = sys.stderr.isatty() and not args.json
+    done_seq = -1
+    t_end = time.monotonic() + args.seconds
+    t_print = 0.0
+    with open_session(settings, "client", settings.connect_timeout_s) as session:
+        sub = session.declare_subscriber(keys.camera_frames(settings.rig), on_frame)
+        try:
+            while time.monotonic() < t_end and not guided.ready():
+                time.sleep(args.interval)
+                with lock:
+                    common = set.intersection(*(set(frames[c]) for c in cameras))
+                    seq = max((q for q in common if q > done_seq), default=None)
+                    picked = None if seq is None else {c: frames[c][seq] for c in cameras}
+                if picked is None:
+                    continue
+                images = {}
+                for c, (enc, img) in picked.items():
+                    import cv2
+
+                    try:
+                        images[c] = cv2.cvtColor(to_rgb(img, enc), cv2.COLOR_RGB2GRAY)
+                    except (ValueError, cv2.error):
+                        rejected[0] += 1
+                guided.add(seq, images)
+                done_seq = seq
+                if time.monotonic() - t_print > 1.0:
+                    t_print = time.monotonic()
+                    text = "\n".join(guided.coverage_lines())
+                    floor = guided.floor_frame
+                    msg = f"frame sets {guided.frame_sets}, floor frame {floor if floor is not None else '-'}\n{text}"
+                    if tty or not args.json:
+                        print(msg + "\n", file=sys.stderr, flush=True)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            sub.undeclare()
+    if guided.frame_sets == 0:
+        raise ApplianceError(f"calibrate --live: no frame set of cameras {', '.join(cameras)} arrived on "
+                             f"{settings.endpoint} (rig {settings.rig!r}); are the grabbers running?")
+    counts = {c: guided.frame_sets for c in cameras}
+    sizes = {c: guided.sizes.get(c, (1, 1)) for c in cameras}
+    return guided.detections, sizes, counts, guided.floor_frame
