@@ -108,6 +108,10 @@ def test_calibration_from_rendered_images_recovers_the_true_rig():
     assert cmp["rotation_error_deg_max"] < 0.5 and cmp["center_error_mm_max"] < 25  # small images, few poses: the strict figures are `appliance eval calibrate`
     assert cmp["focal_error_pct_max"] < 0.5
     assert all(s.connected and s.views_used >= 10 for s in cal.stats.values())
+    from appliance.calibration.calibrate import align_rigid
+
+    aligned = compare_rigs(align_rigid(cal.cameras, rig), rig)
+    assert aligned["center_error_mm_max"] <= cmp["center_error_mm_max"] + 1e-9
 
 
 def test_calibrate_command_on_the_charuco_scene(tmp_path, last_json):

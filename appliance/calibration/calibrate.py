@@ -348,6 +348,22 @@ def calibrate(detections: dict[str, list[Detection]], sizes: dict[str, tuple[int
                        rms_px=final.rms, board_poses=poses, seconds=seconds, bundle=results)
 
 
+def align_rigid(estimated: CameraGroup, truth: CameraGroup) -> CameraGroup:
+    """The estimated rig moved by the rigid motion (no scale) that best puts its camera centres
+    on the true ones (Kabsch): what is left is the rig's own geometry error, without the world
+    frame's (for cameras named alike)."""
+    names = [n for n in estimated.names if n in truth.names]
+    A = np.stack([estimated[estimated.names.index(n)].center for n in names])
+    B = np.stack([truth[truth.names.index(n)].center for n in names])
+    ma, mb = A.mean(0), B.mean(0)
+    U, _, Vt = np.linalg.svd((A - ma).T @ (B - mb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T  # X_true = R X_est + t
+    t = mb - R @ ma
+    return CameraGroup([Camera(name=c.name, K=c.K, R=c.R @ R.T, t=c.t - c.R @ R.T @ t, width=c.width,
+                               height=c.height, dist=c.dist) for c in estimated])
+
+
 def compare_rigs(estimated: CameraGroup, truth: CameraGroup) -> dict:
     """Errors of an estimated rig against the true one, camera by camera (same names, same
     world frame): ``rotation_error_deg_max`` (angle of R_est R_true^T), ``center_error_mm_max``,

@@ -11,7 +11,10 @@ rig that rendered them, in the world frame the floor board gives (no alignment).
 ``--json`` keys: ``rotation_error_deg_max`` (angle of R_est R_true^T), ``center_error_mm_max``,
 ``focal_error_pct_max`` (fx and fy), ``rms_px`` (reprojection RMS of the final adjustment),
 ``seconds`` (detection + calibration; rendering excluded), ``seconds_render``,
-``seconds_bundle`` (both adjustment rounds), ``principal_point_error_px_max``, ``cameras``,
+``seconds_bundle`` (both adjustment rounds), ``principal_point_error_px_max``,
+``rotation_error_deg_max_aligned`` and ``center_error_mm_max_aligned`` (after the best rigid
+motion of the estimated rig onto the true one: the rig's own geometry without the error of the
+floor-board world frame), ``cameras``,
 ``frames``, ``board_poses``, ``observations``, ``warnings``, ``per_camera``.
 """
 
@@ -40,7 +43,7 @@ def evaluate(cameras: int = 6, frames: int = 300, seed: int = 0, width: int = 10
              board=None):
     """(figures dict, Calibration, true rig) of one synthetic calibration."""
     from appliance.calibration.board import parse_board
-    from appliance.calibration.calibrate import calibrate, compare_rigs
+    from appliance.calibration.calibrate import align_rigid, calibrate, compare_rigs
     from appliance.calibration.charuco import CharucoFinder
     from appliance.sim.charuco import CharucoSceneConfig, render_sequence
     from appliance.sim.rig import make_rig
@@ -65,12 +68,15 @@ def evaluate(cameras: int = 6, frames: int = 300, seed: int = 0, width: int = 10
         t_detect += t - t1
     cal = calibrate(dets, {c.name: (c.width, c.height) for c in rig}, board)
     cmp = compare_rigs(cal.cameras, rig)
+    aligned = compare_rigs(align_rigid(cal.cameras, rig), rig)
     figures = {
         "rotation_error_deg_max": cmp["rotation_error_deg_max"], "center_error_mm_max": cmp["center_error_mm_max"],
         "focal_error_pct_max": cmp["focal_error_pct_max"], "rms_px": cal.rms_px,
         "seconds": round(t_detect + cal.seconds["total"], 3), "seconds_render": round(t_render, 3),
         "seconds_detect": round(t_detect, 3), "seconds_bundle": cal.seconds["bundle"],
         "principal_point_error_px_max": cmp["principal_point_error_px_max"],
+        "rotation_error_deg_max_aligned": aligned["rotation_error_deg_max"],
+        "center_error_mm_max_aligned": aligned["center_error_mm_max"],
         "cameras": cameras, "cameras_calibrated": len(cal.cameras), "frames": frames, "seed": seed,
         "board_poses": len(cal.board_poses), "observations": int(len(cal.bundle[-1].residuals)),
         "world": cal.world, "warnings": cal.warnings, "per_camera": cmp["per_camera"],
