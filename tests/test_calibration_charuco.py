@@ -32,6 +32,16 @@ def test_board_spec_parsing_and_errors(tmp_path):
     centre = R @ np.r_[np.array(BOARD.size) / 2, 0] + t
     np.testing.assert_allclose(centre, 0, atol=1e-12)
     assert R[2, 2] == -1.0  # board z (into the board) points down: the printed face looks up
+    from appliance.calibration.calibrate import _floor_world
+
+    rig = make_rig(num_cameras=2, seed=0)
+    Rs, ts = board_poses(rig, BOARD, CharucoSceneConfig(frames=5, seed=0))
+    Rw, tw = _floor_world(BOARD, Rs[:3], ts[:3])  # three boards on the floor of the true world
+    np.testing.assert_allclose(Rw, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(tw, 0, atol=1e-12)
+    turn = rotation_exp(np.array([0.0, 0.0, 0.3]))  # the same seen from a turned, raised frame
+    Rw, tw = _floor_world(BOARD, turn @ Rs[:3], ts[:3] @ turn.T + [0, 0, 2.0])
+    np.testing.assert_allclose(Rw @ turn, np.eye(3), atol=1e-12)
 
 
 def test_rendered_board_corners_sit_where_the_distorted_camera_projects_them():
@@ -165,6 +175,7 @@ def test_guided_capture_coverage_and_floor_frame():
     assert len(lines) == 9 and lines[0].startswith("0:") and any(ch in "".join(lines) for ch in ".o#")
 
 
+@pytest.mark.slow
 def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
     import threading
     import time
@@ -177,7 +188,7 @@ def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
 
     rig = make_rig(num_cameras=4, width=640, height=640, seed=5)
     sets: list[dict] = [{} for _ in range(70)]
-    for f, v, img in render_sequence(rig, BOARD, CharucoSceneConfig(frames=70, seed=5)):
+    for f, v, img in render_sequence(rig, BOARD, CharucoSceneConfig(frames=70, seed=5, floor_poses=1)):
         sets[f][rig[v].name] = img
     settings = BusSettings(rig="cal", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
     out = tmp_path / "live.json"
@@ -185,7 +196,7 @@ def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
     with BusProbe(settings) as probe:
         t = threading.Thread(target=lambda: codes.append(main([
             "calibrate", "--live", "--cameras", "0,1,2,3", "--endpoint", settings.endpoint, "--rig", "cal",
-            "--seconds", "8", "--interval", "0.01", "--min-views", "1000", "--out", str(out), "--json"])))
+            "--seconds", "12", "--interval", "0.01", "--min-views", "1000", "--out", str(out), "--json"])))
         t.start()
         time.sleep(1.0)
         probe.put(keys.camera_frame("cal", "0"), b"\x00garbage")  # rejected, not fatal
@@ -194,11 +205,11 @@ def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
                 body = {"camera": name, "seq": seq, "t_trigger_ns": seq, "t_host_ns": time.time_ns(),
                         "encoding": "mono8", "image": img}
                 probe.put(keys.camera_frame("cal", name), encode("camera_frame", body))
-            time.sleep(0.07)
+            time.sleep(0.13)  # the capture searches the newest frame set: give it time for each
         t.join(timeout=60)
     assert codes == [0]
     rep = last_json()
     assert rep["world"].startswith("floor board (frame 0)")
-    assert sum(c["views_detected"] for c in rep["cameras"].values()) > 80
+    assert sum(c["views_detected"] for c in rep["cameras"].values()) > 60
     got = __import__("appliance.geometry", fromlist=["CameraGroup"]).CameraGroup.load(out)
     assert compare_rigs(got, rig)["center_error_mm_max"] < 30

@@ -19,7 +19,9 @@ shared by all cameras (frame ``k`` of every camera is the same instant). Steps:
    corners of a foreshortened board are found less precisely); then corners farther than ``max(outlier_px, 5 sigma)`` from their reprojection
    are dropped and it runs again.
 6. **World frame**: the board of frame ``floor_frame``, lying face up on the floor, gives the
-   origin (its pattern centre) and z up (:func:`appliance.calibration.board.world_from_floor_board`);
+   origin (its pattern centre), x (the board's x) and z up
+   (:func:`appliance.calibration.board.world_from_floor_board`); with ``floor_frames`` > 1 the
+   following frames show it lying elsewhere on the floor and the floor plane is their mean;
    without it the world is the reference camera's frame (z forward, not up). The metric scale is
    the board's.
 
@@ -33,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from appliance.calibration.board import BoardSpec, world_from_floor_board
+from appliance.calibration.board import BoardSpec
 from appliance.calibration.bundle import BundleResult, Observations, RigState, bundle_adjust, rotation_exp
 from appliance.calibration.charuco import Detection, coverage_grid
 from appliance.errors import ApplianceError
@@ -54,6 +56,9 @@ class CalibrationSettings:
         huber_px: Huber threshold of the bundle adjustment, pixels.
         outlier_px: corners farther than max(this, 5 sigma) after the first adjustment are dropped.
         floor_frame: frame whose board lies on the floor (world frame); None: the reference camera.
+        floor_frames: frames floor_frame .. floor_frame + floor_frames - 1 all show the board lying
+            on the floor (anywhere, any turn): the floor plane (z up, height 0) is their mean
+            plane; the origin and x axis stay those of the first.
         reference_camera: name of the camera the extrinsics are chained from (None: the first).
         weight_oblique: weight each view's corners by cos^4 of its view angle in the adjustment
             (their detection error grows as 1 / cos^2: 0.07 px face on, 0.3 px at 65 degrees).
@@ -68,6 +73,7 @@ class CalibrationSettings:
     huber_px: float = 1.0
     outlier_px: float = 2.0
     floor_frame: int | None = 0
+    floor_frames: int = 1
     reference_camera: str | None = None
     weight_oblique: bool = True
 
@@ -304,11 +310,11 @@ def calibrate(detections: dict[str, list[Detection]], sizes: dict[str, tuple[int
     Rwr, twr = np.eye(3), np.zeros(3)  # X_world = Rwr X_ref + twr
     world = f"camera {ref}"
     if s.floor_frame is not None and s.floor_frame in pose_of:
-        Rb0, tb0 = world_from_floor_board(board)
-        k = pose_of[s.floor_frame]
-        Rwr = Rb0 @ st.Rp[k].T
-        twr = tb0 - Rwr @ st.tp[k]
+        floors = [pose_of[f] for f in range(s.floor_frame, s.floor_frame + max(1, s.floor_frames)) if f in pose_of]
+        Rwr, twr = _floor_world(board, st.Rp[floors], st.tp[floors])
         world = f"floor board (frame {s.floor_frame})"
+        if len(floors) > 1:
+            world += f", floor plane from {len(floors)} placements"
     else:
         warnings.append("no board on the floor (frame "
                         f"{s.floor_frame}) was seen: the world frame is camera {ref}'s (z forward, not up)")
@@ -362,6 +368,24 @@ def align_rigid(estimated: CameraGroup, truth: CameraGroup) -> CameraGroup:
     t = mb - R @ ma
     return CameraGroup([Camera(name=c.name, K=c.K, R=c.R @ R.T, t=c.t - c.R @ R.T @ t, width=c.width,
                                height=c.height, dist=c.dist) for c in estimated])
+
+
+def _floor_world(board: BoardSpec, Rp: np.ndarray, tp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, t)`` with ``X_world = R X_ref + t`` from board-to-reference poses of boards lying on
+    the floor (the first gives the origin and x axis, all of them the plane)."""
+    up = -Rp[:, :, 2]  # board -z: out of the printed face, up
+    up = up * np.sign(up @ up[0])[:, None]
+    z = up.sum(axis=0)
+    z /= np.linalg.norm(z)
+    height = float(np.mean(tp @ z))  # every board origin lies on the plane z . X = height
+    w, h = board.size
+    centre = Rp[0] @ np.array([w / 2, h / 2, 0.0]) + tp[0]
+    centre -= (centre @ z - height) * z
+    x = Rp[0][:, 0] - (Rp[0][:, 0] @ z) * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ centre
 
 
 def compare_rigs(estimated: CameraGroup, truth: CameraGroup) -> dict:

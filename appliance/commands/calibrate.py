@@ -9,7 +9,8 @@ Sources: ``--images DIR`` (one sub-folder of images per camera, named by the cam
 video file"`` (see configs/calibrate.toml), or ``--camera NAME=PATH`` (repeatable). Frame k of
 every camera must be the same instant. The board of frame ``--floor-frame`` (default 0) lies
 face up on the floor at the capture centre and gives the world frame (origin, z up); ``none``:
-the world is the first camera's frame.
+the world is the first camera's frame. ``--floor-frames N``: the next N-1 frames show the board
+lying elsewhere on the floor too, which measures the floor plane N times (steadier z).
 
 Live (``--live``): a guided capture from the running appliance's grabbers (``--config`` an
 appliance config such as configs/studio.toml: its ``[bus]`` and the ``camera`` of its grabber
@@ -52,6 +53,9 @@ def register(sub, groups) -> None:
     p.add_argument("--min-views", type=int, default=40, help="live: views per camera to stop (default 40)")
     p.add_argument("--every", type=int, default=None, help="use one frame in N (default 1)")
     p.add_argument("--floor-frame", default=None, help="frame with the board on the floor (default 0; 'none')")
+    p.add_argument("--floor-frames", type=int, default=None,
+                   help="frames from --floor-frame on that show the board lying on the floor (the floor plane; default 1; "
+                        "the charuco scene has 3)")
     p.add_argument("--fix-k3", choices=("yes", "no"), default=None, help="hold k3 at 0 (default yes)")
     p.add_argument("--out", required=True, help="calibration file to write (.json, .toml, folder, intri.yml)")
     p.add_argument("--format", default=None, choices=("4da", "easymocap", "toml"), help="output format (default: by name)")
@@ -81,7 +85,7 @@ def _load_config(path: str | None, live: bool = False) -> dict:
         table["_bus"] = data.get("bus", {})
         table["_grabbers"] = [str(svc["camera"]) for svc in data.get("services", {}).values()
                               if isinstance(svc, dict) and "camera" in svc]
-    known = {"_bus", "_grabbers", "board", "cameras", "every", "floor_frame", "fix_k3", "max_view_angle_deg", "outlier_px",
+    known = {"_bus", "_grabbers", "board", "cameras", "every", "floor_frame", "floor_frames", "fix_k3", "max_view_angle_deg", "outlier_px",
              "huber_px", "min_shared_views", "reference_camera"}
     unknown = set(table) - known
     if unknown:
@@ -143,6 +147,10 @@ def run(args) -> int:
     fix_k3 = (args.fix_k3 == "yes") if args.fix_k3 else bool(table.get("fix_k3", True))
     extra = {k: table[k] for k in ("max_view_angle_deg", "outlier_px", "huber_px", "min_shared_views",
                                    "reference_camera") if k in table}
+    floor_frames = args.floor_frames if args.floor_frames is not None else int(table.get("floor_frames", 1))
+    if floor_frames < 1:
+        raise ConfigError(f"--floor-frames {floor_frames}: must be at least 1")
+    extra["floor_frames"] = floor_frames
     settings = CalibrationSettings(fix_k3=fix_k3, floor_frame=floor, **extra)
     t0 = time.perf_counter()
     if args.live:

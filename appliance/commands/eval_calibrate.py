@@ -3,8 +3,8 @@ and compare with the true rig.
 
     appliance eval calibrate [--cameras 6] [--frames 300] [--seed 0] [--json]
 
-Renders the charuco scene (appliance.sim.charuco: the board on the floor in frame 0, then
-moving through the capture volume; lens distortion; nothing written to disk), detects the
+Renders the charuco scene (appliance.sim.charuco: the board on the floor in frames 0-2 (frame 0
+at the origin), then moving through the capture volume; lens distortion; nothing written to disk), detects the
 corners, calibrates (appliance.calibration.calibrate) and compares camera by camera with the
 rig that rendered them, in the world frame the floor board gives (no alignment).
 
@@ -43,7 +43,7 @@ def evaluate(cameras: int = 6, frames: int = 300, seed: int = 0, width: int = 10
              board=None):
     """(figures dict, Calibration, true rig) of one synthetic calibration."""
     from appliance.calibration.board import parse_board
-    from appliance.calibration.calibrate import align_rigid, calibrate, compare_rigs
+    from appliance.calibration.calibrate import CalibrationSettings, align_rigid, calibrate, compare_rigs
     from appliance.calibration.charuco import CharucoFinder
     from appliance.sim.charuco import CharucoSceneConfig, render_sequence
     from appliance.sim.rig import make_rig
@@ -58,7 +58,8 @@ def evaluate(cameras: int = 6, frames: int = 300, seed: int = 0, width: int = 10
     dets = {c.name: [] for c in rig}
     t_render = t_detect = 0.0
     t = time.perf_counter()
-    for f, v, img in render_sequence(rig, board, CharucoSceneConfig(frames=frames, seed=seed)):
+    scene = CharucoSceneConfig(frames=frames, seed=seed)
+    for f, v, img in render_sequence(rig, board, scene):
         t1 = time.perf_counter()
         t_render += t1 - t
         d = finder.find(img, f)
@@ -66,7 +67,8 @@ def evaluate(cameras: int = 6, frames: int = 300, seed: int = 0, width: int = 10
             dets[rig[v].name].append(d)
         t = time.perf_counter()
         t_detect += t - t1
-    cal = calibrate(dets, {c.name: (c.width, c.height) for c in rig}, board)
+    cal = calibrate(dets, {c.name: (c.width, c.height) for c in rig}, board,
+                    CalibrationSettings(floor_frames=scene.floor_poses))
     cmp = compare_rigs(cal.cameras, rig)
     aligned = compare_rigs(align_rigid(cal.cameras, rig), rig)
     figures = {

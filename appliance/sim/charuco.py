@@ -6,7 +6,9 @@ Frames and units: world metres, z up (:mod:`appliance.sim.rig`); board frame as 
 ``X_world = R @ X_board + t``. Pixels are OpenCV pixels (pixel (u, v) centre at (u, v)).
 
 Poses (:func:`board_poses`): frame 0 is the board lying face up on the floor with its pattern
-centre at the world origin (it defines the world frame of a calibration); the other frames are
+centre at the world origin (it defines the world frame of a calibration), frames 1 and 2 show
+it lying elsewhere on the floor (``floor_poses``: the floor plane is measured three times);
+the other frames are
 drawn from ``seed``: most hold the board in the capture volume (centre within
 ``volume_radius`` m of the origin, 0.5-1.8 m high) facing a random direction tilted up to 35
 degrees, so two or three neighbouring cameras see it at once; one in five holds it 1.3-2.2 m in
@@ -40,6 +42,9 @@ from appliance.geometry.camera import Camera, CameraGroup
 BLACK, WHITE, BACKGROUND, BACKSIDE = 25.0, 230.0, 110.0, 180.0
 #: Texels per board square of the rendered pattern.
 TEXELS_PER_SQUARE = 160
+#: Where the board lies in floor frames 1, 2, ...: (pattern centre x, y in metres, turn about
+#: z in degrees).
+FLOOR_PLACEMENTS = (((0.7, 0.3), 35.0), ((-0.4, -0.6), -60.0), ((-0.6, 0.5), 100.0), ((0.4, -0.5), 150.0))
 #: Default sub-pixel samples per side.
 DEFAULT_SUPERSAMPLE = 4
 
@@ -51,6 +56,8 @@ class CharucoSceneConfig:
     Attributes:
         frames: board poses (frame 0 the floor board).
         seed: seed of the poses and the sensor noise.
+        floor_poses: frames 0 .. floor_poses-1 show the board lying on the floor (frame 0 at
+            the origin, the others at :data:`FLOOR_PLACEMENTS`): together they give the floor plane.
         volume_radius: horizontal radius (m) of the capture volume the board moves in.
         near_fraction: share of poses held close in front of one camera.
         supersample: sub-pixel samples per side (4 -> 16 per pixel).
@@ -59,6 +66,7 @@ class CharucoSceneConfig:
 
     frames: int = 150
     seed: int = 0
+    floor_poses: int = 3
     volume_radius: float = 1.0
     near_fraction: float = 0.2
     supersample: int = DEFAULT_SUPERSAMPLE
@@ -89,7 +97,14 @@ def board_poses(rig: CameraGroup, board: BoardSpec, cfg: CharucoSceneConfig) -> 
     R0, t0 = world_from_floor_board(board)
     Rs.append(R0)
     ts.append(t0)
-    for _ in range(1, int(cfg.frames)):
+    w, h = board.size
+    for k in range(1, min(int(cfg.floor_poses), int(cfg.frames))):
+        (x, y), turn = FLOOR_PLACEMENTS[(k - 1) % len(FLOOR_PLACEMENTS)]
+        c, s_ = np.cos(np.radians(turn)), np.sin(np.radians(turn))
+        R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ R0
+        Rs.append(R)
+        ts.append(np.array([x, y, 0.0]) - R @ np.array([w / 2, h / 2, 0.0]))
+    for _ in range(len(Rs), int(cfg.frames)):
         if rng.uniform() < cfg.near_fraction:
             cam = rig[int(rng.integers(len(rig)))]
             uv = np.array([rng.uniform(0.1, 0.9) * cam.width, rng.uniform(0.1, 0.9) * cam.height])
