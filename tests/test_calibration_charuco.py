@@ -164,7 +164,7 @@ def test_guided_capture_coverage_and_floor_frame():
     g = GuidedCapture(BOARD, rig.names, min_views=5, min_cover=0.05, clock=lambda: next(clock))
     assert not g.ready() and g.floor_frame is None
     images: dict = {}
-    for f, v, img in render_sequence(rig, BOARD, CharucoSceneConfig(frames=30, seed=5)):
+    for f, v, img in render_sequence(rig, BOARD, CharucoSceneConfig(frames=30, seed=5, floor_poses=1)):
         images[rig[v].name] = img
         if len(images) == 3:
             g.add(100 + f, images)
@@ -196,7 +196,7 @@ def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
     with BusProbe(settings) as probe:
         t = threading.Thread(target=lambda: codes.append(main([
             "calibrate", "--live", "--cameras", "0,1,2,3", "--endpoint", settings.endpoint, "--rig", "cal",
-            "--seconds", "12", "--interval", "0.01", "--min-views", "1000", "--out", str(out), "--json"])))
+            "--seconds", "120", "--interval", "0", "--buffer", "80", "--frame-sets", "70", "--min-views", "1000", "--out", str(out), "--json"])))
         t.start()
         time.sleep(1.0)
         probe.put(keys.camera_frame("cal", "0"), b"\x00garbage")  # rejected, not fatal
@@ -205,11 +205,12 @@ def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
                 body = {"camera": name, "seq": seq, "t_trigger_ns": seq, "t_host_ns": time.time_ns(),
                         "encoding": "mono8", "image": img}
                 probe.put(keys.camera_frame("cal", name), encode("camera_frame", body))
-            time.sleep(0.13)  # the capture searches the newest frame set: give it time for each
-        t.join(timeout=60)
+            time.sleep(0.02)
+        t.join(timeout=150)
     assert codes == [0]
     rep = last_json()
     assert rep["world"].startswith("floor board (frame 0)")
-    assert sum(c["views_detected"] for c in rep["cameras"].values()) > 60
+    assert rep["frames_read"] == {"0": 70, "1": 70, "2": 70, "3": 70}  # every frame set searched, in order
+    assert sum(c["views_detected"] for c in rep["cameras"].values()) > 80
     got = __import__("appliance.geometry", fromlist=["CameraGroup"]).CameraGroup.load(out)
     assert compare_rigs(got, rig)["center_error_mm_max"] < 30

@@ -16,9 +16,10 @@ Live (``--live``): a guided capture from the running appliance's grabbers (``--c
 appliance config such as configs/studio.toml: its ``[bus]`` and the ``camera`` of its grabber
 services, or ``--cameras a,b,c``). Lay the board face up on the floor at the capture centre
 for the first seconds, then carry it through the volume; every ``--interval`` seconds the
-newest frame set all cameras delivered is searched for the board and a coverage grid per
-camera is printed (appliance.calibration.guided); it stops when every camera has
-``--min-views`` views covering half its image (or after ``--seconds``, or Ctrl-C) and calibrates.
+oldest complete frame set not yet searched (frames wait in a buffer of ``--buffer`` per camera)
+is searched for the board and a coverage grid per camera is printed
+(appliance.calibration.guided); it stops when every camera has ``--min-views`` views covering
+half its image (or after ``--seconds`` or ``--frame-sets``, or Ctrl-C) and calibrates.
 
 Output: the calibration in the format of ``--out``'s name (``.json`` 4D Association, ``.toml``
 Anipose/Pose2Sim, a folder or ``intri.yml`` EasyMocap; ``--format``/``--units`` to choose), a
@@ -51,6 +52,8 @@ def register(sub, groups) -> None:
     p.add_argument("--seconds", type=float, default=300.0, help="live: stop after this long (default 300)")
     p.add_argument("--interval", type=float, default=0.25, help="live: seconds between frame sets searched (default 0.25)")
     p.add_argument("--min-views", type=int, default=40, help="live: views per camera to stop (default 40)")
+    p.add_argument("--buffer", type=int, default=16, help="live: frames kept per camera while waiting (default 16)")
+    p.add_argument("--frame-sets", type=int, default=0, help="live: stop after this many frame sets (0: no limit)")
     p.add_argument("--every", type=int, default=None, help="use one frame in N (default 1)")
     p.add_argument("--floor-frame", default=None, help="frame with the board on the floor (default 0; 'none')")
     p.add_argument("--floor-frames", type=int, default=None,
@@ -217,7 +220,7 @@ def live_capture(args, table: dict, board):
         with lock:
             buf = frames[cam]
             buf[int(body["seq"])] = (body["encoding"], body["image"])
-            while len(buf) > 16:
+            while len(buf) > max(1, args.buffer):
                 buf.pop(min(buf))
 
     tty = sys.stderr.isatty() and not args.json
@@ -227,11 +230,16 @@ def live_capture(args, table: dict, board):
     with open_session(settings, "client", settings.connect_timeout_s) as session:
         sub = session.declare_subscriber(keys.camera_frames(settings.rig), on_frame)
         try:
+            t_last = 0.0
             while time.monotonic() < t_end and not guided.ready():
-                time.sleep(args.interval)
+                if args.frame_sets and guided.frame_sets >= args.frame_sets:
+                    break
+                wait = args.interval - (time.monotonic() - t_last)
+                time.sleep(max(wait, 0.005))
                 with lock:
                     common = set.intersection(*(set(frames[c]) for c in cameras))
-                    seq = max((q for q in common if q > done_seq), default=None)
+                    # the oldest complete frame set not yet searched (older ones fall out of the buffer)
+                    seq = min((q for q in common if q > done_seq), default=None)
                     picked = None if seq is None else {c: frames[c][seq] for c in cameras}
                 if picked is None:
                     continue
@@ -245,6 +253,7 @@ def live_capture(args, table: dict, board):
                         rejected[0] += 1
                 guided.add(seq, images)
                 done_seq = seq
+                t_last = time.monotonic()
                 if time.monotonic() - t_print > 1.0:
                     t_print = time.monotonic()
                     text = "\n".join(guided.coverage_lines())
