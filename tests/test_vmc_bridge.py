@@ -149,7 +149,8 @@ def test_bridge_service_drives_the_closest_person_and_switches(tmp_path, poser):
     far = stream_people(poser.layout, frames=2, seed=9, track_id=8, offset=(2.0, 1.0))
     with OscReceiver() as rx:
         cfg = {"bus": {"rig": "t", "endpoint": settings.endpoint, "shm": False},
-               "services": {"vmc_bridge": {"port": rx.port, "centre": [0.0, 0.0], "heartbeat_s": 0.2}}}
+               "services": {"vmc_bridge": {"port": rx.port, "centre": [0.0, 0.0], "heartbeat_s": 0.2,
+                                              "queue_size": 16}}}
         cfg_path = tmp_path / "cfg.json"
         cfg_path.write_text(json.dumps(cfg))
         with BusProbe(settings) as probe:
