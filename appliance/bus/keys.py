@@ -79,6 +79,11 @@ def smplx(rig: str) -> str:
     return f"{_root(rig)}/smplx"
 
 
+def feedback_masks(rig: str) -> str:
+    """Soft masks of the fitted people per view (services/feedback_renderer.py)."""
+    return f"{_root(rig)}/feedback/masks"
+
+
 def heartbeat(rig: str, service: str) -> str:
     return f"{_root(rig)}/service/{check_name(service, 'service')}/heartbeat"
 
@@ -108,5 +113,6 @@ STREAMS = {
     "face_detections": face_detections,
     "skeletons": skeletons,
     "smplx": smplx,
+    "feedback_masks": feedback_masks,
     "end_of_stream": end_of_stream,
 }

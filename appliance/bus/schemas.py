@@ -61,12 +61,20 @@ Message types:
   ``confidence`` (4,) body/left hand/right hand/face in [0, 1], ``joints``? (55,3) SMPL-X-layout
   joints, metres}; float32 (or float16 where allowed), all finite. Conventions:
   docs/smplx_stream.md (axes, units, rest pose, joint order).
+- ``feedback_masks``: ``frame`` (the frame of the fitted models rendered), ``timestamp_ns``
+  (its capture time), ``scale`` (mask size / image size), ``falloff_px`` (full-resolution
+  pixels over which tau falls from 1 to 0), ``views``: list (rig order) of {``camera`` str,
+  ``height``/``width`` int (mask pixels), ``people``: list of {``id`` track id, ``y0``/``x0``
+  int top-left mask pixel of the box, ``tau`` (h, w) uint8 soft occupancy x 255 on the box}}
+  (services/feedback_renderer.py; mask pixel (u, v) covers the full-resolution pixel
+  ((u + 0.5) / scale - 0.5, ...)).
 - ``heartbeat``: ``service`` str, ``pid`` int, ``state`` starting/ready/running/stopping,
   ``mode`` live/replay, ``uptime_s``, ``msgs_in``, ``msgs_out``, ``dropped`` (live queue
   overflow, newest wins), ``rejected`` (bad messages), ``errors`` (processing failures),
   ``latency_ms`` (mean receive->publish
   over the last interval), ``latency_ms_max``, ``fps`` (outputs per second over the last
-  interval), ``last_error`` str ("" if none).
+  interval), ``last_error`` str ("" if none); ``feedback``? {``used``, ``late``, ``missing``,
+  ``fallback``} frames of the association service (visibility feedback, services/association.py).
 - ``end_of_stream``: ``source`` service name, ``stream`` key it ends, ``frames`` int (messages
   published on it).
 - ``trigger``: ``count`` int (the trigger box's last pulse number), ``t_pulse_ns`` int (its
@@ -535,6 +543,50 @@ register(
     )
 )
 
+def _check_feedback_masks(body: dict) -> None:
+    """Scale in (0, 1], boxes inside their view's mask."""
+    if not 0 < body["scale"] <= 1:
+        raise _Bad("scale", f"must be in (0, 1], got {body['scale']!r}")
+    if not body["falloff_px"] >= 0:
+        raise _Bad("falloff_px", f"must be >= 0, got {body['falloff_px']!r}")
+    for v, view in enumerate(body["views"]):
+        H, W = view["height"], view["width"]
+        if not (0 < H <= MAX_IMAGE_SIDE and 0 < W <= MAX_IMAGE_SIDE):
+            raise _Bad(f"views[{v}]", f"implausible mask size {W}x{H}")
+        for i, p in enumerate(view["people"]):
+            h, w = p["tau"].shape
+            if p["y0"] < 0 or p["x0"] < 0 or p["y0"] + h > H or p["x0"] + w > W:
+                raise _Bad(f"views[{v}].people[{i}]", f"box {w}x{h} at ({p['x0']}, {p['y0']}) outside the {W}x{H} mask")
+
+
+register(
+    MessageType(
+        "feedback_masks",
+        1,
+        Struct(
+            {
+                **_TIMED,
+                "scale": Float(),
+                "falloff_px": Float(),
+                "views": List(
+                    Struct(
+                        {
+                            "camera": Str(),
+                            "height": Int(),
+                            "width": Int(),
+                            "people": List(
+                                Struct({"id": Int(), "y0": Int(), "x0": Int(), "tau": Array("uint8", (None, None))})
+                            ),
+                        }
+                    )
+                ),
+            }
+        ),
+        "per view soft occupancy of every fitted person (uint8 x 255 on its box), for the next frame",
+        extra_check=_check_feedback_masks,
+    )
+)
+
 register(
     MessageType(
         "heartbeat",
@@ -555,7 +607,8 @@ register(
                 "latency_ms_max": Float(),
                 "fps": Float(),
                 "last_error": Str(),
-            }
+            },
+            optional={"feedback": Struct({"used": Int(), "late": Int(), "missing": Int(), "fallback": Int()})},
         ),
         "service health counters, about once a second",
     )
