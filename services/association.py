@@ -16,6 +16,8 @@ Inputs:
     mocap/<rig>/calibration           calibration (subscription; at start-up also queried)
     mocap/<rig>/detections/body       body_detections (pixels)
     mocap/<rig>/control/eos           end_of_stream of detections/body -> forwarded for skeletons
+    mocap/<rig>/feedback/masks        feedback_masks (with feedback = "rendered"): soft masks of the
+                                      fitted people (services/feedback_renderer.py)
 Outputs:
     mocap/<rig>/skeletons             skeletons: per person id + (25, 4) x y z metres, confidence
                                       (+ per-candidate person ids, see publish_assignment)
@@ -33,8 +35,20 @@ Settings ([services.association]):
                                           0.0]
     state_max_age_s = 30.0                a saved state older than this is not resumed (a new epoch
                                           starts) [>= 0.0]
+    feedback = "off"                      "rendered": reweight the temporal edges with the feedback
+                                          renderer's masks (paper Eqn. 4) [off, rendered]
+    feedback_max_age = 2                  use masks rendered from at most this many frames before the
+                                          current one (frames) [>= 1]
+    feedback_fallback = "capsule"         tracks not fitted yet: their skeleton's capsule proxy, or
+                                          "none" [capsule, none]
+    feedback_replay_wait = 4              replay mode: detections held for the previous frame's
+                                          masks, at most this many frames (then solved without) [>= 0]
   and the top-level ``[association]`` table of the config (overrides the file's values).
 A detection message whose views do not match the calibration is rejected (counted).
+Feedback never blocks live association: a frame without fresh masks is solved without them
+and counted (heartbeat ``feedback``: used / late / missing / fallback); malformed masks are
+rejected (counted). Replay mode solves frame t once the masks of the previous frame have come
+(the order is then the same every run), or after ``feedback_replay_wait`` newer frames.
 """
 
 from __future__ import annotations
@@ -73,6 +87,14 @@ class AssociationService(Service):
         Setting("state_every_s", 0.2, "save the state at least this often while tracking (s)", min=0.0),
         Setting("state_max_age_s", 30.0, "a saved state older than this is not resumed (a new epoch starts)",
                 min=0.0),
+        Setting("feedback", "off", '"rendered": reweight the temporal edges with the feedback renderer\'s masks '
+                "(paper Eqn. 4)", choices=("off", "rendered")),
+        Setting("feedback_max_age", 2, "use masks rendered from at most this many frames before the current one "
+                "(frames)", min=1),
+        Setting("feedback_fallback", "capsule", 'tracks not fitted yet: their skeleton\'s capsule proxy, or "none"',
+                choices=("capsule", "none")),
+        Setting("feedback_replay_wait", 4, "replay mode: detections held for the previous frame's masks, at most "
+                "this many frames (then solved without)", min=0),
     )
 
     def configure(self, s):
@@ -116,12 +138,23 @@ class AssociationService(Service):
             self.log.info("resuming tracking epoch %d from %s", self.epoch, self.state_path)
         else:
             self.epoch = time.time_ns() // 1000  # a new tracking session (microseconds)
+        self.feedback = s.get("feedback") == "rendered"
+        self.feedback_max_age = s.get("feedback_max_age")
+        self.feedback_fallback = s.get("feedback_fallback")
+        self.feedback_replay_wait = s.get("feedback_replay_wait")
+        self.inbox = None
+        self._held: list[dict] = []  # replay: detections waiting for the previous frame's masks
+        self._last_frame = None
+        self._eos_at = None
+        self._streams_ended = False
 
     def setup(self):
         rig = self.rig
         self.subscribe_calibration(self.on_calibration)
         self.subscribe(keys.body_detections(rig), "body_detections", self.on_detections)
         self.pub_skel = self.publisher(keys.skeletons(rig), "skeletons")
+        if self.feedback:
+            self.subscribe(keys.feedback_masks(rig), "feedback_masks", self.on_feedback)
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
 
     def on_calibration(self, body, key):
@@ -145,6 +178,10 @@ class AssociationService(Service):
                                  meta.get("cameras"), self.cameras.names)
                 self.epoch = time.time_ns() // 1000
         self._calib_sig = sig
+        if self.feedback:
+            from appliance.feedback.inbox import FeedbackInbox
+
+            self.inbox = FeedbackInbox(self.cameras.names, self.feedback_max_age, self.feedback_fallback)
         self.log.info("calibration: %d cameras %s", len(self.cameras), self.cameras.names)
         early, self._early = self._early, []
         for det in early:
@@ -156,7 +193,39 @@ class AssociationService(Service):
                 self._early.append(body)  # Zenoh orders per key only; calibration comes soon
                 return
             raise MessageError("body_detections", "", "no calibration received yet")
+        if self.inbox is not None and self.mode == "replay":
+            self._held.append(body)
+            self._release()
+            return
         self._process(body)
+
+    def on_feedback(self, body, key):
+        if self.inbox is None:
+            raise MessageError("feedback_masks", "", "no calibration received yet")
+        try:
+            self.inbox.add(body)
+        except ValueError as exc:
+            raise MessageError("feedback_masks", "views", str(exc)) from None
+        if self.mode == "replay":
+            self._release()
+
+    def _release(self) -> None:
+        """Replay: solve held detections whose previous frame's masks are in (or that waited
+        ``feedback_replay_wait`` frames, or when no track needs masks)."""
+        while self._held:
+            tracks = len(getattr(self.associator, "tracker", ()))
+            ready = (self._last_frame is None or tracks == 0
+                     or self.inbox.has(self._last_frame) or len(self._held) > self.feedback_replay_wait)
+            if not ready:
+                return
+            self._process(self._held.pop(0))
+        self._finish()
+
+    def heartbeat_body(self) -> dict:
+        body = super().heartbeat_body()
+        if getattr(self, "inbox", None) is not None:
+            body["feedback"] = dict(self.inbox.counts)
+        return body
 
     def _process(self, body):
         names = [v["camera"] for v in body["views"]]
@@ -166,7 +235,13 @@ class AssociationService(Service):
             )
         frame = detections_from_body(body)
         t0 = time.perf_counter()
-        people = self.associator.step(frame)
+        visibility = None
+        tracker = getattr(self.associator, "tracker", None)
+        if self.inbox is not None and tracker is not None:
+            joints, valid = tracker.previous()
+            visibility = self.inbox.for_frame(int(body["frame"]), tracker.ids, self.cameras, joints, valid)
+        self._last_frame = int(body["frame"])
+        people = self.associator.step(frame, visibility) if visibility is not None else self.associator.step(frame)
         self.step_seconds += time.perf_counter() - t0
         assignment = getattr(self.associator, "last_assignment", None) if self.publish_assignment else None
         msg = skeletons_body(body["frame"], body["timestamp_ns"], people, assignment)
@@ -199,7 +274,30 @@ class AssociationService(Service):
 
     def on_end_of_stream(self, body):
         if body["stream"] == keys.body_detections(self.rig):
-            self.pub_eos.put({"source": self.section, "stream": self.pub_skel.key, "frames": self._published})
+            self._eos_at = time.monotonic()  # replay: held frames still wait for their masks (see tick)
+            self._finish()
+
+    def _finish(self) -> None:
+        if self._eos_at is None or self._held:
+            return
+        self._eos_at = None
+        self.pub_eos.put({"source": self.section, "stream": self.pub_skel.key, "frames": self._published})
+        if self._streams_ended:
+            super().on_streams_ended()
+
+    def on_streams_ended(self):
+        self._streams_ended = True
+        if not self._held:
+            super().on_streams_ended()
+
+    def tick(self) -> bool:
+        """Replay after the detections ended: frames whose masks never came (no renderer
+        running) are solved without them after 2 s."""
+        if self._held and self._eos_at is not None and time.monotonic() - self._eos_at > 2.0:
+            while self._held:
+                self._process(self._held.pop(0))
+            self._finish()
+        return False
 
 
 def tracker_state(associator) -> dict[str, np.ndarray]:
