@@ -36,13 +36,14 @@ Settings ([services.association]):
     state_max_age_s = 30.0                a saved state older than this is not resumed (a new epoch
                                           starts) [>= 0.0]
     feedback = "off"                      "rendered": reweight the temporal edges with the feedback
-                                          renderer's masks (paper Eqn. 4) [off, rendered]
-    feedback_max_age = 2                  use masks rendered from at most this many frames before the
-                                          current one (frames) [>= 1]
+                                          renderer's masks (paper Eqn. 4) [one of "off", "rendered"]
+    feedback_max_age = 2                  use masks rendered from at most this many frames before
+                                          the current one (frames) [>= 1]
     feedback_fallback = "capsule"         tracks not fitted yet: their skeleton's capsule proxy, or
-                                          "none" [capsule, none]
+                                          "none" [one of "capsule", "none"]
     feedback_replay_wait = 4              replay mode: detections held for the previous frame's
-                                          masks, at most this many frames (then solved without) [>= 0]
+                                          masks, at most this many frames (then solved without) [>=
+                                          0]
   and the top-level ``[association]`` table of the config (overrides the file's values).
 A detection message whose views do not match the calibration is rejected (counted).
 Feedback never blocks live association: a frame without fresh masks is solved without them

@@ -18,11 +18,10 @@ Outputs:
                                       per view per person {id, y0, x0, tau uint8 (h, w)}
     mocap/<rig>/control/eos           end_of_stream (stream = feedback masks key)
 Settings ([services.feedback_renderer]):
-    scale = 0.125       mask size / image size (128 x 128 masks of 1024 x 1024 views) [0.01..1.0]
-    falloff_px = 40.0   full-resolution pixels over which tau falls from 1 to 0 [>= 0.0]
-    keep_faces = 0.25   fraction of the mesh's triangles drawn (a regular subset; at mask
-                        resolution a body triangle is far under a pixel) [0.01..1.0]
-    body_model = ""     "" = the [fitting] table's body model (anny by default)
+    scale = 0.125      mask size / image size (128 x 128 masks of 1024 x 1024 views) [0.01..1.0]
+    falloff_px = 40.0  full-resolution pixels over which tau falls from 1 to 0 [>= 0.0]
+    keep_faces = 0.25  fraction of the mesh's triangles drawn (a regular subset) [0.01..1.0]
+    body_model = ""    "" = the [fitting] table's body model (anny by default)
 An empty smplx frame (nobody fitted) still gets a message (with no people), so the
 association knows the renderer is keeping up.
 """

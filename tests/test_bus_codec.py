@@ -103,6 +103,15 @@ SAMPLES = {
         "views": [{"camera": "0", "faces": [{"box": np.array([0.0, 0, 9, 9]), "score": 0.7, "keypoints": RNG.random((68, 3))}]}],
     },
     "skeletons": skeletons_msg(),
+    "feedback_masks": {
+        "frame": 3,
+        "timestamp_ns": 5,
+        "scale": 0.125,
+        "falloff_px": 40.0,
+        "views": [{"camera": "0", "height": 60, "width": 80,
+                   "people": [{"id": 2, "y0": 4, "x0": 10, "tau": RNG.integers(0, 256, (20, 12)).astype(np.uint8)}]},
+                  {"camera": "1", "height": 60, "width": 80, "people": []}],
+    },
     "smplx": {
         "frame": 2,
         "timestamp_ns": 3,
