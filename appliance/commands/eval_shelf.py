@@ -41,6 +41,9 @@ def register(sub, groups) -> None:
     p.add_argument("--fitted", action="store_true",
                    help="score the body-only fitted model's BODY25 joints (appliance.fitting, hand and face "
                         "terms off) instead of the skeletons; in-process runs only")
+    p.add_argument("--feedback", choices=("on", "off"), default="off",
+                   help="on: associate each frame with the soft masks of the previous frame's body-only fitted "
+                        "models (appliance.feedback.loop, what the feedback renderer service does); default off")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -115,8 +118,11 @@ def load_association_config(path: str | None):
         raise ConfigError(f"{path}: {exc}") from exc
 
 
-def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0):
-    """Run the Associator over a dataset; returns (pred_frames, ms per frame list)."""
+def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0, feedback: bool = False):
+    """Run the Associator over a dataset; returns (pred_frames, ms per frame list). With
+    ``feedback``, each frame is associated with the masks of the previous frame's fitted
+    models (:class:`appliance.feedback.loop.FeedbackLoop`); its counts are then in
+    ``run_associator.feedback_counts``."""
     from appliance.association import Associator
     from appliance.datasets.fourda import load_dataset
     from appliance.geometry import CameraGroup
@@ -130,13 +136,22 @@ def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0)
         raise ApplianceError("at least two cameras must remain")
     cams = CameraGroup([ds.cameras[i] for i in keep])
     assoc = Associator(cams, config)
+    loop = None
+    if feedback:
+        from appliance.feedback.loop import FeedbackLoop
+
+        loop = FeedbackLoop(cams)
     preds, ms = [], []
-    for frame in ds.frames:
+    for t, frame in enumerate(ds.frames):
         views = [frame[i] for i in keep]
         t0 = time.perf_counter()
-        people = assoc.step(views)
+        visibility = loop.masks_for(t, assoc) if loop is not None else None
+        people = assoc.step(views, visibility) if visibility is not None else assoc.step(views)
         ms.append(1e3 * (time.perf_counter() - t0))
         preds.append({p.id: p.joints for p in people})
+        if loop is not None:
+            loop.after_step(t, people)
+    run_associator.feedback_counts = dict(loop.inbox.counts) if loop is not None else None
     return preds, ms
 
 
@@ -205,8 +220,10 @@ def run(args) -> int:
         source = f"replay output {args.pred}"
     else:
         preds, _ = run_associator(args.data, load_association_config(args.config), args.drop_camera,
-                                  args.max_frames)
+                                  args.max_frames, args.feedback == "on")
         source = "in-process Associator" + (f" without cameras {args.drop_camera}" if args.drop_camera else "")
+        if args.feedback == "on":
+            source += " with feedback from the fitted models"
     fit_ms = None
     if args.fitted:
         if args.pred:
@@ -221,6 +238,8 @@ def run(args) -> int:
         actors = "all" if head_rule == "studio" else "shelf"
     res = evaluate_pcp(preds, gt, head_rule=head_rule, actors=scored_actors(gt, actors))
     figures = {"pcp": res["pcp"], "pcp_strict": res["pcp_strict"], "head_rule": head_rule}
+    if not args.pred and args.feedback == "on":
+        figures["feedback"] = run_associator.feedback_counts
     if fit_ms is not None:
         figures["fit_ms_per_person_frame"] = fit_ms
     tracking = _tracking_figures(args.data, preds, args.max_frames)
