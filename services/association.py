@@ -186,7 +186,7 @@ class AssociationService(Service):
         self.log.info("calibration: %d cameras %s", len(self.cameras), self.cameras.names)
         early, self._early = self._early, []
         for det in early:
-            self._process(det)
+            self.on_detections(det, None)
 
     def on_detections(self, body, key):
         if self.associator is None:
@@ -219,8 +219,14 @@ class AssociationService(Service):
                      or self.inbox.has(self._last_frame) or len(self._held) > self.feedback_replay_wait)
             if not ready:
                 return
-            self._process(self._held.pop(0))
+            self._process_held()
         self._finish()
+
+    def _process_held(self) -> None:
+        try:
+            self._process(self._held.pop(0))
+        except MessageError as exc:  # a bad held frame is counted; the others go on
+            self.record_error("held detections", exc)
 
     def heartbeat_body(self) -> dict:
         body = super().heartbeat_body()
@@ -296,7 +302,7 @@ class AssociationService(Service):
         running) are solved without them after 2 s."""
         if self._held and self._eos_at is not None and time.monotonic() - self._eos_at > 2.0:
             while self._held:
-                self._process(self._held.pop(0))
+                self._process_held()
             self._finish()
         return False
 
