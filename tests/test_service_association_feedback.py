@@ -115,3 +115,48 @@ def test_association_with_rendered_feedback_never_blocks(tmp_path):
             _, err = proc.communicate(timeout=30)
         assert proc.returncode == 0, err
         assert f"on {fb_key}" in err
+
+
+def test_replay_waits_for_the_previous_frames_masks(tmp_path):
+    """Replay: frame 1 is solved only once frame 0's masks are in (the same result every run,
+    however the processes are scheduled); after the end of the detections a frame whose masks
+    never come is solved without them."""
+    settings = BusSettings(rig="t", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    cfg = {
+        "bus": {"rig": settings.rig, "endpoint": settings.endpoint},
+        "services": {"association": {"associator": "test_service_association_feedback", "heartbeat_s": 0.2,
+                                     "mode": "replay", "feedback": "rendered", "feedback_max_age": 1,
+                                     "state_file": "none"}},
+    }
+    cfg_path = tmp_path / "cfg.json"
+    cfg_path.write_text(json.dumps(cfg))
+    det_key, skel_key, fb_key = (keys.body_detections(settings.rig), keys.skeletons(settings.rig),
+                                 keys.feedback_masks(settings.rig))
+    eos_key = keys.end_of_stream(settings.rig)
+    with BusProbe(settings) as probe:
+        probe.collect(skel_key)
+        probe.collect(eos_key)
+        proc = start_service("association", cfg_path, env={"PYTHONPATH": str(TESTS)})
+        try:
+            probe.wait_heartbeat("association", lambda hb: hb["state"] in ("ready", "running"), timeout=60)
+            probe.put(keys.calibration(settings.rig), encode("calibration", calibration_body(rig(2))))
+            probe.put(det_key, encode("body_detections", detections(2, 0)))
+            probe.wait_messages(skel_key, 1, timeout=30)
+            probe.put(det_key, encode("body_detections", detections(2, 1)))   # before frame 0's masks
+            seen = probe.wait_heartbeat("association", lambda hb: hb["msgs_in"] >= 3, timeout=30)
+            assert seen["msgs_out"] == 1                                      # held
+            probe.put(fb_key, encode("feedback_masks", masks(0, tau=200)))
+            out = probe.wait_messages(skel_key, 2, timeout=30)
+            j = decode(out[1], "skeletons")["people"][0]["joints"][0]
+            assert j[0] == 1 and abs(j[1] - 200 / 255) < 1e-3                # solved with frame 0's masks
+            probe.put(det_key, encode("body_detections", detections(2, 2)))   # frame 1's masks never come
+            probe.put(eos_key, encode("end_of_stream", {"source": "replay_source", "stream": det_key, "frames": 3}))
+            out = probe.wait_messages(skel_key, 3, timeout=30)
+            assert decode(out[2], "skeletons")["people"][0]["joints"][0][0] == 0
+            eos = [decode(m, "end_of_stream") for m in probe.wait_messages(eos_key, 2, timeout=30)]
+            assert {"source": "association", "stream": skel_key, "frames": 3} in eos
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
