@@ -156,19 +156,33 @@ def test_calibrate_command_on_the_charuco_scene(tmp_path, last_json):
     assert main(["calibrate", "--camera", "0=/nonexistent", "--camera", "1=/nonexistent2", "--out", str(out)]) == 2
 
 
-def test_guided_capture_coverage_and_floor_frame():
-    from appliance.calibration.guided import GuidedCapture
+def test_guided_capture_coverage_and_floor_frame(tmp_path):
+    from appliance.calibration.guided import CoverageRerunLog, GuidedCapture
 
     rig = make_rig(num_cameras=3, width=640, height=640, seed=5)
     clock = iter(np.arange(0, 100, 0.5))
     g = GuidedCapture(BOARD, rig.names, min_views=5, min_cover=0.05, clock=lambda: next(clock))
     assert not g.ready() and g.floor_frame is None
     images: dict = {}
+    rrd = tmp_path / "coverage.rrd"
+    log = CoverageRerunLog(rrd=str(rrd))
     for f, v, img in render_sequence(rig, BOARD, CharucoSceneConfig(frames=30, seed=5, floor_poses=1)):
         images[rig[v].name] = img
         if len(images) == 3:
             g.add(100 + f, images)
+            log.log(g)
             images = {}
+    log.close()
+    # the coverage went to rerun: per camera the grid image and the corners seen
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    rerun = Path(sys.executable).with_name("rerun")
+    assert subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True).returncode == 0
+    printed = subprocess.run([str(rerun), "rrd", "print", str(rrd)], capture_output=True, text=True).stdout
+    for cam in rig.names:
+        assert f"- /calibration/{cam}/coverage -" in printed and f"- /calibration/{cam}/corners -" in printed
     assert g.floor_frame == 100  # the floor board: seen by every camera in the first seconds
     assert g.ready() and all(len(g.detections[c]) >= 5 for c in rig.names)
     lines = g.coverage_lines()

@@ -94,3 +94,44 @@ class GuidedCapture:
             head = f"{c}:{len(self.detections[c])}{'*' if ok else ''}"
             blocks.append([head.ljust(CELLS + 2)] + ["|" + r + "|" for r in rows])
         return ["  ".join(b[i] for b in blocks) for i in range(CELLS + 1)]
+
+
+class CoverageRerunLog:
+    """The guided capture's coverage in rerun, per camera (``calibration/<cam>/...``): the
+    corners seen so far as 2D points in image pixels and the coverage grid as an image (one
+    pixel per cell, brighter = more corners), on the ``frame_set`` timeline; the terminal shows
+    the same grid (:meth:`GuidedCapture.coverage_lines`). ``rrd``: a file to write (headless),
+    or None to stream to a viewer at ``connect`` (a rerun+http URL)."""
+
+    def __init__(self, rrd: str | None = None, connect: str | None = None, application: str = "appliance-calibrate"):
+        import rerun as rr
+
+        self.rr = rr
+        self.rec = rr.RecordingStream(application)
+        if rrd:
+            self.rec.save(rrd)
+        elif connect:
+            self.rec.connect_grpc(connect)
+        self._logged: dict[str, int] = {}
+
+    def log(self, guided: "GuidedCapture") -> None:
+        rr = self.rr
+        self.rec.set_time("frame_set", sequence=int(guided.frame_sets))
+        for cam in guided.cameras:
+            dets = guided.detections[cam]
+            grid = guided.coverage(cam).astype(np.float64)
+            img = (255.0 * np.clip(grid / 50.0, 0.0, 1.0)).astype(np.uint8)
+            self.rec.log(f"calibration/{cam}/coverage", rr.Image(img))
+            new = dets[self._logged.get(cam, 0):]
+            if new:
+                uv = np.concatenate([d.uv for d in new])
+                self.rec.log(f"calibration/{cam}/corners", rr.Points2D(uv, radii=1.5))
+            self._logged[cam] = len(dets)
+            self.rec.log(f"calibration/{cam}/views", rr.Scalars(float(len(dets))))
+
+    def close(self) -> None:
+        """Flush and finish the file (its footer) or the stream."""
+        try:
+            self.rec.flush()
+        finally:
+            self.rec.disconnect()

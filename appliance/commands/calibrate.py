@@ -54,6 +54,10 @@ def register(sub, groups) -> None:
     p.add_argument("--min-views", type=int, default=40, help="live: views per camera to stop (default 40)")
     p.add_argument("--buffer", type=int, default=16, help="live: frames kept per camera while waiting (default 16)")
     p.add_argument("--frame-sets", type=int, default=0, help="live: stop after this many frame sets (0: no limit)")
+    p.add_argument("--rrd", default=None, help="live: also log the coverage (corners seen, grid per camera) to this "
+                                              "rerun file")
+    p.add_argument("--connect", default=None, help="live: stream the coverage to a running rerun viewer "
+                                                  "(e.g. rerun+http://127.0.0.1:9876/proxy)")
     p.add_argument("--every", type=int, default=None, help="use one frame in N (default 1)")
     p.add_argument("--floor-frame", default=None, help="frame with the board on the floor (default 0; 'none')")
     p.add_argument("--floor-frames", type=int, default=None,
@@ -204,6 +208,11 @@ def live_capture(args, table: dict, board):
     if len(cameras) < 2:
         raise ConfigError("calibrate --live: need at least two cameras (--cameras a,b or a config with grabbers)")
     guided = GuidedCapture(board, cameras, min_views=args.min_views)
+    viewer = None
+    if args.rrd or args.connect:
+        from appliance.calibration.guided import CoverageRerunLog
+
+        viewer = CoverageRerunLog(rrd=args.rrd, connect=args.connect)
     lock = threading.Lock()
     frames: dict[str, dict[int, tuple[str, object]]] = {c: {} for c in cameras}
     rejected = [0]
@@ -256,6 +265,8 @@ def live_capture(args, table: dict, board):
                 t_last = time.monotonic()
                 if time.monotonic() - t_print > 1.0:
                     t_print = time.monotonic()
+                    if viewer is not None:
+                        viewer.log(guided)
                     text = "\n".join(guided.coverage_lines())
                     floor = guided.floor_frame
                     msg = f"frame sets {guided.frame_sets}, floor frame {floor if floor is not None else '-'}\n{text}"
@@ -265,6 +276,9 @@ def live_capture(args, table: dict, board):
             pass
         finally:
             sub.undeclare()
+            if viewer is not None:
+                viewer.log(guided)
+                viewer.close()
     if guided.frame_sets == 0:
         raise ApplianceError(f"calibrate --live: no frame set of cameras {', '.join(cameras)} arrived on "
                              f"{settings.endpoint} (rig {settings.rig!r}); are the grabbers running?")
