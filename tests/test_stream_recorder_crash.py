@@ -34,15 +34,15 @@ def test_kill_9_loses_nothing_older_than_the_flush_bound(tmp_path):
         try:
             probe.wait_heartbeat("stream_recorder", lambda hb: hb["state"] in ("ready", "running"), timeout=60)
             time.sleep(0.3)
-            t_end = time.monotonic() + 3.0
+            t_end = time.monotonic() + 5.0
             k = 0
             while time.monotonic() < t_end:
                 probe.put(keys.smplx("t"), encode("smplx", smplx_message([], frame=k, rig="t")))
                 sent.append((k, time.monotonic()))
                 k += 1
-                if k % 50 == 0:  # a reader while the file grows
+                if k % 10 == 0:  # a reader while the file grows
                     growing.append(len(list(read_recording(out, {"smplx"}))))
-                time.sleep(0.01)
+                time.sleep(0.1)  # 10 fps: the file's write buffer holds seconds of it; only the flush saves it
             t_kill = time.monotonic()
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=30)
@@ -57,4 +57,4 @@ def test_kill_9_loses_nothing_older_than_the_flush_bound(tmp_path):
     assert frames == sorted(frames) and len(set(frames)) == len(frames)
     old = [f for f, t in sent if t < t_kill - FLUSH_S - DELIVERY_S]
     lost = sorted(set(old) - set(frames))
-    assert len(old) > 100 and not lost, f"{len(lost)} frames older than the flush bound lost: {lost[:10]}"
+    assert len(old) > 30 and not lost, f"{len(lost)} frames older than the flush bound lost: {lost[:10]}"
