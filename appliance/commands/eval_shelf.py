@@ -44,6 +44,8 @@ def register(sub, groups) -> None:
     p.add_argument("--feedback", choices=("on", "off"), default="off",
                    help="on: associate each frame with the soft masks of the previous frame's body-only fitted "
                         "models (appliance.feedback.loop, what the feedback renderer service does); default off")
+    p.add_argument("--feedback-falloff-px", type=float, default=40.0,
+                   help="with --feedback on: tau fall-off, full-resolution pixels (default 40, the renderer's)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -118,7 +120,8 @@ def load_association_config(path: str | None):
         raise ConfigError(f"{path}: {exc}") from exc
 
 
-def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0, feedback: bool = False):
+def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0, feedback: bool = False,
+                   falloff_px: float = 40.0):
     """Run the Associator over a dataset; returns (pred_frames, ms per frame list). With
     ``feedback``, each frame is associated with the masks of the previous frame's fitted
     models (:class:`appliance.feedback.loop.FeedbackLoop`); its counts are then in
@@ -140,7 +143,7 @@ def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0,
     if feedback:
         from appliance.feedback.loop import FeedbackLoop
 
-        loop = FeedbackLoop(cams)
+        loop = FeedbackLoop(cams, falloff_px=falloff_px)
     preds, ms = [], []
     for t, frame in enumerate(ds.frames):
         views = [frame[i] for i in keep]
@@ -220,7 +223,7 @@ def run(args) -> int:
         source = f"replay output {args.pred}"
     else:
         preds, _ = run_associator(args.data, load_association_config(args.config), args.drop_camera,
-                                  args.max_frames, args.feedback == "on")
+                                  args.max_frames, args.feedback == "on", args.feedback_falloff_px)
         source = "in-process Associator" + (f" without cameras {args.drop_camera}" if args.drop_camera else "")
         if args.feedback == "on":
             source += " with feedback from the fitted models"
