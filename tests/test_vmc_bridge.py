@@ -157,11 +157,18 @@ def test_bridge_service_drives_the_closest_person_and_switches(tmp_path, poser):
             proc = start_service("vmc_bridge", cfg_path)
             try:
                 probe.wait_heartbeat("vmc_bridge", lambda hb: hb["state"] in ("ready", "running"), timeout=60)
-                time.sleep(0.3)
-                probe.put(keys.smplx("t"), encode("smplx", smplx_message([far[0], near[0]], 0)))
+                # until the route is up (a loaded machine), empty frames; then the real ones
+                k, deadline = 0, time.monotonic() + 30
+                while not rx.frames and time.monotonic() < deadline:
+                    probe.put(keys.smplx("t"), encode("smplx", smplx_message([], k)))
+                    k += 1
+                    time.sleep(0.2)
+                with rx.lock:
+                    rx.frames.clear()
+                probe.put(keys.smplx("t"), encode("smplx", smplx_message([far[0], near[0]], k)))
                 probe.put(keys.smplx("t"), b"\x01 not a message")
-                probe.put(keys.smplx("t"), encode("smplx", smplx_message([far[1]], 1)))  # person 3 left
-                probe.put(keys.smplx("t"), encode("smplx", smplx_message([], 2)))
+                probe.put(keys.smplx("t"), encode("smplx", smplx_message([far[1]], k + 1)))  # person 3 left
+                probe.put(keys.smplx("t"), encode("smplx", smplx_message([], k + 2)))
                 frames = rx.wait(3)
                 probe.wait_heartbeat("vmc_bridge", lambda hb: hb["rejected"] >= 1, timeout=30)
             finally:
