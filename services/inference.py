@@ -130,7 +130,6 @@ class InferenceService(Service):
         self._images: OrderedDict[int, tuple[list, int]] = OrderedDict()   # seq -> (images, t_trigger)
         self._done_seq = -1
         self._ended: set[str] = set()
-        self._announced: dict[str, int] = {}
         self._eos_sent = False
         self.n_body = self.n_face = self.n_hand = 0
         for role, m in self.models.items():
@@ -230,7 +229,6 @@ class InferenceService(Service):
     def on_end_of_stream(self, body: dict) -> None:
         if body["source"] in self.grabbers:
             self._ended.add(body["source"])
-            self._announced[body["stream"]] = int(body["frames"])
 
     def tick(self) -> bool:
         now = time.monotonic()
@@ -241,8 +239,11 @@ class InferenceService(Service):
             for seq in sorted(s for s, t0 in self._first_seen.items() if now - t0 > self.window_s):
                 if seq in self._pending:
                     self._run_frame_set(seq)
-        if (not self._eos_sent and self.grabbers and set(self.grabbers) <= self._ended
-                and all(self._handled_by_key.get(k, 0) >= n for k, n in self._announced.items())):
+        # on_end_of_stream comes once a grabber's announced frames were handled, or after the
+        # base's grace period when some never came: run the frame sets still waiting, then end
+        if not self._eos_sent and self.grabbers and set(self.grabbers) <= self._ended:
+            for seq in sorted(self._pending):
+                self._run_frame_set(seq)
             self._eos_sent = True
             for pub, n in ((self.pub_body, self.n_body), (self.pub_face, self.n_face)):
                 self.pub_eos.put({"source": self.section, "stream": pub.key, "frames": n})

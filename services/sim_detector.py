@@ -136,7 +136,6 @@ class SimDetector(Service):
                                          incomplete="drop")
         self._frames_of_seq: dict[int, tuple[int, int]] = {}   # frame field -> (scene frame, t_trigger)
         self._ended: set[str] = set()
-        self._announced: dict[str, int] = {}
         self._body_eos_sent = False
         self._sync_dropped = 0
         self.n_body = self.n_face = self.n_hand = 0
@@ -225,7 +224,6 @@ class SimDetector(Service):
     def on_end_of_stream(self, body: dict) -> None:
         if body["source"] in self.grabbers:
             self._ended.add(body["source"])
-            self._announced[body["stream"]] = int(body["frames"])
 
     def tick(self) -> bool:
         now = time.monotonic()
