@@ -161,3 +161,26 @@ def test_config_checks_keys_types_and_modes(tmp_path):
     table = tomllib.loads((Path(__file__).resolve().parents[1] / "configs" / "fitting.toml").read_text())["fitting"]
     assert FittingConfig.from_table(table) == FittingConfig()
     assert set(table) == set(FittingConfig.__dataclass_fields__)
+
+
+def test_detector_offsets_are_learned_per_track(fitter_parts):
+    """A detector whose BODY25 points sit at constant offsets from the model's landmarks (in the
+    bones' frames, as OpenPose's ears and shoulders do): the fitted BODY25 joints converge to the
+    detector's points, and with the observation model off they do not."""
+    model, rig = fitter_parts
+    rng = np.random.default_rng(5)
+    probe = TotalFitter(rig, FittingConfig(hands=False, face=False), model)
+    true_rest = model.rest(torch.tensor(PHENOTYPE[None], dtype=torch.float32))
+    off = np.zeros((probe.kin.num_landmarks, 3))
+    off[BLOCK["body25"]] = rng.normal(0, 0.025, (25, 3))
+    detector_shape = probe.kin.with_offsets(probe.kin.body_shape(true_rest), off)
+    xs = _true_motion(probe.layout, 60, rng)
+    errors = {}
+    for frames in (30, 0):
+        fitter = TotalFitter(rig, FittingConfig(hands=False, face=False, offset_frames=frames), model)
+        for t, x in enumerate(xs):
+            obs, pts = _observe(fitter, detector_shape, x, rig, hands=False, face=False)
+            res = fitter.fit(t, [obs])[0]
+        errors[frames] = np.linalg.norm(res.body25 - pts[BLOCK["body25"]], axis=1).mean()
+    assert errors[30] < 0.005, errors
+    assert errors[0] > 2 * errors[30], errors

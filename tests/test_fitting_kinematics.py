@@ -131,3 +131,34 @@ def test_layout_and_split_joints(model):
     e[model.expression_labels.index("jawOpen")] = 1.0
     jaw = jaw_pose_from_expression(e, model.expression_labels)
     assert jaw[0] > 0.3 and abs(jaw[1]) == 0 and abs(jaw[2]) == 0
+
+
+def test_landmark_offsets_move_landmarks_rigidly_with_their_bones(kin, rest):
+    """A rest-frame offset of a landmark moves it by (sum_k w_lk G_k R_k^T) offset in every pose,
+    other landmarks stay, and the analytic Jacobians still match finite differences."""
+    rng = np.random.default_rng(3)
+    x = _random_params(kin, rng)
+    base = kin.body_shape(rest)
+    off = np.zeros((kin.num_landmarks, 3))
+    rows = np.r_[BLOCK["body25"]]
+    off[rows] = rng.normal(0, 0.03, (25, 3))
+    moved = kin.with_offsets(base, off)
+    s0, s1 = ShapeBatch.stack([base] * 2), ShapeBatch.stack([moved] * 2)
+    posed = kin.forward(s0, x)
+    M = kin.landmark_rotations(posed, rows)
+    d = kin.points(s1, x) - kin.points(s0, x)
+    assert np.allclose(d[:, rows], np.einsum("bkij,kj->bki", M, off[rows]), atol=1e-12)
+    assert np.abs(d[:, 25:]).max() == 0.0
+    # a blend of rotations never lengthens the offset; a landmark on one bone keeps its length
+    n_d, n_o = np.linalg.norm(d[:, rows], axis=-1), np.linalg.norm(off[rows], axis=-1)
+    assert (n_d <= n_o * (1 + 1e-6)).all()  # (float32 rest orientations)
+    single = kin.blend[:, rows].max(0) > 1 - 1e-9
+    assert single.any() and np.allclose(n_d[:, single], n_o[single], rtol=1e-6)
+    L, Jac = kin.points_and_jacobian(s1, x)
+    eps = 1e-6
+    for i in rng.choice(kin.layout.size, 15, replace=False):
+        xp, xm = x.copy(), x.copy()
+        xp[:, i] += eps
+        xm[:, i] -= eps
+        num = (kin.points(s1, xp) - kin.points(s1, xm)) / (2 * eps)
+        assert np.abs(num - Jac[..., i]).max() < 1e-5, f"column {i}"

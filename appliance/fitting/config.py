@@ -35,7 +35,7 @@ class FittingConfig:
     #: temporal smoothness weight on every parameter (per radian^2 / metre^2 / weight^2)
     lambda_temporal: float = 1e-3
     #: std (radians) of the zero-mean body pose prior; collars are stiffer
-    prior_sigma_rad: float = 1.0
+    prior_sigma_rad: float = 3.0
     collar_sigma_rad: float = 0.15
     #: Levenberg-Marquardt iterations: stage 1 (body from the 3D skeleton), stage 2 (total)
     stage1_iterations: int = 10
@@ -51,6 +51,15 @@ class FittingConfig:
     min_joint_confidence: float = 0.05
     #: shape: estimated from a track's first ``shape_frames`` frames, then held (0: never, keep default)
     shape_frames: int = 10
+    #: detector observation model: per track, a constant offset of each BODY25 landmark in
+    #: its bones' rest frame (where this person's detector puts the joint relative to the
+    #: model's landmark, e.g. OpenPose's ears and shoulders sit centimetres from anny's),
+    #: the median of the fitted residuals over the ``offset_frames`` frames after the shape
+    #: is held, updated every ``offset_update_frames``, each at most ``max_offset_m`` long
+    #: (0 frames: off)
+    offset_frames: int = 30
+    offset_update_frames: int = 5
+    max_offset_m: float = 0.08
     #: terms on/off: 2D hand keypoints, face landmarks (body-only fitting: both false)
     hands: bool = True
     face: bool = True

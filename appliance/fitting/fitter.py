@@ -20,6 +20,7 @@ over the people of the frame. Everything is arrays in, arrays out.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,6 +87,12 @@ class TrackState:
     shape_final: bool = False
     #: bone lengths of the first frames (frames x pairs), for the shape
     lengths: list = field(default_factory=list)
+    #: the shape without the detector offsets; (K, 3) rest-frame landmark offsets (metres),
+    #: their per-frame samples and whether they are held (config offset_frames)
+    shape_base: BodyShape | None = None
+    offsets: np.ndarray | None = None
+    offset_samples: list = field(default_factory=list)
+    offsets_final: bool = False
 
 
 class Cameras2D:
@@ -177,7 +184,8 @@ class TotalFitter:
     def _new_track(self, obs: PersonObservation, frame: int) -> TrackState:
         rest = self.shapes.default_rest()
         shape = self.kin.body_shape(rest)
-        st = TrackState(shape, self.kin_out.body_shape(rest), np.zeros(self.layout.size), frame)
+        st = TrackState(shape, self.kin_out.body_shape(rest), np.zeros(self.layout.size), frame,
+                        shape_base=shape, offsets=np.zeros((NUM_LANDMARKS, 3)))
         st.x = self._initial_params(st.shape, obs.joints)
         return st
 
@@ -269,8 +277,20 @@ class TotalFitter:
             active2[BLOCK["face68"]] = True
         x, e2, n2 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d, (hand_prior, hand_w),
                                 free2, active2, c.stage2_iterations)
+        sampled = np.zeros(len(people), dtype=bool)
+        if c.offset_frames > 0 and fresh.any():
+            # a new track: its first detector offsets from this frame's residuals, then the
+            # frame refitted with them (stage 2 again, from the solution)
+            posed = self.kin.forward(shapes, x)
+            self._update_offsets(states, posed, self.kin.points(shapes, x, posed), body_target, body_w, fresh)
+            sampled = fresh
+            shapes = ShapeBatch.stack([s.shape for s in states])
+            x, e2, n2 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d,
+                                    (hand_prior, hand_w), free2, active2, c.stage2_iterations)
         # results
-        pts = self.kin.points(shapes, x)
+        posed = self.kin.forward(shapes, x)
+        pts = self.kin.points(shapes, x, posed)
+        self._update_offsets(states, posed, pts, body_target, body_w, ~sampled)
         out_shapes = ShapeBatch.stack([s.shape_out for s in states])
         joints55 = self.kin_out.points(out_shapes, x)
         results = []
@@ -331,11 +351,47 @@ class TotalFitter:
             k = len(st.lengths)
             if k == 1 or k >= n:
                 rest = self.shapes.estimate(np.array(st.lengths))
-                st.shape = self.kin.body_shape(rest)
+                st.shape = st.shape_base = self.kin.body_shape(rest)
                 st.shape_out = self.kin_out.body_shape(rest)
                 if k >= n:
                     st.shape_final = True
                     st.lengths = []
+
+    def _update_offsets(self, states, posed, pts, body_target, body_w, which: np.ndarray) -> None:
+        """Detector observation model (config ``offset_frames``): once a track's shape is held,
+        sample each observed BODY25 landmark's fitted residual in its bones' rest frame (plus
+        the offset already applied), and every ``offset_update_frames`` samples set the
+        offsets to the samples' median (each at most ``max_offset_m``); held after
+        ``offset_frames`` samples. Residuals over 4 x max_offset_m are outliers, not samples.
+        ``which`` (B,) bool: the people sampled."""
+        c = self.config
+        todo = [b for b, st in enumerate(states) if which[b] and c.offset_frames > 0 and not st.offsets_final]
+        if not todo:
+            return
+        rows = np.r_[BLOCK["body25"]]
+        M = self.kin.landmark_rotations(posed, rows)[todo]
+        r = body_target[todo] - pts[todo][:, rows]
+        local = np.linalg.solve(M, r[..., None])[..., 0]  # (n, 25, 3) rest frame
+        for i, b in enumerate(todo):
+            st = states[b]
+            bad = (body_w[b] <= 0) | (np.linalg.norm(r[i], axis=1) > 4.0 * c.max_offset_m)
+            sample = st.offsets[rows] + local[i]
+            sample[bad] = np.nan
+            st.offset_samples.append(sample)
+            n = len(st.offset_samples)
+            if n > c.offset_update_frames and n % max(1, c.offset_update_frames) and n < c.offset_frames:
+                continue
+            with warnings.catch_warnings():  # a landmark never observed: all-NaN median -> 0
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(np.array(st.offset_samples), axis=0)
+            med = np.nan_to_num(med)
+            norm = np.linalg.norm(med, axis=1, keepdims=True)
+            med *= np.minimum(1.0, c.max_offset_m / np.maximum(norm, 1e-12))
+            st.offsets[rows] = med
+            st.shape = self.kin.with_offsets(st.shape_base, st.offsets)
+            if n >= c.offset_frames:
+                st.offsets_final = True
+                st.offset_samples = []
 
     # ------------------------------------------------------------------ terms
     def _body_targets(self, people) -> tuple[np.ndarray, np.ndarray]:

@@ -249,6 +249,22 @@ class Kinematics:
         coeffs[:, 3] = self.pair_w
         return BodyShape(rest.phenotypes[0].numpy().astype(np.float64), h, R, k_t, coeffs)
 
+    def with_offsets(self, shape: BodyShape, offsets: np.ndarray) -> BodyShape:
+        """``shape`` with landmark l's rest position moved by ``offsets[l]`` ((K, 3) metres,
+        the rest frame; NaN rows = 0): every (l, k) pair's coefficient gains w_lk * offset_l,
+        so the posed landmark moves by (sum_k w_lk G_k R_k^T) offset_l, rigidly with its bones.
+        The Jacobians need no change (they read the coefficients)."""
+        off = np.nan_to_num(np.asarray(offsets, dtype=np.float64))
+        coeffs = shape.coeffs.copy()
+        coeffs[:, :3] += self.pair_w[:, None] * off[self.pair_l]
+        return BodyShape(shape.shape, shape.heads, shape.rest_rot, shape.k_t, coeffs)
+
+    def landmark_rotations(self, posed: Posed, landmarks: np.ndarray) -> np.ndarray:
+        """(B, k, 3, 3) blended skinning rotations sum_k w_lk G_k R_k^T of ``landmarks``: they
+        take a rest-frame offset of the landmark to the world (see :meth:`with_offsets`)."""
+        wts = self.blend[:, landmarks]  # (J, k)
+        return np.einsum("jk,bjxy->bkxy", wts, posed.skin_rot)
+
     # ------------------------------------------------------------------ forward
     def forward(self, shapes: ShapeBatch, x: np.ndarray) -> Posed:
         """Pose B people: ``x`` (B, N) parameter vectors -> :class:`Posed`."""
