@@ -127,7 +127,8 @@ class InferenceService(Service):
         self.keep_frames = s.get("keep_frames", 8, int)
         self._pending: dict[int, dict] = {}          # seq -> {camera: (image, t_trigger)}
         self._first_seen: dict[int, float] = {}
-        self._images: OrderedDict[int, tuple[list, int]] = OrderedDict()   # seq -> (images, t_trigger)
+        # seq -> (images, t_trigger, body results): the hand crops of a frame come from its own body landmarks
+        self._images: OrderedDict[int, tuple[list, int, list]] = OrderedDict()
         self._done_seq = -1
         self._ended: set[str] = set()
         self._eos_sent = False
@@ -195,7 +196,7 @@ class InferenceService(Service):
                 images.append(blank)
         bodies = self.infer.body(images, list(self.cameras))
         faces = self.infer.faces(images, bodies)
-        self._images[seq] = (images, t_trigger)
+        self._images[seq] = (images, t_trigger, bodies)
         while len(self._images) > self.keep_frames:
             self._images.popitem(last=False)
         self.pub_body.put({"frame": seq, "seq": seq, "timestamp_ns": t_trigger,
@@ -218,9 +219,9 @@ class InferenceService(Service):
         if kept is None:
             self.dropped += 1            # its images are gone (live mode fell behind): no answer
             return
-        images, t_trigger = kept
+        images, t_trigger, bodies = kept
         rois = [hand_rois_for_view(cam, j3, ids) for cam in self.cameras]
-        answers = self.infer.hands(images, rois)
+        answers = self.infer.hands(images, rois, bodies)
         self.pub_hand.put({"frame": frame, "seq": frame, "timestamp_ns": t_trigger,
                            "views": [hand_view_body(n, a) for n, a in zip(self.names, answers)]})
         self.n_hand += 1

@@ -273,3 +273,19 @@ def test_models_install_is_idempotent(capsys):
     install(log=print)
     assert "up to date" in capsys.readouterr().out
     assert json.dumps(load_manifest(), sort_keys=True) == before
+
+
+def test_heatmap_refinement_moves_points_to_the_blob_centre():
+    from appliance.inference.body import HM_SIZE, LM_SIZE, refine_with_heatmaps
+
+    # point 0: a blob centred at heatmap cell (20.3, 30.6) -> refined to its weighted mean;
+    # point 1: a heatmap below the confidence threshold -> unchanged; point 2: outside the crop
+    scale = LM_SIZE / HM_SIZE
+    ys, xs = np.mgrid[0:HM_SIZE, 0:HM_SIZE]
+    logits = np.full((1, 3, HM_SIZE, HM_SIZE), -10.0, np.float32)
+    logits[0, 0] = 8.0 - 4.0 * ((xs - 20.3) ** 2 + (ys - 30.6) ** 2)
+    logits[0, 1] = -1.0
+    xy = np.array([[[21.5 * scale, 29.5 * scale], [100.0, 120.0], [-60.0, 400.0]]])
+    out = refine_with_heatmaps(xy, logits)
+    assert np.hypot(*(out[0, 0] / scale - (20.3, 30.6))) < 0.15
+    assert np.array_equal(out[0, 1:], xy[0, 1:])

@@ -4,7 +4,8 @@ Default scene ``studio`` (the synthetic studio): makes the studio dataset once u
 ``<out>/studio`` (``appliance sim --scene studio --frames 300 --seed 0``; no images unless
 ``--images``; reused when its ``scene.json`` matches), then runs the services of
 ``configs/studio.toml`` -- six sim grabbers -> sim detector -> association -> recorder +
-rerun logger -- through the same supervisor code path as ``appliance up --config
+rerun logger (``--detector onnx``: ``configs/studio_onnx.toml``, the rendered frames through
+the real networks of the inference service; implies ``--images``) -- through the same supervisor code path as ``appliance up --config
 configs/studio.toml`` (appliance.commands.up.run_up), in its lossless ``--until-done`` form
 (appliance.service.supervisor.until_done_config): the run ends by itself once the scene has
 been played. Writes ``<out>/studio.jsonl`` and ``<out>/studio.rrd`` and prints what it
@@ -31,6 +32,8 @@ from appliance.errors import ApplianceError
 REPO = Path(__file__).resolve().parents[2]
 SHELF = REPO.parent / "shared" / "datasets" / "shelf"
 STUDIO_CONFIG = REPO / "configs" / "studio.toml"
+#: ``--detector onnx``: the real networks on the rendered frames
+ONNX_CONFIG = REPO / "configs" / "studio_onnx.toml"
 SCENES = ("studio", "shelf")
 DEFAULT_SCENE = "studio"
 #: the studio dataset the demo makes (what configs/studio.toml expects under out/)
@@ -49,6 +52,9 @@ def register(sub, groups) -> None:
     p.add_argument("--seed", type=int, default=STUDIO_SEED, help=f"studio: scene seed (default {STUDIO_SEED})")
     p.add_argument("--images", action="store_true", help="studio: render the frames (slower; the grabbers "
                                                          "publish them instead of grey frames)")
+    p.add_argument("--detector", choices=("sim", "onnx"), default="sim",
+                   help="studio: sim detector (configs/studio.toml) or the real networks on the rendered frames "
+                        "(configs/studio_onnx.toml; implies --images; needs `appliance models install`)")
     p.add_argument("--max-frames", type=int, default=0, help="play at most N frames (0: all)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
     p.add_argument("--config", default=None,
@@ -97,15 +103,22 @@ def studio_config(dataset: Path, jsonl: Path, rrd: Path | None, base: str | Path
 
     cfg = load_config(base)
     services = cfg.get("services", {})
+    pixels = any(s.get("module", n) == "inference" for n, s in services.items())
+    if pixels and not (dataset / "images").is_dir():
+        raise ApplianceError(f"{dataset}: no rendered images (the inference service needs `appliance sim --images`; "
+                             "run the demo with --images)")
     for name, sec in services.items():
         module = sec.get("module", name)
         sec.setdefault("log_level", "WARNING")
         if module in ("sim_grabber", "sim_detector"):
             sec["dataset"] = str(dataset)
         if module == "sim_grabber":
-            sec["blank_images"] = True        # grey frames where the dataset has none
+            sec["blank_images"] = not pixels  # grey frames where the dataset has none (sim detector)
             if max_frames:
                 sec["max_frames"] = int(max_frames)
+        if module == "inference":             # the real networks: this dataset's rig and grabbers
+            sec["calibration"] = str(dataset / "calibration.json")
+            sec["grabbers"] = [n for n, g in services.items() if g.get("module", n) == "sim_grabber"]
     recorders = [n for n, s in services.items() if s.get("module", n) == "recorder"]
     loggers = [n for n, s in services.items() if s.get("module", n) == "rerun_logger"]
     if len(recorders) != 1:
@@ -190,19 +203,20 @@ def run_studio(args, out_dir: Path) -> tuple[int, dict, Path, Path, Path | None]
     from appliance.commands.up import run_up, write_run_config
 
     t0 = time.perf_counter()
+    onnx = args.detector == "onnx"
     if args.dataset:
         dataset, generated = Path(args.dataset), False
         if not (dataset / "scene.json").exists():
             raise ApplianceError(f"{dataset}: not an appliance sim dataset (no scene.json)")
     else:
-        dataset, generated = studio_dataset(out_dir, args.frames, args.seed, args.images)
+        dataset, generated = studio_dataset(out_dir, args.frames, args.seed, args.images or onnx)
     t_sim = time.perf_counter() - t0
     jsonl = out_dir / "studio.jsonl"
     rrd = None if args.no_rrd else out_dir / "studio.rrd"
     for p in (jsonl, rrd):
         if p is not None and p.exists():
             p.unlink()
-    cfg = studio_config(dataset, jsonl, rrd, args.config or STUDIO_CONFIG, args.max_frames)
+    cfg = studio_config(dataset, jsonl, rrd, args.config or (ONNX_CONFIG if onnx else STUDIO_CONFIG), args.max_frames)
     cfg_path = write_run_config(cfg, jsonl)
     counter = DetectionCounter()
     t1 = time.perf_counter()
@@ -217,7 +231,7 @@ def run_studio(args, out_dir: Path) -> tuple[int, dict, Path, Path, Path | None]
     stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
     stats_path.unlink(missing_ok=True)
     report = sup.service_report()
-    chain = [n for n in ("sim_detector", "association", "recorder") if n in report]
+    chain = [n for n in ("sim_detector", "inference", "association", "recorder") if n in report]
     figures = {
         "dataset_generated": generated,
         "seconds_dataset": round(t_sim, 3),
@@ -278,7 +292,8 @@ def run(args) -> int:
     gt_path = dataset / "gt.txt"
     if gt_path.exists():
         figures["pcp"], figures["head_rule"] = _pcp(frames, dataset)
-    how = "appliance up --until-done (configs/studio.toml)" if name == "studio" else "the replay pipeline"
+    conf = Path(args.config).name if args.config else ("studio_onnx.toml" if args.detector == "onnx" else "studio.toml")
+    how = f"appliance up --until-done (configs/{conf})" if name == "studio" else "the replay pipeline"
     print_figures(figures, args.json, title=f"demo: {name} through {how}")
     return 0
 

@@ -37,6 +37,8 @@ from appliance.errors import ApplianceError
 
 REPO = Path(__file__).resolve().parents[2]
 STUDIO_CONFIG = REPO / "configs" / "studio.toml"
+#: the base config of each ``--detector``: the sim detector, or the real networks on rendered frames
+DETECTOR_CONFIGS = {"sim": STUDIO_CONFIG, "onnx": REPO / "configs" / "studio_onnx.toml"}
 MODES = ("regression_only", "keypoints_only", "two_stage")
 SCENES = ("studio", "duo_close", "crowd", "solo")
 
@@ -50,6 +52,9 @@ def register(sub, groups) -> None:
     p.add_argument("--cameras", type=int, default=None, help="cameras (default: the scene's)")
     p.add_argument("--out", default="out/eval_sim", help="folder for the dataset, recording and joints "
                                                          "(default out/eval_sim)")
+    p.add_argument("--detector", choices=tuple(DETECTOR_CONFIGS), default="sim",
+                   help="sim: the sim detector (configs/studio.toml); onnx: the real networks on the rendered "
+                        "frames (configs/studio_onnx.toml, renders the scene's images; `appliance models install`)")
     p.add_argument("--no-ablation", action="store_true", help="skip the in-process ablation refits")
     p.add_argument("--picture", default=None, metavar="PNG",
                    help="also render the fitted people of one frame (--picture-frame, default the middle) "
@@ -62,30 +67,34 @@ def register(sub, groups) -> None:
 
 # -- dataset and pipeline ---------------------------------------------------------------------
 
-def sim_dataset(out_dir: Path, scene: str, frames: int, seed: int, cameras: int | None) -> tuple[Path, bool]:
-    """The scene's dataset under ``out_dir`` (generated unless the same one is there)."""
+def sim_dataset(out_dir: Path, scene: str, frames: int, seed: int, cameras: int | None,
+                images: bool = False) -> tuple[Path, bool]:
+    """The scene's dataset under ``out_dir`` (generated unless the same one is there);
+    ``images``: with rendered frames (folder name ending ``-img``)."""
     from appliance.commands.sim import generate
     from appliance.sim.export import FORMAT_VERSION
 
     if frames <= 0:
         raise ApplianceError(f"--frames {frames}: must be > 0")
-    name = f"{scene}-f{frames}-s{seed}" + (f"-c{cameras}" if cameras else "")
+    name = f"{scene}-f{frames}-s{seed}" + (f"-c{cameras}" if cameras else "") + ("-img" if images else "")
     root = out_dir / name
     try:
         info = json.loads((root / "scene.json").read_text())
         ok = (info.get("scene") == scene and info.get("frames") == frames and info.get("seed") == seed
-              and info.get("format_version") == FORMAT_VERSION)
+              and info.get("format_version") == FORMAT_VERSION and (bool(info.get("images")) or not images))
     except (OSError, ValueError):
         ok = False
     if ok:
         return root, False
-    generate(scene, str(root), frames=frames, seed=seed, cameras=cameras)
+    generate(scene, str(root), frames=frames, seed=seed, cameras=cameras, images=images)
     return root, True
 
 
 def pipeline_config(dataset: Path, recording: Path, jsonl: Path, base: Path = STUDIO_CONFIG) -> dict:
-    """configs/studio.toml with one sim grabber per camera of ``dataset``, lossless and
-    self-ending, recording skeletons, hands, faces and smplx to ``recording``."""
+    """``base`` (configs/studio.toml, or studio_onnx.toml for the real networks) with one sim
+    grabber per camera of ``dataset``, lossless and self-ending, recording skeletons, hands,
+    faces and smplx to ``recording``. The grabbers publish the rendered frames when the config
+    runs the inference service (grey frames for the sim detector)."""
     from appliance.bus.session import free_local_port
     from appliance.geometry import CameraGroup
     from appliance.service.config import load_config
@@ -95,10 +104,13 @@ def pipeline_config(dataset: Path, recording: Path, jsonl: Path, base: Path = ST
     cams = CameraGroup.load(dataset / "calibration.json").names
     old = cfg.get("services", {})
     grab = next((s for s in old.values() if s.get("module") == "sim_grabber"), {})
+    pixels = any(s.get("module", n) == "inference" for n, s in old.items())
+    if pixels and not (dataset / "images").is_dir():
+        raise ApplianceError(f"{dataset}: no rendered images (the inference service needs `appliance sim --images`)")
     services: dict = {}
     for i, cam in enumerate(cams):
         services[f"grabber_{i}"] = {**grab, "module": "sim_grabber", "camera": cam, "dataset": str(dataset),
-                                    "blank_images": True}
+                                    "blank_images": not pixels}
     for name, sec in old.items():
         module = sec.get("module", name)
         if module in ("sim_grabber", "rerun_logger"):
@@ -106,6 +118,9 @@ def pipeline_config(dataset: Path, recording: Path, jsonl: Path, base: Path = ST
         sec = dict(sec)
         if module == "sim_detector":
             sec["dataset"] = str(dataset)
+            sec["grabbers"] = [f"grabber_{i}" for i in range(len(cams))]
+        if module == "inference":
+            sec["calibration"] = str(dataset / "calibration.json")
             sec["grabbers"] = [f"grabber_{i}" for i in range(len(cams))]
         if module == "recorder":
             sec["out"] = str(jsonl)
@@ -126,12 +141,12 @@ def pipeline_config(dataset: Path, recording: Path, jsonl: Path, base: Path = ST
     return until_done_config(cfg, base)
 
 
-def run_pipeline(dataset: Path, out_dir: Path, timeout_s: float) -> tuple[Path, float]:
+def run_pipeline(dataset: Path, out_dir: Path, timeout_s: float, base: Path = STUDIO_CONFIG) -> tuple[Path, float]:
     from appliance.commands.up import run_up, write_run_config
 
     recording = out_dir / f"{dataset.name}.msgpack"
     jsonl = out_dir / f"{dataset.name}.jsonl"
-    cfg = pipeline_config(dataset, recording, jsonl)
+    cfg = pipeline_config(dataset, recording, jsonl, base)
     cfg_path = write_run_config(cfg, recording)
     t0 = time.perf_counter()
     try:
@@ -273,11 +288,12 @@ def run(args) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    dataset, generated = sim_dataset(out_dir, args.scene, args.frames, args.seed, args.cameras)
+    onnx = args.detector == "onnx"
+    dataset, generated = sim_dataset(out_dir, args.scene, args.frames, args.seed, args.cameras, images=onnx)
     t_sim = time.perf_counter() - t0
-    recording, t_pipe = run_pipeline(dataset, out_dir, args.timeout)
+    recording, t_pipe = run_pipeline(dataset, out_dir, args.timeout, DETECTOR_CONFIGS[args.detector])
     figures, fits, gt = evaluate(dataset, recording, ablation=not args.no_ablation)
-    figures.update({"dataset": str(dataset), "dataset_generated": generated, "seconds_dataset": round(t_sim, 2),
+    figures.update({"detector": args.detector, "dataset": str(dataset), "dataset_generated": generated, "seconds_dataset": round(t_sim, 2),
                     "seconds_pipeline": round(t_pipe, 2), "recording": str(recording)})
     path = out_dir / f"{args.scene}-joints.jsonl"
     write_joints(path, fits, gt)
@@ -292,5 +308,6 @@ def run(args) -> int:
             raise ApplianceError(f"--picture-frame {t}: no smplx message for that frame")
         figures["picture"] = str(fitted_sheet(frames[t]["smplx"]["people"], load_sim_dataset(dataset).cameras,
                                               args.picture))
-    print_figures(_finite(figures), args.json, title=f"eval sim: {args.scene}, seed {args.seed}, {args.frames} frames")
+    print_figures(_finite(figures), args.json, title=f"eval sim: {args.scene}, seed {args.seed}, {args.frames} frames, "
+                                                     f"{args.detector} detector")
     return 0

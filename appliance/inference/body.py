@@ -234,23 +234,26 @@ def refine_with_heatmaps(xy: np.ndarray, heatmaps: np.ndarray, kernel: int = 7, 
     Each point moves to the sigmoid-weighted mean position of a ``kernel`` x ``kernel`` window
     of its heatmap around it, when the window's peak confidence reaches ``min_conf``."""
     B, J = xy.shape[:2]
-    out = xy.copy()
     half = kernel // 2
     scale = LM_SIZE / HM_SIZE
-    for b in range(B):
-        for j in range(J):
-            cx, cy = int(xy[b, j, 0] / scale), int(xy[b, j, 1] / scale)
-            x0, x1 = max(cx - half, 0), min(cx + half + 1, HM_SIZE)
-            y0, y1 = max(cy - half, 0), min(cy + half + 1, HM_SIZE)
-            if x0 >= x1 or y0 >= y1:
-                continue
-            conf = _sigmoid(heatmaps[b, j, y0:y1, x0:x1])
-            tot = conf.sum()
-            if conf.max() < min_conf or tot <= 0:
-                continue
-            ys, xs = np.mgrid[y0:y1, x0:x1]
-            out[b, j, 0] = (xs * conf).sum() / tot * scale
-            out[b, j, 1] = (ys * conf).sum() / tot * scale
+    c = np.trunc(xy / scale).astype(np.int64)                 # (B, J, 2) heatmap cell of each point
+    d = np.arange(-half, half + 1)
+    xs = c[..., 0, None] + d                                   # (B, J, k) window columns
+    ys = c[..., 1, None] + d
+    okx, oky = (xs >= 0) & (xs < HM_SIZE), (ys >= 0) & (ys < HM_SIZE)
+    hm = np.asarray(heatmaps).reshape(B, J, HM_SIZE, HM_SIZE)
+    bi, ji = np.arange(B)[:, None, None, None], np.arange(J)[None, :, None, None]
+    win = hm[bi, ji, np.clip(ys, 0, HM_SIZE - 1)[..., :, None], np.clip(xs, 0, HM_SIZE - 1)[..., None, :]]
+    conf = _sigmoid(win.astype(np.float64)) * (oky[..., :, None] & okx[..., None, :])   # (B, J, k, k)
+    tot = conf.sum(axis=(2, 3))
+    peak = conf.max(axis=(2, 3))
+    ok = (peak >= min_conf) & (tot > 0) & okx.any(axis=2) & oky.any(axis=2)
+    safe = np.where(tot > 0, tot, 1.0)
+    mx = (conf.sum(axis=2) * xs).sum(axis=2) / safe
+    my = (conf.sum(axis=3) * ys).sum(axis=2) / safe
+    out = xy.copy()
+    out[..., 0] = np.where(ok, mx * scale, xy[..., 0])
+    out[..., 1] = np.where(ok, my * scale, xy[..., 1])
     return out
 
 

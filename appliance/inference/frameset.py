@@ -38,9 +38,10 @@ from appliance.inference.models import DEFAULT_MODELS, MANIFEST, load_manifest, 
 
 #: role -> default model name (models manifest).
 DEFAULT_ROLE_MODELS = {"person_detector": "pose_detection", "body": "pose_landmark_full",
-                       "hand_keypoints": "hand_landmark_full", "face_landmarks": "face_landmark"}
+                       "hand_locate": "hand_landmark_lite", "hand_keypoints": "hand_landmark_full",
+                       "face_landmarks": "face_landmark"}
 #: The roles whose batches are timed (heartbeat / benchmark names).
-ROLES = ("person_detector", "body", "hand_keypoints", "face_landmarks")
+ROLES = ("person_detector", "body", "hand_locate", "hand_keypoints", "face_landmarks")
 
 
 @dataclass
@@ -227,6 +228,10 @@ class FrameSetInference:
         model = self.models["hand_keypoints"]
         batch = RoleBatch(model, lambda o, c, m: H.decode_hands(o, c), self.ranges["hand_keypoints"],
                           self.s.max_batch)
+        # the first pass only places the re-crop: the cheaper locate model when there is a re-crop
+        locate = self.models.get("hand_locate") if self.s.hand_refine >= 1 else None
+        first = batch if locate is None else RoleBatch(locate, lambda o, c, m: H.decode_hands(o, c),
+                                                        self.ranges["hand_locate"], self.s.max_batch)
         # one crop per hand: a wrist inside two RoIs (the person's two RoIs overlap when the hands
         # are close, or another person's RoI) is run once and answers both
         index: dict[tuple, int] = {}
@@ -256,8 +261,8 @@ class FrameSetInference:
                     slots.append((v, ri, crop_of((v, "roi", ri), v, lambda roi=roi: Crop(
                         np.asarray(roi.center, float), 2.0 * roi.radius))))
         for v, c in crops:
-            batch.submit(images[v], c)
-        results = batch.run()
+            first.submit(images[v], c)
+        results = first.run()
         # refinement passes: re-crop every hand on its own keypoints of this frame (a crop
         # from the previous frame lags the motion; one from the body points is loose)
         for _ in range(int(self.s.hand_refine)):

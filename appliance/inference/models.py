@@ -63,6 +63,10 @@ DEFAULT_MODELS: dict[str, ModelSpec] = {m.name: m for m in (
               "11c272b891e1a99ab034208e23937a8008388cf11ed2a9d776ed3d01d0ba00e3", (0.0, 1.0),
               "hand landmarks, 224x224: 21 x (x, y, z) px of the crop, presence, handedness (right), "
               "21 world landmarks (metres)"),
+    ModelSpec("hand_landmark_lite", "mediapipe/modules/hand_landmark/hand_landmark_lite.tflite",
+              "048edd3645c9bf7397d19a9f6e3a42957d6e414c9bea6598030a2e9b624156e6", (0.0, 1.0),
+              "hand landmarks, lite (half the cost of full): the same inputs and outputs; locates each hand "
+              "for the re-crop that full runs on"),
     ModelSpec("face_detection_short_range", "mediapipe/modules/face_detection/face_detection_short_range.tflite",
               "bbff11cebd1eb27a1e004cae0b0e63ec8c551cbf34a4451148b4908b8db3eca8", (-1.0, 1.0),
               "BlazeFace short range, 128x128, 896 anchors: box + 6 keypoints"),

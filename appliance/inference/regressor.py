@@ -30,10 +30,17 @@ class PointRegressor:
     def apply(self, pts: np.ndarray, axes: np.ndarray, scale: float) -> np.ndarray:
         """(K, 2) joints px from source points (N, 2) px; ``axes`` (2, 2) image -> crop rotation."""
         pts = np.asarray(pts, float)
-        out = np.empty((len(self.sources), 2))
-        for k, (src, w) in enumerate(zip(self.sources, self.weights)):
-            out[k] = np.asarray(w) @ pts[list(src)]
-        return out + (np.asarray(self.offsets, float) * scale) @ axes
+        return self.dense(len(pts)) @ pts + (np.asarray(self.offsets, float) * scale) @ axes
+
+    def dense(self, n: int) -> np.ndarray:
+        """(K, n) weight matrix of the table over ``n`` source points (cached per n)."""
+        cache = self.__dict__.setdefault("_dense", {})
+        if n not in cache:
+            W = np.zeros((len(self.sources), n))
+            for k, (src, w) in enumerate(zip(self.sources, self.weights)):
+                np.add.at(W[k], list(src), np.asarray(w, float))
+            cache[n] = W
+        return cache[n]
 
     def table(self, names) -> str:
         """Python source of this regressor's weights and offsets (for pasting as the default)."""
