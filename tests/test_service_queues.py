@@ -129,3 +129,32 @@ def test_service_modules_default_to_their_own_section():
                              capture_output=True, text=True, timeout=120)
         assert res.returncode == 0, res.stderr
         assert f"(default {name})" in res.stdout
+
+
+def test_end_of_stream_waits_for_a_slow_consumers_backlog_but_not_for_a_lost_message():
+    import time
+
+    svc = make("replay")
+    svc.eos_grace_s = 0.05
+    ended = []
+    svc.on_end_of_stream = ended.append
+    data = _Subscription("q/d", "skeletons", lambda b, k: None, True, svc.queue_size)
+    svc._subs.append(data)
+    for i in range(3):                       # three announced messages arrived, none handled yet
+        svc._on_sample(data, fake_sample("q/d", encode("skeletons", {"frame": i, "timestamp_ns": 0, "people": []})))
+    svc._pending_eos.append((time.monotonic() - 1.0, {"source": "g", "stream": "q/d", "frames": 3}))
+    time.sleep(0.1)                          # the grace has passed, but the backlog is still queued
+    svc._eos_check()
+    assert ended == []
+    for _ in range(3):
+        sub, item = svc._pop()
+        svc._handle(sub, item)
+    svc._eos_check()
+    assert [b["frames"] for b in ended] == [3]
+    # a message announced but never arrived: the end of stream comes after the grace
+    svc._pending_eos.append((time.monotonic(), {"source": "g", "stream": "q/d", "frames": 4}))
+    svc._eos_check()
+    assert len(ended) == 1
+    time.sleep(0.1)
+    svc._eos_check()
+    assert [b["frames"] for b in ended] == [3, 4]

@@ -8,8 +8,11 @@ body crops from the skeletons, faces from the body crops, hand RoIs of both hand
 people, refinement pass included: what the inference service runs per frame set. Wall-clock
 and process CPU time are both reported (the CPU time says what an unloaded machine would
 take when the machine is shared). ``--json`` keys: ``providers``, ``frame_set_ms_median``,
-``frame_set_cpu_ms_median``, ``crops`` (per role, per frame set), ``roles`` {role: {batch: ms}},
-``device``.
+``frame_set_cpu_ms_median``, ``crops`` (per role, per frame set), ``frame_set_where`` (per
+role: crops, wall and CPU ms of its network runs per frame set; ``pre_post_processing``: the
+rest, i.e. cropping, decoding and grouping in Python), ``roles`` {role: {batch: ms}},
+``device``, ``threads``, ``load_average`` (1, 5, 15 min: figures taken on a loaded machine
+are not the machine's own).
 """
 
 from __future__ import annotations
@@ -91,10 +94,12 @@ def run(args) -> int:
     infer = FrameSetInference(models)
     rois = [hand_rois_for_view(c, j_now, ids) for c in cams]
     wall, cpu, crops = [], [], {}
+    spent = {role: {"wall": [], "cpu": []} for role in models}
     for k in range(args.repeat + 1):
         infer.set_skeletons(j_prev, ids)
         for m in models.values():
             m.times.ms.clear()
+            m.spent.update(wall_s=0.0, cpu_s=0.0, crops=0)
         t0, c0 = time.perf_counter(), time.process_time()
         bodies = infer.body(images, cams)
         infer.faces(images, bodies)
@@ -102,7 +107,18 @@ def run(args) -> int:
         if k:                                    # the first one warms up
             wall.append(1e3 * (time.perf_counter() - t0))
             cpu.append(1e3 * (time.process_time() - c0))
-        crops = {role: int(sum(int(b) * len(v) for b, v in m.times.ms.items())) for role, m in models.items()}
+            for role, m in models.items():
+                spent[role]["wall"].append(1e3 * m.spent["wall_s"])
+                spent[role]["cpu"].append(1e3 * m.spent["cpu_s"])
+        crops = {role: int(m.spent["crops"]) for role, m in models.items()}
+    # where the time of a frame set goes: each role's network runs, and the rest (crops,
+    # decoding, regressors, grouping: the Python around the networks)
+    where = {role: {"crops": crops[role], "wall_ms": round(float(np.median(v["wall"])), 1),
+                    "cpu_ms": round(float(np.median(v["cpu"])), 1)} for role, v in spent.items()}
+    nets_wall = np.sum([v["wall"] for v in spent.values()], axis=0)
+    nets_cpu = np.sum([v["cpu"] for v in spent.values()], axis=0)
+    where["pre_post_processing"] = {"wall_ms": round(float(np.median(np.asarray(wall) - nets_wall)), 1),
+                                    "cpu_ms": round(float(np.median(np.asarray(cpu) - nets_cpu)), 1)}
     if tmp is not None:
         tmp.cleanup()
     res = {"providers": sorted({m.provider for m in models.values()}),
@@ -110,6 +126,7 @@ def run(args) -> int:
            "frame_set_cpu_ms_median": round(float(np.median(cpu)), 1),
            "frame_set": {"people": int(present.sum()), "views": len(cams),
                          "image": f"{cams[0].width}x{cams[0].height}"},
-           "crops": crops, "roles": roles, "device": _device()}
+           "crops": crops, "frame_set_where": where, "roles": roles, "device": _device(),
+           "threads": args.threads, "load_average": [round(x, 2) for x in os.getloadavg()]}
     print_figures(res, args.json, title=None if args.json else "bench inference")
     return 0

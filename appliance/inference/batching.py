@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from appliance.inference.crops import Crop, extract
+from appliance.inference.crops import Crop, extract_many
 
 
 class RoleBatch:
@@ -44,7 +44,7 @@ class RoleBatch:
         if not reqs:
             return []
         S = self.model.input_chw[1]
-        x = np.concatenate([extract(img, [c], S, self.value_range) for img, c, _ in reqs])
+        x = extract_many([(img, c) for img, c, _ in reqs], S, self.value_range)
         out = []
         for i in range(0, len(reqs), self.max_batch):
             part = reqs[i:i + self.max_batch]

@@ -53,14 +53,21 @@ class Crop:
 
 def extract(image: np.ndarray, crops: list[Crop], S: int, value_range=(0.0, 1.0)) -> np.ndarray:
     """(N, 3, S, S) float32 network inputs of ``crops`` of an RGB uint8 image."""
+    return extract_many([(image, c) for c in crops], S, value_range)
+
+
+def extract_many(requests: list, S: int, value_range=(0.0, 1.0)) -> np.ndarray:
+    """(N, 3, S, S) float32 network inputs of ``(image, crop)`` pairs (RGB uint8 images):
+    each crop warped into one uint8 batch, then scaled to ``value_range`` in one pass."""
     lo, hi = value_range
-    out = np.empty((len(crops), 3, S, S), np.float32)
-    for k, c in enumerate(crops):
-        patch = cv2.warpAffine(image, c.matrix(S), (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                               borderValue=(0, 0, 0))
-        out[k] = patch.transpose(2, 0, 1)
-    out *= (hi - lo) / 255.0
-    out += lo
+    patches = np.empty((len(requests), S, S, 3), np.uint8)
+    for k, (image, c) in enumerate(requests):
+        cv2.warpAffine(image, c.matrix(S), (S, S), dst=patches[k], flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+    out = np.empty((len(requests), 3, S, S), np.float32)
+    np.multiply(patches.transpose(0, 3, 1, 2), np.float32((hi - lo) / 255.0), out=out, casting="unsafe")
+    if lo:
+        out += np.float32(lo)
     return out
 
 

@@ -181,6 +181,8 @@ class Model:
                                 f"(session providers {got}); check the CUDA / TensorRT installation")
         self.output_names = [o.name for o in self.session.get_outputs()]
         self.times = BatchTimes()
+        #: running totals of :meth:`run`: wall seconds, process CPU seconds (all threads), crops
+        self.spent = {"wall_s": 0.0, "cpu_s": 0.0, "crops": 0}
         log.info("model %s: %s on %s, input %s", name, self.path.name, self.provider, chw)
 
     def run(self, x: np.ndarray) -> dict[str, np.ndarray]:
@@ -190,11 +192,15 @@ class Model:
             raise ValueError(f"{self.name}: batch of shape {x.shape}, expected (B, {self.input_chw})")
         if len(x) == 0:
             return {n: np.zeros((0,)) for n in self.output_names}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if self.fixed_batch and len(x) != self.fixed_batch:
             parts = [self.session.run(None, {self.input_name: x[i:i + 1]}) for i in range(len(x))]
             outs = [np.concatenate([p[k] for p in parts]) for k in range(len(self.output_names))]
         else:
             outs = self.session.run(None, {self.input_name: x})
-        self.times.add(len(x), 1e3 * (time.perf_counter() - t0))
+        wall = time.perf_counter() - t0
+        self.times.add(len(x), 1e3 * wall)
+        self.spent["wall_s"] += wall
+        self.spent["cpu_s"] += time.process_time() - c0
+        self.spent["crops"] += len(x)
         return dict(zip(self.output_names, outs))

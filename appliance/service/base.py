@@ -252,6 +252,8 @@ class Service:
         self.state = "starting"
         self.session = None
         self._handled_by_key: dict[str, int] = {}
+        self._arrived_t_by_key: dict[str, float] = {}   # key -> monotonic time of its last message
+        self._arrived_by_key: dict[str, int] = {}       # key -> messages queued so far
         self._eos: dict[str, dict] = {}
         self._pending_eos: list[tuple[float, dict]] = []
         self._calib_query_t = 0.0
@@ -438,6 +440,8 @@ class Service:
                 sub.queue.popleft()
                 self.dropped += 1
             sub.queue.append((self._seq, t, key, body))
+            self._arrived_t_by_key[key] = time.monotonic()
+            self._arrived_by_key[key] = self._arrived_by_key.get(key, 0) + 1
             self._cond.notify()
 
     def _pop(self):
@@ -520,7 +524,12 @@ class Service:
         for t_recv, body in self._pending_eos:
             handled = self._handled_by_key.get(body["stream"], 0)
             waiting = self._subscribes_to(body["stream"]) and handled < body["frames"]
-            if waiting and now - t_recv < self.eos_grace_s:
+            # a slow consumer waits for what is still queued here or still coming in (the grace
+            # runs from the stream's last arrival); a lost message costs eos_grace_s
+            key = body["stream"]
+            queued = self._arrived_by_key.get(key, 0) > handled
+            last = max(t_recv, self._arrived_t_by_key.get(key, 0.0))
+            if waiting and (queued or now - last < self.eos_grace_s):
                 still.append((t_recv, body))
                 continue
             if waiting:
