@@ -36,7 +36,8 @@ Settings ([services.inference]):
     models_dir = ""              installed models (default .cache/models, `appliance models
                                  install`)
     user_models = {}             per role {path = "x.onnx", sha256 = "..."} replacing a default
-                                 (roles: person_detector, body, hand_keypoints, face_landmarks)
+                                 (roles: person_detector, body, hand_locate, hand_keypoints,
+                                 face_landmarks)
     body_kind = "blazepose"      "openpose": the body model is an OpenPose BODY_25-style bottom-up
                                  network (heatmaps + PAFs, appliance.inference.openpose) [one of
                                  "blazepose", "openpose"]
@@ -88,7 +89,7 @@ class InferenceService(Service):
         Setting("fp16", True, "TensorRT fp16"),
         Setting("models_dir", "", "installed models (default .cache/models, `appliance models install`)"),
         Setting("user_models", {}, 'per role {path = "x.onnx", sha256 = "..."} replacing a default (roles: '
-                "person_detector, body, hand_keypoints, face_landmarks)"),
+                "person_detector, body, hand_locate, hand_keypoints, face_landmarks)"),
         Setting("body_kind", "blazepose", '"openpose": the body model is an OpenPose BODY_25-style bottom-up '
                 "network (heatmaps + PAFs, appliance.inference.openpose)", choices=("blazepose", "openpose")),
         Setting("window_ms", 50.0, "live: a frame set still missing cameras this long after its first frame is "

@@ -4,7 +4,10 @@ Makes the scene (``appliance sim --scene NAME --seed S --frames F [--cameras N]`
 the same one is under ``--out``), runs the studio services on it through the supervisor
 (sim grabbers -> sim detector -> association -> bootstrap -> fitting, lossless,
 configs/studio.toml with one grabber per camera) and records the skeletons, hand and face
-associations and the ``smplx`` stream (services/stream_recorder.py). Then it scores:
+associations and the ``smplx`` stream (services/stream_recorder.py). ``--detector onnx``
+renders the scene's frames (``--images``, folder ``...-img``) and runs configs/studio_onnx.toml
+instead: the grabbers publish the rendered pixels and the inference service (the real networks,
+``appliance models install``) replaces the sim detector; the scoring is the same. Then it scores:
 
 - the **two-stage** fit as streamed: every ``smplx`` person is posed from its message
   (appliance.fitting.posing.Poser), BODY25 / hands / face landmarks against groundtruth.npz;
