@@ -1,0 +1,59 @@
+"""``eval sim`` / ``demo`` with ``--detector onnx``: the configs they run put the rendered frames
+and the dataset's rig into the inference service (no services are started here)."""
+
+from __future__ import annotations
+
+import pytest
+
+from appliance.errors import ApplianceError
+from tests._synthetic_scene import make_rig
+
+
+def _dataset(tmp_path, images: bool):
+    ds = tmp_path / "studio-img"
+    ds.mkdir()
+    make_rig(6).save(ds / "calibration.json")
+    if images:
+        (ds / "images").mkdir()
+    return ds
+
+
+def _check_onnx_services(services, ds):
+    grabbers = sorted(n for n, s in services.items() if s.get("module", n) == "sim_grabber")
+    assert len(grabbers) == 6
+    assert all(services[g]["blank_images"] is False and services[g]["dataset"] == str(ds) for g in grabbers)
+    inf = [s for n, s in services.items() if s.get("module", n) == "inference"]
+    assert len(inf) == 1 and not any(s.get("module", n) == "sim_detector" for n, s in services.items())
+    assert inf[0]["calibration"] == str(ds / "calibration.json")
+    assert sorted(inf[0]["grabbers"]) == grabbers
+
+
+def test_eval_sim_onnx_config_feeds_the_rendered_frames_to_the_inference_service(tmp_path):
+    from appliance.commands.eval_sim import DETECTOR_CONFIGS, pipeline_config
+
+    ds = _dataset(tmp_path, images=True)
+    cfg = pipeline_config(ds, tmp_path / "rec.msgpack", tmp_path / "out.jsonl", DETECTOR_CONFIGS["onnx"])
+    assert cfg["mode"] == "replay"
+    _check_onnx_services(cfg["services"], ds)
+    # the sim detector's config keeps grey frames
+    sim = pipeline_config(ds, tmp_path / "rec.msgpack", tmp_path / "out.jsonl", DETECTOR_CONFIGS["sim"])
+    assert all(s["blank_images"] for s in sim["services"].values() if s.get("module") == "sim_grabber")
+
+
+def test_demo_onnx_config_feeds_the_rendered_frames_to_the_inference_service(tmp_path):
+    from appliance.commands.demo import ONNX_CONFIG, studio_config
+
+    ds = _dataset(tmp_path, images=True)
+    cfg = studio_config(ds, tmp_path / "studio.jsonl", None, ONNX_CONFIG)
+    _check_onnx_services(cfg["services"], ds)
+
+
+def test_onnx_configs_refuse_a_dataset_without_images(tmp_path):
+    from appliance.commands.demo import ONNX_CONFIG, studio_config
+    from appliance.commands.eval_sim import DETECTOR_CONFIGS, pipeline_config
+
+    ds = _dataset(tmp_path, images=False)
+    with pytest.raises(ApplianceError, match="no rendered images"):
+        pipeline_config(ds, tmp_path / "rec.msgpack", tmp_path / "out.jsonl", DETECTOR_CONFIGS["onnx"])
+    with pytest.raises(ApplianceError, match="no rendered images"):
+        studio_config(ds, tmp_path / "studio.jsonl", None, ONNX_CONFIG)
