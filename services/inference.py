@@ -44,6 +44,9 @@ Settings ([services.inference]):
     window_ms = 50.0             live: a frame set still missing cameras this long after its first
                                  frame is run with the views that came (the others empty) [>= 0.0]
     keep_frames = 8              frame sets whose images are kept for the hand RoIs [>= 1]
+    await_skeletons_s = 30.0     replay mode: run the next frame set once the skeletons of the
+                                 last one came (its body crops and its hand RoIs come from them),
+                                 or after this many seconds (0: do not wait) [>= 0.0]
     detect_every = 30            run the person detector on every view every N frame sets (0: only
                                  on views where tracking gives no body crop) [>= 0]
     body_crop_scale = 1.0        side of a body crop / the projected skeleton's extent [>= 0.01]
@@ -95,6 +98,9 @@ class InferenceService(Service):
         Setting("window_ms", 50.0, "live: a frame set still missing cameras this long after its first frame is "
                 "run with the views that came (the others empty)", min=0.0),
         Setting("keep_frames", 8, "frame sets whose images are kept for the hand RoIs", min=1),
+        Setting("await_skeletons_s", 30.0, "replay mode: run the next frame set once the skeletons of the last one "
+                "came (its body crops and its hand RoIs come from them), or after this many seconds (0: do not "
+                "wait)", min=0.0),
         Setting("detect_every", 30, "run the person detector on every view every N frame sets (0: only on views "
                 "where tracking gives no body crop)", min=0),
         Setting("body_crop_scale", 1.0, "side of a body crop / the projected skeleton's extent", min=0.01),
@@ -126,6 +132,9 @@ class InferenceService(Service):
         self.infer = FrameSetInference(self.models, settings)
         self.window_s = s.get("window_ms", 50.0, float) / 1e3
         self.keep_frames = s.get("keep_frames", 8, int)
+        self.await_s = s.get("await_skeletons_s", 30.0, float)
+        self._ready: list[int] = []                   # replay: complete frame sets waiting their turn
+        self._awaiting: tuple[int, float] | None = None   # replay: (seq, time run) whose skeletons are awaited
         self._pending: dict[int, dict] = {}          # seq -> {camera: (image, t_trigger)}
         self._first_seen: dict[int, float] = {}
         # seq -> (images, t_trigger, body results): the hand crops of a frame come from its own body landmarks
@@ -172,7 +181,26 @@ class InferenceService(Service):
         self._first_seen.setdefault(seq, time.monotonic())
         entry[cam] = (rgb_of(body["image"], body["encoding"]), int(body["t_trigger_ns"]))
         if len(entry) == len(self.names):
-            self._run_frame_set(seq)
+            if self.mode == "live":
+                self._run_frame_set(seq)
+            else:
+                self._queue(seq)
+
+    # -- replay: one frame set at a time, each after the skeletons of the one before ------------
+    def _queue(self, seq: int) -> None:
+        if seq not in self._ready:
+            self._ready.append(seq)
+            self._ready.sort()
+        self._run_ready()
+
+    def _run_ready(self) -> None:
+        while self._ready:
+            if self._awaiting is not None and self.await_s > 0 \
+                    and time.monotonic() - self._awaiting[1] < self.await_s:
+                return
+            seq = self._ready.pop(0)
+            if seq in self._pending:
+                self._run_frame_set(seq)
 
     def _run_frame_set(self, seq: int) -> None:
         entry = self._pending.pop(seq)
@@ -182,6 +210,9 @@ class InferenceService(Service):
             self._pending.pop(old)
             self._first_seen.pop(old, None)
         self._done_seq = seq
+        self._ready = [r for r in self._ready if r > seq]
+        if self.mode != "live":
+            self._awaiting = (seq, time.monotonic())
         if self.publish_calibration and not self.n_body:
             # again right before the first detections: services that subscribed after start-up
             # (and, in replay mode, do not query) get the rig before they get detections
@@ -216,6 +247,8 @@ class InferenceService(Service):
         j3 = joints[..., :3].copy()
         j3[joints[..., 3] <= 0] = np.nan
         self.infer.set_skeletons(j3, ids)
+        if self._awaiting is not None and frame >= self._awaiting[0]:
+            self._awaiting = None
         kept = self._images.get(frame)
         if kept is None:
             self.dropped += 1            # its images are gone (live mode fell behind): no answer
@@ -226,6 +259,7 @@ class InferenceService(Service):
         self.pub_hand.put({"frame": frame, "seq": frame, "timestamp_ns": t_trigger,
                            "views": [hand_view_body(n, a) for n, a in zip(self.names, answers)]})
         self.n_hand += 1
+        self._run_ready()
 
     # -- end of stream ------------------------------------------------------------------------------
     def on_end_of_stream(self, body: dict) -> None:
@@ -243,9 +277,16 @@ class InferenceService(Service):
                     self._run_frame_set(seq)
         # on_end_of_stream comes once a grabber's announced frames were handled, or after the
         # base's grace period when some never came: run the frame sets still waiting, then end
+        self._run_ready()
         if not self._eos_sent and self.grabbers and set(self.grabbers) <= self._ended:
-            for seq in sorted(self._pending):
-                self._run_frame_set(seq)
+            if self.mode == "live":
+                for seq in sorted(self._pending):
+                    self._run_frame_set(seq)
+            else:                            # incomplete sets too, in turn (missing views empty)
+                for seq in sorted(self._pending):
+                    self._queue(seq)
+                if self._ready:
+                    return False
             self._eos_sent = True
             for pub, n in ((self.pub_body, self.n_body), (self.pub_face, self.n_face)):
                 self.pub_eos.put({"source": self.section, "stream": pub.key, "frames": n})
