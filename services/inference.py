@@ -44,9 +44,9 @@ Settings ([services.inference]):
     window_ms = 50.0             live: a frame set still missing cameras this long after its first
                                  frame is run with the views that came (the others empty) [>= 0.0]
     keep_frames = 8              frame sets whose images are kept for the hand RoIs [>= 1]
-    await_skeletons_s = 30.0     replay mode: run the next frame set once the skeletons of the
-                                 last one came (its body crops and its hand RoIs come from them),
-                                 or after this many seconds (0: do not wait) [>= 0.0]
+    await_skeletons_s = 30.0     replay mode: run the next frame set once the skeletons of the last
+                                 one came (its body crops and its hand RoIs come from them), or
+                                 after this many seconds (0: do not wait) [>= 0.0]
     detect_every = 30            run the person detector on every view every N frame sets (0: only
                                  on views where tracking gives no body crop) [>= 0]
     body_crop_scale = 1.0        side of a body crop / the projected skeleton's extent [>= 0.01]
