@@ -98,6 +98,19 @@ class AssociationConfig:
     #: ``hold_confidence`` per frame; 0 disables.
     hold_frames: int = 10
     hold_confidence: float = 0.7
+    # -- identity across absences (appliance.association.reid) ----------------------------
+    #: A reported track that dies is kept this many frames since it was last seen (90 = 3 s
+    #: at 30 fps); a newcomer matching it gets its id back; 0 disables.
+    reid_frames: int = 90
+    #: Newcomer and absent track match only if the median relative difference of their bone
+    #: lengths (|l_new - l_absent| / l_absent) is at most this.
+    reid_bone_tolerance: float = 0.12
+    #: ... over at least this many bones both have.
+    reid_min_bones: int = 3
+    #: ... and only if the newcomer is within this floor distance (metres) of where the track
+    #: was last seen, plus ``reid_speed_m_per_frame`` per frame of absence.
+    reid_distance_m: float = 1.0
+    reid_speed_m_per_frame: float = 0.06
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "AssociationConfig":
@@ -126,7 +139,7 @@ class AssociationConfig:
     def validate(self) -> None:
         """Raise ConfigError on out-of-range values."""
         positive = ("paf_power", "max_epi_dist", "max_temp_dist", "view_count_welsch", "triangulate_thresh",
-                    "feedback_scale", "feedback_falloff_px")
+                    "feedback_scale", "feedback_falloff_px", "reid_bone_tolerance", "reid_distance_m")
         for key in positive:
             if getattr(self, key) <= 0:
                 raise ConfigError(f"[association] {key} must be > 0, got {getattr(self, key)}")
@@ -138,7 +151,8 @@ class AssociationConfig:
         if self.fragment_max_joints < -1:
             raise ConfigError(f"[association] fragment_max_joints must be >= -1, got {self.fragment_max_joints}")
         for key in ("max_limb_partners", "min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
-                    "death_frames", "hold_frames", "limb_fit", "limb_fit_sweeps", "feedback", "max_bundles"):
+                    "death_frames", "hold_frames", "limb_fit", "limb_fit_sweeps", "feedback", "max_bundles",
+                    "reid_frames", "reid_min_bones", "reid_speed_m_per_frame"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")
         if not 0.0 <= self.single_view_confidence <= 1.0:

@@ -10,6 +10,10 @@ displacement of the person's triangulated joints, its confidence multiplied by
 ``hold_confidence`` per frame. Each track also keeps a running mean of its bone lengths
 (joint to kinematic parent, metres), used to place joints seen in one view only.
 
+A reported track that dies waits ``reid_frames`` frames among the absent tracks
+(:mod:`appliance.association.reid`); a newcomer matching one by bone lengths and by where it
+was last seen gets its id back, and is reported from that first frame.
+
 All tracks live in arrays (T = number of tracks) so that a frame costs a handful of numpy
 calls plus one compiled kernel.
 """
@@ -20,6 +24,7 @@ import numpy as np
 from numba import njit
 
 from appliance.association.config import AssociationConfig
+from appliance.association.reid import AbsentTracks, floor_position
 from appliance.skeletons import body25
 
 NUM_JOINTS = body25.NUM_JOINTS
@@ -97,6 +102,10 @@ class Tracker:
         self.missed = np.zeros(0, np.int64)
         self.bone = np.zeros((0, J))
         self.next_id = 0
+        #: tracks that died less than ``reid_frames`` frames ago (identity across absences)
+        self.absent = AbsentTracks(J)
+        #: ids given back to returning people in the last update (track ids)
+        self.returned_ids = np.zeros(0, np.int64)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -124,17 +133,30 @@ class Tracker:
         seen = np.zeros(T, np.bool_)
         n_ok = np.isfinite(X[..., 0]).sum(axis=1) if len(X) else np.zeros(0, np.int64)
         new = [q for q in range(len(X)) if alive[q] and person_track[q] < 0 and n_ok[q] >= cfg.birth_min_joints]
+        self.returned_ids = np.zeros(0, np.int64)
         if new:
             k = len(new)
             J = NUM_JOINTS
-            self.ids = np.concatenate([self.ids, np.arange(self.next_id, self.next_id + k)])
-            self.next_id += k
+            ids = np.arange(self.next_id, self.next_id + k)
+            bone = np.full((k, J), np.nan)
+            hits = np.zeros(k, np.int64)
+            back = self.absent.match(X[new], _PARENTS, cfg) if cfg.reid_frames > 0 else np.full(k, -1)
+            if (back >= 0).any():
+                rows = self.absent.take(back[back >= 0])
+                ids[back >= 0] = rows["ids"]
+                bone[back >= 0] = rows["bone"]
+                hits[back >= 0] = rows["hits"]
+                self.returned_ids = rows["ids"]
+                fresh = back < 0
+                ids[fresh] = np.arange(self.next_id, self.next_id + int(fresh.sum()))
+            self.next_id += int((back < 0).sum())
+            self.ids = np.concatenate([self.ids, ids])
             self.joints = np.concatenate([self.joints, np.full((k, J, 3), np.nan)])
             self.conf = np.concatenate([self.conf, np.zeros((k, J))])
             self.age = np.concatenate([self.age, np.full((k, J), _NEVER, np.int64)])
-            self.hits = np.concatenate([self.hits, np.zeros(k, np.int64)])
+            self.hits = np.concatenate([self.hits, hits])
             self.missed = np.concatenate([self.missed, np.zeros(k, np.int64)])
-            self.bone = np.concatenate([self.bone, np.full((k, J), np.nan)])
+            self.bone = np.concatenate([self.bone, bone])
             seen = np.concatenate([seen, np.zeros(k, np.bool_)])
         slots = np.asarray(person_track, np.int64).copy()
         for i, q in enumerate(new):
@@ -147,6 +169,7 @@ class Tracker:
                     multi[q], X_bones[q], _PARENTS, cfg.hold_frames, cfg.hold_confidence, 0.1)
             seen[s] = True
             person_id[q] = self.ids[s]
+        self.absent.tick(cfg.reid_frames)
         unseen = ~seen
         if unseen.any():
             self.missed[unseen] += 1
@@ -154,9 +177,21 @@ class Tracker:
             self.conf[unseen] *= cfg.hold_confidence
             keep = self.missed <= cfg.death_frames
             if not keep.all():
+                gone = ~keep & (self.hits >= cfg.birth_frames)  # reported tracks may come back
+                if cfg.reid_frames > 0 and gone.any():
+                    self.absent.add(self.ids[gone], self.bone[gone], floor_position(self.joints[gone]),
+                                    self.missed[gone], self.hits[gone])
                 for name in ("ids", "joints", "conf", "age", "hits", "missed", "bone"):
                     setattr(self, name, getattr(self, name)[keep])
+                self.absent.forget_live(np.concatenate([self.ids, self.absent.ids]))
         return person_id
+
+    def set_fitted_bones(self, track_id: int, joints: np.ndarray) -> None:
+        """Give a track the bone lengths of its fitted body model, from the model's BODY25
+        joints (25, >=3) metres; they identify the person if the track is lost and comes back."""
+        from appliance.association.reid import bone_lengths
+
+        self.absent.set_fitted_bones(track_id, bone_lengths(np.asarray(joints, np.float64)[:, :3], _PARENTS))
 
     def reported_slots(self) -> np.ndarray:
         """(R,) int64 slots of the tracks seen this frame and old enough to report."""
