@@ -17,14 +17,15 @@ from appliance.commands._common import print_figures
 from appliance.errors import ApplianceError
 
 #: Default number of cameras per scene (the studio: 6).
-DEFAULT_CAMERAS = {"solo": 4, "duo_close": 6, "crowd": 8, "studio": 6, "charuco": 6}
+DEFAULT_CAMERAS = {"solo": 4, "duo_close": 6, "crowd": 8, "studio": 6, "exits": 6, "charuco": 6}
 DEFAULT_SCENE = "studio"
 
 
 def register(sub, groups) -> None:
     p = sub.add_parser("sim", help="simulate a scene and write a dataset (calibration, ground truth, detections, images)",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("--scene", default=DEFAULT_SCENE, help="scene name: solo, duo_close, crowd, studio (default studio), or charuco (a "
+    p.add_argument("--scene", default=DEFAULT_SCENE, help="scene name: solo, duo_close, crowd, exits (people leave the volume and come back), "
+                        "studio (default studio), or charuco (a "
                         "calibration board in every camera, see appliance.sim.charuco)")
     p.add_argument("--cameras", type=int, default=None, help="number of cameras (default per scene: studio 6)")
     p.add_argument("--people", type=int, default=None, help="number of people (default per scene)")

@@ -304,21 +304,49 @@ class WalkPlan:
     position: np.ndarray  # (T, P, 2)
     yaw: np.ndarray  # (T, P)
     activity: list = field(default_factory=list)  # per person: list of (start, end, label, yaw)
+    present: np.ndarray | None = None  # (T, P) bool: in the capture volume (None: always)
+
+
+@dataclass(frozen=True)
+class ExitPlan:
+    """When people leave the capture volume and come back (:func:`plan_walks` ``exits``).
+
+    Attributes:
+        leave: per person, the frames at which they start walking out (ascending); an exit
+            that comes before the previous return is skipped.
+        away_frames: per person, how long each absence lasts (frames), one per ``leave``.
+        door_radius_m: distance from the centre (metres) at which a walker leaves the volume
+            (is no longer present) and where a returning walker reappears.
+        door_turn_rad: the return door is the exit door turned about the centre by this
+            many radians (per exit; the walker goes round outside while away).
+    """
+
+    leave: list
+    away_frames: list
+    door_radius_m: float = 3.6
+    door_turn_rad: list | None = None
 
 
 def plan_walks(rng: np.random.Generator, num_frames: int, fps: float, starts: np.ndarray,
                half_extent: float = 1.6, clearance_m: float = 1.0, pause_s=(1.6, 3.0),
                speed_range=(0.8, 1.25), gestures=("wave", "point", "reach", "count", "fist", "idle"),
-               walk_prob: float = 0.6, start_yaw: np.ndarray | None = None) -> WalkPlan:
+               walk_prob: float = 0.6, start_yaw: np.ndarray | None = None,
+               exits: ExitPlan | None = None) -> WalkPlan:
     """Walk/pause plans for P people starting at ``starts`` (P, 2) inside a square of
     half-side ``half_extent`` (m). Walkers steer to random waypoints at a random speed and
     turn at a bounded rate; at each waypoint they stop and perform a gesture. A walker whose
     next step would bring it nearer than ``clearance_m`` to anyone waits, and after a
-    second of waiting picks a new waypoint, so pelvis distances stay >= ``clearance_m``."""
+    second of waiting picks a new waypoint, so pelvis distances stay >= ``clearance_m``.
+
+    With ``exits``, a walker walks radially out of the volume at each leave frame, is
+    absent (``present`` False, walking round outside to the return door) for its away
+    frames once beyond ``door_radius_m``, then walks back in to a random waypoint; absent
+    walkers are nobody's obstacle."""
     p_count = len(starts)
     dt = 1.0 / fps
     pos = np.zeros((num_frames, p_count, 2))
     yaw = np.zeros((num_frames, p_count))
+    present = np.ones((num_frames, p_count), dtype=bool)
     cur = np.asarray(starts, dtype=np.float64).copy()
     head = rng.uniform(-np.pi, np.pi, p_count)
     if start_yaw is not None:
@@ -332,8 +360,49 @@ def plan_walks(rng: np.random.Generator, num_frames: int, fps: float, starts: np
     seg_start = np.zeros(p_count, dtype=int)
     seg_label = [("walk" if m == "walk" else gestures[rng.integers(len(gestures))]) for m in mode]
     max_turn = np.radians(120.0) * dt
+    next_exit = [0] * p_count
+    door_to = np.zeros((p_count, 2))
+    door_from = np.zeros((p_count, 2))
+    away_total = np.zeros(p_count)
+
+    def start_exit(p, t):
+        k = next_exit[p]
+        next_exit[p] += 1
+        if mode[p] == "pause":
+            labels[p].append((int(seg_start[p]), t, seg_label[p], float(head[p])))
+            seg_start[p] = t
+        mode[p] = "exit"
+        seg_label[p] = "walk"
+        out = cur[p] / max(np.linalg.norm(cur[p]), 1e-6)
+        waypoint[p] = out * exits.door_radius_m
+        timer[p] = exits.away_frames[p][k]
+        turn = exits.door_turn_rad[p][k] if exits.door_turn_rad is not None else 0.0
+        c, s_ = np.cos(turn), np.sin(turn)
+        door_to[p] = np.array([[c, -s_], [s_, c]]) @ waypoint[p]
+
     for t in range(num_frames):
         for p in range(p_count):
+            if exits is not None and mode[p] in ("walk", "pause") and next_exit[p] < len(exits.leave[p]):
+                while next_exit[p] < len(exits.leave[p]) and exits.leave[p][next_exit[p]] < t:
+                    next_exit[p] += 1  # skipped: the walker was still away
+                if next_exit[p] < len(exits.leave[p]) and exits.leave[p][next_exit[p]] == t:
+                    start_exit(p, t)
+            if mode[p] == "away":  # outside: round to the return door, then back in
+                timer[p] -= 1
+                a = 1.0 - max(timer[p], 0.0) / max(away_total[p], 1.0)
+                ang0, ang1 = np.arctan2(door_from[p, 1], door_from[p, 0]), np.arctan2(door_to[p, 1], door_to[p, 0])
+                dang = (ang1 - ang0 + np.pi) % (2 * np.pi) - np.pi
+                ang = ang0 + dang * a
+                r0 = float(np.linalg.norm(door_from[p]))
+                cur[p] = (r0 + (exits.door_radius_m - r0) * a) * np.array([np.cos(ang), np.sin(ang)])
+                head[p] = ang + np.pi / 2 * np.sign(dang if dang != 0 else 1.0)
+                present[t, p] = False
+                if timer[p] <= 0:
+                    mode[p] = "walk"
+                    head[p] = ang + np.pi  # facing in
+                    waypoint[p] = _waypoint(rng, half_extent)
+                    speed[p] = rng.uniform(*speed_range)
+                continue
             if mode[p] == "pause":
                 timer[p] -= 1
                 if timer[p] <= 0:
@@ -346,36 +415,47 @@ def plan_walks(rng: np.random.Generator, num_frames: int, fps: float, starts: np
                 continue
             to = waypoint[p] - cur[p]
             dist = np.linalg.norm(to)
+            if mode[p] == "exit" and dist < 0.15:
+                mode[p] = "away"
+                door_from[p] = cur[p]
+                away_total[p] = timer[p]
+                present[t, p] = False
+                continue
             if dist < 0.15:
                 labels[p].append((int(seg_start[p]), t, "walk", float(head[p])))
                 seg_start[p] = t
                 mode[p] = "pause"
                 timer[p] = rng.uniform(*pause_s) * fps
                 seg_label[p] = gestures[rng.integers(len(gestures))]
-                head[p] = _face_away(cur, p, head[p])
+                head[p] = _face_away(cur[present[max(t - 1, 0)] | (np.arange(p_count) == p)]
+                                     if exits is not None else cur, p if exits is None else
+                                     int(np.sum(present[max(t - 1, 0)][:p])), head[p])
                 continue
             want = np.arctan2(to[1], to[0])
             dh = (want - head[p] + np.pi) % (2 * np.pi) - np.pi
             head[p] += np.clip(dh, -max_turn, max_turn)
             v = speed[p] * (0.35 if abs(dh) > np.radians(60) else 1.0) * min(1.0, dist / 0.4 + 0.3)
             nxt = cur[p] + v * dt * np.array([np.cos(head[p]), np.sin(head[p])])
-            others = np.delete(cur, p, axis=0)
+            here = np.ones(p_count, dtype=bool) if exits is None else present[max(t - 1, 0)].copy()
+            here[p] = False
+            others = cur[here]
             if len(others) and np.min(np.linalg.norm(others - nxt, axis=1)) < clearance_m:
                 now = np.min(np.linalg.norm(others - cur[p], axis=1))
                 new = np.min(np.linalg.norm(others - nxt, axis=1))
                 if new < now:  # moving closer: wait, then re-plan
                     wait[p] += 1
-                    if wait[p] > fps:
+                    if wait[p] > fps and mode[p] != "exit":
                         waypoint[p] = _waypoint(rng, half_extent)
                         wait[p] = 0
                     continue
             wait[p] = 0
-            cur[p] = np.clip(nxt, -half_extent, half_extent)
+            inside = mode[p] == "walk" and max(abs(cur[p][0]), abs(cur[p][1])) <= half_extent
+            cur[p] = np.clip(nxt, -half_extent, half_extent) if inside or exits is None else nxt
         pos[t] = cur
         yaw[t] = head
     for p in range(p_count):
         labels[p].append((int(seg_start[p]), num_frames, seg_label[p], float(head[p])))
-    return WalkPlan(pos, yaw, labels)
+    return WalkPlan(pos, yaw, labels, present if exits is not None else None)
 
 
 def _waypoint(rng, half_extent):

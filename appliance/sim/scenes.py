@@ -64,6 +64,10 @@ SCENES: dict[str, dict] = {
     "crowd": {"description": "five or more people walking and gesturing, keeping >= 1 m apart (more than six: "
                        "a larger room, the same floor area per person)",
               "num_people": 6, "num_cameras": 6},
+    "exits": {"description": "three people walking and gesturing (>= 1 m apart) who each walk out of the capture "
+                         "volume (beyond the cameras), stay away 1 to 3 s and walk back in through a door up to "
+                         "30 degrees from the one they left by, again and again",
+              "num_people": 3, "num_cameras": 6},
     "studio": {"description": "the default: two people walking with turns and gesturing (wave, point, reach, count, fist) >= 1 m apart, then walking up to each other for a handshake, then parting",
                "num_people": 2, "num_cameras": 6},
 }
@@ -212,9 +216,37 @@ def _arm_length(model, person_rest_heads, bi) -> float:
 # ----------------------------------------------------------------------------- scene motion
 
 
-def _walk_scene(rng, T, fps, people, heads, bi, labels, walk_prob, clearance, starts, half=HALF_EXTENT_M):
+#: exits scene: radius (metres) beyond which a walker has left the volume (the cameras stand at
+#: ROOM_RIG_RADIUS_M); absences last EXIT_AWAY_S seconds; after coming back a walker stays
+#: EXIT_STAY_S seconds (walking in and out included) before leaving again.
+EXIT_DOOR_RADIUS_M = 3.6
+EXIT_AWAY_S = (1.0, 3.0)
+EXIT_STAY_S = (7.0, 9.0)
+EXIT_DOOR_TURN_RAD = 0.5
+
+
+def exit_plan(rng, T: int, fps: float, P: int) -> M.ExitPlan:
+    """When each of P walkers leaves (the first 0.3 + 1.3 p s in, staggered) and for how long."""
+    leave, away, turn = [], [], []
+    for p in range(P):
+        t = int((0.3 + 1.3 * p + rng.uniform(0.0, 0.5)) * fps)
+        lv, aw, tr = [], [], []
+        while t < T:
+            a = int(rng.uniform(*EXIT_AWAY_S) * fps)
+            lv.append(t)
+            aw.append(a)
+            tr.append(float(rng.uniform(-EXIT_DOOR_TURN_RAD, EXIT_DOOR_TURN_RAD)))
+            t += a + int(rng.uniform(*EXIT_STAY_S) * fps)
+        leave.append(lv)
+        away.append(aw)
+        turn.append(tr)
+    return M.ExitPlan(leave, away, EXIT_DOOR_RADIUS_M, turn)
+
+
+def _walk_scene(rng, T, fps, people, heads, bi, labels, walk_prob, clearance, starts, half=HALF_EXTENT_M,
+                exits=None):
     plan = M.plan_walks(rng, T, fps, starts, half_extent=half, clearance_m=clearance,
-                        walk_prob=walk_prob)
+                        walk_prob=walk_prob, exits=exits)
     ctrls = []
     for p, person in enumerate(people):
         c = M.Controls(T, plan.position[:, p].copy(), plan.yaw[:, p].copy())
@@ -224,6 +256,8 @@ def _walk_scene(rng, T, fps, people, heads, bi, labels, walk_prob, clearance, st
             if label != "walk" and e - s > 2:
                 M.gesture_controls(c, s, e, label, fps, rng, l_arm)
         ctrls.append(c)
+    if exits is not None:
+        return ctrls, plan.present
     return ctrls
 
 
@@ -471,6 +505,8 @@ def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
         raise ConfigError(f"scene 'solo' has exactly 1 person, got num_people={P}")
     if name in ("duo_close", "studio") and P != 2:
         raise ConfigError(f"scene {name!r} has exactly 2 people, got num_people={P}")
+    if name == "exits" and P < 1:
+        raise ConfigError(f"scene 'exits' needs >= 1 person, got num_people={P}")
     if name == "crowd" and P < 5:
         raise ConfigError(f"scene 'crowd' needs >= 5 people, got num_people={P}")
     T = int(num_frames)
@@ -483,6 +519,7 @@ def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
     bi = model.bone_index
     labels = model.expression_labels
     contact = np.zeros(T, dtype=bool)
+    present = np.ones((T, P), dtype=bool)
 
     if name == "duo_close":
         ctrls, contact = _duo_scene(rng, T, fps, people, heads, bi, labels)
@@ -493,6 +530,9 @@ def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
         half = room_half_extent(name, P)
         ctrls = _walk_scene(rng, T, fps, people, heads, bi, labels, 0.5, 1.0,
                             _spread_starts(rng, P, 1.2, half * 0.85), half)
+    elif name == "exits":
+        ctrls, present = _walk_scene(rng, T, fps, people, heads, bi, labels, 0.8, 1.0,
+                                     _spread_starts(rng, P, 1.2), exits=exit_plan(rng, T, fps, P))
     else:  # studio
         ctrls, contact = _studio_scene(rng, T, fps, people, heads, bi, labels)
 
@@ -544,7 +584,7 @@ def _build_scene(name, num_frames, seed, num_people, fps) -> SceneSequence:
         vertex_colors=vertex_colors(model, people),
         vertex_part=vertex_parts(model),
         person_ids=np.array([p.person_id for p in people], dtype=np.int64),
-        present=np.ones((T, P), dtype=bool),
+        present=present,
         joints_smplx=smplx, joints_body25=body25, hands=hands.astype(np.float32), face68=face,
         head_top=head_top.astype(np.float32), hand_pose=hand_pose.astype(np.float32),
         params=params, contact=contact, people=people,
