@@ -44,6 +44,8 @@ Settings ([services.association]):
     feedback_replay_wait = 4              replay mode: detections held for the previous frame's
                                           masks, at most this many frames (then solved without) [>=
                                           0]
+    stats_out = ""                        at exit write JSON figures here: frames, step_ms_mean,
+                                          feedback (used / late / missing / fallback frames)
   and the top-level ``[association]`` table of the config (overrides the file's values).
 A detection message whose views do not match the calibration is rejected (counted).
 Feedback never blocks live association: a frame without fresh masks is solved without them
@@ -96,6 +98,8 @@ class AssociationService(Service):
                 choices=("capsule", "none")),
         Setting("feedback_replay_wait", 4, "replay mode: detections held for the previous frame's masks, at most "
                 "this many frames (then solved without)", min=0),
+        Setting("stats_out", "", "at exit write JSON figures here: frames, step_ms_mean, feedback (used / late / "
+                "missing / fallback frames)"),
     )
 
     def configure(self, s):
@@ -143,6 +147,7 @@ class AssociationService(Service):
         self.feedback_max_age = s.get("feedback_max_age")
         self.feedback_fallback = s.get("feedback_fallback")
         self.feedback_replay_wait = s.get("feedback_replay_wait")
+        self.stats_out = s.get("stats_out")
         self.inbox = None
         self._held: list[dict] = []  # replay: detections waiting for the previous frame's masks
         self._last_frame = None
@@ -278,6 +283,16 @@ class AssociationService(Service):
             self.log.info(
                 "%d frames, Associator.step %.1f ms/frame", self._published, 1000 * self.step_seconds / self._published
             )
+        if self.stats_out:
+            import json
+
+            stats = {"frames": self._published,
+                     "step_ms_mean": 1000 * self.step_seconds / self._published if self._published else 0.0,
+                     "feedback": dict(self.inbox.counts) if self.inbox is not None else None}
+            try:
+                Path(self.stats_out).write_text(json.dumps(stats) + "\n")
+            except OSError as exc:
+                self.log.error("cannot write %s: %s", self.stats_out, exc.strerror)
 
     def on_end_of_stream(self, body):
         if body["stream"] == keys.body_detections(self.rig):

@@ -124,7 +124,8 @@ def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0,
                    falloff_px: float = 40.0):
     """Run the Associator over a dataset; returns (pred_frames, ms per frame list). With
     ``feedback``, each frame is associated with the masks of the previous frame's fitted
-    models (:class:`appliance.feedback.loop.FeedbackLoop`); its counts are then in
+    models (:class:`appliance.feedback.loop.FeedbackLoop`), and the fitted models' bone
+    lengths are given to the tracks (identity across absences); its counts are then in
     ``run_associator.feedback_counts``."""
     from appliance.association import Associator
     from appliance.datasets.fourda import load_dataset
@@ -153,7 +154,8 @@ def run_associator(data: str, config=None, drop_cameras=(), max_frames: int = 0,
         ms.append(1e3 * (time.perf_counter() - t0))
         preds.append({p.id: p.joints for p in people})
         if loop is not None:
-            loop.after_step(t, people)
+            for r in loop.after_step(t, people):  # the fitted bones identify people who come back
+                assoc.tracker.set_fitted_bones(int(r.track_id), r.body25)
     run_associator.feedback_counts = dict(loop.inbox.counts) if loop is not None else None
     return preds, ms
 
@@ -190,7 +192,9 @@ def fit_body_only(data: str, preds: list[dict], drop_cameras=()) -> tuple[list[d
 
 def _tracking_figures(data: str, preds, max_frames: int = 0) -> dict | None:
     """MPJPE, false / missed person-frames and identity switches against the full ground
-    truth (``groundtruth.npz`` of ``appliance sim`` datasets; None where there is none)."""
+    truth (``groundtruth.npz`` of ``appliance sim`` datasets; None where there is none); for
+    scenes where people leave and come back (``exits``) also ``reentry``
+    (:func:`appliance.evaluation.reentry.reentry_figures`: frames missed at each re-entry)."""
     import numpy as np
 
     from appliance.evaluation.tracking_metrics import tracking_metrics
@@ -205,7 +209,28 @@ def _tracking_figures(data: str, preds, max_frames: int = 0) -> dict | None:
         raise ApplianceError(f"{path}: cannot read joints_body25 / present ({exc})") from exc
     if max_frames:
         joints, present = joints[:max_frames], present[:max_frames]
-    return tracking_metrics(preds, joints, present)
+    matches: list = []
+    figures = tracking_metrics(preds, joints, present, matches_out=matches)
+    if (present[1:] & ~present[:-1]).any():
+        figures["reentry"] = _reentry(data, joints, present, matches)
+    return figures
+
+
+def _reentry(data: str, joints, present, matches) -> dict:
+    """Re-entry figures of a sim dataset (needs its visibility.npz and calibration.json)."""
+    import numpy as np
+
+    from appliance.evaluation.reentry import reentry_figures, two_view_frames
+    from appliance.geometry import CameraGroup
+
+    path = Path(data) / "visibility.npz"
+    try:
+        with np.load(path) as npz:
+            visible = npz["body"][: len(present)]
+    except (OSError, ValueError, KeyError) as exc:
+        raise ApplianceError(f"{path}: cannot read body ({exc})") from exc
+    cams = CameraGroup.load(Path(data) / "calibration.json")
+    return reentry_figures(matches, present, two_view_frames(joints, present, visible, cams))
 
 
 def run(args) -> int:
@@ -255,6 +280,11 @@ def run(args) -> int:
             print(f"  against groundtruth.npz: MPJPE {tracking['mpjpe_mm']:.1f} mm, false person-frames "
                   f"{tracking['false_person_frames']} of {tracking['true_person_frames']}, missed "
                   f"{tracking['missed_person_frames']}, identity switches {tracking['identity_switches']}")
+        if tracking and "reentry" in tracking:
+            r = tracking["reentry"]
+            print(f"  re-entries {r['count']}: frames missed after two views see the person "
+                  f"{[x['missed'] for x in r['reentries']]} (total {r['missed_total']}), back under a new id "
+                  f"{r['new_ids']}")
         return 0
     figures["frames_scored"] = res["frames_scored"]
     figures["pcp_head"] = {a: parts["head"] for a, parts in res["pcp_parts"].items()}

@@ -27,7 +27,8 @@ def register(sub, groups) -> None:
         "replay",
         help="replay a 4D Association dataset through the service pipeline (lossless) to JSON lines",
         description=(
-            "Runs router -> replay_source -> association -> recorder [+ rerun_logger] as processes, "
+            "Runs router -> replay_source -> association -> recorder [+ rerun_logger] as processes "
+            "(--feedback on: + fitting, body only, and feedback_renderer), "
             'losslessly, and writes one JSON line per frame: first {"joint_names": [...]}, then '
             '{"frame": k, "people": [{"id": int, "joints": [[x, y, z, conf] or null] * 25}]} '
             "(metres, dataset world frame)."
@@ -42,6 +43,10 @@ def register(sub, groups) -> None:
         default=None,
         help="TOML with [association] / [services.association] settings (default: configs/replay.toml of the repo)",
     )
+    p.add_argument("--feedback", choices=("on", "off"), default="off",
+                   help="on: the pipeline also runs the fitting service (body only) and the feedback renderer, and "
+                        "the association uses the rendered masks of the previous frame (waiting for them: the same "
+                        "output every run); default off")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
     p.add_argument("--verbose", action="store_true", help="show the services' INFO messages")
     p.set_defaults(func=run)
@@ -98,12 +103,17 @@ def run(args) -> int:
 
     base = base_config(args.config)
     level = "INFO" if args.verbose else "WARNING"
-    res = run_replay(args.dataset, args.out, args.rrd, args.max_frames, base, args.timeout, log_level=level)
+    res = run_replay(args.dataset, args.out, args.rrd, args.max_frames, base, args.timeout, log_level=level,
+                     feedback=args.feedback == "on")
     if res.exit_code != 0:
         print(f"appliance: replay failed (exit code {res.exit_code}); see the messages above", file=sys.stderr)
         return res.exit_code if res.exit_code > 0 else 1
     extra = f" and {res.rrd}" if res.rrd else ""
     st = res.stats
+    fb = (st.get("association") or {}).get("feedback")
+    if fb:
+        extra += (f"; feedback masks used in {fb['used']} frames (late {fb['late']}, missing {fb['missing']}, "
+                  f"capsule fallback {fb['fallback']})")
     print(
         f"replay: {res.frames_written} frames -> {res.out}{extra} in {res.wall_s:.2f} s wall "
         f"(start-up included; pipeline {st.get('fps', 0.0):.1f} fps first to last frame)"

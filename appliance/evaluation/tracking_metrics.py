@@ -27,7 +27,7 @@ MATCH_DIST_M = 0.5
 
 
 def tracking_metrics(pred_frames: list[dict[int, np.ndarray]], gt_joints: np.ndarray, gt_present: np.ndarray,
-                     match_dist_m: float = MATCH_DIST_M) -> dict:
+                     match_dist_m: float = MATCH_DIST_M, matches_out: list | None = None) -> dict:
     """Figures of a tracker's output against full ground truth.
 
     Args:
@@ -36,6 +36,8 @@ def tracking_metrics(pred_frames: list[dict[int, np.ndarray]], gt_joints: np.nda
         gt_joints: (T, P, 25, 3) ground-truth BODY25 joints (metres, same world frame).
         gt_present: (T, P) bool, who is in the scene.
         match_dist_m: largest mean joint distance of a match (metres).
+        matches_out: if given, gets one dict per frame: ground-truth person index -> the
+            reported id matched to it.
 
     Returns:
         dict with ``mpjpe_mm``, ``true_person_frames``, ``false_person_frames``,
@@ -54,6 +56,9 @@ def tracking_metrics(pred_frames: list[dict[int, np.ndarray]], gt_joints: np.nda
         gt_idx = np.flatnonzero(gt_present[t])
         true_pf += len(gt_idx)
         ids = list(pred_frames[t])
+        matched: dict[int, int] = {}
+        if matches_out is not None:
+            matches_out.append(matched)
         if not ids:
             missed_pf += len(gt_idx)
             continue
@@ -83,6 +88,7 @@ def tracking_metrics(pred_frames: list[dict[int, np.ndarray]], gt_joints: np.nda
             if g in last_id and last_id[g] != pid:
                 switches += 1
             last_id[g] = pid
+            matched[g] = pid
     return {
         "mpjpe_mm": 1e3 * err_sum / err_n if err_n else float("nan"),
         "true_person_frames": int(true_pf),

@@ -2,6 +2,10 @@
 
     router -> replay_source -> association -> recorder (JSON lines) [+ rerun_logger (.rrd)]
 
+With ``feedback``: association -> fitting (body only) -> feedback_renderer -> association,
+the association waiting in every frame for the masks of the frame before (the same output
+every run).
+
 :func:`replay_config` builds the config (a fresh loopback port per run, ``mode = "replay"``);
 :func:`run_replay` writes it next to the output and runs it under the supervisor.
 """
@@ -26,8 +30,14 @@ class ReplayResult:
     out: Path
     rrd: Path | None
     frames_written: int
-    #: the recorder's figures: frames, fps (first to last frame), latency_ms_mean / _max
+    #: the recorder's figures: frames, fps (first to last frame), latency_ms_mean / _max, and
+    #: ``association``: the association's (frames, step_ms_mean, feedback counts)
     stats: dict
+
+
+#: Replay with feedback: frames the association may hold waiting for masks before it solves
+#: without them; large, so that only a renderer that stopped answering lets it go on.
+FEEDBACK_REPLAY_WAIT = 100000
 
 
 def expected_frames(dataset: str | Path, max_frames: int = 0) -> int | None:
@@ -49,18 +59,30 @@ def replay_config(
     base: dict | None = None,
     rig: str = "replay",
     log_level: str = "WARNING",
+    feedback: bool = False,
 ) -> dict:
     """Config of a replay run. ``base`` (e.g. configs/replay.toml) may add an ``[association]``
-    table and extra settings for ``[services.association]`` (module override etc.)."""
+    table and extra settings for ``[services.association]`` (module override etc.).
+
+    ``feedback``: also run the fitting service (body only: hands and faces off) and the
+    feedback renderer; the association uses the rendered masks and, in replay, waits for
+    the previous frame's masks before every frame (``feedback_replay_wait`` =
+    :data:`FEEDBACK_REPLAY_WAIT`), so the output does not depend on timing."""
     base = base or {}
     base_services = base.get("services", {})
     wait_for = ["association", "recorder"] + (["rerun_logger"] if rrd else [])
+    if feedback:
+        wait_for += ["fitting", "feedback_renderer"]
     services = {
         "router": {"module": "router"},
         "replay_source": {"dataset": str(dataset), "max_frames": int(max_frames), "wait_for": wait_for},
         "association": dict(base_services.get("association", {})),
         "recorder": {"out": str(out), "eos_from": ["association"], "sink": True},
     }
+    if feedback:
+        services["association"].update({"feedback": "rendered", "feedback_replay_wait": FEEDBACK_REPLAY_WAIT})
+        services["fitting"] = {**base_services.get("fitting", {}), "hands": False, "faces": False}
+        services["feedback_renderer"] = dict(base_services.get("feedback_renderer", {}))
     if rrd:
         services["rerun_logger"] = {"rrd": str(rrd), "eos_from": ["replay_source", "association"], "sink": True}
     for sec in services.values():
@@ -85,8 +107,10 @@ def run_replay(
     base: dict | None = None,
     timeout_s: float = 600.0,
     log_level: str = "WARNING",
+    feedback: bool = False,
 ) -> ReplayResult:
-    """Run the replay pipeline; the services' messages (``log_level`` and up) go to stderr."""
+    """Run the replay pipeline (``feedback``: see :func:`replay_config`); the services'
+    messages (``log_level`` and up) go to stderr."""
     t0 = time.perf_counter()
     out = Path(out)
     if out.is_dir():
@@ -94,19 +118,24 @@ def run_replay(
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists():
         out.unlink()
-    cfg = replay_config(dataset, out, rrd, max_frames, base, log_level=log_level)
+    cfg = replay_config(dataset, out, rrd, max_frames, base, log_level=log_level, feedback=feedback)
     cfg_path = out.with_name(out.name + ".replay-config.json")
     stats_path = out.with_name(out.name + ".replay-stats.json")
+    assoc_stats_path = out.with_name(out.name + ".association-stats.json")
     cfg["services"]["recorder"]["stats_out"] = str(stats_path)
+    cfg["services"]["association"].setdefault("stats_out", str(assoc_stats_path))
     cfg_path.write_text(json.dumps(cfg, indent=2))
     stats: dict = {}
     try:
         code = Supervisor(cfg, cfg_path, replay=True).run_replay(timeout_s)
         if stats_path.exists():
             stats = json.loads(stats_path.read_text())
+        if assoc_stats_path.exists():
+            stats["association"] = json.loads(assoc_stats_path.read_text())
     finally:
         cfg_path.unlink(missing_ok=True)
         stats_path.unlink(missing_ok=True)
+        assoc_stats_path.unlink(missing_ok=True)
     frames = 0
     if code == 0 and out.exists():
         expected = expected_frames(dataset, max_frames)
