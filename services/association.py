@@ -44,6 +44,9 @@ Settings ([services.association]):
     feedback_replay_wait = 4              replay mode: detections held for the previous frame's
                                           masks, at most this many frames (then solved without) [>=
                                           0]
+    feedback_replay_grace_s = 2.0         replay mode, after the detections ended: held frames are
+                                          solved without masks once none has come for this long (s)
+                                          [>= 0.0]
     stats_out = ""                        at exit write JSON figures here: frames, step_ms_mean,
                                           feedback (used / late / missing / fallback frames)
   and the top-level ``[association]`` table of the config (overrides the file's values).
@@ -98,6 +101,8 @@ class AssociationService(Service):
                 choices=("capsule", "none")),
         Setting("feedback_replay_wait", 4, "replay mode: detections held for the previous frame's masks, at most "
                 "this many frames (then solved without)", min=0),
+        Setting("feedback_replay_grace_s", 2.0, "replay mode, after the detections ended: held frames are solved "
+                "without masks once none has come for this long (s)", min=0.0),
         Setting("stats_out", "", "at exit write JSON figures here: frames, step_ms_mean, feedback (used / late / "
                 "missing / fallback frames)"),
     )
@@ -147,6 +152,7 @@ class AssociationService(Service):
         self.feedback_max_age = s.get("feedback_max_age")
         self.feedback_fallback = s.get("feedback_fallback")
         self.feedback_replay_wait = s.get("feedback_replay_wait")
+        self.feedback_replay_grace_s = s.get("feedback_replay_grace_s")
         self.stats_out = s.get("stats_out")
         self.inbox = None
         self._held: list[dict] = []  # replay: detections waiting for the previous frame's masks
@@ -213,6 +219,8 @@ class AssociationService(Service):
         except ValueError as exc:
             raise MessageError("feedback_masks", "views", str(exc)) from None
         if self.mode == "replay":
+            if self._eos_at is not None:
+                self._eos_at = time.monotonic()  # the renderer is still answering: the grace starts again
             self._release()
 
     def _release(self) -> None:
@@ -314,8 +322,10 @@ class AssociationService(Service):
 
     def tick(self) -> bool:
         """Replay after the detections ended: frames whose masks never came (no renderer
-        running) are solved without them after 2 s."""
-        if self._held and self._eos_at is not None and time.monotonic() - self._eos_at > 2.0:
+        running) are solved without them once no masks have come for
+        ``feedback_replay_grace_s``."""
+        if (self._held and self._eos_at is not None
+                and time.monotonic() - self._eos_at > self.feedback_replay_grace_s):
             while self._held:
                 self._process_held()
             self._finish()

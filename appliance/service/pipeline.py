@@ -36,8 +36,11 @@ class ReplayResult:
 
 
 #: Replay with feedback: frames the association may hold waiting for masks before it solves
-#: without them; large, so that only a renderer that stopped answering lets it go on.
+#: without them, and seconds without any masks after the detections ended before it does;
+#: large, so that only a renderer that stopped answering lets it go on (a loaded machine can
+#: take seconds to fit and render a frame).
 FEEDBACK_REPLAY_WAIT = 100000
+FEEDBACK_REPLAY_GRACE_S = 60.0
 
 
 def expected_frames(dataset: str | Path, max_frames: int = 0) -> int | None:
@@ -80,7 +83,8 @@ def replay_config(
         "recorder": {"out": str(out), "eos_from": ["association"], "sink": True},
     }
     if feedback:
-        services["association"].update({"feedback": "rendered", "feedback_replay_wait": FEEDBACK_REPLAY_WAIT})
+        services["association"].update({"feedback": "rendered", "feedback_replay_wait": FEEDBACK_REPLAY_WAIT,
+                                        "feedback_replay_grace_s": FEEDBACK_REPLAY_GRACE_S})
         services["fitting"] = {**base_services.get("fitting", {}), "hands": False, "faces": False}
         services["feedback_renderer"] = dict(base_services.get("feedback_renderer", {}))
     if rrd:
