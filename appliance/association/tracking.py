@@ -104,8 +104,6 @@ class Tracker:
         self.next_id = 0
         #: tracks that died less than ``reid_frames`` frames ago (identity across absences)
         self.absent = AbsentTracks(J)
-        #: ids given back to returning people in the last update (track ids)
-        self.returned_ids = np.zeros(0, np.int64)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -133,7 +131,6 @@ class Tracker:
         seen = np.zeros(T, np.bool_)
         n_ok = np.isfinite(X[..., 0]).sum(axis=1) if len(X) else np.zeros(0, np.int64)
         new = [q for q in range(len(X)) if alive[q] and person_track[q] < 0 and n_ok[q] >= cfg.birth_min_joints]
-        self.returned_ids = np.zeros(0, np.int64)
         if new:
             k = len(new)
             J = NUM_JOINTS
@@ -146,7 +143,6 @@ class Tracker:
                 ids[back >= 0] = rows["ids"]
                 bone[back >= 0] = rows["bone"]
                 hits[back >= 0] = rows["hits"]
-                self.returned_ids = rows["ids"]
                 fresh = back < 0
                 ids[fresh] = np.arange(self.next_id, self.next_id + int(fresh.sum()))
             self.next_id += int((back < 0).sum())
