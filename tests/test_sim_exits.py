@@ -75,3 +75,13 @@ def test_returning_people_keep_their_ids_from_the_first_frame_back():
     assert figures["identity_switches"] == 0 and re["new_ids"] == 0
     assert re["missed_total"] == 0, re["reentries"]
     assert assoc.tracker.next_id == P
+
+
+def test_a_frame_with_nobody_in_the_volume_simulates_no_hands():
+    from appliance.sim.config import SimConfig
+    from appliance.sim.hand_detections import simulate_hand_view
+
+    cam = make_rig(2)[0]
+    out = simulate_hand_view(np.zeros((0, 2, 21, 3)), np.zeros((0, 2, 45)), np.zeros((0, 2, 21), bool), cam, [],
+                             SimConfig().hand, np.random.default_rng(0))
+    assert out == []

@@ -164,7 +164,8 @@ def simulate_hand_view(
     """
     hands_world = np.asarray(hands_world, dtype=np.float64)
     P = hands_world.shape[0]
-    hand_pose = np.asarray(hand_pose, dtype=np.float64).reshape(P, 2, -1)
+    hand_pose = np.asarray(hand_pose, dtype=np.float64)
+    hand_pose = hand_pose.reshape(P, 2, -1) if P else hand_pose.reshape(0, 2, hand_pose.shape[-1])
     visible = np.asarray(visible, dtype=bool).reshape(P, 2, NUM_HAND_JOINTS)
     uv, depth = projected if projected is not None else camera.project(hands_world, return_depth=True)
     draws = [[_draw_hand(uv[p, s], depth[p, s], hand_pose[p, s], visible[p, s], camera, cfg, rng) for s in (LEFT, RIGHT)]
