@@ -85,3 +85,18 @@ def test_a_frame_with_nobody_in_the_volume_simulates_no_hands():
     out = simulate_hand_view(np.zeros((0, 2, 21, 3)), np.zeros((0, 2, 45)), np.zeros((0, 2, 21), bool), cam, [],
                              SimConfig().hand, np.random.default_rng(0))
     assert out == []
+
+
+def test_reentry_figures_on_a_hand_made_case():
+    present = np.zeros((10, 2), bool)
+    present[:4, 0] = present[7:, 0] = True
+    present[:, 1] = True
+    seen2 = present.copy()
+    seen2[7, 0] = False                            # back at 7, two views see them from 8
+    matches = [{0: 5, 1: 6}] * 4 + [{1: 6}] * 5 + [{0: 5, 1: 6}]
+    r = reentry_figures(matches, present, seen2)
+    assert r["count"] == 1 and r["missed_total"] == 1 and r["new_ids"] == 0
+    assert r["reentries"][0] == {"person": 0, "back_frame": 7, "seen_frame": 8, "reported_frame": 9, "missed": 1,
+                                 "same_id": True}
+    matches[9] = {0: 7, 1: 6}                      # back under another id
+    assert reentry_figures(matches, present, seen2)["new_ids"] == 1
