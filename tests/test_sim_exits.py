@@ -18,7 +18,8 @@ FPS = 30.0
 
 
 def exits_plan(seed: int, T: int = 300, P: int = 3):
-    """The walking plan of ``build_scene("exits", T, seed)`` (same generator calls)."""
+    """A walking plan made as the exits scene makes its own (the scene draws its people from the
+    generator first, so the paths differ from ``build_scene("exits", T, seed)``)."""
     rng = S._rng("exits", seed)
     starts = S._spread_starts(rng, P, 1.2)
     return M.plan_walks(rng, T, FPS, starts, walk_prob=0.8, exits=S.exit_plan(rng, T, FPS, P))

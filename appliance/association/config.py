@@ -99,12 +99,13 @@ class AssociationConfig:
     hold_frames: int = 10
     hold_confidence: float = 0.7
     # -- identity across absences (appliance.association.reid) ----------------------------
-    #: A reported track that dies is kept this many frames since it was last seen (90 = 3 s
-    #: at 30 fps); a newcomer matching it gets its id back; 0 disables.
-    reid_frames: int = 90
+    #: A reported track that dies is kept this many frames since it was last seen (150 = 5 s
+    #: at 30 fps: 3 s away from the volume plus walking out of and back into the views); a
+    #: newcomer matching it gets its id back; 0 disables.
+    reid_frames: int = 150
     #: Newcomer and absent track match only if the median relative difference of their bone
     #: lengths (|l_new - l_absent| / l_absent) is at most this.
-    reid_bone_tolerance: float = 0.12
+    reid_bone_tolerance: float = 0.2
     #: ... over at least this many bones both have.
     reid_min_bones: int = 3
     #: ... and only if the newcomer is within this floor distance (metres) of where the track

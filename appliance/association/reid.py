@@ -10,8 +10,9 @@ It stays absent for up to ``reid_frames`` frames (90 = 3 s at 30 fps).
 A newcomer (a person the solver attached to no live track) is compared with every absent
 track:
 
-- bones: the median, over the bones both have (at least ``reid_min_bones``), of
-  ``|l_new - l_absent| / l_absent``; above ``reid_bone_tolerance`` there is no match;
+- bones: the median, over the torso, shoulder, arm and leg bones both have
+  (:data:`REID_BONES`, at least ``reid_min_bones``), of ``|l_new - l_absent| / l_absent``;
+  above ``reid_bone_tolerance`` there is no match;
 - place: the floor distance from where the track was last seen; no match beyond
   ``reid_distance_m + reid_speed_m_per_frame * frames absent``.
 
@@ -31,6 +32,10 @@ from scipy.optimize import linear_sum_assignment
 
 #: Cost given to a gated-out pair in the assignment (never chosen).
 _NO_MATCH = 1e6
+#: The bones compared (named by their child joint, BODY25): the torso, shoulders, arms and
+#: legs, 0.15-0.5 m long; face and foot bones are too short to measure in one frame.
+REID_BONES = ("neck", "r_shoulder", "r_elbow", "r_wrist", "l_shoulder", "l_elbow", "l_wrist",
+              "r_knee", "r_ankle", "l_knee", "l_ankle")
 
 
 def bone_lengths(X: np.ndarray, parents: np.ndarray) -> np.ndarray:
@@ -149,8 +154,11 @@ class AbsentTracks:
 
     def costs(self, X: np.ndarray, parents: np.ndarray, cfg) -> np.ndarray:
         """(N, A) matching costs (``_NO_MATCH`` where a gate fails); see the module docstring."""
-        new_bone = bone_lengths(X, parents)                       # (N, J)
-        ref = self.reference_bones()                               # (A, J)
+        from appliance.skeletons.body25 import JOINT_INDEX
+
+        keep = [JOINT_INDEX[n] for n in REID_BONES]
+        new_bone = bone_lengths(X, parents)[:, keep]               # (N, B)
+        ref = self.reference_bones()[:, keep]                      # (A, B)
         with np.errstate(invalid="ignore", divide="ignore"):
             rel = np.abs(new_bone[:, None] - ref[None]) / ref[None]  # (N, A, J)
         common = np.isfinite(rel)

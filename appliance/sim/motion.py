@@ -340,8 +340,9 @@ def plan_walks(rng: np.random.Generator, num_frames: int, fps: float, starts: np
 
     With ``exits``, a walker walks radially out of the volume at each leave frame, is
     absent (``present`` False, walking round outside to the return door) for its away
-    frames once beyond ``door_radius_m``, then walks back in to a random waypoint; absent
-    walkers are nobody's obstacle."""
+    frames once beyond ``door_radius_m`` (longer while someone stands within ``clearance_m``
+    of the return door), then walks back in to a random waypoint; absent walkers are
+    nobody's obstacle."""
     p_count = len(starts)
     dt = 1.0 / fps
     pos = np.zeros((num_frames, p_count, 2))
@@ -397,6 +398,9 @@ def plan_walks(rng: np.random.Generator, num_frames: int, fps: float, starts: np
                 cur[p] = (r0 + (exits.door_radius_m - r0) * a) * np.array([np.cos(ang), np.sin(ang)])
                 head[p] = ang + np.pi / 2 * np.sign(dang if dang != 0 else 1.0)
                 present[t, p] = False
+                others = cur[present[max(t - 1, 0)] & (np.arange(p_count) != p)]
+                if timer[p] <= 0 and len(others) and np.min(np.linalg.norm(others - cur[p], axis=1)) < clearance_m:
+                    continue  # somebody stands at the door: come in when they have gone
                 if timer[p] <= 0:
                     mode[p] = "walk"
                     head[p] = ang + np.pi  # facing in
