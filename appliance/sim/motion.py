@@ -398,7 +398,7 @@ def plan_walks(rng: np.random.Generator, num_frames: int, fps: float, starts: np
                 cur[p] = (r0 + (exits.door_radius_m - r0) * a) * np.array([np.cos(ang), np.sin(ang)])
                 head[p] = ang + np.pi / 2 * np.sign(dang if dang != 0 else 1.0)
                 present[t, p] = False
-                others = cur[present[max(t - 1, 0)] & (np.arange(p_count) != p)]
+                others = cur[np.array([m != "away" for m in mode]) & (np.arange(p_count) != p)]
                 if timer[p] <= 0 and len(others) and np.min(np.linalg.norm(others - cur[p], axis=1)) < clearance_m:
                     continue  # somebody stands at the door: come in when they have gone
                 if timer[p] <= 0:
