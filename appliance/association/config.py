@@ -107,7 +107,7 @@ class AssociationConfig:
     #: lengths (|l_new - l_absent| / l_absent) is at most this.
     reid_bone_tolerance: float = 0.2
     #: ... over at least this many bones both have.
-    reid_min_bones: int = 3
+    reid_min_bones: int = 2
     #: ... and only if the newcomer is within this floor distance (metres) of where the track
     #: was last seen, plus ``reid_speed_m_per_frame`` per frame of absence.
     reid_distance_m: float = 1.0

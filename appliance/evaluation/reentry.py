@@ -5,8 +5,9 @@ True; ``groundtruth.npz`` of ``appliance sim``), with the per-frame matching of
 :func:`appliance.evaluation.tracking_metrics.tracking_metrics`:
 
 - ``seen_frame``: the first frame of the appearance in which two views see the person:
-  at least ``min_joints`` BODY25 joints (the association's ``birth_min_joints``) each
-  visible (depth buffer, ``visibility.npz``) and inside the image in at least two views;
+  at least ``min_joints`` (the association's ``birth_min_joints``) of the 15 main BODY25
+  joints (nose to ankles: :data:`MAIN_JOINTS`; feet and face details alone do not make a
+  body) each visible (depth buffer, ``visibility.npz``) and inside the image in two views;
 - ``reported_frame``: the first frame from ``seen_frame`` on in which the person is
   matched to a reported skeleton (None: never during the appearance);
 - ``missed``: frames from ``seen_frame`` to ``reported_frame`` (the rest of the appearance
@@ -17,6 +18,10 @@ True; ``groundtruth.npz`` of ``appliance sim``), with the per-frame matching of
 from __future__ import annotations
 
 import numpy as np
+
+#: BODY25 joints counted for "two views see the person": nose, neck, shoulders, elbows, wrists,
+#: mid hip, hips, knees, ankles (indices 0-14).
+MAIN_JOINTS = tuple(range(15))
 
 
 def two_view_frames(gt_joints: np.ndarray, gt_present: np.ndarray, visible: np.ndarray, cameras,
@@ -37,7 +42,7 @@ def two_view_frames(gt_joints: np.ndarray, gt_present: np.ndarray, visible: np.n
         uv, z = cam.project(pts, return_depth=True)
         ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
         inside[:, v] = ok.reshape(T, P, -1)
-    views = (visible & inside).sum(axis=1)               # (T, P, 25)
+    views = (visible & inside).sum(axis=1)[..., list(MAIN_JOINTS)]  # (T, P, 15)
     return gt_present & ((views >= 2).sum(axis=2) >= min_joints)
 
 
