@@ -101,3 +101,12 @@ def test_reentry_figures_on_a_hand_made_case():
                                  "same_id": True}
     matches[9] = {0: 7, 1: 6}                      # back under another id
     assert reentry_figures(matches, present, seen2)["new_ids"] == 1
+
+
+def test_eval_scenes_names_a_bad_scene_or_feedback(capsys, tmp_path):
+    from appliance.cli import main
+
+    assert main(["eval", "scenes", "--scenes", "exits,nope", "--out", str(tmp_path)]) == 2
+    assert "unknown nope" in capsys.readouterr().err
+    assert main(["eval", "scenes", "--scenes", "exits", "--feedback", "maybe", "--out", str(tmp_path)]) == 2
+    assert "--feedback 'maybe'" in capsys.readouterr().err
