@@ -22,21 +22,12 @@ import sys
 import time
 from pathlib import Path
 
-from appliance.bus import keys
 from appliance.bus.codec import encode
+from appliance.bus.recording import STREAMS as STREAM_KEYS
 from appliance.bus.recording import write_record
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
-
-STREAM_KEYS = {
-    "skeletons": (keys.skeletons, "skeletons"),
-    "hand_associations": (keys.hand_associations, "hand_associations"),
-    "face_associations": (keys.face_associations, "face_associations"),
-    "smplx": (keys.smplx, "smplx"),
-    "body_detections": (keys.body_detections, "body_detections"),
-    "calibration": (keys.calibration, "calibration"),
-}
 
 
 class StreamRecorder(Service):

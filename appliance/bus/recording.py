@@ -4,19 +4,33 @@ File layout: a sequence of msgpack maps, one per message, ``{"key": str, "type":
 "t_ns": int (receive time, host clock), "data": bytes (the message exactly as on the bus,
 appliance.bus.codec)}``. Nothing else: a file cut short by a crash loses only its last,
 partial record (:func:`read_recording` stops there and says so with ``truncated``).
-Written by ``services/stream_recorder.py``; read by ``appliance eval sim`` and clients.
+Written by ``services/stream_recorder.py``; read by ``appliance eval sim``, ``appliance export``,
+``appliance replay --recording`` (appliance.bus.replay) and clients.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import msgpack
 
+from appliance.bus import keys
 from appliance.bus.codec import decode
 from appliance.errors import DataFormatError
+
+#: stream name (config files) -> (key function of the rig, message type) of the streams a
+#: recording may hold
+STREAMS = {
+    "skeletons": (keys.skeletons, "skeletons"),
+    "hand_associations": (keys.hand_associations, "hand_associations"),
+    "face_associations": (keys.face_associations, "face_associations"),
+    "smplx": (keys.smplx, "smplx"),
+    "body_detections": (keys.body_detections, "body_detections"),
+    "calibration": (keys.calibration, "calibration"),
+}
 
 
 @dataclass
@@ -27,15 +41,26 @@ class Record:
     body: dict
 
 
+@dataclass
+class ReadStatus:
+    """What :func:`read_recording` found, filled as it reads: ``records`` complete records read
+    (all types), ``partial_bytes`` bytes of an incomplete last record (0: the file ends on a
+    record boundary; > 0: a recording still being written, or one cut by a crash)."""
+
+    records: int = 0
+    partial_bytes: int = 0
+
+
 def write_record(fh, key: str, type_name: str, t_ns: int, data: bytes) -> None:
     fh.write(msgpack.packb({"key": key, "type": type_name, "t_ns": int(t_ns), "data": bytes(data)}))
 
 
-def read_recording(path: str | Path, types: set[str] | None = None) -> Iterator[Record]:
+def read_recording(path: str | Path, types: set[str] | None = None, status: ReadStatus | None = None) -> Iterator[Record]:
     """Decoded records of a recording, in file order (``types``: only these message types).
 
     A malformed record raises DataFormatError naming the file and record number; a partial
-    last record (a recording still being written, or cut by a crash) ends the iteration."""
+    last record (a recording still being written, or cut by a crash) ends the iteration
+    (``status``, if given, says how many bytes were left over)."""
     path = Path(path)
     try:
         fh = path.open("rb")
@@ -48,10 +73,14 @@ def read_recording(path: str | Path, types: set[str] | None = None) -> Iterator[
             try:
                 rec = unpacker.unpack()
             except msgpack.OutOfData:
+                if status is not None:
+                    status.partial_bytes = max(0, os.fstat(fh.fileno()).st_size - unpacker.tell())
                 return
             except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
                 raise DataFormatError(f"{path}: record {n}: not a recording record ({exc})") from None
             n += 1
+            if status is not None:
+                status.records = n
             if not isinstance(rec, dict) or not {"key", "type", "t_ns", "data"} <= rec.keys():
                 raise DataFormatError(f"{path}: record {n - 1}: not a recording record (keys missing)")
             if types is not None and rec["type"] not in types:

@@ -1,4 +1,6 @@
-"""``appliance replay``: run the multi-process pipeline offline over a 4D Association dataset."""
+"""``appliance replay``: run the multi-process pipeline offline over a 4D Association dataset
+(``--dataset``), or republish a stream recording on the bus as if live (``--recording``,
+appliance/commands/replay_recording.py)."""
 
 from __future__ import annotations
 
@@ -25,30 +27,37 @@ def base_config(path=None) -> dict | None:
 def register(sub, groups) -> None:
     p = sub.add_parser(
         "replay",
-        help="replay a 4D Association dataset through the service pipeline (lossless) to JSON lines",
+        help="replay a 4D Association dataset through the pipeline (--dataset), or a recording on the bus (--recording)",
         description=(
-            "Runs router -> replay_source -> association -> recorder [+ rerun_logger] as processes "
-            "(--feedback on: + fitting, body only, and feedback_renderer), "
+            "--dataset DIR --out FILE: runs router -> replay_source -> association -> recorder [+ rerun_logger] "
+            "as processes (--feedback on: + fitting, body only, and feedback_renderer), "
             'losslessly, and writes one JSON line per frame: first {"joint_names": [...]}, then '
             '{"frame": k, "people": [{"id": int, "joints": [[x, y, z, conf] or null] * 25}]} '
-            "(metres, dataset world frame)."
+            "(metres, dataset world frame). "
+            "--recording FILE: publishes a stream recording (services/stream_recorder.py) on the bus at its "
+            "recorded timing, as if live (docs/clients.md)."
         ),
     )
-    p.add_argument("--dataset", required=True, help="dataset folder (calibration.json + detection/*.txt)")
-    p.add_argument("--out", required=True, help="output JSON lines file")
-    p.add_argument("--rrd", default=None, help="also write a rerun recording here")
-    p.add_argument("--max-frames", type=int, default=0, help="replay at most N frames (0: all)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--dataset", help="dataset folder (calibration.json + detection/*.txt)")
+    src.add_argument("--recording", help="a stream recording (.msgpack) to republish as if live")
+    p.add_argument("--out", default=None, help="--dataset: output JSON lines file (required)")
+    p.add_argument("--rrd", default=None, help="--dataset: also write a rerun recording here")
+    p.add_argument("--max-frames", type=int, default=0, help="--dataset: replay at most N frames (0: all)")
     p.add_argument(
         "--config",
         default=None,
-        help="TOML with [association] / [services.association] settings (default: configs/replay.toml of the repo)",
+        help="--dataset: TOML with [association] / [services.association] settings (default: configs/replay.toml)",
     )
     p.add_argument("--feedback", choices=("on", "off"), default="off",
-                   help="on: the pipeline also runs the fitting service (body only) and the feedback renderer, and "
-                        "the association uses the rendered masks of the previous frame (waiting for them: the same "
-                        "output every run); default off")
-    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
-    p.add_argument("--verbose", action="store_true", help="show the services' INFO messages")
+                   help="--dataset, on: the pipeline also runs the fitting service (body only) and the feedback "
+                        "renderer, and the association uses the rendered masks of the previous frame (waiting for "
+                        "them: the same output every run); default off")
+    p.add_argument("--timeout", type=float, default=600.0, help="--dataset: give up after this many seconds")
+    p.add_argument("--verbose", action="store_true", help="--dataset: show the services' INFO messages")
+    from appliance.commands.replay_recording import add_arguments
+
+    add_arguments(p)
     p.set_defaults(func=run)
 
     b = groups["bench"].add_parser(
@@ -99,6 +108,12 @@ def bench(args) -> int:
 
 
 def run(args) -> int:
+    if args.recording is not None:
+        from appliance.commands.replay_recording import run as run_recording
+
+        return run_recording(args)
+    if args.out is None:
+        raise ApplianceError("replay --dataset needs --out FILE (the JSON lines written)")
     from appliance.service.pipeline import run_replay
 
     base = base_config(args.config)
