@@ -9,8 +9,20 @@ keypoints and face landmarks in, SMPL-X-layout parameters per person out.
   record and posing a model from it (what a client does)
 """
 
-from appliance.fitting.config import FittingConfig
-from appliance.fitting.fitter import TotalFitter
-from appliance.fitting.observations import FaceView, FitResult, HandObservation, HandView, PersonObservation
+#: public name -> submodule; imported on first use (PEP 562), so that a client importing only
+#: appliance.fitting.stream (labels) does not load torch and the fitter
+_EXPORTS = {
+    "FittingConfig": "config", "TotalFitter": "fitter", "PersonObservation": "observations",
+    "HandObservation": "observations", "HandView": "observations", "FaceView": "observations",
+    "FitResult": "observations",
+}
 
-__all__ = ["FittingConfig", "TotalFitter", "PersonObservation", "HandObservation", "HandView", "FaceView", "FitResult"]
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(f"appliance.fitting.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'appliance.fitting' has no attribute {name!r}")
