@@ -5,6 +5,8 @@ Runs the live (not lossless) simulated studio -- ``configs/studio.toml`` with
 ``--detector onnx`` -- on a private loopback port for ``--seconds`` after a warm-up, and
 listens to the last stage's stream: ``smplx`` when the config runs a fitting service, else
 ``hand_associations`` (the bootstrap, the last stage without fitting; the figures say which).
+The warm-up starts once 10 messages of that stream have arrived (up to 300 s: the fitting
+service loads its body model and compiles on its first frames).
 Latency of a message = host time when it arrives here minus its ``timestamp_ns`` (the trigger
 time of its frame set), so it covers grab, detection, association, bootstrap (and fitting).
 
@@ -37,7 +39,8 @@ def register(sub, groups) -> None:
     p.add_argument("--detector", choices=("sim", "onnx"), default="sim", help="sim detector or the real networks")
     p.add_argument("--cameras", type=int, default=6, help="cameras of the generated studio (default 6)")
     p.add_argument("--seconds", type=float, default=20.0, help="measured seconds (default 20)")
-    p.add_argument("--warmup", type=float, default=15.0, help="seconds before measuring (default 15)")
+    p.add_argument("--warmup", type=float, default=15.0,
+                   help="seconds before measuring, after the first 10 last-stage messages (default 15)")
     p.add_argument("--data", default=None, help="studio dataset (default: generated, 60 frames)")
     p.add_argument("--config", default=None, help="base config (default configs/studio.toml or studio_onnx.toml)")
     p.add_argument("--stream", choices=("auto", "smplx", "hand_associations", "skeletons"), default="auto",
@@ -86,108 +89,178 @@ def _cpu_seconds(pid: int) -> float | None:
         return None
 
 
-def run(args) -> int:
-    from appliance.bus import keys
-    from appliance.bus.codec import decode
-    from appliance.bus.session import BusSettings, open_session
-    from appliance.commands._common import print_figures
-    from appliance.errors import ApplianceError
-    from appliance.service.config import load_config
+class LiveStudio:
+    """The live simulated studio of ``bench pipeline``, running, with a subscriber timing its last stage.
 
-    root = Path(__file__).resolve().parents[2]
-    base_path = Path(args.config) if args.config else root / "configs" / (
-        "studio.toml" if args.detector == "sim" else "studio_onnx.toml")
-    base = load_config(base_path)
-    tmp = tempfile.TemporaryDirectory(prefix="appliance-bench-pipeline-")
-    data = args.data
-    if data is None:
-        from appliance.commands.sim import generate
+    ``with LiveStudio(detector="sim", cameras=6) as studio:`` generates the dataset (unless
+    ``data``), starts ``appliance up`` on a private loopback port and subscribes to the last
+    stage's stream (``stream``: auto = smplx when the config fits) and the heartbeats.
+    :meth:`wait` lets it run; :meth:`measure` times one window. ``endpoint`` / ``rig``: where
+    other clients connect (its router, ``tcp/127.0.0.1:PORT``).
+    """
 
-        data = str(Path(tmp.name) / "studio")
-        generate("studio", data, frames=60, seed=0, images=args.detector == "onnx", cameras=args.cameras)
-    from appliance.geometry import CameraGroup
+    def __init__(self, detector: str = "sim", cameras: int = 6, data: str | None = None, config: str | None = None,
+                 stream: str = "auto"):
+        self.detector, self.cameras_wanted, self.data, self.config, self.stream_arg = detector, cameras, data, config, stream
+        self._window: tuple[list, list] | None = None
+        self.received = 0                  # last-stage messages since the start
+        self.pids: dict[str, int] = {}
+        self._tmp = self._proc = self._z = None
 
-    cams = CameraGroup.load(Path(data) / "calibration.json").names
-    if args.detector == "onnx" and not (Path(data) / "images").is_dir():
-        raise ApplianceError(f"{data}: no rendered images (the onnx detector needs `appliance sim --images`)")
-    port = _free_port()
-    cfg = bench_config(base, data, cams, port, args.detector)
-    fitting = any(s.get("module", n) == "fitting" for n, s in cfg["services"].items())
-    stream = args.stream if args.stream != "auto" else ("smplx" if fitting else "hand_associations")
-    cfg_path = Path(tmp.name) / "bench.json"
-    cfg_path.write_text(json.dumps(cfg))
-    lat, frames, pids = [], [], {}
-    t_measure = [None, None]
+    def __enter__(self) -> "LiveStudio":
+        from appliance.bus import keys
+        from appliance.bus.session import BusSettings, open_session
+        from appliance.errors import ApplianceError
+        from appliance.geometry import CameraGroup
+        from appliance.service.config import load_config
 
-    def on_last(sample):
+        root = Path(__file__).resolve().parents[2]
+        base_path = Path(self.config) if self.config else root / "configs" / (
+            "studio.toml" if self.detector == "sim" else "studio_onnx.toml")
+        base = load_config(base_path)
+        self._tmp = tempfile.TemporaryDirectory(prefix="appliance-bench-pipeline-")
+        try:
+            data = self.data
+            if data is None:
+                from appliance.commands.sim import generate
+
+                data = str(Path(self._tmp.name) / "studio")
+                generate("studio", data, frames=60, seed=0, images=self.detector == "onnx", cameras=self.cameras_wanted)
+            self.cams = CameraGroup.load(Path(data) / "calibration.json").names
+            if self.detector == "onnx" and not (Path(data) / "images").is_dir():
+                raise ApplianceError(f"{data}: no rendered images (the onnx detector needs `appliance sim --images`)")
+            cfg = bench_config(base, data, self.cams, _free_port(), self.detector)
+            fitting = any(s.get("module", n) == "fitting" for n, s in cfg["services"].items())
+            self.stream = self.stream_arg if self.stream_arg != "auto" else ("smplx" if fitting else "hand_associations")
+            self.fps_trigger = float(next(s for s in cfg["services"].values()
+                                          if s.get("module") == "sim_grabber").get("fps", 30.0))
+            cfg_path = Path(self._tmp.name) / "bench.json"
+            cfg_path.write_text(json.dumps(cfg))
+            env = dict(os.environ)
+            env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+            self._proc = subprocess.Popen([sys.executable, "-m", "appliance.cli", "up", "--config", str(cfg_path)],
+                                          env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                          start_new_session=True)
+            bus = BusSettings.from_dict(cfg["bus"])
+            self.endpoint, self.rig = bus.endpoint, bus.rig
+            key = {"smplx": keys.smplx, "hand_associations": keys.hand_associations,
+                   "skeletons": keys.skeletons}[self.stream](bus.rig)
+            deadline = time.monotonic() + 180.0
+            while self._z is None:               # the router comes up with the others (slow on a loaded machine)
+                time.sleep(2.0)
+                self._check_alive("did not start")
+                try:
+                    self._z = open_session(bus, connect_timeout_s=10.0)
+                except ApplianceError:
+                    if time.monotonic() > deadline:
+                        raise
+            self._z.declare_subscriber(key, self._on_last)
+            self._z.declare_subscriber(keys.heartbeats(bus.rig), self._on_heartbeat)
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._z is not None:
+            self._z.close()
+            self._z = None
+        if self._proc is not None:
+            try:
+                os.killpg(self._proc.pid, signal.SIGINT)
+                self._proc.wait(timeout=30)
+            except ProcessLookupError:
+                pass
+            except subprocess.TimeoutExpired:
+                os.killpg(self._proc.pid, signal.SIGKILL)
+                self._proc.wait(timeout=30)
+            self._proc = None
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def _check_alive(self, what: str) -> None:
+        from appliance.errors import ApplianceError
+
+        if self._proc.poll() is not None:
+            raise ApplianceError(f"the pipeline {what}: {self._proc.stderr.read()[-2000:]}")
+
+    def _on_last(self, sample) -> None:
+        from appliance.bus.codec import decode
+
         now = time.time_ns()
-        if t_measure[0] is None or time.monotonic() < t_measure[0] or t_measure[1] is not None:
+        self.received += 1
+        window = self._window
+        if window is None:
             return
         try:
-            body = decode(bytes(sample.payload.to_bytes()), stream)
+            body = decode(bytes(sample.payload.to_bytes()), self.stream)
         except Exception:  # noqa: BLE001 - a bad message is just not counted
             return
-        lat.append((now - int(body["timestamp_ns"])) / 1e6)
-        frames.append(int(body["frame"]))
+        window[0].append((now - int(body["timestamp_ns"])) / 1e6)
+        window[1].append(int(body["frame"]))
 
-    def on_heartbeat(sample):
+    def _on_heartbeat(self, sample) -> None:
+        from appliance.bus.codec import decode
+
         try:
             hb = decode(bytes(sample.payload.to_bytes()), "heartbeat")
         except Exception:  # noqa: BLE001
             return
-        pids[hb["service"]] = int(hb["pid"])
+        self.pids[hb["service"]] = int(hb["pid"])
 
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.Popen([sys.executable, "-m", "appliance.cli", "up", "--config", str(cfg_path)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    bus = BusSettings.from_dict(cfg["bus"])
-    key = {"smplx": keys.smplx, "hand_associations": keys.hand_associations, "skeletons": keys.skeletons}[stream](bus.rig)
-    cpu0, cpu1 = {}, {}
-    try:
-        z = None
-        deadline = time.monotonic() + 180.0
-        while z is None:                     # the router comes up with the others (slow on a loaded machine)
-            time.sleep(2.0)
-            if proc.poll() is not None:
-                raise ApplianceError(f"the pipeline did not start: {proc.stderr.read()[-2000:]}")
-            try:
-                z = open_session(bus, connect_timeout_s=10.0)
-            except ApplianceError:
-                if time.monotonic() > deadline:
-                    raise
-        with z:
-            z.declare_subscriber(key, on_last)
-            z.declare_subscriber(keys.heartbeats(bus.rig), on_heartbeat)
-            t_measure[0] = time.monotonic() + args.warmup
-            while time.monotonic() < t_measure[0]:
-                if proc.poll() is not None:
-                    raise ApplianceError(f"the pipeline stopped during the warm-up: {proc.stderr.read()[-2000:]}")
-                time.sleep(0.2)
-            cpu0 = {s: _cpu_seconds(p) for s, p in pids.items()}
-            t0 = time.monotonic()
-            time.sleep(args.seconds)
-            t_measure[1] = time.monotonic()
-            cpu1 = {s: _cpu_seconds(p) for s, p in pids.items()}
-    finally:
+    def wait(self, seconds: float, what: str = "stopped") -> None:
+        """Let the studio run ``seconds`` (ApplianceError if it stops meanwhile)."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self._check_alive(what)
+            time.sleep(min(0.2, max(0.0, end - time.monotonic())))
+
+    def wait_flowing(self, messages: int = 10, timeout_s: float = 300.0) -> float:
+        """Wait until ``messages`` last-stage messages have arrived (the fitting service loads
+        its body model and compiles on its first frames: slow on a loaded machine); returns the
+        seconds waited, ApplianceError after ``timeout_s``."""
+        from appliance.errors import ApplianceError
+
+        t0 = time.monotonic()
+        while self.received < messages:
+            if time.monotonic() - t0 > timeout_s:
+                raise ApplianceError(f"{self.received} {self.stream} messages within {timeout_s:g} s of the start "
+                                     f"(waited for {messages})")
+            self.wait(0.2, "stopped before its first outputs")
+        return time.monotonic() - t0
+
+    def measure(self, seconds: float) -> dict:
+        """One window of ``seconds``: ``fps``, ``latency_ms_p50`` / ``_p99``, ``dropped_pct``,
+        ``cpu_pct_per_service`` (percent of one core), ``seconds`` (see the module docstring)."""
+        pids = dict(self.pids)
+        cpu0 = {s: _cpu_seconds(p) for s, p in pids.items()}
+        lat, frames = [], []
+        t0 = time.monotonic()
+        self._window = (lat, frames)
         try:
-            os.killpg(proc.pid, signal.SIGINT)
-            proc.wait(timeout=30)
-        except ProcessLookupError:
-            pass
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-        tmp.cleanup()
-    span = t_measure[1] - t0
-    fps_trigger = float(next(s for s in cfg["services"].values() if s.get("module") == "sim_grabber").get("fps", 30.0))
-    expected = max(1, int(round(span * fps_trigger)))
-    cpu = {s: round(100.0 * (cpu1[s] - cpu0[s]) / span, 1) for s in cpu1
-           if cpu1.get(s) is not None and cpu0.get(s) is not None}
-    res = {"detector": args.detector, "stream": stream, "cameras": len(cams),
-           "fps": round(len(lat) / span, 2),
-           "latency_ms_p50": round(float(np.percentile(lat, 50)), 1) if lat else None,
-           "latency_ms_p99": round(float(np.percentile(lat, 99)), 1) if lat else None,
-           "dropped_pct": round(100.0 * max(0.0, 1.0 - len(set(frames)) / expected), 1),
-           "cpu_pct_per_service": dict(sorted(cpu.items())), "seconds": round(span, 1)}
+            self.wait(seconds, "stopped while measuring")
+        finally:
+            self._window = None
+        span = time.monotonic() - t0
+        cpu1 = {s: _cpu_seconds(p) for s, p in pids.items()}
+        expected = max(1, int(round(span * self.fps_trigger)))
+        cpu = {s: round(100.0 * (cpu1[s] - cpu0[s]) / span, 1) for s in cpu1
+               if cpu1.get(s) is not None and cpu0.get(s) is not None}
+        return {"detector": self.detector, "stream": self.stream, "cameras": len(self.cams),
+                "fps": round(len(lat) / span, 2),
+                "latency_ms_p50": round(float(np.percentile(lat, 50)), 1) if lat else None,
+                "latency_ms_p99": round(float(np.percentile(lat, 99)), 1) if lat else None,
+                "dropped_pct": round(100.0 * max(0.0, 1.0 - len(set(frames)) / expected), 1),
+                "cpu_pct_per_service": dict(sorted(cpu.items())), "seconds": round(span, 1)}
+
+
+def run(args) -> int:
+    from appliance.commands._common import print_figures
+
+    with LiveStudio(args.detector, args.cameras, args.data, args.config, args.stream) as studio:
+        studio.wait_flowing()
+        studio.wait(args.warmup, "stopped during the warm-up")
+        res = studio.measure(args.seconds)
     print_figures(res, args.json, title=None if args.json else "bench pipeline")
     return 0
