@@ -20,7 +20,8 @@ measured. Medians over the windows of each kind give:
 - per client (in the "with" windows): ``subscriber_fps`` (frames received per second),
   ``subscriber_latency_ms_p50``, ``subscriber_cpu_pct`` (% of one core),
   ``subscribers_cpu_pct_of_host`` (all of them, % of the host's cores: what they take from the
-  pipeline on a host without idle cores), ``every_subscriber_received``;
+  pipeline on a host without idle cores), ``subscriber_frames`` (frames each received from its
+  start to the last window), ``every_subscriber_received`` (each of them > 0);
 - ``windows``: every window's raw figures, in order; ``load_avg``: the host's 1-minute load
   average at the start and the end (figures on a busy host are noisy).
 """
@@ -169,7 +170,7 @@ def run(args) -> int:
                         per_client[i].append({"fps": (b["received"] - a["received"]) / dt,
                                               "latency_ms_p50": b["latency_ms_p50"],
                                               "cpu_pct": 100.0 * (b["cpu_s"] - a["cpu_s"]) / dt,
-                                              "rejected": b["rejected"]})
+                                              "rejected": b["rejected"], "received": b["received"]})
                     w["subscriber_fps_min"] = round(min(c[-1]["fps"] for c in per_client), 2)
                 windows.append(w)
         finally:
@@ -197,7 +198,8 @@ def run(args) -> int:
     cpus = [c for c in fig["subscriber_cpu_pct"] if c is not None]
     fig["subscribers_cpu_pct_of_host"] = round(sum(cpus) / (os.cpu_count() or 1), 2) if cpus else None
     fig["subscriber_rejected"] = sum(cs[-1]["rejected"] for cs in per_client if cs)
-    fig["every_subscriber_received"] = all(cs and min(c["fps"] for c in cs) > 0 for cs in per_client)
+    fig["subscriber_frames"] = [cs[-1]["received"] if cs else 0 for cs in per_client]
+    fig["every_subscriber_received"] = all(n > 0 for n in fig["subscriber_frames"])
     fig.update({"seconds_per_window": args.seconds, "pairs": args.pairs, "detector": args.detector,
                 "cameras": args.cameras, "first_output_after_s": round(waited, 1),
                 "load_avg": [round(load0, 2), round(os.getloadavg()[0], 2)], "windows": windows})
