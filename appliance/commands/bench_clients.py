@@ -33,6 +33,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -62,6 +63,7 @@ class Subscribers:
     def __init__(self, n: int, endpoint: str, rig: str):
         self.n, self.endpoint, self.rig = n, endpoint, rig
         self.procs: list[subprocess.Popen] = []
+        self._errs: list = []
 
     def start(self, timeout_s: float = 180.0) -> float:
         """Start the processes and wait until every one has received a frame; returns seconds."""
@@ -71,14 +73,16 @@ class Subscribers:
         env = dict(os.environ)
         env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
         t0 = time.monotonic()
+        self._errs = [tempfile.TemporaryFile("w+") for _ in range(self.n)]   # a full pipe would block a client
         self.procs = [subprocess.Popen([sys.executable, "-m", "appliance.commands.bench_clients", self.endpoint,
                                         self.rig], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                       stderr=subprocess.PIPE, text=True, bufsize=1)
-                      for _ in range(self.n)]
+                                       stderr=err, text=True, bufsize=1)
+                      for err in self._errs]
         for i, p in enumerate(self.procs):
             line = _readline(p, max(1.0, timeout_s - (time.monotonic() - t0)))
             if line != "ready":
-                err = p.stderr.read()[-1500:] if p.poll() is not None else ""
+                self._errs[i].seek(0)
+                err = self._errs[i].read()[-1500:]
                 self.stop()
                 raise ApplianceError(f"client process {i} did not receive a frame within {timeout_s:g} s: "
                                      f"{line!r} {err}")
@@ -112,7 +116,9 @@ class Subscribers:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(timeout=15)
-        self.procs = []
+        for f in self._errs:
+            f.close()
+        self.procs, self._errs = [], []
 
 
 def _readline(proc: subprocess.Popen, timeout_s: float) -> str | None:
