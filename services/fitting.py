@@ -83,12 +83,18 @@ class FittingService(Service):
         self.fit_seconds = 0.0
         self.person_frames = 0
 
-    def setup(self):
-        rig = self.rig
+    def prepare(self):
+        """The slow part of the start, before the bus (a warm standby does it ahead): the body
+        model and the fitter's camera-independent set-up (regressors, kinematics, shapes)."""
         from appliance.bodymodels.smplx_model import load_body_model
 
         self.model = load_body_model(self.fit_config.body_model_table(), "fitting")
         self.labels = label_names(self.model)
+        self.fitter = TotalFitter(None, self.fit_config, self.model)
+        self.fitter.shapes.warm_up()
+
+    def setup(self):
+        rig = self.rig
         self.subscribe_calibration(self.on_calibration)
         self.subscribe(keys.skeletons(rig), "skeletons", lambda b, k: self._on_part(b, "skeletons"))
         if self.want["hands"]:
@@ -100,11 +106,7 @@ class FittingService(Service):
 
     def on_calibration(self, body, key):
         self.cameras = cameras_from_body(body)
-        if self.fitter is None:
-            self.fitter = TotalFitter(self.cameras, self.fit_config, self.model)
-            self.fitter.shapes.warm_up()
-        else:
-            self.fitter.set_cameras(self.cameras)
+        self.fitter.set_cameras(self.cameras)
         self._fit_ready()
 
     # -- gathering ----------------------------------------------------------------------

@@ -81,3 +81,75 @@ def test_supervisor_config_errors(tmp_path):
         Supervisor({"services": {"router": {}, "a": {"module": "nope"}}}, "x.toml")
     with pytest.raises(ConfigError, match="unknown setting"):
         Supervisor({"supervisor": {"restart": 1}, "services": {"router": {}}}, "x.toml")
+
+
+def _procs_of(parent: int) -> dict[int, list[str]]:
+    """pid -> argv of the children of ``parent``."""
+    out = {}
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            if (p / "stat").read_text().rsplit(")", 1)[1].split()[1] == str(parent):
+                out[int(p.name)] = (p / "cmdline").read_bytes().decode().split("\0")
+        except (OSError, IndexError):
+            pass
+    return out
+
+
+def _wait(pred, timeout: float):
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = pred()
+        if got:
+            return got
+        time.sleep(0.1)
+    raise AssertionError("timed out")
+
+
+def test_warm_standby_takes_over_when_the_service_is_killed(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_local_port()}"
+    cfg = tmp_path / "up.toml"
+    cfg.write_text(
+        f"""
+[bus]
+rig = "spare"
+endpoint = "{endpoint}"
+
+[supervisor]
+restart_backoff_s = 5.0      # a plain restart would take this long: the spare must not
+standby_after_s = 0.0
+status = false
+
+[services.recorder]
+out = "{tmp_path / 'skeletons.jsonl'}"
+heartbeat_s = 0.2
+standby = true
+"""
+    )
+    sup = subprocess.Popen([sys.executable, "-m", "appliance.cli", "up", "--config", str(cfg)], cwd=REPO,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = set()
+    try:
+        with BusProbe(BusSettings(rig="spare", endpoint=endpoint), mode="client") as probe:
+            hb = probe.wait_heartbeat("recorder", lambda hb: hb["state"] in ("ready", "running"), timeout=60)
+            first = hb["pid"]
+            spares = lambda: [p for p, argv in _procs_of(sup.pid).items() if "--standby" in argv]  # noqa: E731
+            spare = _wait(spares, 60)[0]
+            seen |= {first, spare}
+            assert spare != first
+            os.kill(first, signal.SIGKILL)
+            # the spare (already running, prepared) is the new recorder: no 5 s backoff, no new process
+            hb = probe.wait_heartbeat("recorder", lambda hb: hb["pid"] != first and hb["state"] != "starting",
+                                      timeout=30.0)
+            assert hb["pid"] == spare
+            new_spare = _wait(lambda: [p for p in spares() if p != spare], 60)[0]  # and a new spare comes
+            seen.add(new_spare)
+    finally:
+        sup.send_signal(signal.SIGINT)
+        _, err = sup.communicate(timeout=60)
+    assert sup.returncode == 0, err
+    assert "its warm standby took over" in err
+    assert not [p for p in seen if alive(p)], "a service or spare outlived the supervisor"

@@ -24,6 +24,8 @@ def register(sub, groups) -> None:
     p.add_argument("--garbage-rate", type=float, default=20.0, help="malformed messages per second (default 20)")
     p.add_argument("--burst", type=int, default=2000, help="malformed messages per burst (default 2000)")
     p.add_argument("--burst-every", type=float, default=30.0, help="seconds between bursts (default 30)")
+    p.add_argument("--rss-warmup", type=float, default=None,
+                   help="seconds of warm-up before the RSS growth baseline (default a fifth of the run, at most 120)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -47,7 +49,7 @@ def run(args) -> int:
             if sec.get("module", name) in ("sim_grabber", "sim_detector"):
                 sec["dataset"] = str(dataset)
     figures = soak(cfg, args.minutes, seed=args.seed, kill_every_s=args.kill_every, garbage_rate=args.garbage_rate,
-                   burst=args.burst, burst_every_s=args.burst_every,
+                   burst=args.burst, burst_every_s=args.burst_every, rss_warmup_s=args.rss_warmup,
                    log=(lambda *a: None) if args.json else print)
     print_figures(figures, args.json, title="soak")
     return 0 if figures["recovered"] == figures["kills"] and figures["stuck"] == 0 else 1

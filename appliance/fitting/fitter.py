@@ -127,7 +127,8 @@ class _Obs2D:
 class TotalFitter:
     """Fits every tracked person of each frame (see module docstring).
 
-    ``cameras``: a :class:`appliance.geometry.camera.CameraGroup` (or list of cameras);
+    ``cameras``: a :class:`appliance.geometry.camera.CameraGroup` (or list of cameras), or
+    None to build the fitter before the rig is known (:meth:`set_cameras` before fitting);
     ``config``: :class:`appliance.fitting.config.FittingConfig`; ``model``: a body-model
     backend (default: anny, :func:`appliance.bodymodels.anny_model.load_anny_model`).
     """
@@ -153,7 +154,7 @@ class TotalFitter:
         self.blocks = dict(zip((n for n, _ in BLOCKS),
                                plan_blocks(self.kin, [np.r_[BLOCK[n]] for n, _ in BLOCKS])))
         self.shapes = ShapeEstimator(model, self.kin, self.config.lambda_beta, self.config.lambda_b3d)
-        self.cams = Cameras2D(cameras)
+        self.cams = Cameras2D(cameras) if cameras is not None else None
         self.tracks: dict[int, TrackState] = {}
         self._prior_w = self._prior_weights()
 
@@ -224,6 +225,10 @@ class TotalFitter:
         (BLAS runs single-threaded meanwhile: the matrices are small.)"""
         from appliance.fitting.threads import single_threaded_blas
 
+        if self.cams is None:
+            from appliance.errors import ApplianceError
+
+            raise ApplianceError("TotalFitter.fit: no cameras yet (set_cameras first)")
         with single_threaded_blas():
             return self._fit(frame, people)
 

@@ -23,6 +23,10 @@ What the base does for every service:
   (hook :meth:`Service.on_streams_ended`);
 - clean shutdown on SIGINT / SIGTERM (exit code 0); under the supervisor it also ends when
   the supervisor dies, even by ``kill -9`` (PR_SET_PDEATHSIG and a parent watchdog);
+- warm standby: ``standby = true`` has the supervisor keep a spare process (``--standby``)
+  that has done :meth:`Service.prepare` (imports, model loads) and waits off the bus for a
+  line on its stdin; when the running process exits the supervisor promotes the spare at
+  once (a take-over skips the slow start) and starts a new spare a little later;
 - exit codes: 0 done, :data:`EXIT_FATAL` (78) for a configuration or data error that a
   restart would not cure (the supervisor does not restart it and stops, naming the reason),
   :data:`EXIT_BUS` (69) when the bus cannot be reached (a restart may help), others: a crash.
@@ -40,6 +44,9 @@ Settings ([services.<name>], common to every service):
     eos_from = []           end (exit 0) once these services sent end_of_stream
     restart = true          supervisor: restart the service when it crashes (live mode)
     sink = false            supervisor (replay): the run ends once every sink has exited
+    standby = false         supervisor (live): keep a warm spare process of this service (imports
+                            and model loading done, not yet on the bus) that takes over at once when
+                            the running one exits; costs the spare's memory
     max_message_mb = 256.0  a message bigger than this is rejected before it is decoded (MiB) [>=
                             0.001]
     log_every_s = 5.0       repeated errors of one kind are logged once per this many seconds, with
@@ -53,6 +60,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import resource
 import signal
 import sys
@@ -87,6 +95,9 @@ COMMON_SETTINGS = (
     Setting("eos_from", [], "end (exit 0) once these services sent end_of_stream", items=str),
     Setting("restart", True, "supervisor: restart the service when it crashes (live mode)"),
     Setting("sink", False, "supervisor (replay): the run ends once every sink has exited"),
+    Setting("standby", False, "supervisor (live): keep a warm spare process of this service (imports and "
+            "model loading done, not yet on the bus) that takes over at once when the running one exits; "
+            "costs the spare's memory"),
     Setting("max_message_mb", 256.0, "a message bigger than this is rejected before it is decoded (MiB)",
             min=0.001),
     Setting("log_every_s", 5.0, "repeated errors of one kind are logged once per this many seconds, with "
@@ -107,6 +118,18 @@ def wait_for_settings(timeout_s: float = 60.0) -> tuple[Setting, Setting]:
 
 #: payloads at least this big go through a shared-memory buffer when SHM is available
 SHM_MIN_BYTES = 256 * 1024
+#: first bytes a message can start with: a msgpack map (fixmap, map16, map32)
+_MAP_MARKERS = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}
+#: start of every message this codec encodes ({"type": ..., "v": ..., "body": ...}, in that order)
+_ENVELOPE_START = b"\x83\xa4type"
+_NUMBERS = re.compile(r"[0-9]+")
+
+
+def message_prefix(type_name: str) -> bytes:
+    """The first bytes of an encoded ``type_name`` message (appliance.bus.codec.encode)."""
+    import msgpack
+
+    return _ENVELOPE_START + msgpack.packb(type_name)
 
 
 @dataclass
@@ -119,6 +142,12 @@ class _Subscription:
     counted: bool = True
     queue: deque = field(default_factory=deque)
     zenoh_sub: object = None
+    #: first bytes of a well-formed message of ``type_name`` from this codec (pre-decode check)
+    prefix: bytes = b""
+
+    def __post_init__(self):
+        if not self.prefix:
+            self.prefix = message_prefix(self.type_name)
 
 
 def _shm_policy():
@@ -264,6 +293,11 @@ class Service:
     def configure(self, s: Settings) -> None:
         """Read this service's own settings from ``s`` (before the session opens)."""
 
+    def prepare(self) -> None:
+        """Slow start-up work that needs no bus (imports, model loads), before the session
+        opens. A warm standby (``standby = true``) does it before it is promoted, so a
+        take-over skips it. Runs once."""
+
     def setup(self) -> None:
         """Declare subscriptions (:meth:`subscribe`) and publishers (:meth:`publisher`)."""
 
@@ -399,6 +433,8 @@ class Service:
 
     def _count_out(self) -> None:
         self.msgs_out += 1
+        if self.msgs_out == 1:
+            self._send_heartbeat()  # at once: the first output tells watchers it is flowing
 
     def stop(self, code: int = 0) -> None:
         """Ask the main loop to finish; the process exits with ``code``."""
@@ -420,15 +456,29 @@ class Service:
 
     # -- machinery --------------------------------------------------------------------------
     def _on_sample(self, sub: _Subscription, sample) -> None:
-        """Zenoh's callback: decode and validate first (a bad message is rejected here and
-        never takes a queue slot, so garbage cannot evict valid messages), then queue."""
+        """Zenoh's callback: check and decode first (a bad message is rejected here and never
+        takes a queue slot, so garbage cannot evict valid messages), then queue.
+
+        Cheap checks come before the full decode, each O(1): the size (``max_message_mb``),
+        the first byte (a msgpack map), and for a message that starts like this codec's
+        envelope, its type name (a wrong-type message is rejected without being unpacked)."""
         key = str(sample.key_expr)
         t = time.perf_counter()
+        payload = sample.payload
+        n = len(payload)
+        if n > self.max_message_bytes:
+            self._reject_cheap(key, f"reject {key} oversized", MessageError(
+                sub.type_name, "", f"{n} bytes, more than max_message_mb = {self.max_message_bytes / 2**20:g}"))
+            return
+        data = payload.to_bytes()
+        if not data or data[0] not in _MAP_MARKERS:
+            self._reject_cheap(key, f"reject {key} not a map", None, sub.type_name, data)
+            return
+        if data.startswith(_ENVELOPE_START) and not data.startswith(sub.prefix):
+            self._reject_cheap(key, f"reject {key} type", None, sub.type_name, data)
+            return
         try:
-            if len(sample.payload) > self.max_message_bytes:
-                raise MessageError(sub.type_name, "", f"{len(sample.payload)} bytes, more than max_message_mb "
-                                   f"= {self.max_message_bytes / 2**20:g}")
-            body = decode(sample.payload.to_bytes(), sub.type_name)
+            body = decode(data, sub.type_name)
         except MessageError as exc:
             with self._cond:
                 self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
@@ -443,6 +493,48 @@ class Service:
             self._arrived_t_by_key[key] = time.monotonic()
             self._arrived_by_key[key] = self._arrived_by_key.get(key, 0) + 1
             self._cond.notify()
+
+    def _reject_cheap(self, key: str, kind: str, exc: MessageError | None, type_name: str = "",
+                      data: bytes = b"") -> None:
+        """Count a message rejected by a pre-decode check; the error text is only built when
+        it is logged (rate-limited), so a burst of garbage costs a counter per message."""
+        with self._cond:
+            self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
+            self.rejected += 1
+            count = self.rejected
+        if not self._log_due(kind):
+            return
+        if exc is None:
+            exc = self._cheap_error(type_name, data)
+        self.last_error = f"rejected on {key}: {exc}"
+        self.log_limited(logging.WARNING, kind, "rejected message #%d on %s: %s", count, key, exc)
+
+    @staticmethod
+    def _cheap_error(type_name: str, data: bytes) -> MessageError:
+        if not data or data[0] not in _MAP_MARKERS:
+            first = f"first byte 0x{data[0]:02x}" if data else "empty"
+            return MessageError(type_name, "", f"truncated or not msgpack ({first}: not a map, not a message)")
+        try:
+            import msgpack
+
+            up = msgpack.Unpacker(raw=False)
+            up.feed(data[:256])
+            up.read_map_header()
+            up.unpack()
+            got = up.unpack()
+        except Exception:  # noqa: BLE001 - truncated header
+            got = "?"
+        return MessageError(type_name, "type", f"got a {got!r} message")
+
+    def _log_due(self, kind: str) -> bool:
+        """Whether a log of ``kind`` would be written now (see :meth:`log_limited`)."""
+        last, _ = self._log_state.get(kind, (-1e18, 0))
+        if time.monotonic() - last >= self.log_every_s:
+            return True
+        with self._log_lock:
+            last, held = self._log_state.get(kind, (-1e18, 0))
+            self._log_state[kind] = (last, held + 1)
+        return False
 
     def _pop(self):
         with self._cond:
@@ -480,9 +572,7 @@ class Service:
         """Count a rejected message (call with ``self._cond`` held) and log it, rate-limited."""
         self.rejected += 1
         self.last_error = f"rejected on {key}: {exc}"
-        import re
-
-        kind = f"reject {key} {getattr(exc, 'field_path', '')} {re.sub(r'[0-9]+', '#', str(getattr(exc, 'reason', exc)))[:24]}"
+        kind = f"reject {key} {getattr(exc, 'field_path', '')} {_NUMBERS.sub('#', str(getattr(exc, 'reason', exc)))[:24]}"
         self.log_limited(logging.WARNING, kind, "rejected message #%d on %s: %s", self.rejected, key, exc)
 
     def log_limited(self, level: int, kind: str, msg: str, *args, exc_info=None) -> bool:
@@ -545,6 +635,12 @@ class Service:
             self.eos_from = []
             self.on_streams_ended()
 
+    def ensure_prepared(self) -> None:
+        """Run :meth:`prepare` once."""
+        if not getattr(self, "_prepared", False):
+            self.prepare()
+            self._prepared = True
+
     def heartbeat_body(self) -> dict:
         now = time.monotonic()
         dt = max(1e-6, now - getattr(self, "_hb_last_t", self._started))
@@ -589,8 +685,10 @@ class Service:
         signal.signal(signal.SIGTERM, on_signal)
 
     def run(self) -> int:
-        """Open the session, set up, serve until stopped; returns the exit code."""
+        """Prepare (if not yet), open the session, set up, serve until stopped; returns the
+        exit code."""
         self._install_signals()
+        self.ensure_prepared()
         with open_session(self.bus, self.session_mode) as session:
             self.session = session
             self._hb_pub = session.declare_publisher(keys.heartbeat(self.rig, self.section))
@@ -628,6 +726,7 @@ class Service:
             if item is not None:
                 if self.state == "ready":
                     self.state = "running"
+                    self._send_heartbeat()  # at once: the first input handled
                 self._handle(*item)
                 if self._pending_eos:
                     self._eos_check()
@@ -681,6 +780,16 @@ def _die_with_supervisor(grace_s: float = 3.0) -> None:
     threading.Thread(target=watch, name="supervisor-watchdog", daemon=True).start()
 
 
+def _promoted() -> bool:
+    """A warm standby waits here, prepared and off the bus, until the supervisor writes a line
+    on its stdin (take over: True) or closes it (not needed any more, or the supervisor is
+    gone: False)."""
+    try:
+        return bool(sys.stdin.buffer.readline())
+    except (OSError, ValueError):
+        return False
+
+
 def _write_reason(section: str, text: str) -> None:
     folder = os.environ.get(REASON_DIR_ENV)
     if not folder:
@@ -701,6 +810,9 @@ def main(service_cls: type[Service], argv: list[str] | None = None, default_sect
     parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=(service_cls.__doc__ or "").split("\n")[0])
     parser.add_argument("--config", required=True, help="appliance config (.toml or .json)")
     parser.add_argument("--section", default=name, help=f"service table [services.NAME] (default {name})")
+    parser.add_argument("--standby", action="store_true",
+                        help="warm standby (the supervisor's spare): prepare, then wait for a line on stdin "
+                        "before going on the bus; end quietly (exit 0) at end of stdin")
     args = parser.parse_args(argv)
     _die_with_supervisor()
     cfg_level = "INFO"
@@ -713,6 +825,9 @@ def main(service_cls: type[Service], argv: list[str] | None = None, default_sect
             stream=sys.stderr,
         )
         service = service_cls(config, args.section, args.config)
+        service.ensure_prepared()
+        if args.standby and not _promoted():
+            return 0
         return service.run()
     except BusError as exc:
         fatal = service_cls.session_mode == "router"  # cannot listen: another restart would not help

@@ -4,25 +4,37 @@
 rig name, outputs in a temporary folder, no rerun logger) and, while the stream runs,
 
 - kills a random service or the router (SIGKILL) every ``kill_every_s`` seconds and measures
-  how long until it is back (a new process heartbeating) and the output stream flows again;
+  the recovery: seconds from the kill until *that service's output* flows again -- the first
+  heartbeat of its new process counting a published message (services send one at their
+  first output), for a service that publishes nothing (a recorder) one counting handled
+  input, for the router the first skeletons frame after a new router came up
+  (``max_recovery_s``, per service in ``max_recovery_s_by_service``);
 - sends malformed messages (random bytes, truncated and wrong-type messages, calibrations that
   do not fit the rig or hold NaN) at ``garbage_rate`` per second and an oversized one (more
   than the services' ``max_message_mb``) every ``oversized_every_s`` seconds on the services'
   input keys, and every ``burst_every_s`` seconds a burst of ``burst`` at once on the body
   detections, after 1.5 s of quiet, measuring how many the association rejected
-  (``burst_rejected_pct_min``) and its output frames in the second after the burst against
-  the second before (``burst_frames_pct_min``) -- all on the loopback endpoint only, at these
-  bounded rates;
+  (``burst_rejected_pct_min``) and, of the valid body detections that arrived in the second
+  after the burst, how many came out as skeletons (matched by frame number:
+  ``burst_frames_pct_min``; the same for the quiet second before the burst:
+  ``burst_frames_pct_before_min``, what the machine does without garbage; and the skeletons
+  count of the second after against the second before: ``burst_output_ratio_pct_min``,
+  which also moves with the upstream rate) -- all on the loopback endpoint only, at these
+  bounded rates; each burst is printed (``burst_detail`` in the figures);
 - watches the track ids: an id that was gone for more than a second and comes back more than
   a metre away is counted in ``ids_reused`` (per session ``epoch``);
-- samples the services' resident memory (RSS, /proc).
+- samples the resident memory (RSS, /proc) of every service process (warm spares apart, as
+  ``NAME~standby``) every 2 s.
 
 It returns ``{"kills", "recovered", "max_recovery_s", "frames_lost_pct", "rejected",
 "rss_growth_pct", "stuck", ...}``: kills done and recovered (within ``recover_timeout_s``), the
 longest recovery, the output frames missing (gaps in the skeletons' frame numbers, over the
-whole run, kills included; a looping source's wrap is no gap), messages the services rejected, the growth of the services' total
-RSS from the first to the last quarter of the run, and ``stuck``: services whose process is up
-but silent, plus 1 if the output stream has stopped, plus processes left after the stop.
+whole run, kills included; a looping source's wrap is no gap), messages the services rejected,
+the growth of the services' total RSS (median of the last quarter of the run against the first
+quarter after a warm-up window, ``rss_warmup_s``: a fifth of the run, at most 120 s; from the
+very start in ``rss_growth_pct_from_start``; per service in ``rss_by_service``, see
+:func:`_rss_figures`), and ``stuck``: services whose process is up but silent, plus 1 if the
+output stream has stopped, plus processes left after the stop.
 """
 
 from __future__ import annotations
@@ -46,6 +58,7 @@ from appliance.bus import keys
 from appliance.bus.codec import decode, encode
 from appliance.bus.session import BusSettings, free_local_port, open_session
 from appliance.errors import ApplianceError
+from appliance.service.base import message_prefix
 
 REPO = Path(__file__).resolve().parents[2]
 #: modules left out of a soak run (heavy outputs that need no fault test of their own)
@@ -73,6 +86,8 @@ def soak_config(cfg: dict, workdir: Path, max_message_mb: float = 8.0) -> dict:
         if module == "recorder":
             sec["out"] = str(workdir / f"{name}.jsonl")
             sec.pop("stats_out", None)
+        if module == "stream_recorder":
+            sec["out"] = str(workdir / f"{name}.msgpack")
         if module == "association":
             sec.pop("state_file", None)
     return out
@@ -94,15 +109,41 @@ class _Monitor:
         self.tracks: dict[tuple, tuple[float, np.ndarray]] = {}   # (epoch, id) -> (last seen, position)
         self.ids_reused = 0
         self.epochs: set = set()
+        #: (service, pid) -> first time its heartbeat said ready / handled input / published output
+        self.first: dict[tuple[str, int], dict[str, float]] = {}
+        #: (arrival time, frame) of the valid body detections and of the skeletons (burst probes)
+        self.det_times: deque = deque(maxlen=4000)
+        self.skel_seen: deque = deque(maxlen=4000)
+        self._det_prefix = message_prefix("body_detections")
 
     def on_heartbeat(self, sample):
         try:
             hb = decode(sample.payload.to_bytes(), "heartbeat")
         except Exception:  # noqa: BLE001
             return
+        now = time.monotonic()
         with self.lock:
-            self.hb[hb["service"]] = dict(hb, received=time.monotonic())
+            self.hb[hb["service"]] = dict(hb, received=now)
             self.rejected[(hb["service"], hb["pid"])] = hb["rejected"]
+            first = self.first.setdefault((hb["service"], hb["pid"]), {})
+            if hb["state"] in ("ready", "running"):
+                first.setdefault("ready", now)
+            if hb["msgs_in"] > 0:
+                first.setdefault("in", now)
+            if hb["msgs_out"] > 0:
+                first.setdefault("out", now)
+
+    def on_detections(self, sample):
+        """Valid body detections as they arrive (the soak's own garbage is skipped cheaply)."""
+        data = sample.payload.to_bytes()
+        if not data.startswith(self._det_prefix):
+            return
+        try:
+            frame = int(decode(data, "body_detections")["frame"])
+        except Exception:  # noqa: BLE001 - garbage that starts like a message
+            return
+        with self.lock:
+            self.det_times.append((time.monotonic(), frame))
 
     def on_skeletons(self, sample):
         try:
@@ -118,6 +159,7 @@ class _Monitor:
             now = time.monotonic()
             self.last_frame_t = now
             self.frame_times.append(now)
+            self.skel_seen.append((now, f))
             epoch = body.get("epoch")
             self.epochs.add(epoch)
             for person in body["people"]:
@@ -136,6 +178,14 @@ class _Monitor:
     def frames_between(self, t0: float, t1: float) -> int:
         with self.lock:
             return sum(1 for t in self.frame_times if t0 <= t < t1)
+
+    def processed_between(self, t0: float, t1: float) -> tuple[int, int]:
+        """(valid detection frames that arrived in [t0, t1), how many of them came out as
+        skeletons by now)."""
+        with self.lock:
+            arrived = {f for t, f in self.det_times if t0 <= t < t1}
+            out = {f for _, f in self.skel_seen}
+        return len(arrived), len(arrived & out)
 
 
 def _rss_kb(pid: int) -> int:
@@ -161,6 +211,19 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _service_of(pid: int) -> str:
+    """The ``--section`` a service process runs (``NAME~standby`` for a warm spare), or ""."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return ""
+    args = [a.decode(errors="replace") for a in argv]
+    if "--section" not in args or args.index("--section") + 1 >= len(args):
+        return ""
+    name = args[args.index("--section") + 1]
+    return name + "~standby" if "--standby" in args else name
+
+
 def _garbage(rng: random.Random, kind: str, valid: dict[str, bytes]) -> bytes:
     if kind == "random":
         return rng.randbytes(rng.randint(1, 2000))
@@ -174,7 +237,8 @@ def _garbage(rng: random.Random, kind: str, valid: dict[str, bytes]) -> bytes:
 
 def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, garbage_rate: float = 20.0,
          burst: int = 500, burst_every_s: float = 30.0, oversized_every_s: float = 30.0,
-         recover_timeout_s: float = 60.0, warmup_s: float = 240.0, log=print) -> dict:
+         recover_timeout_s: float = 60.0, warmup_s: float = 240.0, rss_warmup_s: float | None = None,
+         log=print) -> dict:
     """Run the soak (see module docstring) for ``minutes``; returns its figures."""
     rng = random.Random(seed)
     workdir = Path(tempfile.mkdtemp(prefix="appliance-soak-"))
@@ -197,6 +261,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     bursts: list[dict] = []
     kills_by: dict[str, int] = {}
     rss: list[tuple[float, int]] = []
+    rss_by: dict[str, list[tuple[float, int, int]]] = {}   # service -> (t, pid, kB)
     sent = {"garbage": 0, "burst": 0, "oversized": 0}
     try:
         t_start = time.monotonic()
@@ -210,6 +275,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
         with session:
             session.declare_subscriber(keys.heartbeats(bus.rig), mon.on_heartbeat)
             session.declare_subscriber(keys.skeletons(bus.rig), mon.on_skeletons)
+            session.declare_subscriber(keys.body_detections(bus.rig), mon.on_detections)
             calib_key = keys.calibration(bus.rig)
             targets = [keys.body_detections(bus.rig), keys.skeletons(bus.rig), calib_key]
             targets += [keys.camera_frame(bus.rig, sec["camera"]) for sec in run_cfg["services"].values()
@@ -257,16 +323,27 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 if probe is None and now >= next_burst and pending is None and now - last_kill > 4.0 and assoc:
                     probe = {"t": now + 1.5, "phase": "quiet"}
                 if probe is not None and probe["phase"] == "quiet" and now >= probe["t"]:
-                    probe.update(phase="sent", r0=assoc_rejected(), before=mon.frames_between(now - 1.0, now))
-                    for _ in range(burst):
-                        session.put(det_key, rng.randbytes(rng.randint(1, 200)))
+                    probe.update(phase="sent", r0=assoc_rejected(), before=mon.frames_between(now - 1.0, now),
+                                 t_quiet=now - 1.0)
+                    garbage = [rng.randbytes(rng.randint(1, 200)) for _ in range(burst)]
+                    probe["t"] = time.monotonic()
+                    for data in garbage:
+                        session.put(det_key, data)
                     sent["burst"] += burst
-                    probe["t"] = now
-                if probe is not None and probe["phase"] == "sent" and now >= probe["t"] + 2.5:
+                if probe is not None and probe["phase"] == "sent" and now >= probe["t"] + 3.0:
                     after = mon.frames_between(probe["t"], probe["t"] + 1.0)
-                    bursts.append({"rejected_pct": round(100.0 * (assoc_rejected() - probe["r0"]) / burst, 1),
-                                   "frames_pct": round(100.0 * after / probe["before"], 1) if probe["before"] else None,
-                                   "frames_before": probe["before"], "frames_after": after})
+                    n_valid, done = mon.processed_between(probe["t"], probe["t"] + 1.0)
+                    valid0, done0 = mon.processed_between(probe["t_quiet"], probe["t"])
+                    b = {"rejected_pct": round(100.0 * (assoc_rejected() - probe["r0"]) / burst, 1),
+                         "frames_pct": round(100.0 * done / n_valid, 1) if n_valid else None,
+                         "valid_frames": n_valid, "processed": done,
+                         "frames_pct_before": round(100.0 * done0 / valid0, 1) if valid0 else None,
+                         "output_ratio_pct": round(100.0 * after / probe["before"], 1) if probe["before"] else None,
+                         "frames_before": probe["before"], "frames_after": after}
+                    bursts.append(b)
+                    log(f"soak: burst {len(bursts)}: {burst} garbage messages, {b['rejected_pct']} % rejected; "
+                        f"valid frames of that second processed {b['frames_pct']} % ({done} of {n_valid}; the "
+                        f"second before: {b['frames_pct_before']} %)")
                     probe = None
                     next_burst = now + burst_every_s
                 if probe is not None:
@@ -289,7 +366,12 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     sent["oversized"] += 1
                     next_big = now + oversized_every_s
                 if now >= next_rss:
-                    total = sum(_rss_kb(p) for p in _children(up.pid))
+                    total = 0
+                    for p in _children(up.pid):
+                        kb, name = _rss_kb(p), _service_of(p)
+                        total += kb
+                        if kb and name:
+                            rss_by.setdefault(name, []).append((now - t0, p, kb))
                     if total:
                         rss.append((now - t0, total))
                     next_rss = now + 2.0
@@ -307,13 +389,19 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 elif now >= next_kill:
                     name = rng.choice(names)
                     with mon.lock:
-                        pid = mon.hb.get(name, {}).get("pid")
+                        hb = mon.hb.get(name, {})
+                    pid = hb.get("pid")
+                    # back = its own output flowing again (or its input handled, for a sink; the
+                    # skeletons stream, for the router)
+                    need = "router" if name == "router" and name not in run_cfg["services"] else \
+                        "out" if hb.get("msgs_out") else "in" if hb.get("msgs_in") else "ready"
                     if pid:
                         try:
                             os.kill(pid, signal.SIGKILL)
                             figures["kills"] += 1
                             kills_by[name] = kills_by.get(name, 0) + 1
-                            pending = {"name": name, "pid": pid, "t_kill": time.monotonic(), "t_back": None}
+                            pending = {"name": name, "pid": pid, "t_kill": time.monotonic(), "t_back": None,
+                                       "need": need}
                             last_kill = pending["t_kill"]
                         except ProcessLookupError:
                             pass
@@ -362,34 +450,85 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
 
         shutil.rmtree(workdir, ignore_errors=True)
     figures["max_recovery_s"] = round(max(recoveries), 3) if recoveries else 0.0
-    if len(rss) >= 4:
-        q = max(1, len(rss) // 4)
-        early = sorted(v for _, v in rss[:q])[q // 2]
-        late = sorted(v for _, v in rss[-q:])[q // 2]
-        figures["rss_growth_pct"] = round(100.0 * (late - early) / early, 2)
+    figures.update(_rss_figures(rss, rss_by, 60.0 * minutes, rss_warmup_s))
     figures["frames_lost_pct"] = round(figures["frames_lost_pct"], 2)
     figures.update({"ids_reused": mon.ids_reused, "epochs": len(mon.epochs - {None}),
                     "bursts": len(bursts),
                     "burst_rejected_pct_min": min((b["rejected_pct"] for b in bursts), default=None),
                     "burst_frames_pct_min": min((b["frames_pct"] for b in bursts if b["frames_pct"] is not None),
                                                 default=None),
+                    "burst_frames_pct_before_min": min((b["frames_pct_before"] for b in bursts
+                                                        if b["frames_pct_before"] is not None), default=None),
+                    "burst_output_ratio_pct_min": min((b["output_ratio_pct"] for b in bursts
+                                                       if b["output_ratio_pct"] is not None), default=None),
                     "burst_detail": bursts[:20], "max_recovery_s_by_service": recovery_by})
-    figures.update({"minutes": minutes, "kills_by_service": kills_by, "sent": sent,
-                    "rss_mb_end": round(rss[-1][1] / 1024, 1) if rss else 0.0})
+    figures.update({"minutes": minutes, "kills_by_service": kills_by, "sent": sent})
     return figures
 
 
 def _recovered(mon: _Monitor, pending: dict) -> float | None:
-    """Seconds from the kill until the killed service was back (a new process heartbeating
-    ready or running) and an output frame arrived after that; None while not yet."""
+    """Seconds from the kill until the killed service's output flowed again, None while not
+    yet: the first heartbeat of a new process of it that counts published messages (it sends
+    one at its first output); for a service that publishes nothing (a recorder), one that
+    counts handled input; for the router, the first skeletons frame after a new router
+    process heartbeated."""
     with mon.lock:
         hb = mon.hb.get(pending["name"], {})
-        if pending["t_back"] is None and hb.get("pid") not in (None, pending["pid"]) \
-                and hb.get("state") in ("ready", "running"):
-            pending["t_back"] = hb["received"]
-        if pending["t_back"] is not None and mon.last_frame_t > pending["t_back"]:
-            return mon.last_frame_t - pending["t_kill"]
-    return None
+        pid = hb.get("pid")
+        if pid in (None, pending["pid"]):
+            return None
+        first = mon.first.get((pending["name"], pid), {})
+        if pending["need"] == "router":
+            if "ready" in first and mon.last_frame_t > first["ready"]:
+                return mon.last_frame_t - pending["t_kill"]
+            return None
+        t = first.get(pending["need"])
+        return None if t is None else t - pending["t_kill"]
+
+
+def _rss_figures(rss: list[tuple[float, int]], rss_by: dict[str, list[tuple[float, int, int]]], run_s: float,
+                 warmup_s: float | None) -> dict:
+    """RSS figures of a run (samples every 2 s from the start of the soak proper).
+
+    ``rss_growth_pct``: the services' total RSS, median of the last quarter of the run against
+    the median of the first quarter after the warm-up window (``warmup_s``; default a fifth
+    of the run, at most 120 s). ``rss_growth_pct_from_start``: the same from the very start.
+    ``rss_by_service``: per service (``NAME~standby`` for a warm spare) its RSS at the end of
+    the warm-up and at the end (MiB, of its longest-lived process, so a restart does not count
+    as growth), their growth in %, its peak and the processes it had. ``rss_total_mb``: the
+    total every ~30 s (seconds since the start, MiB)."""
+    out: dict = {"rss_growth_pct": 0.0, "rss_growth_pct_from_start": 0.0}
+    warm = min(120.0, run_s / 5) if warmup_s is None else warmup_s
+    out["rss_warmup_s"] = round(warm, 1)
+
+    def growth(samples):
+        if len(samples) < 4:
+            return None
+        q = max(1, len(samples) // 4)
+        early = sorted(samples[:q])[q // 2]
+        late = sorted(samples[-q:])[q // 2]
+        return round(100.0 * (late - early) / early, 2) if early else None
+
+    g = growth([v for t, v in rss if t >= warm])
+    out["rss_growth_pct"] = g if g is not None else 0.0
+    g = growth([v for _, v in rss])
+    out["rss_growth_pct_from_start"] = g if g is not None else 0.0
+    by = {}
+    for name, samples in sorted(rss_by.items()):
+        pids: dict[int, list[tuple[float, int]]] = {}
+        for t, pid, kb in samples:
+            pids.setdefault(pid, []).append((t, kb))
+        longest = max(pids.values(), key=lambda v: v[-1][0] - v[0][0])
+        after = [kb for t, kb in longest if t >= warm] or [longest[-1][1]]
+        start, end = after[0], longest[-1][1]
+        by[name] = {"mb_after_warmup": round(start / 1024, 1), "mb_end": round(end / 1024, 1),
+                    "growth_pct": round(100.0 * (end - start) / start, 2) if start else 0.0,
+                    "mb_max": round(max(kb for _, _, kb in samples) / 1024, 1), "processes": len(pids)}
+    out["rss_by_service"] = by
+    step = max(1, int(round(30.0 / 2.0)))
+    out["rss_total_mb"] = [[round(t), round(v / 1024, 1)] for t, v in rss[::step]]
+    out["rss_mb_end"] = round(rss[-1][1] / 1024, 1) if rss else 0.0
+    return out
 
 
 def _alive(pid: int) -> bool:

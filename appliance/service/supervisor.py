@@ -15,6 +15,11 @@ named ``router``; none with ``[supervisor] router = false``, for an external rou
   to ``restart_backoff_max_s``; reset once it has run ``stable_after_s``), and counted; more
   than ``max_restarts`` restarts of one service within ``restart_window_s`` is a crash loop:
   ``up`` gives up and says so (exit code 1).
+- Warm standby: a service with ``standby = true`` gets a spare process that has done its
+  slow start (imports, model loads; ``Service.prepare``) and waits off the bus; when the
+  running process exits with a crash, the spare takes over at once (counted as a restart, the
+  crash-loop limit applies) and a new spare starts ``standby_after_s`` later. A spare that
+  stops on a configuration error stops ``up`` like the service would.
 - Ctrl-C / SIGTERM stops everything within ``stop_timeout_s`` (+ about a second), in every
   state: SIGTERM to the services, the router last, SIGKILL to whatever is left at the deadline.
 - A one-line status (fps, latency, drops, rejects, errors, restarts per service and the
@@ -49,6 +54,9 @@ Settings ([supervisor]):
                                   is a crash loop: up gives up (0: never) [>= 0]
     restart_window_s = 60.0       the crash-loop window (s) [>= 1.0]
     start_timeout_s = 8.0         the router must accept connections within this (s) [0.5..600.0]
+    standby_after_s = 2.0         a service with standby = true gets its new warm spare this long
+                                  after it started or its spare took over (s), so the spare's start
+                                  does not compete with the take-over [0.0..600.0]
     stop_timeout_s = 5.0          SIGTERM, then SIGKILL after this (s) [0.1..600.0]
     status = true                 one-line status on stderr
     status_interval_s = 1.0       seconds between status lines [>= 0.05]
@@ -87,6 +95,9 @@ SUPERVISOR_SETTINGS = (
             "crash loop: up gives up (0: never)", min=0),
     Setting("restart_window_s", 60.0, "the crash-loop window (s)", min=1.0),
     Setting("start_timeout_s", 8.0, "the router must accept connections within this (s)", min=0.5, max=600.0),
+    Setting("standby_after_s", 2.0, "a service with standby = true gets its new warm spare this long after "
+            "it started or its spare took over (s), so the spare's start does not compete with the take-over",
+            min=0.0, max=600.0),
     Setting("stop_timeout_s", 5.0, "SIGTERM, then SIGKILL after this (s)", min=0.1, max=600.0),
     Setting("status", True, "one-line status on stderr"),
     Setting("status_interval_s", 1.0, "seconds between status lines", min=0.05),
@@ -116,6 +127,15 @@ class Managed:
     restart_times: deque = field(default_factory=deque)
     #: why it will not be restarted (configuration/data error, crash loop); "" while fine
     given_up: str = ""
+    #: keep a warm spare (``standby = true``, live only)
+    standby: bool = False
+    #: the warm spare (prepared, off the bus, waiting for a line on its stdin)
+    spare: subprocess.Popen | None = None
+    #: when to start the next spare (monotonic); None: not scheduled
+    spare_at: float | None = None
+    #: restarts done by promoting the spare, and spares that exited before use
+    takeovers: int = 0
+    spare_failures: int = 0
 
 
 class SupervisorStop(ApplianceError):
@@ -159,7 +179,8 @@ class Supervisor:
             if module == "router" and not sup["router"]:
                 continue  # an external router
             restart = bool(sec.get("restart", not replay))
-            self.services.append(Managed(name, module, restart and not replay, bool(sec.get("sink", False))))
+            self.services.append(Managed(name, module, restart and not replay, bool(sec.get("sink", False)),
+                                         standby=bool(sec.get("standby", False)) and restart and not replay))
         # the router first
         self.services.sort(key=lambda m: m.module != "router")
         self._stop = threading.Event()
@@ -168,17 +189,67 @@ class Supervisor:
         self.stop_reason = ""
 
     # -- processes ---------------------------------------------------------------------
-    def _spawn(self, m: Managed) -> None:
+    def _spawn(self, m: Managed, spare: bool = False) -> None:
+        """Start ``m``'s process, or (``spare``) its warm standby: ``--standby``, stdin a pipe
+        (a line promotes it, closing it ends it)."""
         from appliance.service.base import REASON_DIR_ENV
 
         env = dict(os.environ, APPLIANCE_SUPERVISOR_PID=str(os.getpid()), **{REASON_DIR_ENV: self._reason_dir})
         env["APPLIANCE_RUN_DIR"] = self._reason_dir  # per-run state (appliance.service.state_file)
         cmd = [self.python, "-m", f"services.{m.module}", "--config", self.config_path, "--section", m.name]
+        if spare:
+            m.spare = subprocess.Popen(cmd + ["--standby"], env=env, stdin=subprocess.PIPE, start_new_session=True)
+            m.spare_at = None
+            return
         Path(self._reason_dir, f"{m.name}.reason").unlink(missing_ok=True)
         m.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
         m.started_at = time.monotonic()
         m.next_start = None
         m.exit_code = None
+        if m.standby and m.spare is None:
+            m.spare_at = m.started_at + self.settings["standby_after_s"]
+
+    def _promote(self, m: Managed) -> bool:
+        """Hand ``m`` over to its warm spare (one line on its stdin); False if it has none alive."""
+        spare, m.spare = m.spare, None
+        if spare is None or spare.poll() is not None:
+            return False
+        try:
+            spare.stdin.write(b"go\n")
+            spare.stdin.close()
+        except (BrokenPipeError, OSError, ValueError):
+            return False
+        m.proc = spare
+        m.started_at = time.monotonic()
+        m.next_start = None
+        m.exit_code = None
+        m.takeovers += 1
+        m.spare_at = m.started_at + self.settings["standby_after_s"]
+        return True
+
+    def _poll_spare(self, m: Managed, now: float) -> None:
+        """Start a due spare; notice one that exited (a fatal error ends the run as for the
+        service itself; another exit starts a new spare after the restart backoff)."""
+        from appliance.service.base import EXIT_FATAL
+
+        if m.spare is not None:
+            code = m.spare.poll()
+            if code is None:
+                return
+            m.spare = None
+            if code == EXIT_FATAL:
+                m.given_up = (f"{m.name} (warm standby) stopped on a configuration or data error: "
+                              f"{self.reason(m) or 'see its log above'}")
+                return
+            m.spare_failures += 1
+            delay = min(self.settings["restart_backoff_max_s"],
+                        self.settings["restart_backoff_s"] * 2 ** min(m.spare_failures - 1, 16))
+            m.spare_at = now + max(delay, self.settings["standby_after_s"])
+            self._print(f"supervisor: {m.name}'s warm standby exited with code {code}; a new one in "
+                        f"{m.spare_at - now:.1f} s")
+            return
+        if m.spare_at is not None and now >= m.spare_at and m.proc is not None and not self._stop.is_set():
+            self._spawn(m, spare=True)
 
     def reason(self, m: Managed) -> str:
         """What a service said when it stopped on an error ("" if it said nothing)."""
@@ -234,16 +305,23 @@ class Supervisor:
                                   f"(last exit code {code}); giving up (max_restarts = {limit})")
                     continue
                 m.failures_in_row += 1
+                m.restart_times.append(now)
+                if self._promote(m):  # the warm spare takes over at once
+                    m.restarts += 1
+                    self._print(f"supervisor: {m.name} exited with code {code}; its warm standby took over")
+                    continue
                 delay = min(
                     self.settings["restart_backoff_max_s"],
                     self.settings["restart_backoff_s"] * 2 ** (m.failures_in_row - 1),
                 )
                 m.next_start = now + delay
-                m.restart_times.append(now)
                 self._print(f"supervisor: {m.name} exited with code {code}; restart in {delay:.1f} s")
             elif m.next_start is not None and now >= m.next_start and not self._stop.is_set():
                 m.restarts += 1
                 self._spawn(m)
+        for m in self.services:
+            if m.standby and not m.given_up:
+                self._poll_spare(m, now)
         return exited
 
     def cpu_seconds(self) -> dict[str, float]:
@@ -268,6 +346,19 @@ class Supervisor:
         self._stop.set()
         timeout = self.settings["stop_timeout_s"]
         deadline = time.monotonic() + timeout
+        spares = [m.spare for m in self.services if m.spare is not None]
+        for m in self.services:
+            m.spare = None
+            m.spare_at = None
+        for p in spares:  # off the bus, nothing to save: SIGTERM ends them at once
+            try:
+                p.stdin.close()
+            except (OSError, ValueError):
+                pass
+            try:
+                p.send_signal(signal.SIGTERM)
+            except (ProcessLookupError, OSError):
+                pass
         procs = [m for m in self.services if m.proc is not None]
         routers = [m for m in procs if m.module == "router"]
         others = [m for m in procs if m.module != "router"]
@@ -303,6 +394,15 @@ class Supervisor:
                 pass
             m.exit_code = m.proc.returncode
             m.proc = None
+        for p in spares:
+            try:
+                p.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                try:
+                    p.wait(2.0)
+                except subprocess.TimeoutExpired:
+                    pass
 
     # -- heartbeats / status --------------------------------------------------------------
     def _on_heartbeat(self, sample) -> None:
