@@ -28,8 +28,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from appliance.bus import keys
 from appliance.bus.convert import skeletons_record
 from appliance.errors import ConfigError
@@ -55,7 +53,10 @@ class Recorder(Service):
         self.frames_written = 0
         self._file = None
         self._t_first = self._t_last = None
-        self._lat_ms: list[float] = []
+        # latency (ms) of the frames written: running sum and max (no per-frame list: a
+        # recorder runs for days)
+        self._lat_ms_sum = 0.0
+        self._lat_ms_max = 0.0
 
     def setup(self):
         try:
@@ -73,9 +74,11 @@ class Recorder(Service):
         now = time.time_ns()
         self._t_first = self._t_first or now
         self._t_last = now
-        self._lat_ms.append((now - body["timestamp_ns"]) / 1e6)
+        lat = (now - body["timestamp_ns"]) / 1e6
+        self._lat_ms_sum += lat
+        self._lat_ms_max = max(self._lat_ms_max, lat) if self.frames_written else lat
         self.frames_written += 1
-        self.msgs_out += 1
+        self._count_out()
         if self.frames_written % self.flush_every == 0:
             self._file.flush()
 
@@ -85,8 +88,8 @@ class Recorder(Service):
         return {
             "frames": n,
             "fps": (n - 1) / span if span > 0 else 0.0,
-            "latency_ms_mean": float(np.mean(self._lat_ms)) if n else 0.0,
-            "latency_ms_max": float(np.max(self._lat_ms)) if n else 0.0,
+            "latency_ms_mean": self._lat_ms_sum / n if n else 0.0,
+            "latency_ms_max": self._lat_ms_max if n else 0.0,
         }
 
     def teardown(self):

@@ -296,7 +296,7 @@ class RerunLogger(Service):
             self._log_views(frame, views, body.get("assignment"))
         self.viz.set_frame(frame)
         self.viz.log_skeletons([(p["id"], p["joints"]) for p in body["people"]])
-        self.msgs_out += 1
+        self._count_out()
 
     def on_hands(self, body, key):
         parts = [(h["id"], v["camera"], f"{person_label(h['id'])} {h['side']} hand (zeta+xi {v['zeta'] + v['xi']:.2f})",

@@ -62,7 +62,7 @@ class StreamRecorder(Service):
     def _write(self, key: str, type_name: str, body: dict) -> None:
         write_record(self._file, key, type_name, time.time_ns(), encode(type_name, body))
         self.records += 1
-        self.msgs_out += 1
+        self._count_out()
         self.tick()
 
     def tick(self) -> bool:

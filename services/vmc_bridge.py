@@ -86,7 +86,7 @@ class VmcBridge(Service):
             blend = list(zip(blend_names(labels, self.capitalize), values))
         self.sender.send(pose, blend, body["timestamp_ns"] * 1e-9)
         self.frames_sent += 1
-        self.msgs_out += 1
+        self._count_out()
         self.bridge_ms += (time.perf_counter() - t0) * 1000.0
 
     def teardown(self):

@@ -38,3 +38,26 @@ def test_short_soak_recovers_every_kill(tmp_path):
     assert fig["stuck"] == 0
     assert fig["rejected"] > 0 and fig["frames"] > 0
     assert set(fig) >= {"kills", "recovered", "max_recovery_s", "frames_lost_pct", "rejected", "rss_growth_pct", "stuck"}
+
+
+def test_rss_growth_counts_a_leak_not_a_restart():
+    from appliance.service.soak import _rss_figures
+
+    def series(pid0, kb_at, t_end=600, restart_at=None):
+        out, pid, born = [], pid0, -60.0
+        for t in range(0, t_end, 2):
+            if restart_at is not None and t >= restart_at and pid == pid0:
+                pid, born = pid0 + 1, float(t)
+            out.append((float(t), pid, kb_at(t - born), t - born))
+        return out
+
+    steady = lambda age: 100_000 + min(age, 60) * 500          # noqa: E731 - warms up, then flat
+    rss_by = {"a": series(10, steady), "b": series(20, steady, restart_at=500)}
+    total = [(t, sum(kb for tt, _, kb, _ in v if tt == t)) for t in range(0, 600, 2) for v in [rss_by["a"] + rss_by["b"]]]
+    fig = _rss_figures(total, rss_by, 600.0, 120.0)
+    assert abs(fig["rss_growth_pct"]) < 1.0                    # a warm-up and a restart are no growth
+    assert fig["rss_by_service"]["b"]["processes"] == 2
+    rss_by["a"] = series(10, lambda age: 100_000 + 100 * age)  # a leak: 100 kB/s
+    fig = _rss_figures(total, rss_by, 600.0, 120.0)
+    assert fig["rss_by_service"]["a"]["growth_pct"] > 20
+    assert fig["rss_growth_pct"] > 10

@@ -30,11 +30,11 @@ It returns ``{"kills", "recovered", "max_recovery_s", "frames_lost_pct", "reject
 "rss_growth_pct", "stuck", ...}``: kills done and recovered (within ``recover_timeout_s``), the
 longest recovery, the output frames missing (gaps in the skeletons' frame numbers, over the
 whole run, kills included; a looping source's wrap is no gap), messages the services rejected,
-the growth of the services' total RSS (median of the last quarter of the run against the first
-quarter after a warm-up window, ``rss_warmup_s``: a fifth of the run, at most 120 s; from the
-very start in ``rss_growth_pct_from_start``; per service in ``rss_by_service``, see
-:func:`_rss_figures`), and ``stuck``: services whose process is up but silent, plus 1 if the
-output stream has stopped, plus processes left after the stop.
+the growth of the services' RSS (``rss_growth_pct``: of processes past a warm-up window,
+``rss_warmup_s``, last quarter against first quarter; the plain total in
+``rss_growth_pct_total``; per service in ``rss_by_service``, see :func:`_rss_figures`), and
+``stuck``: services whose process is up but silent, plus 1 if the output stream has stopped,
+plus processes left after the stop.
 """
 
 from __future__ import annotations
@@ -211,6 +211,16 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _age_s(pid: int) -> float:
+    """Seconds since process ``pid`` started (Linux /proc), 0.0 if unknown."""
+    try:
+        start = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+    except (OSError, IndexError, ValueError):
+        return 0.0
+    return max(0.0, uptime - start / os.sysconf("SC_CLK_TCK"))
+
+
 def _service_of(pid: int) -> str:
     """The ``--section`` a service process runs (``NAME~standby`` for a warm spare), or ""."""
     try:
@@ -261,7 +271,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     bursts: list[dict] = []
     kills_by: dict[str, int] = {}
     rss: list[tuple[float, int]] = []
-    rss_by: dict[str, list[tuple[float, int, int]]] = {}   # service -> (t, pid, kB)
+    rss_by: dict[str, list[tuple[float, int, int, float]]] = {}   # service -> (t, pid, kB, process age s)
     sent = {"garbage": 0, "burst": 0, "oversized": 0}
     try:
         t_start = time.monotonic()
@@ -371,7 +381,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                         kb, name = _rss_kb(p), _service_of(p)
                         total += kb
                         if kb and name:
-                            rss_by.setdefault(name, []).append((now - t0, p, kb))
+                            rss_by.setdefault(name, []).append((now - t0, p, kb, _age_s(p)))
                     if total:
                         rss.append((now - t0, total))
                     next_rss = now + 2.0
@@ -486,47 +496,55 @@ def _recovered(mon: _Monitor, pending: dict) -> float | None:
         return None if t is None else t - pending["t_kill"]
 
 
-def _rss_figures(rss: list[tuple[float, int]], rss_by: dict[str, list[tuple[float, int, int]]], run_s: float,
+def _rss_figures(rss: list[tuple[float, int]], rss_by: dict[str, list[tuple[float, int, int, float]]], run_s: float,
                  warmup_s: float | None) -> dict:
-    """RSS figures of a run (samples every 2 s from the start of the soak proper).
+    """RSS figures of a run, from samples every 2 s of every service process (``rss_by``:
+    service -> (seconds since the soak began, pid, kB, process age s)) and of their total.
 
-    ``rss_growth_pct``: the services' total RSS, median of the last quarter of the run against
-    the median of the first quarter after the warm-up window (``warmup_s``; default a fifth
-    of the run, at most 120 s). ``rss_growth_pct_from_start``: the same from the very start.
-    ``rss_by_service``: per service (``NAME~standby`` for a warm spare) its RSS at the end of
-    the warm-up and at the end (MiB, of its longest-lived process, so a restart does not count
-    as growth), their growth in %, its peak and the processes it had. ``rss_total_mb``: the
-    total every ~30 s (seconds since the start, MiB)."""
-    out: dict = {"rss_growth_pct": 0.0, "rss_growth_pct_from_start": 0.0}
-    warm = min(120.0, run_s / 5) if warmup_s is None else warmup_s
-    out["rss_warmup_s"] = round(warm, 1)
+    A process's RSS grows for a while after it starts (imports, first-touch allocations of
+    buffers and caches); a restart starts that again. So ``rss_growth_pct`` compares only
+    *warm* samples, of processes older than the warm-up window ``warmup_s`` (default a fifth
+    of the run, at most 120 s): per service the median of its warm samples in the last quarter
+    of the run against the median of those in the first quarter (of the time after the
+    window), summed over the services that have both; a leak in a long-running process shows,
+    a killed process's regrowth does not. ``rss_growth_pct_total``: the plain total of every
+    process, last quarter against first quarter, restarts and spares included.
+    ``rss_by_service``: per service (``NAME~standby`` for a warm spare) the medians compared
+    (MiB), its growth %, its peak, its processes, and ``mb_series``: its RSS every ~30 s
+    ([seconds, MiB]) to see whether it levels off. ``rss_total_mb``: the total every ~30 s."""
+    warm = min(120.0, run_s / 5) if warmup_s is None else float(warmup_s)
+    out: dict = {"rss_growth_pct": 0.0, "rss_growth_pct_total": 0.0, "rss_warmup_s": round(warm, 1)}
 
-    def growth(samples):
-        if len(samples) < 4:
-            return None
-        q = max(1, len(samples) // 4)
-        early = sorted(samples[:q])[q // 2]
-        late = sorted(samples[-q:])[q // 2]
-        return round(100.0 * (late - early) / early, 2) if early else None
+    def med(v):
+        v = sorted(v)
+        return v[len(v) // 2] if v else None
 
-    g = growth([v for t, v in rss if t >= warm])
-    out["rss_growth_pct"] = g if g is not None else 0.0
-    g = growth([v for _, v in rss])
-    out["rss_growth_pct_from_start"] = g if g is not None else 0.0
-    by = {}
+    if len(rss) >= 4:
+        q = max(1, len(rss) // 4)
+        early, late = med([v for _, v in rss[:q]]), med([v for _, v in rss[-q:]])
+        out["rss_growth_pct_total"] = round(100.0 * (late - early) / early, 2) if early else 0.0
+    t_first = warm
+    t_last = max((t for samples in rss_by.values() for t, *_ in samples), default=0.0)
+    span = t_last - t_first
+    by, sum_early, sum_late = {}, 0, 0
     for name, samples in sorted(rss_by.items()):
-        pids: dict[int, list[tuple[float, int]]] = {}
-        for t, pid, kb in samples:
-            pids.setdefault(pid, []).append((t, kb))
-        longest = max(pids.values(), key=lambda v: v[-1][0] - v[0][0])
-        after = [kb for t, kb in longest if t >= warm] or [longest[-1][1]]
-        start, end = after[0], longest[-1][1]
-        by[name] = {"mb_after_warmup": round(start / 1024, 1), "mb_end": round(end / 1024, 1),
-                    "growth_pct": round(100.0 * (end - start) / start, 2) if start else 0.0,
-                    "mb_max": round(max(kb for _, _, kb in samples) / 1024, 1), "processes": len(pids)}
+        warm_samples = [(t, kb) for t, _, kb, age in samples if age >= warm and t >= t_first]
+        early = med([kb for t, kb in warm_samples if t <= t_first + span / 4]) if span > 0 else None
+        late = med([kb for t, kb in warm_samples if t >= t_last - span / 4]) if span > 0 else None
+        entry = {"mb_early": None if early is None else round(early / 1024, 1),
+                 "mb_late": None if late is None else round(late / 1024, 1),
+                 "growth_pct": round(100.0 * (late - early) / early, 2) if early and late else None,
+                 "mb_max": round(max(kb for _, _, kb, _ in samples) / 1024, 1),
+                 "processes": len({pid for _, pid, _, _ in samples}),
+                 "mb_series": [[round(t), round(kb / 1024, 1)] for t, _, kb, _ in samples[::15]]}
+        by[name] = entry
+        if early and late and not name.endswith("~standby"):
+            sum_early += early
+            sum_late += late
+    if sum_early:
+        out["rss_growth_pct"] = round(100.0 * (sum_late - sum_early) / sum_early, 2)
     out["rss_by_service"] = by
-    step = max(1, int(round(30.0 / 2.0)))
-    out["rss_total_mb"] = [[round(t), round(v / 1024, 1)] for t, v in rss[::step]]
+    out["rss_total_mb"] = [[round(t), round(v / 1024, 1)] for t, v in rss[::15]]
     out["rss_mb_end"] = round(rss[-1][1] / 1024, 1) if rss else 0.0
     return out
 
