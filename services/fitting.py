@@ -85,13 +85,14 @@ class FittingService(Service):
 
     def prepare(self):
         """The slow part of the start, before the bus (a warm standby does it ahead): the body
-        model and the fitter's camera-independent set-up (regressors, kinematics, shapes)."""
+        model, the fitter's camera-independent set-up (regressors, kinematics, shapes) and a
+        warm-up fit (the first fit's one-off costs)."""
         from appliance.bodymodels.smplx_model import load_body_model
 
         self.model = load_body_model(self.fit_config.body_model_table(), "fitting")
         self.labels = label_names(self.model)
         self.fitter = TotalFitter(None, self.fit_config, self.model)
-        self.fitter.shapes.warm_up()
+        self.fitter.warm_up()
 
     def setup(self):
         rig = self.rig

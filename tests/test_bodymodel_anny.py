@@ -141,3 +141,21 @@ def test_smplx_and_body25_sides(model, rest):
     # the tree's bones have sane lengths (no joint mapped far from its parent)
     for i, p in enumerate(smplx_layout.PARENTS[1:], start=1):
         assert np.linalg.norm(sj[i] - sj[p]) < 0.5
+
+
+def test_one_off_rests_are_not_kept_and_the_memory_cache_is_bounded(model, monkeypatch):
+    import appliance.bodymodels.anny_model as am
+
+    monkeypatch.setattr(am, "REST_CACHE_SIZE", 4)
+    model._rest_cache.clear()
+    written = []
+    monkeypatch.setattr(am, "_atomic_save", lambda obj, path: written.append(path))
+    rng = np.random.default_rng(7)
+    one_off = torch.tensor(rng.uniform(0.2, 0.8, (1, 6)), dtype=torch.float32)
+    a = model.rest(one_off, keep=False)
+    assert len(model._rest_cache) == 0 and written == []      # an estimator step: neither kept nor saved
+    b = model.rest(one_off)                                    # the same, kept: equal values
+    assert torch.equal(a.vertices, b.vertices) and len(model._rest_cache) == 1 and len(written) == 1
+    for row in rng.uniform(0.2, 0.8, (6, 6)):
+        model.rest(torch.tensor(row[None], dtype=torch.float32))
+    assert len(model._rest_cache) == 4                         # least recently used dropped

@@ -22,6 +22,7 @@ All tensors are float32 on the CPU.
 from __future__ import annotations
 
 import functools
+from collections import OrderedDict
 from dataclasses import dataclass
 import os
 import threading
@@ -35,6 +36,8 @@ from appliance.bodymodels.base import BodyModel, RestBody
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CACHE_DIR = REPO_ROOT / ".cache" / "anny"
 DTYPE = torch.float32
+#: rest bodies kept in memory per model (least recently used dropped; ~170 KB each)
+REST_CACHE_SIZE = 64
 
 _LOCK = threading.Lock()
 
@@ -219,7 +222,7 @@ class AnnyBodyModel(BodyModel):
         slot = torch.full((self.num_points,), -1, dtype=torch.int64)
         slot[self.expression_vertex_ids] = torch.arange(len(self.expression_vertex_ids))
         self._expression_slot = slot
-        self._rest_cache: dict[bytes, RestBody] = {}
+        self._rest_cache: OrderedDict[bytes, RestBody] = OrderedDict()
 
     @property
     def anny(self):
@@ -228,9 +231,13 @@ class AnnyBodyModel(BodyModel):
 
     # ------------------------------------------------------------------ rest shapes
     @torch.no_grad()
-    def rest(self, phenotypes: torch.Tensor) -> RestBody:
+    def rest(self, phenotypes: torch.Tensor, keep: bool = True) -> RestBody:
         """Rest bodies for (P, 6) phenotypes (gender, age, muscle, weight, height, proportions
-        in [0, 1], anny's definitions); cached per distinct phenotype row."""
+        in [0, 1], anny's definitions); cached per distinct phenotype row, in memory (the
+        ``REST_CACHE_SIZE`` last used) and on disk. ``keep=False``: a one-off phenotype (the
+        shape estimator's intermediate steps): read from the caches if there, else computed
+        and neither kept in memory nor written to disk (an always-on fitter would otherwise
+        grow both with every new track)."""
         phen = torch.as_tensor(phenotypes, dtype=DTYPE).reshape(-1, len(self.phenotype_labels))
         out_v, out_p = [], []
         for row in phen:
@@ -240,9 +247,14 @@ class AnnyBodyModel(BodyModel):
                 hit = self._rest_from_disk(key)
             if hit is None:
                 hit = self._rest_one(row[None])
-                _atomic_save({"vertices": hit.vertices, "bone_poses": hit.bone_poses,
-                              "phenotype": hit.phenotypes}, self._rest_path(key))
-            self._rest_cache[key] = hit
+                if keep:
+                    _atomic_save({"vertices": hit.vertices, "bone_poses": hit.bone_poses,
+                                  "phenotype": hit.phenotypes}, self._rest_path(key))
+            if keep or key in self._rest_cache:
+                self._rest_cache[key] = hit
+                self._rest_cache.move_to_end(key)
+                while len(self._rest_cache) > REST_CACHE_SIZE:
+                    self._rest_cache.popitem(last=False)
             out_v.append(hit.vertices)
             out_p.append(hit.bone_poses)
         return RestBody(torch.cat(out_v), torch.cat(out_p), phen.clone())

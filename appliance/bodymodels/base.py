@@ -55,8 +55,9 @@ class BodyModel(Protocol):
     phenotype_labels: Sequence[str]
     expression_labels: Sequence[str]
 
-    def rest(self, phenotypes: torch.Tensor) -> RestBody:
-        """Rest bodies of (P, len(phenotype_labels)) phenotype values."""
+    def rest(self, phenotypes: torch.Tensor, keep: bool = True) -> RestBody:
+        """Rest bodies of (P, len(phenotype_labels)) phenotype values; ``keep=False``: a one-off
+        (a backend that caches rest bodies does not keep this one)."""
         ...
 
     def expression_offsets(self, weights: torch.Tensor, point_indices: torch.Tensor) -> torch.Tensor:

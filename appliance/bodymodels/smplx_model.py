@@ -182,9 +182,10 @@ class SmplxBodyModel:
 
     # ------------------------------------------------------------------ rest shapes
     @torch.no_grad()
-    def rest(self, phenotypes: torch.Tensor) -> RestBody:
+    def rest(self, phenotypes: torch.Tensor, keep: bool = True) -> RestBody:
         """Rest bodies (T-pose) of (P, B) betas: vertices v_template + shapedirs betas, joints
-        J_regressor v, bone poses identity rotations at the joints."""
+        J_regressor v, bone poses identity rotations at the joints (computed each time: nothing
+        is cached, ``keep`` is ignored)."""
         betas = torch.as_tensor(phenotypes, dtype=DTYPE).reshape(-1, len(self.phenotype_labels))
         verts = self._v_template[None] + torch.einsum("vdb,pb->pvd", self._shape_dirs, betas)
         joints = torch.einsum("jv,pvd->pjd", self._J_regressor, verts)

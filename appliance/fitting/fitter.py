@@ -162,6 +162,22 @@ class TotalFitter:
     def set_cameras(self, cameras) -> None:
         self.cams = Cameras2D(cameras)
 
+    def warm_up(self) -> None:
+        """Pay the first fit's one-off costs now (lazy imports, the shape estimator's rest
+        bodies, first use of the model's tensors: ~3 s of CPU for anny) with one fit of a
+        synthetic person -- the default shape in its rest pose, 3D joints only, no 2D views,
+        so no cameras are needed -- then forget it. A live service does this before it goes on
+        the bus (appliance.service.base.Service.prepare)."""
+        from appliance.fitting.threads import single_threaded_blas
+
+        self.shapes.warm_up()
+        shape = self.kin.body_shape(self.shapes.default_rest())
+        pts = self.kin.points(ShapeBatch.stack([shape]), np.zeros((1, self.layout.size)))[0]
+        joints = np.c_[pts[BLOCK["body25"]], np.ones(25)]
+        with single_threaded_blas():
+            self._fit(0, [PersonObservation(0, joints)])
+        self.tracks.clear()
+
     def _prior_weights(self) -> np.ndarray:
         """Per-parameter weight of the zero-mean pose prior and expression prior."""
         c, lay = self.config, self.layout

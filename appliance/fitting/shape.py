@@ -62,15 +62,16 @@ class ShapeEstimator:
     def _bounds(self):
         return (0.0, 1.0) if self.model.name == "anny" else (-3.0, 3.0)
 
-    def rest(self, shape: np.ndarray):
-        return self.model.rest(torch.tensor(np.asarray(shape, dtype=np.float32)[None]))
+    def rest(self, shape: np.ndarray, keep: bool = True):
+        """Rest body of ``shape``; ``keep=False`` for a one-off (not cached by the model)."""
+        return self.model.rest(torch.tensor(np.asarray(shape, dtype=np.float32)[None]), keep=keep)
 
     def default_rest(self):
         return self.rest(self.default)
 
-    def model_lengths(self, shape: np.ndarray) -> np.ndarray:
+    def model_lengths(self, shape: np.ndarray, keep: bool = True) -> np.ndarray:
         """(pairs,) segment lengths of the rest body of ``shape`` (metres)."""
-        pts = self._body25.apply(self.rest(shape).points()[0].numpy().astype(np.float64))
+        pts = self._body25.apply(self.rest(shape, keep).points()[0].numpy().astype(np.float64))
         a, b = np.array(BONE_PAIRS).T
         return np.linalg.norm(pts[a] - pts[b], axis=1)
 
@@ -83,15 +84,17 @@ class ShapeEstimator:
         d = np.linalg.norm(j[a, :3] - j[b, :3], axis=1)
         return np.where(ok[a] & ok[b], d, np.nan)
 
-    def _jacobian(self, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        base = self.model_lengths(at)
+    def _jacobian(self, at: np.ndarray, keep: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Segment lengths at ``at`` and their finite-difference Jacobian; ``keep=False`` at
+        the iterations' one-off shapes (only the basis at the default shape is cached)."""
+        base = self.model_lengths(at, keep)
         lo, hi = self._bounds()
         cols = []
         for i in range(self.dim):
             step = _FD_STEP if at[i] + _FD_STEP <= hi else -_FD_STEP
             p = at.copy()
             p[i] += step
-            cols.append((self.model_lengths(p) - base) / step)
+            cols.append((self.model_lengths(p, keep) - base) / step)
         return base, np.stack(cols, 1)
 
     def estimate(self, lengths: np.ndarray):
@@ -116,5 +119,5 @@ class ShapeEstimator:
             g = A.T @ r - self.lambda_beta * (phen - self.default)
             phen = np.clip(phen + np.linalg.solve(H, g), lo, hi)
             if it + 1 < self.iterations:
-                base, Jl = self._jacobian(phen)
-        return self.rest(phen)
+                base, Jl = self._jacobian(phen, keep=False)
+        return self.rest(phen, keep=False)

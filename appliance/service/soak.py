@@ -313,6 +313,13 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
             t_end = t0 + 60.0 * minutes
             next_kill = t0 + kill_every_s * (0.5 + rng.random())
             next_burst = t0 + burst_every_s * rng.random()
+            # one oversized message on every target first: a process's first one raises its RSS
+            # once (Zenoh reassembles it before the size check; ~20 MB that stays, flat after), so
+            # that step falls in the RSS warm-up window instead of anywhere in the run
+            big = bytes(int(run_cfg["services"][services[0]]["max_message_mb"] * 2**20) + 1024)
+            for key in targets:
+                session.put(key, big)
+                sent["oversized"] += 1
             next_big = t0 + oversized_every_s * rng.random()
             next_rss = t0
             pending = None  # (name, old pid, t_kill)
@@ -371,8 +378,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     sent["burst"] += burst
                     next_burst = now + burst_every_s
                 if now >= next_big:
-                    session.put(rng.choice(targets), bytes(int(run_cfg["services"][services[0]]["max_message_mb"]
-                                                               * 2**20) + 1024))
+                    session.put(rng.choice(targets), big)
                     sent["oversized"] += 1
                     next_big = now + oversized_every_s
                 if now >= next_rss:
@@ -508,7 +514,9 @@ def _rss_figures(rss: list[tuple[float, int]], rss_by: dict[str, list[tuple[floa
     of the run against the median of those in the first quarter (of the time after the
     window), summed over the services that have both; a leak in a long-running process shows,
     a killed process's regrowth does not. ``rss_growth_pct_total``: the plain total of every
-    process, last quarter against first quarter, restarts and spares included.
+    process, last quarter against first quarter, restarts and spares included;
+    ``rss_growth_pct_max_service``: the largest growth of one service (``rss_growth_max_service``),
+    so that one service's shrinking cannot hide another's leak.
     ``rss_by_service``: per service (``NAME~standby`` for a warm spare) the medians compared
     (MiB), its growth %, its peak, its processes, and ``mb_series``: its RSS every ~30 s
     ([seconds, MiB]) to see whether it levels off. ``rss_total_mb``: the total every ~30 s."""
@@ -543,6 +551,9 @@ def _rss_figures(rss: list[tuple[float, int]], rss_by: dict[str, list[tuple[floa
             sum_late += late
     if sum_early:
         out["rss_growth_pct"] = round(100.0 * (sum_late - sum_early) / sum_early, 2)
+    grown = [(e["growth_pct"], n) for n, e in by.items() if e["growth_pct"] is not None and not n.endswith("~standby")]
+    out["rss_growth_pct_max_service"] = max(grown)[0] if grown else None
+    out["rss_growth_max_service"] = max(grown)[1] if grown else None
     out["rss_by_service"] = by
     out["rss_total_mb"] = [[round(t), round(v / 1024, 1)] for t, v in rss[::15]]
     out["rss_mb_end"] = round(rss[-1][1] / 1024, 1) if rss else 0.0
