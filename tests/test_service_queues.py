@@ -158,3 +158,25 @@ def test_end_of_stream_waits_for_a_slow_consumers_backlog_but_not_for_a_lost_mes
     time.sleep(0.1)
     svc._eos_check()
     assert [b["frames"] for b in ended] == [3, 4]
+
+
+def test_pre_decode_checks_reject_wrong_types_and_non_maps_but_not_other_key_orders(monkeypatch):
+    import msgpack
+
+    import appliance.service.base as base
+
+    svc = make("live", queue_size=4)
+    data = add_sub(svc, "d")
+    decoded = []
+    real = base.decode
+    monkeypatch.setattr(base, "decode", lambda b, t: decoded.append(t) or real(b, t))
+    hb = encode("heartbeat", svc.heartbeat_body())
+    svc._on_sample(data, fake_sample("d", hb))                      # a wrong type
+    assert "got a 'heartbeat' message" in svc.last_error
+    for junk in (b"", b"\x00" * 50, b"\xc1"):                       # empty, not a map
+        svc._on_sample(data, fake_sample("d", junk))
+    assert svc.rejected == 4 and decoded == []                      # none of them was unpacked
+    # another encoder's key order is not this codec's envelope start: decoded in full, accepted
+    other = msgpack.packb({"v": 1, "body": {"source": "s", "stream": "x", "frames": 5}, "type": "end_of_stream"})
+    svc._on_sample(data, fake_sample("d", other))
+    assert decoded == ["end_of_stream"] and drain(svc) == [("d", 5)] and svc.rejected == 4
