@@ -305,7 +305,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 with mon.lock:
                     missing = [n for n in names if n not in mon.hb]
                 raise ApplianceError(f"the appliance was not running after {warmup_s:.0f} s (silent: {missing}, "
-                                     f"frames: {mon.frames})")
+                                     f"frames: {mon.frames}); its last log lines:\n" + "".join(err_lines[-20:]))
             log(f"soak: running {minutes:g} min on {bus.endpoint} ({len(names)} processes)")
             with mon.lock:
                 mon.frames, mon.lost = 0, 0

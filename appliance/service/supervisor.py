@@ -18,7 +18,8 @@ named ``router``; none with ``[supervisor] router = false``, for an external rou
 - Warm standby: a service with ``standby = true`` gets a spare process that has done its
   slow start (imports, model loads; ``Service.prepare``) and waits off the bus; when the
   running process exits with a crash, the spare takes over at once (counted as a restart, the
-  crash-loop limit applies) and a new spare starts ``standby_after_s`` later. A spare that
+  crash-loop limit applies) and a new spare starts ``standby_after_s`` later, once the
+  running process has heartbeated ``ready`` (heartbeats: the supervisor's session). A spare that
   stops on a configuration error stops ``up`` like the service would.
 - Ctrl-C / SIGTERM stops everything within ``stop_timeout_s`` (+ about a second), in every
   state: SIGTERM to the services, the router last, SIGKILL to whatever is left at the deadline.
@@ -55,8 +56,9 @@ Settings ([supervisor]):
     restart_window_s = 60.0       the crash-loop window (s) [>= 1.0]
     start_timeout_s = 8.0         the router must accept connections within this (s) [0.5..600.0]
     standby_after_s = 2.0         a service with standby = true gets its new warm spare this long
-                                  after it started or its spare took over (s), so the spare's start
-                                  does not compete with the take-over [0.0..600.0]
+                                  after it started or its spare took over, and once it is ready (s),
+                                  so the spare's start does not compete with the service's
+                                  [0.0..600.0]
     stop_timeout_s = 5.0          SIGTERM, then SIGKILL after this (s) [0.1..600.0]
     status = true                 one-line status on stderr
     status_interval_s = 1.0       seconds between status lines [>= 0.05]
@@ -96,8 +98,8 @@ SUPERVISOR_SETTINGS = (
     Setting("restart_window_s", 60.0, "the crash-loop window (s)", min=1.0),
     Setting("start_timeout_s", 8.0, "the router must accept connections within this (s)", min=0.5, max=600.0),
     Setting("standby_after_s", 2.0, "a service with standby = true gets its new warm spare this long after "
-            "it started or its spare took over (s), so the spare's start does not compete with the take-over",
-            min=0.0, max=600.0),
+            "it started or its spare took over, and once it is ready (s), so the spare's start does not compete "
+            "with the service's", min=0.0, max=600.0),
     Setting("stop_timeout_s", 5.0, "SIGTERM, then SIGKILL after this (s)", min=0.1, max=600.0),
     Setting("status", True, "one-line status on stderr"),
     Setting("status_interval_s", 1.0, "seconds between status lines", min=0.05),
@@ -248,8 +250,11 @@ class Supervisor:
             self._print(f"supervisor: {m.name}'s warm standby exited with code {code}; a new one in "
                         f"{m.spare_at - now:.1f} s")
             return
-        if m.spare_at is not None and now >= m.spare_at and m.proc is not None and not self._stop.is_set():
-            self._spawn(m, spare=True)
+        if m.spare_at is None or now < m.spare_at or m.proc is None or self._stop.is_set():
+            return
+        hb = m.heartbeat
+        if hb.get("pid") == m.proc.pid and hb.get("state") in ("ready", "running"):
+            self._spawn(m, spare=True)  # only once the running one is up: the two do not share the start
 
     def reason(self, m: Managed) -> str:
         """What a service said when it stopped on an error ("" if it said nothing)."""
