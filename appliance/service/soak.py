@@ -13,7 +13,8 @@ rig name, outputs in a temporary folder, no rerun logger) and, while the stream 
   do not fit the rig or hold NaN) at ``garbage_rate`` per second and an oversized one (more
   than the services' ``max_message_mb``) every ``oversized_every_s`` seconds on the services'
   input keys, and every ``burst_every_s`` seconds a burst of ``burst`` at once on the body
-  detections, after 1.5 s of quiet, measuring how many the association rejected
+  detections (sent blocking: Zenoh drops none on the way), after 1.5 s of quiet, measuring
+  how many the association rejected (read once its heartbeats count them all, at most 6 s)
   (``burst_rejected_pct_min``) and, of the valid body detections that arrived in the second
   after the burst, how many came out as skeletons (matched by frame number:
   ``burst_frames_pct_min``; the same for the quiet second before the burst:
@@ -327,6 +328,11 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
             probe = None    # a burst probe: quiet, burst, measure
             assoc = [n for n, sec in run_cfg["services"].items() if sec.get("module", n) == "association"]
             det_key = keys.body_detections(bus.rig)
+            import zenoh
+
+            # bursts go out blocking: a put that Zenoh dropped on a full queue would never reach
+            # the services and would look like a message they failed to count
+            burst_pub = session.declare_publisher(det_key, congestion_control=zenoh.CongestionControl.BLOCK)
 
             def assoc_rejected():
                 with mon.lock:
@@ -345,9 +351,10 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     garbage = [rng.randbytes(rng.randint(1, 200)) for _ in range(burst)]
                     probe["t"] = time.monotonic()
                     for data in garbage:
-                        session.put(det_key, data)
+                        burst_pub.put(data)
                     sent["burst"] += burst
-                if probe is not None and probe["phase"] == "sent" and now >= probe["t"] + 3.0:
+                if probe is not None and probe["phase"] == "sent" and now >= probe["t"] + 3.0 \
+                        and (assoc_rejected() - probe["r0"] >= burst or now >= probe["t"] + 6.0):
                     after = mon.frames_between(probe["t"], probe["t"] + 1.0)
                     n_valid, done = mon.processed_between(probe["t"], probe["t"] + 1.0)
                     valid0, done0 = mon.processed_between(probe["t_quiet"], probe["t"])
