@@ -25,7 +25,7 @@ def test_camera_frames_over_shm_and_tcp():
         pub = Publisher(zpub, key, "camera_frame", use_shm=True)
         big, small = frame_msg(776, 1032, 1), frame_msg(8, 8, 2)
         assert big["image"].nbytes >= SHM_MIN_BYTES > small["image"].nbytes
-        probe.wait(lambda: zpub.matching_status, 30, "the probe's subscription to reach the publisher")
+        probe.wait(lambda: zpub.matching_status.matching, 30, "the probe's subscription to reach the publisher")
         pub.put(big)
         pub.put(small)
         got = [decode(b, "camera_frame") for b in probe.wait_messages(key, 2, timeout=30)]
@@ -64,10 +64,21 @@ def test_shared_memory_is_reused_past_the_pool_size():
         probe.collect(key)
         zpub = client.declare_publisher(key)
         pub = Publisher(zpub, key, "camera_frame", use_shm=True)
-        probe.wait(lambda: zpub.matching_status, 30, "the probe's subscription to reach the publisher")
+        probe.wait(lambda: zpub.matching_status.matching, 30, "the probe's subscription to reach the publisher")
         img = np.zeros((2048, 2048), np.uint8)                  # 4 MiB: 16 fill the 64 MiB pool
         for k in range(40):
             pub.put({"camera": "cam0", "seq": k, "t_trigger_ns": 0, "t_host_ns": 0, "encoding": "mono8", "image": img})
             time.sleep(0.01)
         got = probe.wait_messages(key, 40, timeout=30)
     assert len(got) == 40 and pub.shm_puts == 40 and pub.tcp_puts == 0
+
+
+def test_publisher_matching_says_whether_a_subscriber_listens():
+    settings = BusSettings(rig="match", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    key = keys.camera_frame("match", "cam0")
+    with BusProbe(settings) as probe, open_session(settings, "client") as client:
+        pub = Publisher(client.declare_publisher(key), key, "camera_frame")
+        assert pub.matching is False
+        probe.collect(key)
+        probe.wait(lambda: pub.matching, 30, "the probe's subscription to reach the publisher")
+        assert pub.matching is True

@@ -176,7 +176,7 @@ class Publisher:
     def matching(self) -> bool:
         """Whether any subscriber matches this publisher's key right now."""
         try:
-            return bool(self._pub.matching_status)
+            return bool(self._pub.matching_status.matching)
         except Exception:  # noqa: BLE001 - not supported: assume yes
             return True
 
