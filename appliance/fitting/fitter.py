@@ -392,7 +392,7 @@ class TotalFitter:
         rows = np.r_[BLOCK["body25"]]
         M = self.kin.landmark_rotations(posed, rows)[todo]
         r = body_target[todo] - pts[todo][:, rows]
-        local = np.linalg.solve(M, r[..., None])[..., 0]  # (n, 25, 3) rest frame
+        local = (np.linalg.pinv(M) @ r[..., None])[..., 0]  # (n, 25, 3) rest frame (pinv: never raises)
         for i, b in enumerate(todo):
             st = states[b]
             bad = (body_w[b] <= 0) | (np.linalg.norm(r[i], axis=1) > 4.0 * c.max_offset_m)
