@@ -54,9 +54,9 @@ class FittingConfig:
     #: detector observation model: per track, a constant offset of each BODY25 landmark in
     #: its bones' rest frame (where this person's detector puts the joint relative to the
     #: model's landmark, e.g. OpenPose's ears and shoulders sit centimetres from anny's),
-    #: the median of the fitted residuals over the ``offset_frames`` frames after the shape
-    #: is held, updated every ``offset_update_frames``, each at most ``max_offset_m`` long
-    #: (0 frames: off)
+    #: the median of the fitted residuals over a track's first ``offset_frames`` frames,
+    #: updated every frame for the first ``offset_update_frames`` and then every
+    #: ``offset_update_frames``, each at most ``max_offset_m`` long (0 frames: off)
     offset_frames: int = 30
     offset_update_frames: int = 5
     max_offset_m: float = 0.08

@@ -372,18 +372,19 @@ class TotalFitter:
             k = len(st.lengths)
             if k == 1 or k >= n:
                 rest = self.shapes.estimate(np.array(st.lengths))
-                st.shape = st.shape_base = self.kin.body_shape(rest)
+                st.shape_base = self.kin.body_shape(rest)
+                st.shape = self.kin.with_offsets(st.shape_base, st.offsets)  # keep the detector offsets
                 st.shape_out = self.kin_out.body_shape(rest)
                 if k >= n:
                     st.shape_final = True
                     st.lengths = []
 
     def _update_offsets(self, states, posed, pts, body_target, body_w, which: np.ndarray) -> None:
-        """Detector observation model (config ``offset_frames``): once a track's shape is held,
+        """Detector observation model (config ``offset_frames``): from a track's first frame,
         sample each observed BODY25 landmark's fitted residual in its bones' rest frame (plus
-        the offset already applied), and every ``offset_update_frames`` samples set the
-        offsets to the samples' median (each at most ``max_offset_m``); held after
-        ``offset_frames`` samples. Residuals over 4 x max_offset_m are outliers, not samples.
+        the offset already applied), and after each of the first ``offset_update_frames``
+        samples, then every ``offset_update_frames``, set the offsets to the samples' median
+        (each at most ``max_offset_m``); held after ``offset_frames`` samples. Residuals over 4 x max_offset_m are outliers, not samples.
         ``which`` (B,) bool: the people sampled."""
         c = self.config
         todo = [b for b, st in enumerate(states) if which[b] and c.offset_frames > 0 and not st.offsets_final]
