@@ -61,3 +61,18 @@ def test_rss_growth_counts_a_leak_not_a_restart():
     fig = _rss_figures(total, rss_by, 600.0, 120.0)
     assert fig["rss_by_service"]["a"]["growth_pct"] > 20
     assert fig["rss_growth_pct"] > 10
+
+
+def test_a_spare_that_took_over_is_labelled_as_the_service():
+    """A warm spare keeps --standby in its command line after it takes over; the soak's RSS
+    labels follow the service's heartbeat pid instead."""
+    from appliance.service.soak import _service_of
+
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)", "--section", "fitting", "--standby"])
+    try:
+        assert _service_of(proc.pid) == "fitting~standby"
+        assert _service_of(proc.pid, {"fitting": proc.pid + 1}) == "fitting~standby"
+        assert _service_of(proc.pid, {"fitting": proc.pid}) == "fitting"
+    finally:
+        proc.kill()
+        proc.wait()

@@ -222,8 +222,10 @@ def _age_s(pid: int) -> float:
     return max(0.0, uptime - start / os.sysconf("SC_CLK_TCK"))
 
 
-def _service_of(pid: int) -> str:
-    """The ``--section`` a service process runs (``NAME~standby`` for a warm spare), or ""."""
+def _service_of(pid: int, active: dict[str, int] | None = None) -> str:
+    """The ``--section`` a service process runs (``NAME~standby`` for a warm spare), or "".
+    A spare that took over keeps ``--standby`` in its command line: ``active`` (service ->
+    pid of its latest heartbeat; spares do not heartbeat) names it the service again."""
     try:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
@@ -232,7 +234,9 @@ def _service_of(pid: int) -> str:
     if "--section" not in args or args.index("--section") + 1 >= len(args):
         return ""
     name = args[args.index("--section") + 1]
-    return name + "~standby" if "--standby" in args else name
+    if "--standby" in args and (active or {}).get(name) != pid:
+        return name + "~standby"
+    return name
 
 
 def _garbage(rng: random.Random, kind: str, valid: dict[str, bytes]) -> bytes:
@@ -390,8 +394,10 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     next_big = now + oversized_every_s
                 if now >= next_rss:
                     total = 0
+                    with mon.lock:
+                        active = {n: h.get("pid") for n, h in mon.hb.items()}
                     for p in _children(up.pid):
-                        kb, name = _rss_kb(p), _service_of(p)
+                        kb, name = _rss_kb(p), _service_of(p, active)
                         total += kb
                         if kb and name:
                             rss_by.setdefault(name, []).append((now - t0, p, kb, _age_s(p)))
