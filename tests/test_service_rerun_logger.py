@@ -58,7 +58,12 @@ def test_rerun_logger_logs_frames_reprojected_skeletons_and_labels(tmp_path):
         proc = start_service("rerun_logger", cfg_path)
         try:
             probe.wait_heartbeat("rerun_logger", lambda hb: hb["state"] in ("ready", "running"), timeout=60)
-            time.sleep(0.5)  # the camera-frame session subscribes too
+            # the camera-frame session subscribes too: wait until both keys have a subscriber
+            # (a fixed sleep lost the frames on a loaded machine)
+            for key in (keys.camera_frame(rig, "1"), keys.smplx(rig)):
+                pub = probe.session.declare_publisher(key)
+                probe.wait(lambda p=pub: p.matching_status.matching, 60, f"a subscriber of {key}")
+                pub.undeclare()
             probe.put(keys.calibration(rig), encode("calibration", calibration_body(_rig())))
             image = (rng.random((240, 320, 3)) * 255).astype(np.uint8)
             probe.put(keys.camera_frame(rig, "0"), encode("camera_frame", _frame("0", 0, image)))
