@@ -142,12 +142,9 @@ class AssociationService(Service):
         self.state_every_s = s.get("state_every_s")
         self._saved_at = 0.0
         self._saved_next_id = None
-        self._resume = load_state(self.state_path, s.get("state_max_age_s")) if self.state_path else None
-        if self._resume is not None:
-            self.epoch = int(self._resume[1]["epoch"])
-            self.log.info("resuming tracking epoch %d from %s", self.epoch, self.state_path)
-        else:
-            self.epoch = time.time_ns() // 1000  # a new tracking session (microseconds)
+        self.state_max_age_s = s.get("state_max_age_s")
+        self._resume = None
+        self.epoch = time.time_ns() // 1000  # a new tracking session (microseconds); see _load_resume
         self.feedback = s.get("feedback") == "rendered"
         self.feedback_max_age = s.get("feedback_max_age")
         self.feedback_fallback = s.get("feedback_fallback")
@@ -160,7 +157,19 @@ class AssociationService(Service):
         self._eos_at = None
         self._streams_ended = False
 
+    def _load_resume(self) -> None:
+        """Read the saved tracker state (if any, and young enough) as the process goes on the
+        bus -- not at start-up: a warm standby starts long before it takes over, and must
+        resume the state its predecessor saved last."""
+        self._resume = load_state(self.state_path, self.state_max_age_s) if self.state_path else None
+        if self._resume is not None:
+            self.epoch = int(self._resume[1]["epoch"])
+            self.log.info("resuming tracking epoch %d from %s", self.epoch, self.state_path)
+        else:
+            self.epoch = time.time_ns() // 1000  # a new tracking session (microseconds)
+
     def setup(self):
+        self._load_resume()
         rig = self.rig
         self.subscribe_calibration(self.on_calibration)
         self.subscribe(keys.body_detections(rig), "body_detections", self.on_detections)

@@ -25,6 +25,7 @@ def service(tmp_path, **settings):
                                                               "state_every_s": 0.0, **settings}}}
     svc = AssociationService(cfg, "association")
     svc.pub_skel, svc.pub_eos = _Pub(), _Pub()
+    svc._load_resume()  # what setup() does as the process goes on the bus
     return svc
 
 
@@ -52,6 +53,19 @@ def test_a_restarted_association_resumes_its_tracks_and_epoch(tmp_path):
     assert ids(first)[-1] and len(ids(first)[-1]) == 2
     second = run(service(tmp_path), cams, 12, 6)  # a new process: same state file
     assert ids(second)[0] == ids(first)[-1]        # the same people keep their ids
+    assert {b["epoch"] for b in second} == {first[0]["epoch"]}
+
+
+def test_a_warm_standby_resumes_the_state_saved_after_it_started(tmp_path):
+    cams = make_rig(4)
+    cfg = {"bus": {"rig": "id"}, "services": {"association": {"state_file": str(tmp_path / "assoc.npz"),
+                                                              "state_every_s": 0.0}}}
+    spare = AssociationService(cfg, "association")  # started (prepared) before any state exists
+    spare.pub_skel, spare.pub_eos = _Pub(), _Pub()
+    first = run(service(tmp_path), cams, 0, 12)
+    spare._load_resume()  # promoted: it goes on the bus now
+    second = run(spare, cams, 12, 6)
+    assert ids(second)[0] == ids(first)[-1]
     assert {b["epoch"] for b in second} == {first[0]["epoch"]}
 
 
