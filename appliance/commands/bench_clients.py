@@ -1,7 +1,7 @@
 """``appliance bench clients``: how much N concurrent stream clients slow the live pipeline.
 
 Runs the live simulated studio of ``appliance bench pipeline`` (appliance.commands.bench_pipeline
-.LiveStudio: sim grabbers at 30 Hz, sim detector, association, bootstrap, fitting, on a private
+.LiveStudio: sim grabbers at 30 Hz or ``--fps``, sim detector, association, bootstrap, fitting, on a private
 loopback router) and measures it in alternating windows of ``--seconds`` without and with
 ``--subscribers`` client processes: each is a separate OS process running
 :class:`appliance.client.StudioClient` (decodes every ``smplx`` message into frames), connected
@@ -48,6 +48,9 @@ def register(sub, groups) -> None:
     p.add_argument("--settle", type=float, default=2.0, help="seconds after clients start or stop (default 2)")
     p.add_argument("--cameras", type=int, default=6, help="cameras of the generated studio (default 6)")
     p.add_argument("--detector", choices=("sim", "onnx"), default="sim", help="sim detector or the real networks")
+    p.add_argument("--fps", type=float, default=None,
+                   help="cameras' frame rate (default the config's, 30): below what the host sustains, the "
+                   "clients' effect is not hidden by a saturated pipeline")
     p.add_argument("--config", default=None, help="base config (default configs/studio.toml)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
@@ -152,7 +155,7 @@ def run(args) -> int:
     for k in range(args.pairs):        # ABBA: without, with, with, without, without, with ...
         plan += [0, args.subscribers] if k % 2 == 0 else [args.subscribers, 0]
     windows, per_client = [], [[] for _ in range(args.subscribers)]
-    with LiveStudio(args.detector, args.cameras, None, args.config, "smplx") as studio:
+    with LiveStudio(args.detector, args.cameras, None, args.config, "smplx", fps=args.fps) as studio:
         waited = studio.wait_flowing()
         studio.wait(args.warmup, "stopped during the warm-up")
         subs = Subscribers(args.subscribers, studio.endpoint, studio.rig)
@@ -207,7 +210,7 @@ def run(args) -> int:
     fig["subscriber_frames"] = [cs[-1]["received"] if cs else 0 for cs in per_client]
     fig["every_subscriber_received"] = all(n > 0 for n in fig["subscriber_frames"])
     fig.update({"seconds_per_window": args.seconds, "pairs": args.pairs, "detector": args.detector,
-                "cameras": args.cameras, "first_output_after_s": round(waited, 1),
+                "cameras": args.cameras, "camera_fps": studio.fps_trigger, "first_output_after_s": round(waited, 1),
                 "load_avg": [round(load0, 2), round(os.getloadavg()[0], 2)], "windows": windows})
     print_figures(fig, args.json, title=None if args.json else "bench clients")
     return 0

@@ -55,8 +55,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def bench_config(base: dict, data: str, cameras: list[str], port: int, detector: str) -> dict:
-    """The live studio config on ``data`` with one sim grabber per camera, no recorders or rerun logger."""
+def bench_config(base: dict, data: str, cameras: list[str], port: int, detector: str, fps: float | None = None) -> dict:
+    """The live studio config on ``data`` with one sim grabber per camera, no recorders or rerun
+    logger; ``fps``: the grabbers' frame rate (frames/s; default the base config's)."""
     import copy
 
     cfg = copy.deepcopy(base)
@@ -70,6 +71,8 @@ def bench_config(base: dict, data: str, cameras: list[str], port: int, detector:
     grabbers = []
     for cam in cameras:
         g = dict(template, dataset=data, camera=cam)
+        if fps is not None:
+            g["fps"] = float(fps)
         services[f"grabber_{cam}"] = g
         grabbers.append(f"grabber_{cam}")
     for name, s in services.items():
@@ -100,8 +103,9 @@ class LiveStudio:
     """
 
     def __init__(self, detector: str = "sim", cameras: int = 6, data: str | None = None, config: str | None = None,
-                 stream: str = "auto"):
+                 stream: str = "auto", fps: float | None = None):
         self.detector, self.cameras_wanted, self.data, self.config, self.stream_arg = detector, cameras, data, config, stream
+        self.fps = fps  # the grabbers' rate (frames/s; None: the config's)
         self._window: tuple[list, list] | None = None
         self.received = 0                  # last-stage messages since the start
         self.pids: dict[str, int] = {}
@@ -129,7 +133,7 @@ class LiveStudio:
             self.cams = CameraGroup.load(Path(data) / "calibration.json").names
             if self.detector == "onnx" and not (Path(data) / "images").is_dir():
                 raise ApplianceError(f"{data}: no rendered images (the onnx detector needs `appliance sim --images`)")
-            cfg = bench_config(base, data, self.cams, _free_port(), self.detector)
+            cfg = bench_config(base, data, self.cams, _free_port(), self.detector, self.fps)
             fitting = any(s.get("module", n) == "fitting" for n, s in cfg["services"].items())
             self.stream = self.stream_arg if self.stream_arg != "auto" else ("smplx" if fitting else "hand_associations")
             self.fps_trigger = float(next(s for s in cfg["services"].values()
