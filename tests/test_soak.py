@@ -76,3 +76,43 @@ def test_a_spare_that_took_over_is_labelled_as_the_service():
     finally:
         proc.kill()
         proc.wait()
+
+
+class _Sample:
+    def __init__(self, data: bytes):
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def test_ids_reused_is_checked_against_the_ground_truth():
+    """An id that comes back far away for the same true person is no reuse; an id that moves
+    over to the other true person is one (counted once), and a fresh id for them is none."""
+    from appliance.bus.codec import encode
+    from appliance.bus.session import BusSettings
+    from appliance.service.soak import _Monitor
+
+    T = 10
+    joints = np.zeros((T, 2, 25, 3))
+    joints[:, 0] = np.linspace(0, 0.5, 25)[None, :, None]          # person 0 near the origin
+    joints[:, 1] = joints[:, 0] + np.array([3.0, 0.0, 0.0])         # person 1 three metres away
+    joints[5:, 0] += np.array([0.0, 2.0, 0.0])                      # person 0 jumps 2 m at frame 5
+    mon = _Monitor(BusSettings.from_dict({}), (joints, np.ones((T, 2), bool)))
+
+    def publish(frame, people):
+        body = {"frame": frame, "timestamp_ns": frame, "epoch": 1,
+                "people": [{"id": i, "joints": np.concatenate([joints[frame % T, p] + 0.01, np.ones((25, 1))], 1)}
+                           for i, p in people]}
+        mon.on_skeletons(_Sample(encode("skeletons", body)))
+
+    publish(0, [(7, 0), (8, 1)])
+    publish(6, [(7, 0), (8, 1)])          # person 0 came back 2 m away with its id: not a reuse
+    assert mon.ids_reused == 0 and mon.gt_matched == 4
+    publish(7, [(7, 1), (9, 0)])          # id 7 now names person 1: a reuse; 9 is new
+    publish(8, [(7, 1), (9, 0)])          # the same reuse is not counted again
+    assert mon.ids_reused == 1
+    assert mon.ids_reused_detail == [{"track": [1, 7], "was": 0, "now": 1, "frame": 7}]
+    publish(12, [(8, 1)])                 # frame 12 is scene frame 2 (the source loops)
+    assert mon.ids_reused == 1 and mon.gt_matched == mon.gt_checked == 9

@@ -22,8 +22,14 @@ rig name, outputs in a temporary folder, no rerun logger) and, while the stream 
   count of the second after against the second before: ``burst_output_ratio_pct_min``,
   which also moves with the upstream rate) -- all on the loopback endpoint only, at these
   bounded rates; each burst is printed (``burst_detail`` in the figures);
-- watches the track ids: an id that was gone for more than a second and comes back more than
-  a metre away is counted in ``ids_reused`` (per session ``epoch``);
+- watches the track ids: with the simulator's ground truth (``groundtruth.npz`` of the sim
+  grabbers' dataset; scene frame = frame mod the dataset's frames) every published person is
+  matched to the nearest true person (mean distance over its triangulated BODY25 joints, at
+  most ``GT_MATCH_M``), and a track id (per session ``epoch``) matched to a second true
+  person is counted once in ``ids_reused`` (an id that names another person; details in
+  ``ids_reused_detail``, the share of published persons matched in ``gt_matched_pct``);
+  without ground truth, an id that was gone for more than a second and comes back more than
+  a metre away is counted (``ids_reused_source``: "ground_truth" or "jumps");
 - samples the resident memory (RSS, /proc) of every service process (warm spares apart, as
   ``NAME~standby``) every 2 s.
 
@@ -94,11 +100,35 @@ def soak_config(cfg: dict, workdir: Path, max_message_mb: float = 8.0) -> dict:
     return out
 
 
+#: a published person is the true person whose BODY25 joints are this close on average (m)
+GT_MATCH_M = 0.25
+
+
+def load_ground_truth(run_cfg: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(joints (T, P, 25, 3) metres world, present (T, P))`` of the sim grabbers' dataset
+    (its ``groundtruth.npz``), or None when the config has no simulated dataset with one."""
+    for sec in run_cfg.get("services", {}).values():
+        data = sec.get("dataset") if sec.get("module") in ("sim_grabber", "sim_detector") else None
+        path = Path(str(data)) / "groundtruth.npz" if data else None
+        if path is not None and path.is_file():
+            try:
+                with np.load(path) as gt:
+                    return np.asarray(gt["joints_body25"], float), np.asarray(gt["present"], bool)
+            except (OSError, KeyError, ValueError):
+                return None
+    return None
+
+
 class _Monitor:
     """The soak's bus client: heartbeats, output frames, garbage to send."""
 
-    def __init__(self, bus: BusSettings):
+    def __init__(self, bus: BusSettings, ground_truth: tuple[np.ndarray, np.ndarray] | None = None):
         self.bus = bus
+        self.gt = ground_truth
+        self.gt_of: dict[tuple, int] = {}       # (epoch, id) -> the true person it was first matched to
+        self.ids_reused_detail: list[dict] = []
+        self.gt_checked = 0                     # published persons compared with the ground truth
+        self.gt_matched = 0                     # ... of them within GT_MATCH_M of a true person
         self.lock = threading.Lock()
         self.hb: dict[str, dict] = {}          # service -> latest heartbeat (+ received)
         self.rejected: dict[tuple[str, int], int] = {}  # (service, pid) -> rejected count
@@ -164,17 +194,45 @@ class _Monitor:
             epoch = body.get("epoch")
             self.epochs.add(epoch)
             for person in body["people"]:
-                xyz = np.asarray(person["joints"])[:, :3]
+                xyz = np.asarray(person["joints"], float)[:, :3]
                 ok = np.isfinite(xyz).all(axis=1)
                 if not ok.any():
                     continue
                 pos = xyz[ok].mean(axis=0)
                 key = (epoch, int(person["id"]))
+                if self.gt is not None:
+                    self._check_identity(key, f, xyz, ok)
+                    continue
                 seen = self.tracks.get(key)
                 # an id that was gone for a while and comes back far away names another person
                 if seen is not None and now - seen[0] > 1.0 and np.linalg.norm(pos - seen[1]) > 1.0:
                     self.ids_reused += 1
                 self.tracks[key] = (now, pos)
+
+    def _check_identity(self, key: tuple, frame: int, xyz: np.ndarray, ok: np.ndarray) -> None:
+        """Match one published person (joints ``xyz`` (J, 3), ``ok`` finite) of ``frame`` to the
+        ground truth; count its id once if it names a second true person (caller holds the lock)."""
+        joints, present = self.gt
+        t = frame % len(joints)
+        n = min(len(xyz), joints.shape[2])
+        sel = ok[:n]
+        self.gt_checked += 1
+        best, best_d = None, GT_MATCH_M
+        for p in np.flatnonzero(present[t]):
+            g = joints[t, p, :n]
+            m = sel & np.isfinite(g).all(axis=1)
+            if not m.any():
+                continue
+            d = float(np.linalg.norm(xyz[:n][m] - g[m], axis=1).mean())
+            if d < best_d:
+                best, best_d = int(p), d
+        if best is None:
+            return
+        self.gt_matched += 1
+        first = self.gt_of.setdefault(key, best)
+        if first != best and (key, best) not in {(tuple(r["track"]), r["now"]) for r in self.ids_reused_detail}:
+            self.ids_reused += 1
+            self.ids_reused_detail.append({"track": list(key), "was": first, "now": best, "frame": int(frame)})
 
     def frames_between(self, t0: float, t1: float) -> int:
         with self.lock:
@@ -268,7 +326,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     err_lines: list[str] = []
     threading.Thread(target=lambda: err_lines.extend(up.stderr), daemon=True).start()
-    mon = _Monitor(bus)
+    mon = _Monitor(bus, load_ground_truth(run_cfg))
     figures = {"kills": 0, "recovered": 0, "max_recovery_s": 0.0, "frames_lost_pct": 0.0, "rejected": 0,
                "rss_growth_pct": 0.0, "stuck": 0}
     recoveries: list[float] = []
@@ -481,7 +539,10 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     figures["max_recovery_s"] = round(max(recoveries), 3) if recoveries else 0.0
     figures.update(_rss_figures(rss, rss_by, 60.0 * minutes, rss_warmup_s))
     figures["frames_lost_pct"] = round(figures["frames_lost_pct"], 2)
-    figures.update({"ids_reused": mon.ids_reused, "epochs": len(mon.epochs - {None}),
+    figures.update({"ids_reused": mon.ids_reused, "ids_reused_source": "ground_truth" if mon.gt is not None else "jumps",
+                    "ids_reused_detail": mon.ids_reused_detail[:20],
+                    "gt_matched_pct": round(100.0 * mon.gt_matched / mon.gt_checked, 2) if mon.gt_checked else None,
+                    "epochs": len(mon.epochs - {None}),
                     "bursts": len(bursts),
                     "burst_rejected_pct_min": min((b["rejected_pct"] for b in bursts), default=None),
                     "burst_frames_pct_min": min((b["frames_pct"] for b in bursts if b["frames_pct"] is not None),
