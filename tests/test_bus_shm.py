@@ -65,7 +65,7 @@ def test_shared_memory_is_reused_past_the_pool_size():
         zpub = client.declare_publisher(key)
         pub = Publisher(zpub, key, "camera_frame", use_shm=True)
         probe.wait(lambda: zpub.matching_status.matching, 30, "the probe's subscription to reach the publisher")
-        img = np.zeros((2048, 2048), np.uint8)                  # 4 MiB: 16 fill the 64 MiB pool
+        img = np.zeros((2048, 2048), np.uint8)                  # 4 MiB: 4 fill the 16 MiB pool
         for k in range(40):
             pub.put({"camera": "cam0", "seq": k, "t_trigger_ns": 0, "t_host_ns": 0, "encoding": "mono8", "image": img})
             time.sleep(0.01)
@@ -82,3 +82,49 @@ def test_publisher_matching_says_whether_a_subscriber_listens():
         probe.collect(key)
         probe.wait(lambda: pub.matching, 30, "the probe's subscription to reach the publisher")
         assert pub.matching is True
+
+
+_PUBLISH_MID_SIZE = """
+import sys, time
+from appliance.bus.session import BusSettings, open_session
+s = BusSettings(rig="shm", endpoint=sys.argv[1])
+with open_session(s, "client") as z:
+    pub = z.declare_publisher(sys.argv[2])
+    time.sleep(0.5)
+    for k in range(30):
+        pub.put(bytes([k % 251]) * 20000)   # 20 kB: over Zenoh's 3 kB implicit-SHM threshold
+        time.sleep(0.01)
+    time.sleep(0.5)
+"""
+
+
+def _shm_mappings() -> int:
+    with open("/proc/self/maps") as f:
+        return sum(1 for line in f if "/dev/shm/" in line)
+
+
+def test_a_restarted_sender_of_mid_size_messages_leaves_no_shm_mapping_behind():
+    """Zenoh receivers keep a sender's SHM pool mapped after it died (eclipse-zenoh/zenoh#2787),
+    so the bus sends only the explicit big payloads through SHM: three generations of a
+    process publishing 20 kB messages leave no new shared-memory mapping in the subscriber."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import pytest
+
+    if not Path("/proc/self/maps").exists():
+        pytest.skip("needs /proc")
+    settings = BusSettings(rig="shm", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    key = "shm/test/mid"
+    root = Path(__file__).resolve().parents[1]
+    with BusProbe(settings) as probe:
+        probe.collect(key)
+        before = _shm_mappings()
+        for _ in range(3):
+            subprocess.run([sys.executable, "-c", _PUBLISH_MID_SIZE, settings.endpoint, key], cwd=root, check=True,
+                           timeout=60, env={**__import__("os").environ, "PYTHONPATH": str(root)})
+        got = probe.wait_messages(key, 90, timeout=30)
+        after = _shm_mappings()
+    assert len(got) >= 90
+    assert after == before, f"{after - before} new /dev/shm mappings in the subscriber"

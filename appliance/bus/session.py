@@ -11,7 +11,13 @@ more than a short gap. The router is a plain Python session in ``mode="router"``
 Multicast scouting is always disabled and only loopback endpoints are accepted unless a
 config explicitly sets ``allow_non_loopback = true`` in ``[bus]``. Shared memory (SHM) transport
 is enabled so that large buffers (camera frames) allocated through :func:`shm_provider`
-travel zero-copy between processes on the host; everything else falls back to TCP.
+travel zero-copy between processes on the host; everything else goes over TCP. Zenoh's
+implicit SHM for every message over 3 KB ("transport optimization", a 16 MB pool per
+session) is turned off: a receiver -- the router included -- keeps every sender's SHM pool
+mapped for its own lifetime, also after that sender died (eclipse-zenoh/zenoh#2787, open in
+1.10), so each restart of a service would leave ~18 MB in every process it sent to. Only the
+explicit pools remain (``shm_pool_mb``, one per publishing process); a restarted grabber leaves
+at most that much in its readers.
 
 The ``[bus]`` settings are declared in :data:`BUS_SETTINGS` and checked with the rest of the
 config before anything starts.
@@ -21,6 +27,8 @@ Settings ([bus], all optional):
     endpoint = "tcp/127.0.0.1:7447"  the router's endpoint, tcp/HOST:PORT (HOST loopback:
                                      127.0.0.0/8, [::1] or localhost)
     shm = true                       shared-memory transport for big payloads (camera frames)
+    shm_pool_mb = 16.0               a publishing process's SHM pool for them, MiB (a full pool
+                                     sends by TCP) [1.0..4096.0]
     allow_non_loopback = false       accept an endpoint that is not loopback (exposes the bus)
     calibration_from = ""            the service whose calibration messages the rig takes ("": any;
                                      either way one that does not fit the running rig is rejected)
@@ -55,6 +63,8 @@ BUS_SETTINGS = (
     Setting("endpoint", DEFAULT_ENDPOINT, "the router's endpoint, tcp/HOST:PORT (HOST loopback: "
             "127.0.0.0/8, [::1] or localhost)"),
     Setting("shm", True, "shared-memory transport for big payloads (camera frames)"),
+    Setting("shm_pool_mb", 16.0, "a publishing process's SHM pool for them, MiB (a full pool sends by TCP)",
+            min=1.0, max=4096.0),
     Setting("allow_non_loopback", False, "accept an endpoint that is not loopback (exposes the bus)"),
     Setting("calibration_from", "", "the service whose calibration messages the rig takes (\"\": any; "
             "either way one that does not fit the running rig is rejected)"),
@@ -99,6 +109,7 @@ class BusSettings:
     rig: str = "default"
     endpoint: str = DEFAULT_ENDPOINT
     shm: bool = True
+    shm_pool_mb: float = 16.0
     allow_non_loopback: bool = False
     calibration_from: str = ""
     connect_timeout_s: float = 10.0
@@ -178,6 +189,8 @@ def zenoh_config(settings: BusSettings, mode: str = "client", connect_timeout_s:
             json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}),
         )
     cfg.insert_json5("transport/shared_memory/enabled", "true" if settings.shm else "false")
+    # no implicit SHM for mid-size messages: receivers never unmap a dead sender's pool (see above)
+    cfg.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
     return cfg
 
 
@@ -199,8 +212,8 @@ def open_session(settings: BusSettings, mode: str = "client", connect_timeout_s:
 _SHM_PROVIDERS: dict[int, object] = {}
 
 
-def shm_provider(pool_bytes: int = 64 << 20):
-    """A process-wide SHM provider of ``pool_bytes``, or None where SHM is unavailable."""
+def shm_provider(pool_bytes: int = 16 << 20):
+    """A process-wide SHM provider of ``pool_bytes`` (one per size), or None where SHM is unavailable."""
     if pool_bytes in _SHM_PROVIDERS:
         return _SHM_PROVIDERS[pool_bytes]
     try:

@@ -165,9 +165,13 @@ class Publisher:
     Usable on its own: ``Publisher(session.declare_publisher(key), key, "camera_frame")``.
     """
 
-    def __init__(self, zpub, key: str, type_name: str, use_shm: bool = False, on_put: Callable[[], None] | None = None):
+    def __init__(self, zpub, key: str, type_name: str, use_shm: bool = False, on_put: Callable[[], None] | None = None,
+                 shm_pool_bytes: int = 16 << 20):
         self.key, self.type_name, self._pub = key, type_name, zpub
-        self._shm = shm_provider() if use_shm else None
+        self._use_shm = bool(use_shm)
+        self._shm = None  # the process's SHM provider, made at the first big payload
+        #: pool size (bytes): ``[bus] shm_pool_mb``, at least two of the first big payloads
+        self.shm_pool_bytes = int(shm_pool_bytes)
         self._on_put = on_put
         self.shm_puts = 0
         self.tcp_puts = 0
@@ -192,6 +196,10 @@ class Publisher:
         """Publish an already encoded message."""
         sent = False
         n = len(data)
+        if self._use_shm and n >= SHM_MIN_BYTES:
+            if self._shm is None:
+                self._shm = shm_provider(max(self.shm_pool_bytes, 2 * n))
+                self._use_shm = self._shm is not None
         if self._shm is not None and n >= SHM_MIN_BYTES:
             try:
                 # buffers the receivers released are reclaimed (garbage-collected) when the
@@ -429,7 +437,8 @@ class Service:
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             reliability=zenoh.Reliability.RELIABLE,
         )
-        return Publisher(zpub, key, type_name, use_shm and self.bus.shm, on_put=self._count_out)
+        return Publisher(zpub, key, type_name, use_shm and self.bus.shm, on_put=self._count_out,
+                         shm_pool_bytes=int(self.bus.shm_pool_mb * 2**20))
 
     def _count_out(self) -> None:
         self.msgs_out += 1
