@@ -6,7 +6,8 @@ camera, appliance.capture.rig). Each frame goes out as ``camera_frame`` with its
 ``t_trigger_ns`` / ``t_host_ns`` (host clock, ns), the camera's own ``t_device_ns`` and
 ``frame_id`` where it has them, in the camera's encoding (``mono8``, ``rgb8``, Bayer) or as JPEG
 (``transport = "jpeg"``, for a consumer on another host; raw frames of >= 256 KiB go through
-Zenoh shared memory to consumers on this host when ``[bus] shm = true``).
+shared memory to consumers on this host when ``[bus] shm = true``: live, a frame ring,
+appliance.bus.frame_ring; replay, Zenoh SHM).
 
 Trigger ``seq`` (all grabbers of a rig give one exposure the same ``seq``):
 
@@ -192,7 +193,9 @@ class Grabber(Service):
         self.skipped = 0
 
     def setup(self):
-        self.pub = self.publisher(keys.camera_frame(self.rig, self.camera), "camera_frame", use_shm=True)
+        # JPEG frames are for another host: never through this host's shared memory
+        self.pub = self.publisher(keys.camera_frame(self.rig, self.camera), "camera_frame",
+                                  use_shm=self.transport == "raw")
         self.pub_eos = self.publisher(keys.end_of_stream(self.rig), "end_of_stream", control=True)
         self.subscribe_wait_for()
         if self.use_box:

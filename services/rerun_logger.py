@@ -68,7 +68,7 @@ import sys
 import threading
 import time
 
-from appliance.bus import keys
+from appliance.bus import frame_ring, keys
 from appliance.bus.codec import MessageError, decode
 from appliance.bus.convert import cameras_from_body, detections_from_body
 from appliance.errors import ConfigError
@@ -197,7 +197,20 @@ class RerunLogger(Service):
     def _on_image_sample(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            self._image_queue.put((key, sample.payload.to_bytes()), timeout=self.image_wait_s)
+            # a live frame waits in its ring only a few frames: copy it out now
+            data = frame_ring.resolve(sample.payload.to_bytes())
+        except frame_ring.StaleFrame:
+            self.images_dropped += 1
+            self._image_seen(key)
+            return
+        except MessageError as exc:
+            self.rejected += 1
+            self.last_error = f"rejected on {key}: {exc}"
+            if self.rejected <= 10:
+                self.log.warning("rejected camera frame on %s: %s", key, exc)
+            return
+        try:
+            self._image_queue.put((key, data), timeout=self.image_wait_s)
         except queue.Full:
             self.images_dropped += 1
             self._image_seen(key)

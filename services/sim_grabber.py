@@ -109,8 +109,11 @@ class SimGrabber(Service):
         """RGB (H, W, 3) uint8 of scene frame ``frame``."""
         path = self.image_dir / f"{frame:06d}.{IMAGE_EXT}"
         if not path.exists():
-            if self.blank:
-                return np.full(self.size + (3,), 128, np.uint8)
+            if self.blank:  # one grey image, made once (read-only: it is only published)
+                if getattr(self, "_blank_image", None) is None:
+                    self._blank_image = np.full(self.size + (3,), 128, np.uint8)
+                    self._blank_image.flags.writeable = False
+                return self._blank_image
             raise DataFormatError(f"{path}: frame image missing")
         import cv2
 

@@ -335,6 +335,16 @@ register(
     )
 )
 
+register(
+    MessageType(
+        "frame_ref",
+        1,
+        Struct({"ring": Str(), "slot": Int(), "gen": Int(), "nbytes": Int()}),
+        "where a big message (a live camera frame) waits in a shared-memory frame ring on this host "
+        "(appliance.bus.frame_ring)",
+    )
+)
+
 
 def _check_body_views(body: dict) -> None:
     from appliance.skeletons import body25

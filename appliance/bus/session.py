@@ -15,9 +15,9 @@ travel zero-copy between processes on the host; everything else goes over TCP. Z
 implicit SHM for every message over 3 KB ("transport optimization", a 16 MB pool per
 session) is turned off: a receiver -- the router included -- keeps every sender's SHM pool
 mapped for its own lifetime, also after that sender died (eclipse-zenoh/zenoh#2787, open in
-1.10), so each restart of a service would leave ~18 MB in every process it sent to. Only the
-explicit pools remain (``shm_pool_mb``, one per publishing process); a restarted grabber leaves
-at most that much in its readers.
+1.10), so each restart of a service would leave ~18 MB in every process it sent to. Live
+camera frames go through frame rings instead (appliance.bus.frame_ring: named shared memory
+that a restarted grabber reuses); Zenoh SHM carries only replay-mode frames (``shm_pool_mb``).
 
 The ``[bus]`` settings are declared in :data:`BUS_SETTINGS` and checked with the rest of the
 config before anything starts.
@@ -27,8 +27,11 @@ Settings ([bus], all optional):
     endpoint = "tcp/127.0.0.1:7447"  the router's endpoint, tcp/HOST:PORT (HOST loopback:
                                      127.0.0.0/8, [::1] or localhost)
     shm = true                       shared-memory transport for big payloads (camera frames)
-    shm_pool_mb = 16.0               a publishing process's SHM pool for them, MiB (a full pool
-                                     sends by TCP) [1.0..4096.0]
+    shm_pool_mb = 16.0               replay mode: a publishing process's Zenoh SHM pool for them,
+                                     MiB (a full pool sends by TCP) [1.0..4096.0]
+    frame_ring_slots = 4             live mode: they go through a frame ring of this many slots
+                                     per camera instead (appliance.bus.frame_ring; a consumer
+                                     more frames behind loses the frame) [2..64]
     allow_non_loopback = false       accept an endpoint that is not loopback (exposes the bus)
     calibration_from = ""            the service whose calibration messages the rig takes ("": any;
                                      either way one that does not fit the running rig is rejected)
@@ -63,8 +66,10 @@ BUS_SETTINGS = (
     Setting("endpoint", DEFAULT_ENDPOINT, "the router's endpoint, tcp/HOST:PORT (HOST loopback: "
             "127.0.0.0/8, [::1] or localhost)"),
     Setting("shm", True, "shared-memory transport for big payloads (camera frames)"),
-    Setting("shm_pool_mb", 16.0, "a publishing process's SHM pool for them, MiB (a full pool sends by TCP)",
-            min=1.0, max=4096.0),
+    Setting("shm_pool_mb", 16.0, "replay mode: a publishing process's Zenoh SHM pool for them, MiB (a full pool "
+            "sends by TCP)", min=1.0, max=4096.0),
+    Setting("frame_ring_slots", 4, "live mode: they go through a frame ring of this many slots per camera "
+            "instead (appliance.bus.frame_ring; a consumer more frames behind loses the frame)", min=2, max=64),
     Setting("allow_non_loopback", False, "accept an endpoint that is not loopback (exposes the bus)"),
     Setting("calibration_from", "", "the service whose calibration messages the rig takes (\"\": any; "
             "either way one that does not fit the running rig is rejected)"),
@@ -110,6 +115,7 @@ class BusSettings:
     endpoint: str = DEFAULT_ENDPOINT
     shm: bool = True
     shm_pool_mb: float = 16.0
+    frame_ring_slots: int = 4
     allow_non_loopback: bool = False
     calibration_from: str = ""
     connect_timeout_s: float = 10.0

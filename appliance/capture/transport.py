@@ -1,12 +1,14 @@
-"""How frames travel: raw over Zenoh shared memory on one host, JPEG over TCP to another.
+"""How frames travel: raw through shared memory on one host, JPEG over TCP to another.
 
 On one host, a grabber's raw frames (``transport = "raw"``, the default) of at least
-appliance.service.base.SHM_MIN_BYTES go through a Zenoh shared-memory buffer when ``[bus] shm =
-true``: the consumer maps the buffer instead of receiving the bytes through the router's TCP
-socket (about 2 ms instead of 11 ms for 12 MB here). A consumer on another host (its router
-bridged to this one's over TCP) gets the same messages as bytes; ``transport = "jpeg"`` makes
-them a tenth of the size: the ``camera_frame`` then has ``encoding = "jpeg"`` and ``image`` the
-JPEG file bytes, decoded by appliance.capture.frame.to_rgb.
+appliance.service.base.SHM_MIN_BYTES go through shared memory when ``[bus] shm = true``: in
+live mode a frame ring (appliance.bus.frame_ring: the bus carries a small ``frame_ref``), in
+replay mode a Zenoh SHM buffer; the consumer copies the frame out of shared memory instead of
+receiving the bytes through the router's TCP socket (about 2 ms instead of 11 ms for 12 MB here).
+A consumer on another host (its router bridged to this one's over TCP) cannot reach a frame
+ring: frames for it go with ``transport = "jpeg"`` (a tenth of the size, never through shared
+memory: the ``camera_frame`` then has ``encoding = "jpeg"`` and ``image`` the JPEG file bytes,
+decoded by appliance.capture.frame.to_rgb) or with ``[bus] shm = false``.
 """
 
 from __future__ import annotations
@@ -62,11 +64,13 @@ def frame_message_parts(body: dict) -> tuple[bytes, memoryview]:
 
 
 def decode_camera_frame(data: bytes) -> dict:
-    """``appliance.bus.codec.decode(data, "camera_frame")``; the image of a big frame is a
-    read-only view into ``data``, not a copy (the codec's tail-array path)."""
+    """``appliance.bus.codec.decode(data, "camera_frame")``, a live frame's ``frame_ref`` first
+    resolved from its ring (appliance.bus.frame_ring; StaleFrame if it was written over); the
+    image of a big frame is a read-only view into the bytes, not a copy (the codec's tail-array path)."""
     from appliance.bus.codec import decode
+    from appliance.bus.frame_ring import resolve
 
-    return decode(data, "camera_frame")
+    return decode(resolve(data), "camera_frame")
 
 
 def publish_frame(pub, body: dict) -> None:

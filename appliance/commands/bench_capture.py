@@ -84,6 +84,7 @@ def bench_config(cameras: int, width: int, height: int, fmt: str, fps: float, tr
 def run(args) -> int:
     from appliance.bus import keys
     from appliance.bus.codec import decode
+    from appliance.capture.transport import decode_camera_frame
     from appliance.bus.session import BusSettings, free_local_port, open_session
     from appliance.capture.rig import expand_rig_cameras
     from appliance.capture.sync import FrameSetSynchronizer
@@ -165,7 +166,7 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode, cpu_of) -> dict
         sets = []
         for data in items:
             try:
-                body = decode(data, "camera_frame")
+                body = decode_camera_frame(data)
             except Exception:  # noqa: BLE001 - counted
                 bad += 1
                 continue

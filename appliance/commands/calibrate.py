@@ -192,7 +192,7 @@ def live_capture(args, table: dict, board):
     import time
 
     from appliance.bus import keys
-    from appliance.bus.codec import decode
+    from appliance.capture.transport import decode_camera_frame
     from appliance.bus.session import BusSettings, open_session
     from appliance.calibration.guided import GuidedCapture
     from appliance.capture.frame import to_rgb
@@ -219,7 +219,7 @@ def live_capture(args, table: dict, board):
 
     def on_frame(sample) -> None:
         try:
-            body = decode(sample.payload.to_bytes(), "camera_frame")
+            body = decode_camera_frame(sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - a bad message is counted, never fatal
             rejected[0] += 1
             return

@@ -71,7 +71,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from appliance.bus import keys
+from appliance.bus import frame_ring, keys
 from appliance.bus.codec import decode, encode
 from appliance.bus.schemas import MessageError
 from appliance.bus.session import BusError, BusSettings, open_session, shm_provider
@@ -166,9 +166,18 @@ class Publisher:
     """
 
     def __init__(self, zpub, key: str, type_name: str, use_shm: bool = False, on_put: Callable[[], None] | None = None,
-                 shm_pool_bytes: int = 16 << 20):
+                 shm_pool_bytes: int = 16 << 20, ring_slots: int = 0, endpoint: str = ""):
         self.key, self.type_name, self._pub = key, type_name, zpub
         self._use_shm = bool(use_shm)
+        #: live mode: big payloads go through a frame ring (appliance.bus.frame_ring) of this
+        #: many slots instead of Zenoh SHM (0: Zenoh SHM)
+        self._ring = None
+        if use_shm and ring_slots:
+            from appliance.bus import frame_ring
+
+            if frame_ring.available():
+                self._ring = frame_ring.FrameRing(frame_ring.ring_name(endpoint, key), ring_slots)
+        self.ring_puts = 0
         self._shm = None  # the process's SHM provider, made at the first big payload
         #: pool size (bytes): ``[bus] shm_pool_mb``, at least two of the first big payloads
         self.shm_pool_bytes = int(shm_pool_bytes)
@@ -189,14 +198,31 @@ class Publisher:
 
     def put_parts(self, parts) -> None:
         """Publish an encoded message given as consecutive byte chunks (e.g. a header and an
-        image's memoryview): joined with one copy (Zenoh's SHM buffers take only bytes)."""
+        image's memoryview): copied straight into a frame ring's slot, else joined with one
+        copy (Zenoh's SHM buffers take only bytes)."""
+        if self._ring is not None and sum(memoryview(p).nbytes for p in parts) >= SHM_MIN_BYTES:
+            if self._put_ring(parts):
+                return
         self.put_bytes(b"".join(parts))
+
+    def _put_ring(self, parts) -> bool:
+        try:
+            ref = self._ring.write_parts(parts)
+        except (OSError, ValueError):  # /dev/shm full or gone: plain bytes
+            return False
+        self._pub.put(encode("frame_ref", ref))
+        self.ring_puts += 1
+        if self._on_put is not None:
+            self._on_put()
+        return True
 
     def put_bytes(self, data: bytes) -> None:
         """Publish an already encoded message."""
         sent = False
         n = len(data)
-        if self._use_shm and n >= SHM_MIN_BYTES:
+        if self._ring is not None and n >= SHM_MIN_BYTES and self._put_ring((data,)):
+            return
+        if self._use_shm and self._ring is None and n >= SHM_MIN_BYTES:
             if self._shm is None:
                 self._shm = shm_provider(max(self.shm_pool_bytes, 2 * n))
                 self._use_shm = self._shm is not None
@@ -438,7 +464,9 @@ class Service:
             reliability=zenoh.Reliability.RELIABLE,
         )
         return Publisher(zpub, key, type_name, use_shm and self.bus.shm, on_put=self._count_out,
-                         shm_pool_bytes=int(self.bus.shm_pool_mb * 2**20))
+                         shm_pool_bytes=int(self.bus.shm_pool_mb * 2**20),
+                         ring_slots=self.bus.frame_ring_slots if self.mode == "live" else 0,
+                         endpoint=self.bus.endpoint)
 
     def _count_out(self) -> None:
         self.msgs_out += 1
@@ -483,6 +511,19 @@ class Service:
         if not data or data[0] not in _MAP_MARKERS:
             self._reject_cheap(key, f"reject {key} not a map", None, sub.type_name, data)
             return
+        if sub.type_name == "camera_frame" and data.startswith(frame_ring.ref_prefix()):
+            try:
+                data = frame_ring.resolve(data)   # a live frame waiting in its shared-memory ring
+            except frame_ring.StaleFrame:
+                with self._cond:
+                    self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
+                    self.dropped += 1             # written over before we read it: a live-mode drop
+                return
+            except MessageError as exc:
+                with self._cond:
+                    self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
+                    self._reject(key, exc)
+                return
         if data.startswith(_ENVELOPE_START) and not data.startswith(sub.prefix):
             self._reject_cheap(key, f"reject {key} type", None, sub.type_name, data)
             return

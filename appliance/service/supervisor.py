@@ -408,6 +408,10 @@ class Supervisor:
                     p.wait(2.0)
                 except subprocess.TimeoutExpired:
                     pass
+        if routers:  # this appliance owned the endpoint: its grabbers' frame rings go with it
+            from appliance.bus.frame_ring import remove_rings
+
+            remove_rings(self.bus.endpoint)
 
     # -- heartbeats / status --------------------------------------------------------------
     def _on_heartbeat(self, sample) -> None:
