@@ -153,3 +153,20 @@ standby = true
     assert sup.returncode == 0, err
     assert "its warm standby took over" in err
     assert not [p for p in seen if alive(p)], "a service or spare outlived the supervisor"
+
+
+def test_service_processes_get_one_compute_thread_unless_set(monkeypatch):
+    """Numeric libraries' own thread pools spin against the other services on shared cores:
+    each service process gets compute_threads (1) unless its environment already says."""
+    from appliance.service.supervisor import THREAD_ENV
+
+    for var in THREAD_ENV:
+        monkeypatch.delenv(var, raising=False)
+    env = Supervisor({"services": {"recorder": {}}}, "x.toml").child_env()
+    assert all(env[v] == "1" for v in THREAD_ENV)
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    env = Supervisor({"supervisor": {"compute_threads": 2}, "services": {"recorder": {}}}, "x.toml").child_env()
+    assert env["OMP_NUM_THREADS"] == "4" and env["MKL_NUM_THREADS"] == "2"
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    env = Supervisor({"supervisor": {"compute_threads": 0}, "services": {"recorder": {}}}, "x.toml").child_env()
+    assert not any(v in env for v in THREAD_ENV)

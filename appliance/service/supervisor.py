@@ -62,6 +62,12 @@ Settings ([supervisor]):
     stop_timeout_s = 5.0          SIGTERM, then SIGKILL after this (s) [0.1..600.0]
     status = true                 one-line status on stderr
     status_interval_s = 1.0       seconds between status lines [>= 0.05]
+    compute_threads = 1           OMP / OpenBLAS / MKL threads of each service process (set in its
+                                  environment unless already set there; 0: the libraries' default,
+                                  one per core). The services are parallel as processes: on a host
+                                  whose cores they share, a library's own threads spin against
+                                  the other services (torch in the fitting: 3 fps -> 7 fps here)
+                                  [>= 0]
 """
 
 from __future__ import annotations
@@ -103,7 +109,11 @@ SUPERVISOR_SETTINGS = (
     Setting("stop_timeout_s", 5.0, "SIGTERM, then SIGKILL after this (s)", min=0.1, max=600.0),
     Setting("status", True, "one-line status on stderr"),
     Setting("status_interval_s", 1.0, "seconds between status lines", min=0.05),
+    Setting("compute_threads", 1, "OMP / OpenBLAS / MKL threads of each service process (set in its "
+            "environment unless already set there; 0: the libraries' default, one per core)", min=0),
 )
+#: the environment variables ``compute_threads`` sets
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 DEFAULTS = {s.name: s.default for s in SUPERVISOR_SETTINGS}
 
 
@@ -194,9 +204,7 @@ class Supervisor:
     def _spawn(self, m: Managed, spare: bool = False) -> None:
         """Start ``m``'s process, or (``spare``) its warm standby: ``--standby``, stdin a pipe
         (a line promotes it, closing it ends it)."""
-        from appliance.service.base import REASON_DIR_ENV
-
-        env = dict(os.environ, APPLIANCE_SUPERVISOR_PID=str(os.getpid()), **{REASON_DIR_ENV: self._reason_dir})
+        env = self.child_env()
         env["APPLIANCE_RUN_DIR"] = self._reason_dir  # per-run state (appliance.service.state_file)
         cmd = [self.python, "-m", f"services.{m.module}", "--config", self.config_path, "--section", m.name]
         if spare:
@@ -342,6 +350,18 @@ class Supervisor:
             except (OSError, IndexError, ValueError):
                 pass
         return out
+
+    def child_env(self) -> dict[str, str]:
+        """The environment of a service process: this one's, the supervisor's pid, the reason
+        folder, and ``compute_threads`` for the numeric libraries where not set already."""
+        from appliance.service.base import REASON_DIR_ENV
+
+        env = dict(os.environ, APPLIANCE_SUPERVISOR_PID=str(os.getpid()), **{REASON_DIR_ENV: self._reason_dir})
+        threads = int(self.settings["compute_threads"])
+        if threads > 0:
+            for var in THREAD_ENV:
+                env.setdefault(var, str(threads))
+        return env
 
     def stop_all(self) -> None:
         """Stop every service within ``stop_timeout_s``: SIGTERM to the services, then (live)
