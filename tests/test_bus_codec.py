@@ -155,6 +155,7 @@ SAMPLES = {
     },
     "end_of_stream": {"source": "replay_source", "stream": "mocap/x/detections/body", "frames": 301},
     "trigger": {"count": 1234, "t_pulse_ns": 1_700_000_000_000_000_000, "period_ns": 33_333_333, "running": True},
+    "frame_ref": {"ring": "127.0.0.1_7447_mocap_x_cam_0_frame", "slot": 3, "gen": 42, "nbytes": 3_145_850},
 }
 
 

@@ -100,3 +100,15 @@ def test_bad_arguments_are_named():
         FrameSetSynchronizer(CAMS, incomplete="wait")
     with pytest.raises(ValueError, match="distinct"):
         FrameSetSynchronizer(["a", "a"])
+
+
+def test_a_trigger_numbering_that_starts_over_restarts_the_sets_instead_of_making_every_frame_late():
+    """The host-clock grid (huge seq) hands over to a trigger box counting from 0: after the
+    switch the sets complete again; a frame a few triggers late is still just late."""
+    sync = FrameSetSynchronizer(["a", "b"], deadline_s=1.0)
+    grid = 52_000_000_000
+    assert feed(sync, [("a", grid), ("b", grid), ("a", grid + 1), ("b", grid + 1)]) == [
+        (grid, ["a", "b"], []), (grid + 1, ["a", "b"], [])]
+    assert feed(sync, [("a", 0), ("b", 0), ("a", 1), ("b", 1)]) == [(0, ["a", "b"], []), (1, ["a", "b"], [])]
+    assert sync.stats.restarts == 1 and sync.stats.late == 0 and sync.stats.complete == 4
+    assert feed(sync, [("a", 0)]) == [] and sync.stats.late == 1 and sync.stats.restarts == 1

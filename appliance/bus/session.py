@@ -29,9 +29,9 @@ Settings ([bus], all optional):
     shm = true                       shared-memory transport for big payloads (camera frames)
     shm_pool_mb = 16.0               replay mode: a publishing process's Zenoh SHM pool for them,
                                      MiB (a full pool sends by TCP) [1.0..4096.0]
-    frame_ring_slots = 4             live mode: they go through a frame ring of this many slots
-                                     per camera instead (appliance.bus.frame_ring; a consumer
-                                     more frames behind loses the frame) [2..64]
+    frame_ring_slots = 4             live mode: they go through a frame ring of this many slots per
+                                     camera instead (appliance.bus.frame_ring; a consumer more
+                                     frames behind loses the frame) [2..64]
     allow_non_loopback = false       accept an endpoint that is not loopback (exposes the bus)
     calibration_from = ""            the service whose calibration messages the rig takes ("": any;
                                      either way one that does not fit the running rig is rejected)
@@ -192,7 +192,7 @@ def zenoh_config(settings: BusSettings, mode: str = "client", connect_timeout_s:
             cfg.insert_json5("connect/exit_on_failure", json.dumps({"router": True, "peer": True, "client": True}))
         cfg.insert_json5(
             "connect/retry",
-            json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}),
+            json.dumps({"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2}),
         )
     cfg.insert_json5("transport/shared_memory/enabled", "true" if settings.shm else "false")
     # no implicit SHM for mid-size messages: receivers never unmap a dead sender's pool (see above)

@@ -26,7 +26,11 @@ An incomplete final set is emitted with its missing cameras listed (``incomplete
 the pipeline runs on fewer views) or dropped (``incomplete = "drop"``); ``min_views`` (default
 1) drops partial sets with fewer frames. Sets are emitted in trigger order: a set is held back
 while an older one is still open (so consumers see increasing ``seq``), and a frame of a trigger
-older than the last emitted set arrives *late* and is counted, not emitted.
+older than the last emitted set arrives *late* and is counted, not emitted -- unless it is more
+than ``restart_gap`` triggers older: then the trigger numbering itself started over (a trigger
+box took over from the host-clock grid, or was restarted), and the synchronizer starts over
+with it (``restarts``; the open sets of the old numbering are dropped) instead of taking every
+frame from then on as late.
 
 Counters (:attr:`stats`): ``complete``, ``partial``, ``dropped`` sets, ``late`` and
 ``duplicate`` frames, ``gaps`` (trigger numbers skipped between consecutive emitted or dropped
@@ -71,12 +75,13 @@ class SyncStats:
     late: int = 0
     duplicate: int = 0
     gaps: int = 0
+    restarts: int = 0
     missing: dict[str, int] = field(default_factory=dict)
     camera_gaps: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {"complete": self.complete, "partial": self.partial, "dropped": self.dropped, "late": self.late,
-                "duplicate": self.duplicate, "gaps": self.gaps, "missing": dict(self.missing),
+                "duplicate": self.duplicate, "gaps": self.gaps, "restarts": self.restarts, "missing": dict(self.missing),
                 "camera_gaps": dict(self.camera_gaps)}
 
 
@@ -98,10 +103,12 @@ class FrameSetSynchronizer:
         min_views: partial sets with fewer frames are dropped.
         key: ``"seq"`` or ``"timestamp"``; tolerance_ns: timestamp grouping window (ns).
         max_open: most sets held open at once; beyond it the oldest is resolved (bounded memory).
+        restart_gap: a frame this many triggers older than the last set means the numbering
+            started over (see the module docstring).
     """
 
     def __init__(self, cameras, deadline_s: float = 0.1, incomplete: str = "partial", min_views: int = 1,
-                 key: str = "seq", tolerance_ns: int = 5_000_000, max_open: int = 64):
+                 key: str = "seq", tolerance_ns: int = 5_000_000, max_open: int = 64, restart_gap: int = 300):
         self.cameras = [str(c) for c in cameras]
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras must be distinct names, got {self.cameras}")
@@ -117,6 +124,7 @@ class FrameSetSynchronizer:
         self.key = key
         self.tolerance_ns = int(tolerance_ns)
         self.max_open = int(max_open)
+        self.restart_gap = max(int(restart_gap), self.max_open)
         self.stats = SyncStats(missing={c: 0 for c in self.cameras}, camera_gaps={c: 0 for c in self.cameras})
         self._open: dict[int, _Open] = {}
         self._latest: dict[str, int] = {}          # camera -> its latest seq
@@ -145,6 +153,11 @@ class FrameSetSynchronizer:
             self.stats.camera_gaps[camera] += seq - prev - 1
         if prev is None or seq > prev:
             self._latest[camera] = seq
+        if self._last_resolved is not None and seq < self._last_resolved - self.restart_gap:
+            self.stats.restarts += 1          # the trigger numbering started over: so do we
+            self._open.clear()
+            self._latest = {camera: seq}
+            self._last_resolved = None
         if self._last_resolved is not None and seq <= self._last_resolved:
             self.stats.late += 1
             return self._settle(now)

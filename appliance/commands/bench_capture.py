@@ -25,6 +25,7 @@ the capture path costs, whatever else the machine runs), ``size``,
 from __future__ import annotations
 
 import json
+import sys
 import tempfile
 import threading
 import time
@@ -84,7 +85,6 @@ def bench_config(cameras: int, width: int, height: int, fmt: str, fps: float, tr
 def run(args) -> int:
     from appliance.bus import keys
     from appliance.bus.codec import decode
-    from appliance.capture.transport import decode_camera_frame
     from appliance.bus.session import BusSettings, free_local_port, open_session
     from appliance.capture.rig import expand_rig_cameras
     from appliance.capture.sync import FrameSetSynchronizer
@@ -139,6 +139,7 @@ def _cpu_self() -> float:
 
 
 def _measure(args, names, inbox, cond, heartbeats, Sync, decode, cpu_of) -> dict:
+    from appliance.capture.transport import decode_camera_frame as decode_frame  # frame_refs too
     sync = Sync(names, deadline_s=args.deadline_ms / 1000.0, incomplete="partial")
     t_start = time.monotonic()
     t_measure = t_end = None
@@ -166,8 +167,10 @@ def _measure(args, names, inbox, cond, heartbeats, Sync, decode, cpu_of) -> dict
         sets = []
         for data in items:
             try:
-                body = decode_camera_frame(data)
-            except Exception:  # noqa: BLE001 - counted
+                body = decode_frame(data)
+            except Exception as exc:  # noqa: BLE001 - counted
+                if bad == 0:
+                    print(f"bench capture: first rejected frame: {exc}", file=sys.stderr)
                 bad += 1
                 continue
             sets += sync.add(body["camera"], body["t_host_ns"], body["seq"], body["t_trigger_ns"])

@@ -64,10 +64,7 @@ Settings ([supervisor]):
     status_interval_s = 1.0       seconds between status lines [>= 0.05]
     compute_threads = 1           OMP / OpenBLAS / MKL threads of each service process (set in its
                                   environment unless already set there; 0: the libraries' default,
-                                  one per core). The services are parallel as processes: on a host
-                                  whose cores they share, a library's own threads spin against
-                                  the other services (torch in the fitting: 3 fps -> 7 fps here)
-                                  [>= 0]
+                                  one per core) [>= 0]
 """
 
 from __future__ import annotations
