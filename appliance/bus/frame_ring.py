@@ -116,10 +116,18 @@ class FrameRing:
             tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}")
             fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
             try:
-                os.ftruncate(fd, size)
+                # reserve the pages now: a full /dev/shm is an OSError here (the publisher then
+                # sends plain bytes), not a SIGBUS at the first write into a sparse file
+                os.posix_fallocate(fd, 0, size)
                 self._mm = mmap.mmap(fd, size)
-            finally:
+            except OSError:
                 os.close(fd)
+                fd = -1
+                tmp.unlink(missing_ok=True)
+                raise
+            finally:
+                if fd >= 0:
+                    os.close(fd)
             self._mm[0:_FILE_HEADER.size] = _FILE_HEADER.pack(_MAGIC, 1, self.slots, slot_bytes)
             os.replace(tmp, self.path)
         self.slot_bytes = slot_bytes

@@ -208,7 +208,9 @@ class Publisher:
     def _put_ring(self, parts) -> bool:
         try:
             ref = self._ring.write_parts(parts)
-        except (OSError, ValueError):  # /dev/shm full or gone: plain bytes
+        except (OSError, ValueError):  # /dev/shm full or gone: Zenoh SHM or plain bytes from now on
+            self._ring.close()
+            self._ring = None
             return False
         self._pub.put(encode("frame_ref", ref))
         self.ring_puts += 1
