@@ -333,6 +333,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     recovery_by: dict[str, float] = {}
     bursts: list[dict] = []
     kills_by: dict[str, int] = {}
+    kill_log: list[dict] = []  # every kill: service, seconds into the run, recovery (s; None: not recovered)
     rss: list[tuple[float, int]] = []
     rss_by: dict[str, list[tuple[float, int, int, float]]] = {}   # service -> (t, pid, kB, process age s)
     sent = {"garbage": 0, "burst": 0, "oversized": 0}
@@ -468,10 +469,14 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     if took is not None:
                         recoveries.append(took)
                         recovery_by[pending["name"]] = max(recovery_by.get(pending["name"], 0.0), round(took, 3))
+                        kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
+                                         "recovery_s": round(took, 3)})
                         figures["recovered"] += 1
                         pending = None
                     elif now - pending["t_kill"] > recover_timeout_s:
                         log(f"soak: {pending['name']} did not recover within {recover_timeout_s:.0f} s")
+                        kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
+                                         "recovery_s": None})
                         pending = None
                 elif now >= next_kill:
                     name = rng.choice(names)
@@ -501,6 +506,8 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 if took is not None:
                     recoveries.append(took)
                     recovery_by[pending["name"]] = max(recovery_by.get(pending["name"], 0.0), round(took, 3))
+                    kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
+                                     "recovery_s": round(took, 3)})
                     figures["recovered"] += 1
                     break
                 time.sleep(0.05)
@@ -552,7 +559,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     "burst_output_ratio_pct_min": min((b["output_ratio_pct"] for b in bursts
                                                        if b["output_ratio_pct"] is not None), default=None),
                     "burst_detail": bursts[:20], "max_recovery_s_by_service": recovery_by})
-    figures.update({"minutes": minutes, "kills_by_service": kills_by, "sent": sent})
+    figures.update({"minutes": minutes, "kills_by_service": kills_by, "kill_log": kill_log, "sent": sent})
     return figures
 
 

@@ -18,8 +18,8 @@ named ``router``; none with ``[supervisor] router = false``, for an external rou
 - Warm standby: a service with ``standby = true`` gets a spare process that has done its
   slow start (imports, model loads; ``Service.prepare``) and waits off the bus; when the
   running process exits with a crash, the spare takes over at once (counted as a restart, the
-  crash-loop limit applies) and a new spare starts ``standby_after_s`` later, once the
-  running process has heartbeated ``ready`` (heartbeats: the supervisor's session). A spare that
+  crash-loop limit applies) and a new spare starts at once (after a cold start:
+  ``standby_after_s`` later), once the running process has heartbeated ``ready`` (heartbeats: the supervisor's session). A spare that
   stops on a configuration error stops ``up`` like the service would.
 - Ctrl-C / SIGTERM stops everything within ``stop_timeout_s`` (+ about a second), in every
   state: SIGTERM to the services, the router last, SIGKILL to whatever is left at the deadline.
@@ -55,9 +55,9 @@ Settings ([supervisor]):
                                   is a crash loop: up gives up (0: never) [>= 0]
     restart_window_s = 60.0       the crash-loop window (s) [>= 1.0]
     start_timeout_s = 8.0         the router must accept connections within this (s) [0.5..600.0]
-    standby_after_s = 2.0         a service with standby = true gets its new warm spare this long
-                                  after it started or its spare took over, and once it is ready (s),
-                                  so the spare's start does not compete with the service's
+    standby_after_s = 2.0         a service with standby = true gets its warm spare this long after
+                                  a cold start, and once it is ready (s), so the spare's start does
+                                  not compete with the service's (after a take-over: at once)
                                   [0.0..600.0]
     stop_timeout_s = 5.0          SIGTERM, then SIGKILL after this (s) [0.1..600.0]
     status = true                 one-line status on stderr
@@ -100,9 +100,9 @@ SUPERVISOR_SETTINGS = (
             "crash loop: up gives up (0: never)", min=0),
     Setting("restart_window_s", 60.0, "the crash-loop window (s)", min=1.0),
     Setting("start_timeout_s", 8.0, "the router must accept connections within this (s)", min=0.5, max=600.0),
-    Setting("standby_after_s", 2.0, "a service with standby = true gets its new warm spare this long after "
-            "it started or its spare took over, and once it is ready (s), so the spare's start does not compete "
-            "with the service's", min=0.0, max=600.0),
+    Setting("standby_after_s", 2.0, "a service with standby = true gets its warm spare this long after a "
+            "cold start, and once it is ready (s), so the spare's start does not compete with the service's (after "
+            "a take-over: at once)", min=0.0, max=600.0),
     Setting("stop_timeout_s", 5.0, "SIGTERM, then SIGKILL after this (s)", min=0.1, max=600.0),
     Setting("status", True, "one-line status on stderr"),
     Setting("status_interval_s", 1.0, "seconds between status lines", min=0.05),
@@ -231,7 +231,9 @@ class Supervisor:
         m.next_start = None
         m.exit_code = None
         m.takeovers += 1
-        m.spare_at = m.started_at + self.settings["standby_after_s"]
+        # a take-over costs the new process no start-up, so the next spare starts at once
+        # (once it heartbeats ready): the window without a spare is only the spare's own start
+        m.spare_at = m.started_at
         return True
 
     def _poll_spare(self, m: Managed, now: float) -> None:
