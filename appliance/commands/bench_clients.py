@@ -14,9 +14,14 @@ measured. Medians over the windows of each kind give:
 - ``latency_ms_p50_without`` / ``_with`` (and p99): trigger to smplx arrival, ms;
 - ``cpu_pipeline_pct_without`` / ``_with``: CPU of the studio's processes (router included), %
   of one core; ``cpu_router_pct_*`` the router's alone (it does the fan-out);
-- ``fps_slowdown_pct`` = 100 (1 - fps_with / fps_without); ``latency_slowdown_pct`` = 100
-  (latency_with / latency_without - 1) on the p50; ``slowdown_pct`` = the larger of the two
-  (0 or more: the target is <= 5);
+- ``publish_latency_ms_p50_without`` / ``_with``: trigger to the smplx publication (the
+  message's ``publish_ns``): the pipeline's own latency;
+- ``fps_slowdown_pct`` = 100 (1 - fps_with / fps_without); ``publish_latency_slowdown_pct`` =
+  100 (publish latency with / without - 1) on the p50; ``slowdown_pct`` = the larger of the two
+  (0 or more: the target is <= 5): how much the clients slow the pipeline;
+  ``latency_slowdown_pct``: the same on the delivery latency at the bench's own subscriber
+  (which wakes with the clients on the same cores: on a host with fewer idle cores than
+  clients it rises with the clients' own work, not the pipeline's);
 - per client (in the "with" windows): ``subscriber_fps`` (frames received per second),
   ``subscriber_latency_ms_p50``, ``subscriber_cpu_pct`` (% of one core),
   ``subscribers_cpu_pct_of_host`` (all of them, % of the host's cores: what they take from the
@@ -191,15 +196,24 @@ def run(args) -> int:
         fig[f"fps_{name}"] = _median([w["fps"] for w in ws])
         fig[f"latency_ms_p50_{name}"] = _median([w["latency_ms_p50"] for w in ws])
         fig[f"latency_ms_p99_{name}"] = _median([w["latency_ms_p99"] for w in ws])
+        fig[f"publish_latency_ms_p50_{name}"] = _median([w["publish_latency_ms_p50"] for w in ws
+                                                         if w.get("publish_latency_ms_p50") is not None])
         fig[f"dropped_pct_{name}"] = _median([w["dropped_pct"] for w in ws])
         fig[f"cpu_pipeline_pct_{name}"] = _median([w["cpu_pipeline_pct"] for w in ws])
         fig[f"cpu_router_pct_{name}"] = _median([w["cpu_router_pct"] for w in ws])
     fps_slow = 100.0 * (1.0 - fig["fps_with"] / fig["fps_without"]) if fig["fps_without"] else None
     lat_a, lat_b = fig["latency_ms_p50_without"], fig["latency_ms_p50_with"]
     lat_slow = 100.0 * (lat_b / lat_a - 1.0) if lat_a and lat_b is not None else None
-    known = [v for v in (fps_slow, lat_slow) if v is not None]
+    pub_a, pub_b = fig["publish_latency_ms_p50_without"], fig["publish_latency_ms_p50_with"]
+    pub_slow = 100.0 * (pub_b / pub_a - 1.0) if pub_a and pub_b is not None else None
+    # the pipeline: its rate and its own latency (to the smplx publication); the delivery to the
+    # bench's subscriber, which competes with the clients for the same cores at the same instant,
+    # is reported apart (latency_slowdown_pct); without publish times, delivery it is
+    pipeline_lat = pub_slow if pub_slow is not None else lat_slow
+    known = [v for v in (fps_slow, pipeline_lat) if v is not None]
     fig["slowdown_pct"] = round(max(0.0, *known), 2) if known else None
     fig["fps_slowdown_pct"] = round(fps_slow, 2) if fps_slow is not None else None
+    fig["publish_latency_slowdown_pct"] = round(pub_slow, 2) if pub_slow is not None else None
     fig["latency_slowdown_pct"] = round(lat_slow, 2) if lat_slow is not None else None
     fig["subscriber_fps"] = [_median([c["fps"] for c in cs]) for cs in per_client]
     fig["subscriber_latency_ms_p50"] = [_median([c["latency_ms_p50"] for c in cs]) for cs in per_client]

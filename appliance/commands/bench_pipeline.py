@@ -11,7 +11,8 @@ Latency of a message = host time when it arrives here minus its ``timestamp_ns``
 time of its frame set), so it covers grab, detection, association, bootstrap (and fitting).
 
 Prints ``fps`` (last-stage messages per second), ``latency_ms_p50`` / ``latency_ms_p99``,
-``dropped_pct`` (triggers in the measured window with no last-stage message, percent),
+``publish_latency_ms_p50`` / ``_p99`` (smplx only: the message's ``publish_ns`` minus its
+trigger time: the pipeline's own latency, without the delivery to this subscriber), ``dropped_pct`` (triggers in the measured window with no last-stage message, percent),
 ``cpu_pct_per_service`` (CPU time / wall time of each process over the window, percent of
 one core, from /proc), ``stream`` and ``detector``. The dataset (``--data``, else a 60-frame
 studio with ``--cameras`` cameras made in a temporary folder, with images for onnx) is played
@@ -203,6 +204,8 @@ class LiveStudio:
             return
         window[0].append((now - int(body["timestamp_ns"])) / 1e6)
         window[1].append(int(body["frame"]))
+        if "publish_ns" in body:  # smplx: when the last stage published it (its own latency)
+            window[2].append((int(body["publish_ns"]) - int(body["timestamp_ns"])) / 1e6)
 
     def _on_heartbeat(self, sample) -> None:
         from appliance.bus.codec import decode
@@ -239,9 +242,9 @@ class LiveStudio:
         ``cpu_pct_per_service`` (percent of one core), ``seconds`` (see the module docstring)."""
         pids = dict(self.pids)
         cpu0 = {s: _cpu_seconds(p) for s, p in pids.items()}
-        lat, frames = [], []
+        lat, frames, pub = [], [], []
         t0 = time.monotonic()
-        self._window = (lat, frames)
+        self._window = (lat, frames, pub)
         try:
             self.wait(seconds, "stopped while measuring")
         finally:
@@ -255,6 +258,8 @@ class LiveStudio:
                 "fps": round(len(lat) / span, 2),
                 "latency_ms_p50": round(float(np.percentile(lat, 50)), 1) if lat else None,
                 "latency_ms_p99": round(float(np.percentile(lat, 99)), 1) if lat else None,
+                "publish_latency_ms_p50": round(float(np.percentile(pub, 50)), 1) if pub else None,
+                "publish_latency_ms_p99": round(float(np.percentile(pub, 99)), 1) if pub else None,
                 "dropped_pct": round(100.0 * max(0.0, 1.0 - len(set(frames)) / expected), 1),
                 "cpu_pct_per_service": dict(sorted(cpu.items())), "seconds": round(span, 1)}
 
