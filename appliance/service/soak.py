@@ -475,8 +475,16 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                         pending = None
                     elif now - pending["t_kill"] > recover_timeout_s:
                         log(f"soak: {pending['name']} did not recover within {recover_timeout_s:.0f} s")
+                        with mon.lock:  # what the service said last, to tell why
+                            hb = dict(mon.hb.get(pending["name"], {}))
+                            first = dict(mon.first.get((pending["name"], hb.get("pid")), {}))
                         kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
-                                         "recovery_s": None})
+                                         "recovery_s": None, "killed_pid": pending["pid"], "need": pending["need"],
+                                         "last_heartbeat": {k: hb.get(k) for k in ("pid", "state", "msgs_in", "msgs_out",
+                                                                                   "last_error")},
+                                         "heartbeat_age_s": round(now - hb["received"], 1) if "received" in hb else None,
+                                         "new_process_first_s": {k: round(v - pending["t_kill"], 2)
+                                                                 for k, v in first.items()}})
                         pending = None
                 elif now >= next_kill:
                     name = rng.choice(names)
@@ -543,6 +551,13 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
         import shutil
 
         shutil.rmtree(workdir, ignore_errors=True)
+        # the appliance's own log of the run (its last 20000 lines), for a kill that did not recover
+        log_path = Path(tempfile.gettempdir()) / f"appliance-soak-{os.getpid()}.log"
+        try:
+            log_path.write_text("".join(err_lines[-20000:]))
+            figures["log"] = str(log_path)
+        except OSError:
+            pass
     figures["max_recovery_s"] = round(max(recoveries), 3) if recoveries else 0.0
     figures.update(_rss_figures(rss, rss_by, 60.0 * minutes, rss_warmup_s))
     figures["frames_lost_pct"] = round(figures["frames_lost_pct"], 2)
