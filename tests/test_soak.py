@@ -68,8 +68,13 @@ def test_a_spare_that_took_over_is_labelled_as_the_service():
     labels follow the service's heartbeat pid instead."""
     from appliance.service.soak import _service_of
 
+    import time
+
     proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)", "--section", "fitting", "--standby"])
     try:
+        deadline = time.monotonic() + 10  # until the child has exec'd (its command line is its own)
+        while b"--standby" not in Path(f"/proc/{proc.pid}/cmdline").read_bytes() and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert _service_of(proc.pid) == "fitting~standby"
         assert _service_of(proc.pid, {"fitting": proc.pid + 1}) == "fitting~standby"
         assert _service_of(proc.pid, {"fitting": proc.pid}) == "fitting"

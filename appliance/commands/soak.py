@@ -26,6 +26,9 @@ def register(sub, groups) -> None:
     p.add_argument("--burst-every", type=float, default=30.0, help="seconds between bursts (default 30)")
     p.add_argument("--rss-warmup", type=float, default=None,
                    help="seconds of warm-up before the RSS growth baseline (default a fifth of the run, at most 120)")
+    p.add_argument("--fps", type=float, default=None,
+                   help="the simulated cameras' frame rate (default the config's, 30): below what the host "
+                   "sustains, the burst figures show the garbage's effect alone")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -48,6 +51,12 @@ def run(args) -> int:
         for name, sec in cfg["services"].items():
             if sec.get("module", name) in ("sim_grabber", "sim_detector"):
                 sec["dataset"] = str(dataset)
+    if args.fps is not None:
+        if args.fps <= 0:
+            raise ApplianceError(f"--fps {args.fps}: must be > 0")
+        for name, sec in cfg["services"].items():
+            if sec.get("module", name) == "sim_grabber":
+                sec["fps"] = float(args.fps)
     figures = soak(cfg, args.minutes, seed=args.seed, kill_every_s=args.kill_every, garbage_rate=args.garbage_rate,
                    burst=args.burst, burst_every_s=args.burst_every, rss_warmup_s=args.rss_warmup,
                    log=(lambda *a: None) if args.json else print)
