@@ -71,3 +71,25 @@ def test_the_rig_takes_calibration_only_from_its_configured_source():
     assert "only from 'replay_source'" in svc.last_error
     feed(svc, sub, codec.encode("calibration", dict(rig, source="replay_source")))
     assert len(got) == 1
+
+
+def test_the_live_studio_configs_name_their_calibration_source():
+    """A service that starts (or restarts) takes the first calibration it sees unless the rig
+    names its source: the soak caught a restarted bootstrap taking a stray one-camera rig. The
+    live studio configs name the service that publishes theirs, and it stamps its messages."""
+    import inspect
+    from pathlib import Path
+
+    from appliance.service.config import load_config
+
+    root = Path(__file__).resolve().parents[1]
+    for name, source in (("studio.toml", "sim_detector"), ("studio_onnx.toml", "inference")):
+        cfg = load_config(root / "configs" / name)
+        assert cfg["bus"]["calibration_from"] == source, name
+        assert source in cfg["services"], name
+    import services.inference as inference
+    import services.sim_detector as sim_detector
+
+    for mod in (inference, sim_detector):
+        src = inspect.getsource(mod)
+        assert src.count("calibration_body(") == src.count("source=self.section"), mod.__name__
