@@ -26,7 +26,10 @@ def test_short_soak_recovers_every_kill(tmp_path):
     for v, cam in enumerate(cams):
         write_detection_file(data / "detection" / f"{cam.name}.txt", [fr[v] for fr in frames], cam.width, cam.height)
     cfg = tmp_path / "soak.toml"
-    cfg.write_text(f'[services.replay_source]\ndataset = "{data}"\nfps = 30.0\n\n[services.association]\n\n'
+    # the rig names its calibration source, as the studio configs do: a restarted service that
+    # has no calibration yet would otherwise take the soak's stray one-camera calibration first
+    cfg.write_text(f'[bus]\ncalibration_from = "replay_source"\n\n'
+                   f'[services.replay_source]\ndataset = "{data}"\nfps = 30.0\n\n[services.association]\n\n'
                    f'[services.recorder]\nout = "{tmp_path / "x.jsonl"}"\n')
     res = subprocess.run([sys.executable, "-m", "appliance.cli", "soak", "--config", str(cfg), "--minutes", "0.4",
                           "--kill-every", "4", "--burst-every", "8", "--json"], cwd=REPO, capture_output=True,

@@ -519,6 +519,14 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     figures["recovered"] += 1
                     break
                 time.sleep(0.05)
+            else:
+                if pending is not None:
+                    with mon.lock:
+                        hb = dict(mon.hb.get(pending["name"], {}))
+                    kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
+                                     "recovery_s": None, "killed_pid": pending["pid"], "need": pending["need"],
+                                     "last_heartbeat": {k: hb.get(k) for k in ("pid", "state", "msgs_in", "msgs_out",
+                                                                               "last_error")}})
             time.sleep(1.0)
             now = time.monotonic()
             with mon.lock:
