@@ -157,6 +157,26 @@ class AssociationService(Service):
         self._eos_at = None
         self._streams_ended = False
 
+    def prepare(self):
+        """Warm-up before the bus (a warm standby does it before it takes over): an Associator
+        on a two-camera stand-in rig, so the compiled kernels' cache (numba, ~0.4 s here) is
+        loaded now and not when the real calibration arrives. A failing warm-up only costs
+        that time later."""
+        if self._config_cls is None:
+            return
+        try:
+            import numpy as np
+
+            from appliance.geometry import CameraGroup
+            from appliance.geometry.camera import Camera
+
+            K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+            cams = CameraGroup([Camera(str(i), K, np.eye(3), np.array([0.5 * i, 0.0, 3.0]), 640, 480)
+                                for i in range(2)])
+            self._associator_cls(cams, config=self.assoc_config)
+        except Exception as exc:  # noqa: BLE001 - an optimisation only
+            self.log.debug("association warm-up skipped: %s", exc)
+
     def _load_resume(self) -> None:
         """Read the saved tracker state (if any, and young enough) as the process goes on the
         bus -- not at start-up: a warm standby starts long before it takes over, and must
