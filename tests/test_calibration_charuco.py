@@ -212,7 +212,10 @@ def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
             "calibrate", "--live", "--cameras", "0,1,2,3", "--endpoint", settings.endpoint, "--rig", "cal",
             "--seconds", "120", "--interval", "0", "--buffer", "80", "--frame-sets", "70", "--min-views", "1000", "--out", str(out), "--json"])))
         t.start()
-        time.sleep(1.0)
+        # until the command subscribes to every camera (its start-up is slow on a loaded machine:
+        # a fixed 1 s lost the first frame sets once in CI)
+        pubs = [probe.session.declare_publisher(keys.camera_frame("cal", c)) for c in "0123"]
+        probe.wait(lambda: all(p.matching_status.matching for p in pubs), 120, "the calibrate command's subscriptions")
         probe.put(keys.camera_frame("cal", "0"), b"\x00garbage")  # rejected, not fatal
         for seq, images in enumerate(sets):
             for name, img in images.items():
