@@ -65,7 +65,7 @@ def test_shared_memory_is_reused_past_the_pool_size():
         zpub = client.declare_publisher(key)
         pub = Publisher(zpub, key, "camera_frame", use_shm=True)
         probe.wait(lambda: zpub.matching_status.matching, 30, "the probe's subscription to reach the publisher")
-        img = np.zeros((2048, 2048), np.uint8)                  # 4 MiB: 4 fill the 16 MiB pool
+        img = np.zeros((2048, 2048), np.uint8)                  # 4 MiB: 16 fill the 64 MiB pool
         for k in range(40):
             pub.put({"camera": "cam0", "seq": k, "t_trigger_ns": 0, "t_host_ns": 0, "encoding": "mono8", "image": img})
             time.sleep(0.01)

@@ -27,7 +27,7 @@ Settings ([bus], all optional):
     endpoint = "tcp/127.0.0.1:7447"  the router's endpoint, tcp/HOST:PORT (HOST loopback:
                                      127.0.0.0/8, [::1] or localhost)
     shm = true                       shared-memory transport for big payloads (camera frames)
-    shm_pool_mb = 16.0               replay mode: a publishing process's Zenoh SHM pool for them,
+    shm_pool_mb = 64.0               replay mode: a publishing process's Zenoh SHM pool for them,
                                      MiB (a full pool sends by TCP) [1.0..4096.0]
     frame_ring_slots = 4             live mode: they go through a frame ring of this many slots per
                                      camera instead (appliance.bus.frame_ring; a consumer more
@@ -66,7 +66,7 @@ BUS_SETTINGS = (
     Setting("endpoint", DEFAULT_ENDPOINT, "the router's endpoint, tcp/HOST:PORT (HOST loopback: "
             "127.0.0.0/8, [::1] or localhost)"),
     Setting("shm", True, "shared-memory transport for big payloads (camera frames)"),
-    Setting("shm_pool_mb", 16.0, "replay mode: a publishing process's Zenoh SHM pool for them, MiB (a full pool "
+    Setting("shm_pool_mb", 64.0, "replay mode: a publishing process's Zenoh SHM pool for them, MiB (a full pool "
             "sends by TCP)", min=1.0, max=4096.0),
     Setting("frame_ring_slots", 4, "live mode: they go through a frame ring of this many slots per camera "
             "instead (appliance.bus.frame_ring; a consumer more frames behind loses the frame)", min=2, max=64),
@@ -114,7 +114,7 @@ class BusSettings:
     rig: str = "default"
     endpoint: str = DEFAULT_ENDPOINT
     shm: bool = True
-    shm_pool_mb: float = 16.0
+    shm_pool_mb: float = 64.0
     frame_ring_slots: int = 4
     allow_non_loopback: bool = False
     calibration_from: str = ""
@@ -218,7 +218,7 @@ def open_session(settings: BusSettings, mode: str = "client", connect_timeout_s:
 _SHM_PROVIDERS: dict[int, object] = {}
 
 
-def shm_provider(pool_bytes: int = 16 << 20):
+def shm_provider(pool_bytes: int = 64 << 20):
     """A process-wide SHM provider of ``pool_bytes`` (one per size), or None where SHM is unavailable."""
     if pool_bytes in _SHM_PROVIDERS:
         return _SHM_PROVIDERS[pool_bytes]

@@ -166,7 +166,7 @@ class Publisher:
     """
 
     def __init__(self, zpub, key: str, type_name: str, use_shm: bool = False, on_put: Callable[[], None] | None = None,
-                 shm_pool_bytes: int = 16 << 20, ring_slots: int = 0, endpoint: str = ""):
+                 shm_pool_bytes: int = 64 << 20, ring_slots: int = 0, endpoint: str = ""):
         self.key, self.type_name, self._pub = key, type_name, zpub
         self._use_shm = bool(use_shm)
         #: live mode: big payloads go through a frame ring (appliance.bus.frame_ring) of this
