@@ -172,11 +172,8 @@ class Publisher:
         #: live mode: big payloads go through a frame ring (appliance.bus.frame_ring) of this
         #: many slots instead of Zenoh SHM (0: Zenoh SHM)
         self._ring = None
-        if use_shm and ring_slots:
-            from appliance.bus import frame_ring
-
-            if frame_ring.available():
-                self._ring = frame_ring.FrameRing(frame_ring.ring_name(endpoint, key), ring_slots)
+        if use_shm and ring_slots and frame_ring.available():
+            self._ring = frame_ring.FrameRing(frame_ring.ring_name(endpoint, key), ring_slots)
         self.ring_puts = 0
         self._shm = None  # the process's SHM provider, made at the first big payload
         #: pool size (bytes): ``[bus] shm_pool_mb``, at least two of the first big payloads
@@ -224,7 +221,7 @@ class Publisher:
         n = len(data)
         if self._ring is not None and n >= SHM_MIN_BYTES and self._put_ring((data,)):
             return
-        if self._use_shm and self._ring is None and n >= SHM_MIN_BYTES:
+        if self._use_shm and n >= SHM_MIN_BYTES:
             if self._shm is None:
                 self._shm = shm_provider(max(self.shm_pool_bytes, 2 * n))
                 self._use_shm = self._shm is not None
