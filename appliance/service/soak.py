@@ -127,6 +127,7 @@ class _Monitor:
         self.gt = ground_truth
         self.gt_of: dict[tuple, int] = {}       # (epoch, id) -> the true person it was first matched to
         self.ids_reused_detail: list[dict] = []
+        self._reuses: set[tuple] = set()       # (track key, true person) already counted
         self.gt_checked = 0                     # published persons compared with the ground truth
         self.gt_matched = 0                     # ... of them within GT_MATCH_M of a true person
         self.lock = threading.Lock()
@@ -230,7 +231,8 @@ class _Monitor:
             return
         self.gt_matched += 1
         first = self.gt_of.setdefault(key, best)
-        if first != best and (key, best) not in {(tuple(r["track"]), r["now"]) for r in self.ids_reused_detail}:
+        if first != best and (key, best) not in self._reuses:
+            self._reuses.add((key, best))
             self.ids_reused += 1
             self.ids_reused_detail.append({"track": list(key), "was": first, "now": best, "frame": int(frame)})
 
