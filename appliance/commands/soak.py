@@ -29,6 +29,9 @@ def register(sub, groups) -> None:
     p.add_argument("--fps", type=float, default=None,
                    help="the simulated cameras' frame rate (default the config's, 30): below what the host "
                    "sustains, the burst figures show the garbage's effect alone")
+    p.add_argument("--kill", action="append", default=None, metavar="SERVICE",
+                   help="kill only this service (a name of the config's [services] or router; repeat or "
+                   "comma-separate for several; default: any)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -59,6 +62,7 @@ def run(args) -> int:
                 sec["fps"] = float(args.fps)
     figures = soak(cfg, args.minutes, seed=args.seed, kill_every_s=args.kill_every, garbage_rate=args.garbage_rate,
                    burst=args.burst, burst_every_s=args.burst_every, rss_warmup_s=args.rss_warmup,
+                   kill_only=[n.strip() for k in args.kill or () for n in k.split(",") if n.strip()] or None,
                    log=(lambda *a: None) if args.json else print)
     print_figures(figures, args.json, title="soak")
     return 0 if figures["recovered"] == figures["kills"] and figures["stuck"] == 0 else 1

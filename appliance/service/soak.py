@@ -313,8 +313,9 @@ def _garbage(rng: random.Random, kind: str, valid: dict[str, bytes]) -> bytes:
 def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, garbage_rate: float = 20.0,
          burst: int = 500, burst_every_s: float = 30.0, oversized_every_s: float = 30.0,
          recover_timeout_s: float = 60.0, warmup_s: float = 240.0, rss_warmup_s: float | None = None,
-         log=print) -> dict:
-    """Run the soak (see module docstring) for ``minutes``; returns its figures."""
+         kill_only: list[str] | None = None, log=print) -> dict:
+    """Run the soak (see module docstring) for ``minutes``; returns its figures. ``kill_only``:
+    kill only these services (names of the config's services or "router"; default any)."""
     rng = random.Random(seed)
     workdir = Path(tempfile.mkdtemp(prefix="appliance-soak-"))
     run_cfg = soak_config(cfg, workdir)
@@ -324,6 +325,12 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     services = [n for n in run_cfg["services"]]
     has_router = bool(run_cfg["supervisor"].get("router", True))
     names = services + (["router"] if has_router and "router" not in services else [])
+    if kill_only:
+        unknown = [n for n in kill_only if n not in names]
+        if unknown:
+            raise ApplianceError(f"soak: cannot kill {', '.join(unknown)}: not a service of this config "
+                              f"(services: {', '.join(names)})")
+        names = list(dict.fromkeys(kill_only))
     up = subprocess.Popen([sys.executable, "-m", "appliance.cli", "up", "--config", str(cfg_path)], cwd=str(REPO),
                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     err_lines: list[str] = []
@@ -403,6 +410,10 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 with mon.lock:
                     return sum(v for (n, _), v in mon.rejected.items() if n in assoc)
 
+            def assoc_dropped():
+                with mon.lock:
+                    return sum(int(mon.hb.get(n, {}).get("dropped", 0)) for n in assoc)
+
             while time.monotonic() < t_end and up.poll() is None:
                 now = time.monotonic()
                 # burst probes: quiet 1.5 s, `burst` garbage messages on the detections at once, then
@@ -411,7 +422,8 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 if probe is None and now >= next_burst and pending is None and now - last_kill > 4.0 and assoc:
                     probe = {"t": now + 1.5, "phase": "quiet"}
                 if probe is not None and probe["phase"] == "quiet" and now >= probe["t"]:
-                    probe.update(phase="sent", r0=assoc_rejected(), before=mon.frames_between(now - 1.0, now),
+                    probe.update(phase="sent", r0=assoc_rejected(), d0=assoc_dropped(),
+                                 before=mon.frames_between(now - 1.0, now),
                                  t_quiet=now - 1.0)
                     garbage = [rng.randbytes(rng.randint(1, 200)) for _ in range(burst)]
                     probe["t"] = time.monotonic()
@@ -428,7 +440,9 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                          "valid_frames": n_valid, "processed": done,
                          "frames_pct_before": round(100.0 * done0 / valid0, 1) if valid0 else None,
                          "output_ratio_pct": round(100.0 * after / probe["before"], 1) if probe["before"] else None,
-                         "frames_before": probe["before"], "frames_after": after}
+                         "frames_before": probe["before"], "frames_after": after,
+                         # the association's own live-mode drops from the burst to now (its heartbeat)
+                         "association_dropped": assoc_dropped() - probe["d0"]}
                     bursts.append(b)
                     log(f"soak: burst {len(bursts)}: {burst} garbage messages, {b['rejected_pct']} % rejected; "
                         f"valid frames of that second processed {b['frames_pct']} % ({done} of {n_valid}; the "
