@@ -124,3 +124,15 @@ def test_ids_reused_is_checked_against_the_ground_truth():
     assert mon.ids_reused_detail == [{"track": [1, 7], "was": 0, "now": 1, "frame": 7}]
     publish(12, [(8, 1)])                 # frame 12 is scene frame 2 (the source loops)
     assert mon.ids_reused == 1 and mon.gt_matched == mon.gt_checked == 9
+
+
+def test_soak_kill_names_a_service_of_the_config(tmp_path):
+    """``--kill`` restricts the kills to named services; a name the config does not have is
+    refused before anything starts, naming it and the services there are."""
+    cfg = tmp_path / "soak.toml"
+    cfg.write_text(f'[services.replay_source]\ndataset = "{tmp_path}"\nfps = 30.0\n\n[services.association]\n')
+    res = subprocess.run([sys.executable, "-m", "appliance.cli", "soak", "--config", str(cfg), "--minutes", "0.1",
+                          "--kill", "association,asociation"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0
+    assert "asociation" in res.stderr and "not a service of this config" in res.stderr
+    assert "replay_source" in res.stderr and "router" in res.stderr
