@@ -156,7 +156,8 @@ class SimDetector(Service):
         self._calib_sent_at = time.monotonic()
         self._calib_before_first = self.publish_calibration
         for name in self.names:
-            self.subscribe(keys.camera_frame(rig, name), "camera_frame", self._on_frame)
+            # the simulated detections need no pixels: a frame in a ring is not copied out
+            self.subscribe(keys.camera_frame(rig, name), "camera_frame", self._on_frame, header_only=True)
         if self.hand_mode == "skeletons":
             self.subscribe(keys.skeletons(rig), "skeletons", self._on_skeletons)
 

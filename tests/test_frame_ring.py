@@ -124,3 +124,46 @@ def test_a_live_publisher_sends_big_frames_through_its_ring(endpoint):
         np.testing.assert_array_equal(frame["image"], img)
     finally:
         frame_ring.remove_rings(settings.endpoint)
+
+
+def test_a_header_only_subscription_takes_the_ref_header_without_reading_the_ring(endpoint):
+    """The sim detector needs no pixels: its frames come as the ref's header (no image), and the
+    ring is not read -- a lapped slot is no drop for it; a full subscription copies the frame."""
+    from types import SimpleNamespace
+
+    from appliance.bus.codec import encode
+    from appliance.capture.transport import frame_message_parts
+    from appliance.service.base import Service, _Subscription
+
+    class _Payload(bytes):
+        def to_bytes(self):
+            return bytes(self)
+
+    ring = frame_ring.FrameRing(frame_ring.ring_name(endpoint, "mocap/r/cam/0/frame"), slots=2)
+    img = np.full((480, 640, 3), 7, np.uint8)
+    header = {"camera": "0", "seq": 5, "t_trigger_ns": 11, "t_host_ns": 12, "encoding": "rgb8"}
+    ref = ring.write_parts(frame_message_parts(dict(header, image=img)))
+    ref_msg = encode("frame_ref", dict(ref, header=header))
+    ring.write(b"z" * 100)          # both slots written over: the ref is stale now
+    ring.write(b"z" * 100)
+    svc = Service({"bus": {"rig": "r"}, "services": {"svc": {}}}, "svc")
+    light = _Subscription("k", "camera_frame", lambda b, k: None, False, 4, header_only=True)
+    full = _Subscription("k", "camera_frame", lambda b, k: None, False, 4)
+    sample = SimpleNamespace(payload=_Payload(ref_msg), key_expr="k")
+    svc._on_sample(light, sample)
+    assert svc.dropped == 0 and svc.rejected == 0
+    body = light.queue[0][3]
+    assert body == header and "image" not in body
+    svc._on_sample(full, sample)     # the full subscription reads the ring: stale, a live drop
+    assert svc.dropped == 1 and not full.queue
+    # a ref without a header (an older publisher) is read from the ring like any frame
+    ref2 = ring.write_parts(frame_message_parts(dict(header, image=img)))
+    svc._on_sample(light, SimpleNamespace(payload=_Payload(encode("frame_ref", ref2)), key_expr="k"))
+    np.testing.assert_array_equal(light.queue[-1][3]["image"], img)
+    # a malformed header is rejected, naming the field
+    import msgpack
+
+    bad = msgpack.packb({"type": "frame_ref", "v": 1, "body": dict(ref2, header=dict(header, seq="x"))})
+    svc._on_sample(light, SimpleNamespace(payload=_Payload(bad), key_expr="k"))
+    assert svc.rejected == 1 and "header" in svc.last_error and "seq" in svc.last_error
+    ring.close()

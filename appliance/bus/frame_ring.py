@@ -33,6 +33,7 @@ import os
 import re
 import struct
 import threading
+import time
 from pathlib import Path
 
 from appliance.bus.schemas import MessageError
@@ -170,24 +171,34 @@ class RingReader:
     :class:`StaleFrame` when the slot was written over. Thread-safe; one mapping per ring,
     replaced when the ring file was replaced."""
 
+    #: seconds a ring's file is trusted between checks that it was not replaced (a frame of
+    #: a replaced ring read meanwhile fails its generation check: a live-mode drop)
+    RECHECK_S = 0.5
+
     def __init__(self):
         self._maps: dict[str, tuple[mmap.mmap, int, int, int]] = {}  # name -> (map, inode, slots, slot_bytes)
+        self._checked: dict[str, float] = {}   # name -> when its file was last stat'ed (monotonic s)
         self._lock = threading.Lock()
 
-    def _ring(self, name: str) -> tuple[mmap.mmap, int, int]:
+    def _ring(self, name: str, recheck: bool = False) -> tuple[mmap.mmap, int, int, bool]:
+        """(mapping, slots, slot bytes, whether it came from the cache without a check)."""
         if not isinstance(name, str) or not _NAME.match(name):
             raise MessageError("frame_ref", "ring", f"{name!r} is not a ring name")
+        have = self._maps.get(name)
+        now = time.monotonic()
+        if have is not None and not recheck and now - self._checked.get(name, -1e9) < self.RECHECK_S:
+            return have[0], have[2], have[3], True
         path = ring_path(name)
         try:
             st = os.stat(path)
         except OSError:
             raise MessageError("frame_ref", "ring", f"{path} does not exist on this host (frame rings do not "
                                "leave the host: use transport = \"jpeg\" or [bus] shm = false for another host)") from None
-        have = self._maps.get(name)
         if have is not None and have[1] == st.st_ino:
-            return have[0], have[2], have[3]
+            self._checked[name] = now
+            return have[0], have[2], have[3], False
         if have is not None:
-            have[0].close()
+            # not closed here: another thread may be copying out of it (unmapped once unused)
             del self._maps[name]
         try:
             fd = os.open(path, os.O_RDONLY)
@@ -205,36 +216,49 @@ class RingReader:
             mm.close()
             raise MessageError("frame_ref", "ring", f"{path} is not a frame ring (bad header)")
         self._maps[name] = (mm, st.st_ino, slots, slot_bytes)
-        return mm, slots, slot_bytes
+        self._checked[name] = now
+        return mm, slots, slot_bytes, False
 
     def read(self, ref: dict) -> bytes:
-        with self._lock:
-            mm, slots, slot_bytes = self._ring(ref.get("ring"))
-            slot, gen, n = ref.get("slot"), ref.get("gen"), ref.get("nbytes")
-            if not all(isinstance(v, int) and not isinstance(v, bool) for v in (slot, gen, n)):
-                raise MessageError("frame_ref", "", "slot, gen and nbytes must be integers")
-            if not 0 <= slot < slots:
-                raise MessageError("frame_ref", "slot", f"{slot} is not in 0..{slots - 1}")
-            if not 0 < n <= slot_bytes:
-                raise MessageError("frame_ref", "nbytes", f"{n} is not in 1..{slot_bytes}")
-            if gen <= 0 or gen % 2:
-                raise MessageError("frame_ref", "gen", f"{gen}: not a completed write")
-            off = _slot_offset(slot, slot_bytes)
-            g1, n1 = _SLOT_HEADER.unpack_from(mm, off)
-            if g1 != gen or n1 != n:
-                raise StaleFrame(f"ring {ref['ring']} slot {slot}: generation {g1}, the ref wants {gen}")
-            start = off + _HEADER_BYTES
-            data = mm[start:start + n]
-            g2, _ = _SLOT_HEADER.unpack_from(mm, off)
-            if g2 != gen:
-                raise StaleFrame(f"ring {ref['ring']} slot {slot}: written over while being read")
-            return data
+        for recheck in (False, True):
+            with self._lock:   # the lookup only: the copies of several threads run side by side
+                mm, slots, slot_bytes, cached = self._ring(ref.get("ring"), recheck)
+            try:
+                return self._copy(mm, slots, slot_bytes, ref)
+            except (MessageError, StaleFrame):
+                if not cached:
+                    raise
+                # the ring may have been replaced since it was last checked: check, read again
+        raise AssertionError("unreachable")
+
+    @staticmethod
+    def _copy(mm, slots: int, slot_bytes: int, ref: dict) -> bytes:
+        slot, gen, n = ref.get("slot"), ref.get("gen"), ref.get("nbytes")
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (slot, gen, n)):
+            raise MessageError("frame_ref", "", "slot, gen and nbytes must be integers")
+        if not 0 <= slot < slots:
+            raise MessageError("frame_ref", "slot", f"{slot} is not in 0..{slots - 1}")
+        if not 0 < n <= slot_bytes:
+            raise MessageError("frame_ref", "nbytes", f"{n} is not in 1..{slot_bytes}")
+        if gen <= 0 or gen % 2:
+            raise MessageError("frame_ref", "gen", f"{gen}: not a completed write")
+        off = _slot_offset(slot, slot_bytes)
+        g1, n1 = _SLOT_HEADER.unpack_from(mm, off)
+        if g1 != gen or n1 != n:
+            raise StaleFrame(f"ring {ref['ring']} slot {slot}: generation {g1}, the ref wants {gen}")
+        start = off + _HEADER_BYTES
+        data = mm[start:start + n]
+        g2, _ = _SLOT_HEADER.unpack_from(mm, off)
+        if g2 != gen:
+            raise StaleFrame(f"ring {ref['ring']} slot {slot}: written over while being read")
+        return data
 
     def close(self) -> None:
         with self._lock:
             for mm, *_ in self._maps.values():
                 mm.close()
             self._maps.clear()
+            self._checked.clear()
 
 
 _READER: RingReader | None = None

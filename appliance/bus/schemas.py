@@ -315,21 +315,23 @@ register(
     )
 )
 
+#: a camera frame's fields other than the image (also carried by its frame_ref)
+CAMERA_FRAME_HEADER = {
+    "camera": Str(),
+    "seq": Int(),
+    "t_trigger_ns": Int(),
+    "t_host_ns": Int(),
+    "encoding": Str(("rgb8", "bgr8", "mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8", "jpeg")),
+}
+CAMERA_FRAME_OPTIONAL = {"t_device_ns": Int(), "frame_id": Int(), "trigger_count": Int()}
+
 register(
     MessageType(
         "camera_frame",
         1,
         Struct(
-            {
-                "camera": Str(),
-                "seq": Int(),
-                "t_trigger_ns": Int(),
-                "t_host_ns": Int(),
-                "encoding": Str(("rgb8", "bgr8", "mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8",
-                                 "jpeg")),
-                "image": Array("uint8", (None, None), (None, None, 3), (None,)),
-            },
-            {"t_device_ns": Int(), "frame_id": Int(), "trigger_count": Int()},
+            dict(CAMERA_FRAME_HEADER, image=Array("uint8", (None, None), (None, None, 3), (None,))),
+            CAMERA_FRAME_OPTIONAL,
         ),
         "one camera image with trigger sequence number and timestamps",
     )
@@ -339,9 +341,11 @@ register(
     MessageType(
         "frame_ref",
         1,
-        Struct({"ring": Str(), "slot": Int(), "gen": Int(), "nbytes": Int()}),
+        Struct({"ring": Str(), "slot": Int(), "gen": Int(), "nbytes": Int()},
+               {"header": Struct(CAMERA_FRAME_HEADER, CAMERA_FRAME_OPTIONAL)}),
         "where a big message (a live camera frame) waits in a shared-memory frame ring on this host "
-        "(appliance.bus.frame_ring)",
+        "(appliance.bus.frame_ring); ``header``: the frame's fields other than the image, for "
+        "consumers that need no pixels",
     )
 )
 

@@ -77,6 +77,6 @@ def publish_frame(pub, body: dict) -> None:
     """Publish a ``camera_frame`` body (image last) on ``pub`` (appliance.service.base.Publisher):
     big images through :func:`frame_message_parts` (one copy), others through the codec."""
     if body["image"].nbytes >= 1 << 16 and hasattr(pub, "put_parts"):
-        pub.put_parts(frame_message_parts(body))
+        pub.put_parts(frame_message_parts(body), header={k: v for k, v in body.items() if k != "image"})
     else:
         pub.put(body)

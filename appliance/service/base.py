@@ -72,6 +72,7 @@ from pathlib import Path
 from typing import Callable
 
 from appliance.bus import frame_ring, keys
+from appliance.service import profiling
 from appliance.bus.codec import decode, encode
 from appliance.bus.schemas import MessageError
 from appliance.bus.session import BusError, BusSettings, open_session, shm_provider
@@ -142,6 +143,8 @@ class _Subscription:
     counted: bool = True
     queue: deque = field(default_factory=deque)
     zenoh_sub: object = None
+    #: camera frames: the handler needs no pixels (a ring frame's ref header is the body)
+    header_only: bool = False
     #: first bytes of a well-formed message of ``type_name`` from this codec (pre-decode check)
     prefix: bytes = b""
 
@@ -193,22 +196,25 @@ class Publisher:
     def put(self, body: dict) -> None:
         self.put_bytes(encode(self.type_name, body))
 
-    def put_parts(self, parts) -> None:
+    def put_parts(self, parts, header: dict | None = None) -> None:
         """Publish an encoded message given as consecutive byte chunks (e.g. a header and an
         image's memoryview): copied straight into a frame ring's slot, else joined with one
-        copy (Zenoh's SHM buffers take only bytes)."""
+        copy (Zenoh's SHM buffers take only bytes). ``header``: the message's small fields,
+        carried by the ring's ``frame_ref`` too (consumers that need no pixels read only it)."""
         if self._ring is not None and sum(memoryview(p).nbytes for p in parts) >= SHM_MIN_BYTES:
-            if self._put_ring(parts):
+            if self._put_ring(parts, header):
                 return
         self.put_bytes(b"".join(parts))
 
-    def _put_ring(self, parts) -> bool:
+    def _put_ring(self, parts, header: dict | None = None) -> bool:
         try:
             ref = self._ring.write_parts(parts)
         except (OSError, ValueError):  # /dev/shm full or gone: Zenoh SHM or plain bytes from now on
             self._ring.close()
             self._ring = None
             return False
+        if header is not None:
+            ref = dict(ref, header=header)
         self._pub.put(encode("frame_ref", ref))
         self.ring_puts += 1
         if self._on_put is not None:
@@ -300,6 +306,7 @@ class Service:
         self.log = logging.getLogger(section)
         # counters (heartbeat)
         self.msgs_in = self.msgs_out = self.dropped = self.rejected = self.errors = 0
+        self._profiling = False  # APPLIANCE_PROFILE (appliance.service.profiling), set in run()
         self.last_error = ""
         self._lat_sum = 0.0
         self._lat_n = 0
@@ -357,14 +364,19 @@ class Service:
         handler: Callable[[dict, str], None],
         lossless: bool = False,
         counted: bool = True,
+        header_only: bool = False,
     ):
         """Queue messages of ``type_name`` on ``key`` for ``handler(body, key)`` (main thread).
 
         ``lossless``: never drop (control inputs); ``counted``: include in msgs_in / latency
-        (False for monitoring inputs such as other services' heartbeats).
+        (False for monitoring inputs such as other services' heartbeats). ``header_only``
+        (camera frames): the handler reads no pixels, so a frame waiting in a frame ring is
+        not copied out: the body is its ``frame_ref``'s header (no ``image`` key; other
+        frames come whole).
         """
         sub = _Subscription(
-            key, type_name, handler, lossless or self.mode == "replay", max(1, self.queue_size), counted
+            key, type_name, handler, lossless or self.mode == "replay", max(1, self.queue_size), counted,
+            header_only=header_only,
         )
         sub.zenoh_sub = self.session.declare_subscriber(key, lambda sample, _s=sub: self._on_sample(_s, sample))
         self._subs.append(sub)
@@ -498,6 +510,8 @@ class Service:
         Cheap checks come before the full decode, each O(1): the size (``max_message_mb``),
         the first byte (a msgpack map), and for a message that starts like this codec's
         envelope, its type name (a wrong-type message is rejected without being unpacked)."""
+        if self._profiling:
+            profiling.profile_this_thread()
         key = str(sample.key_expr)
         t = time.perf_counter()
         payload = sample.payload
@@ -511,6 +525,17 @@ class Service:
             self._reject_cheap(key, f"reject {key} not a map", None, sub.type_name, data)
             return
         if sub.type_name == "camera_frame" and data.startswith(frame_ring.ref_prefix()):
+            if sub.header_only:   # no pixels needed: the ref's header, the ring is not read
+                try:
+                    header = decode(data, "frame_ref").get("header")
+                except MessageError as exc:
+                    with self._cond:
+                        self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
+                        self._reject(key, exc)
+                    return
+                if header is not None:
+                    self._queue(sub, key, t, dict(header))
+                    return
             try:
                 data = frame_ring.resolve(data)   # a live frame waiting in its shared-memory ring
             except frame_ring.StaleFrame:
@@ -533,6 +558,9 @@ class Service:
                 self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
                 self._reject(key, exc)
             return
+        self._queue(sub, key, t, body)
+
+    def _queue(self, sub: _Subscription, key: str, t: float, body: dict) -> None:
         with self._cond:
             self._seq += 1
             if not sub.lossless and len(sub.queue) >= sub.capacity:
@@ -738,6 +766,9 @@ class Service:
         exit code."""
         self._install_signals()
         self.ensure_prepared()
+        self._profiling = profiling.enabled()
+        if self._profiling:
+            profiling.profile_this_thread()
         with open_session(self.bus, self.session_mode) as session:
             self.session = session
             self._hb_pub = session.declare_publisher(keys.heartbeat(self.rig, self.section))
@@ -759,6 +790,8 @@ class Service:
                     self.teardown()
                 finally:
                     self._send_heartbeat()
+                    if self._profiling:
+                        profiling.dump(self.section)
                     ru = resource.getrusage(resource.RUSAGE_SELF)
                     self.log.info("exiting: cpu %.2f s user + %.2f s system, in %d out %d rejected %d errors %d",
                                   ru.ru_utime, ru.ru_stime, self.msgs_in, self.msgs_out, self.rejected, self.errors)
