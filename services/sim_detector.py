@@ -8,7 +8,8 @@ publishes for real images. Hands are answered the way the paper's bootstrapping 
 them: for every tracked skeleton (``skeletons``), coarse RoIs are projected around each
 hand and the simulated hand detector answers them (several boxes per RoI when hands are
 close; pose regressed for the RoI's chirality), so downstream cannot tell it from the real
-service. The scene frame of trigger ``seq`` is ``seq mod frames``. Frame sets come from the
+service. The scene frame of trigger ``seq`` is the frames' ``frame_id`` (the sim grabbers
+send the dataset frame they played, appliance.sim.playback), else ``seq mod frames``. Frame sets come from the
 frame-set synchronizer (appliance.capture.sync; incomplete sets are dropped, counted in the
 heartbeat's ``dropped`` and ``frame_sets`` {complete, partial, dropped, late, gaps}).
 
@@ -51,7 +52,7 @@ from appliance.bus import keys
 from appliance.bus.codec import encode
 from appliance.bus.convert import body_detections_body, calibration_body
 from appliance.capture.sync import FrameSetSynchronizer
-from appliance.errors import ConfigError
+from appliance.errors import ConfigError, DataFormatError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
 from appliance.sim.detections import STREAM_HAND, view_rng
@@ -135,6 +136,7 @@ class SimDetector(Service):
         self.sync = FrameSetSynchronizer(self.names, self.complete_timeout_s if self.mode == "live" else 0.0,
                                          incomplete="drop")
         self._frames_of_seq: dict[int, tuple[int, int]] = {}   # frame field -> (scene frame, t_trigger)
+        self._scene_of_seq: dict[int, int] = {}                # seq -> frame_id of its camera frames
         self._ended: set[str] = set()
         self._body_eos_sent = False
         self._sync_dropped = 0
@@ -166,6 +168,14 @@ class SimDetector(Service):
         cam, seq = body["camera"], int(body["seq"])
         if cam not in self.names:
             raise ConfigError(f"camera_frame from unknown camera {cam!r} (rig has {self.names})")
+        fid = body.get("frame_id")
+        if fid is not None:
+            if not 0 <= int(fid) < self.T:
+                raise DataFormatError(f"camera_frame from {cam!r}: frame_id {fid} is not a frame of {self.dataset_dir} "
+                                      f"(0..{self.T - 1}): the grabbers play another dataset")
+            self._scene_of_seq[seq] = int(fid)
+            if len(self._scene_of_seq) > 512:
+                self._scene_of_seq.pop(next(iter(self._scene_of_seq)))
         self._emit(self.sync.add(cam, int(body["t_trigger_ns"]), seq, int(body["t_trigger_ns"])))
 
     def _emit(self, sets) -> None:
@@ -182,7 +192,7 @@ class SimDetector(Service):
             self._calib_before_first = False
             self.pub_calib.put(dict(calibration_body(self.data.cameras), source=self.section))
         t_trigger = min(entry.values())
-        k = seq % self.T
+        k = self._scene_of_seq.pop(seq, seq % self.T)
         self._frames_of_seq[seq] = (k, t_trigger)
         if len(self._frames_of_seq) > 256:
             self._frames_of_seq.pop(min(self._frames_of_seq))

@@ -6,8 +6,9 @@ number and timestamps, exactly like a hardware-triggered grabber:
 
 - live mode: the trigger runs on the host clock's grid of period ``1/fps`` -- trigger k
   fires at ``t_trigger_ns = k * period_ns``, its ``seq`` is k, so every camera process on
-  the host gives the same exposure the same ``seq`` without talking to the others; scene
-  frame ``seq mod frames`` is published, ``t_host_ns`` is the host time once the image is
+  the host gives the same exposure the same ``seq`` without talking to the others; the scene
+  frame of ``seq`` (``loop``: ``seq mod frames``, or forwards and backwards, see
+  appliance.sim.playback) is published, its index in ``frame_id``; ``t_host_ns`` is the host time once the image is
   "received" (read). A grabber slower than the trigger keeps every stride-th trigger only
   (stride: the power of two that its publish time needs; the others are counted as
   dropped), so slow grabbers on one host still deliver the same ``seq`` values;
@@ -45,6 +46,7 @@ from appliance.errors import ConfigError, DataFormatError
 from appliance.geometry import CameraGroup
 from appliance.service.base import Service, main, wait_for_settings
 from appliance.service.config import Setting
+from appliance.sim.playback import scene_frame
 
 IMAGE_EXT = "jpg"  # appliance.sim.export.IMAGE_EXT (not imported: keeps this process light)
 
@@ -56,6 +58,9 @@ class SimGrabber(Service):
         Setting("dataset", "", "simulated dataset folder", required=True),
         Setting("camera", "", "camera name in its calibration", required=True),
         Setting("fps", 30.0, "trigger rate, frames per second", min=0.01, max=1000.0),
+        Setting("loop", "wrap", 'live: after the last frame "wrap" to the first (people jump) or "bounce" '
+                "(play backwards, then forwards again: people move on and keep their tracks)",
+                choices=("wrap", "bounce")),
         Setting("max_frames", 0, "replay: publish at most this many frames (0: all)", min=0),
         Setting("blank_images", False, "publish mid-grey frames when the dataset has no images (for runs that "
                 "only need the timing, e.g. with the sim detector)"),
@@ -76,6 +81,7 @@ class SimGrabber(Service):
         self.period_ns = int(round(1e9 / self.fps))
         max_frames = s.get("max_frames", 0, int)
         self.blank = s.get("blank_images", False, bool)
+        self.loop = s.get("loop")
         self.configure_wait_for(s, 60.0)
         cams = CameraGroup.load(self.dataset_dir / "calibration.json")
         if self.camera not in cams.names:
@@ -126,7 +132,8 @@ class SimGrabber(Service):
         t0 = time.perf_counter()
         image = self.load_image(frame)
         publish_frame(self.pub, {"camera": self.camera, "seq": int(seq), "t_trigger_ns": int(t_trigger_ns),
-                                 "t_host_ns": time.time_ns(), "encoding": "rgb8", "image": image})
+                                 "t_host_ns": time.time_ns(), "encoding": "rgb8", "frame_id": int(frame),
+                                 "image": image})
         self._published += 1
         lat = time.perf_counter() - t0
         self._lat_sum += lat
@@ -171,7 +178,7 @@ class SimGrabber(Service):
             self.dropped += int(tick - self._last_tick - 1)
         self._last_tick = tick
         t0 = time.perf_counter()
-        self._publish(tick, int(tick % self.num_frames), tick * self.period_ns)
+        self._publish(tick, scene_frame(tick, self.num_frames, self.loop), tick * self.period_ns)
         dt = time.perf_counter() - t0
         self._ema_publish_s = dt if self._ema_publish_s == 0 else 0.8 * self._ema_publish_s + 0.2 * dt
         return True

@@ -56,6 +56,45 @@ def test_grabber_frames_are_camera_frame_messages(dataset):
     assert body["image"].std() > 5  # a rendered scene, not a blank frame
 
 
+def test_bounce_playback_moves_on_without_a_jump_and_the_detector_follows_frame_id(dataset):
+    """``loop = "bounce"``: a live grabber plays 0..T-1, then T-2..0, ...; every frame says
+    which dataset frame it is (``frame_id``), and the sim detector answers that frame."""
+    from appliance.sim.playback import scene_frame
+    from services.sim_detector import SimDetector
+    from services.sim_grabber import SimGrabber
+
+    assert [scene_frame(s, 4, "bounce") for s in range(10)] == [0, 1, 2, 3, 2, 1, 0, 1, 2, 3]
+    assert [scene_frame(s, 4, "wrap") for s in range(6)] == [0, 1, 2, 3, 0, 1]
+    assert scene_frame(7, 1, "bounce") == 0
+    with pytest.raises(ValueError, match="loop"):
+        scene_frame(1, 4, "pingpong")
+    root, _, rig = dataset
+    cfg = _config(root)
+    cfg["mode"] = "live"
+    cfg["services"]["g0"].update(loop="bounce", fps=1000.0)
+    g = SimGrabber(cfg, "g0")
+    g.pub, g._phase = _Capture("camera_frame"), "publishing"
+    g._last_tick = None
+    while len(g.pub.bodies) < 2 * T:
+        g.tick()
+    seqs = [b["seq"] for b in g.pub.bodies]
+    assert [b["frame_id"] for b in g.pub.bodies] == [scene_frame(s, T, "bounce") for s in seqs]
+    steps = np.abs(np.diff([b["frame_id"] for b in g.pub.bodies]))
+    assert steps.max() <= max(1, np.diff(seqs).max())       # never a jump back to the start
+    det = SimDetector(_config(root), "sim_detector")
+    det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
+        _Capture("hand_detections")
+    det.pub_calib, det._calib_before_first = _Capture("calibration"), False
+    data = load_sim_dataset(root)
+    for cam in rig:   # trigger 4 played dataset frame 2 (bounce; "wrap" would have played 0)
+        det._on_frame({"camera": cam.name, "seq": 4, "t_trigger_ns": 4000, "frame_id": 2}, "k")
+    got = det.pub_body.bodies[0]["views"][0]["joints"][1]
+    np.testing.assert_array_equal(got, data.body[2][0].joints[1])
+    assert not np.array_equal(got, data.body[0][0].joints[1])
+    with pytest.raises(Exception, match="frame_id 99"):
+        det._on_frame({"camera": "0", "seq": 6, "t_trigger_ns": 6000, "frame_id": 99}, "k")
+
+
 def test_detector_answers_like_the_dataset(dataset):
     from services.sim_detector import SimDetector
 

@@ -46,6 +46,8 @@ def register(sub, groups) -> None:
     p.add_argument("--config", default=None, help="base config (default configs/studio.toml or studio_onnx.toml)")
     p.add_argument("--stream", choices=("auto", "smplx", "hand_associations", "skeletons"), default="auto",
                    help="the stream timed (auto: smplx when the config fits, else hand_associations)")
+    p.add_argument("--fps", type=float, default=None,
+                   help="the cameras' trigger rate (frames/s; default the config's, 30)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -261,13 +263,18 @@ class LiveStudio:
                 "publish_latency_ms_p50": round(float(np.percentile(pub, 50)), 1) if pub else None,
                 "publish_latency_ms_p99": round(float(np.percentile(pub, 99)), 1) if pub else None,
                 "dropped_pct": round(100.0 * max(0.0, 1.0 - len(set(frames)) / expected), 1),
-                "cpu_pct_per_service": dict(sorted(cpu.items())), "seconds": round(span, 1)}
+                "cpu_pct_per_service": dict(sorted(cpu.items())), "seconds": round(span, 1),
+                "trigger_fps": self.fps_trigger}
 
 
 def run(args) -> int:
     from appliance.commands._common import print_figures
 
-    with LiveStudio(args.detector, args.cameras, args.data, args.config, args.stream) as studio:
+    if args.fps is not None and not 0 < args.fps <= 1000:
+        from appliance.errors import ApplianceError
+
+        raise ApplianceError(f"--fps {args.fps}: must be in (0, 1000]")
+    with LiveStudio(args.detector, args.cameras, args.data, args.config, args.stream, fps=args.fps) as studio:
         studio.wait_flowing()
         studio.wait(args.warmup, "stopped during the warm-up")
         res = studio.measure(args.seconds)

@@ -23,7 +23,7 @@ rig name, outputs in a temporary folder, no rerun logger) and, while the stream 
   which also moves with the upstream rate) -- all on the loopback endpoint only, at these
   bounded rates; each burst is printed (``burst_detail`` in the figures);
 - watches the track ids: with the simulator's ground truth (``groundtruth.npz`` of the sim
-  grabbers' dataset; scene frame = frame mod the dataset's frames) every published person is
+  grabbers' dataset; scene frame of a trigger as the grabbers play it, appliance.sim.playback) every published person is
   matched to the nearest true person (mean distance over its triangulated BODY25 joints, at
   most ``GT_MATCH_M``), and a track id (per session ``epoch``) matched to a second true
   person is counted once in ``ids_reused`` (an id that names another person; details in
@@ -66,6 +66,7 @@ from appliance.bus.codec import decode, encode
 from appliance.bus.session import BusSettings, free_local_port, open_session
 from appliance.errors import ApplianceError
 from appliance.service.base import message_prefix
+from appliance.sim.playback import scene_frame
 
 REPO = Path(__file__).resolve().parents[2]
 #: modules left out of a soak run (heavy outputs that need no fault test of their own)
@@ -119,12 +120,22 @@ def load_ground_truth(run_cfg: dict) -> tuple[np.ndarray, np.ndarray] | None:
     return None
 
 
+def sim_loop(run_cfg: dict) -> str:
+    """The sim grabbers' ``loop`` setting (appliance.sim.playback; default "wrap")."""
+    for sec in run_cfg.get("services", {}).values():
+        if sec.get("module") == "sim_grabber":
+            return str(sec.get("loop", "wrap"))
+    return "wrap"
+
+
 class _Monitor:
     """The soak's bus client: heartbeats, output frames, garbage to send."""
 
-    def __init__(self, bus: BusSettings, ground_truth: tuple[np.ndarray, np.ndarray] | None = None):
+    def __init__(self, bus: BusSettings, ground_truth: tuple[np.ndarray, np.ndarray] | None = None,
+                 loop: str = "wrap"):
         self.bus = bus
         self.gt = ground_truth
+        self.loop = loop          # how the sim grabbers map a trigger to a scene frame
         self.gt_of: dict[tuple, int] = {}       # (epoch, id) -> the true person it was first matched to
         self.ids_reused_detail: list[dict] = []
         self._reuses: set[tuple] = set()       # (track key, true person) already counted
@@ -214,7 +225,7 @@ class _Monitor:
         """Match one published person (joints ``xyz`` (J, 3), ``ok`` finite) of ``frame`` to the
         ground truth; count its id once if it names a second true person (caller holds the lock)."""
         joints, present = self.gt
-        t = frame % len(joints)
+        t = scene_frame(frame, len(joints), self.loop)
         n = min(len(xyz), joints.shape[2])
         sel = ok[:n]
         self.gt_checked += 1
@@ -335,7 +346,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     err_lines: list[str] = []
     threading.Thread(target=lambda: err_lines.extend(up.stderr), daemon=True).start()
-    mon = _Monitor(bus, load_ground_truth(run_cfg))
+    mon = _Monitor(bus, load_ground_truth(run_cfg), sim_loop(run_cfg))
     figures = {"kills": 0, "recovered": 0, "max_recovery_s": 0.0, "frames_lost_pct": 0.0, "rejected": 0,
                "rss_growth_pct": 0.0, "stuck": 0}
     recoveries: list[float] = []
