@@ -166,4 +166,7 @@ def test_a_header_only_subscription_takes_the_ref_header_without_reading_the_rin
     bad = msgpack.packb({"type": "frame_ref", "v": 1, "body": dict(ref2, header=dict(header, seq="x"))})
     svc._on_sample(light, SimpleNamespace(payload=_Payload(bad), key_expr="k"))
     assert svc.rejected == 1 and "header" in svc.last_error and "seq" in svc.last_error
+    absurd = msgpack.packb({"type": "frame_ref", "v": 1, "body": dict(ref2, header=dict(header, t_trigger_ns=-5))})
+    svc._on_sample(light, SimpleNamespace(payload=_Payload(absurd), key_expr="k"))
+    assert svc.rejected == 2 and "header.t_trigger_ns" in svc.last_error
     ring.close()

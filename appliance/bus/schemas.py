@@ -717,11 +717,23 @@ def _calibration_values(body: dict) -> None:
 _PLANAR = ("mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8")
 
 
-def _camera_frame_values(body: dict) -> None:
-    _time(body, "t_trigger_ns")
-    _time(body, "t_host_ns")
+def _camera_frame_header_values(body: dict, path: str = "") -> None:
+    p = f"{path}." if path else ""
+    for name in ("t_trigger_ns", "t_host_ns"):
+        v = body[name]
+        if not 0 <= v < MAX_TIME_NS:
+            raise _Bad(p + name, f"{v} ns is not a plausible time (0 <= t < {MAX_TIME_NS:.0e})")
     if body["seq"] < 0:
-        raise _Bad("seq", f"{body['seq']} is negative")
+        raise _Bad(p + "seq", f"{body['seq']} is negative")
+
+
+def _frame_ref_values(body: dict) -> None:
+    if "header" in body:
+        _camera_frame_header_values(body["header"], "header")
+
+
+def _camera_frame_values(body: dict) -> None:
+    _camera_frame_header_values(body)
     img, enc = body["image"], body["encoding"]
     want = 1 if enc == "jpeg" else 2 if enc in _PLANAR else 3
     if img.ndim != want:
@@ -751,6 +763,7 @@ def _skeletons_values(body: dict) -> None:
 
 _chain("calibration", _calibration_values)
 _chain("camera_frame", _camera_frame_values)
+_chain("frame_ref", _frame_ref_values)
 _chain("body_detections", _detections_values)
 _chain("skeletons", _skeletons_values)
 for _name in ("hand_detections", "face_detections", "hand_associations", "face_associations"):

@@ -72,11 +72,11 @@ from pathlib import Path
 from typing import Callable
 
 from appliance.bus import frame_ring, keys
-from appliance.service import profiling
 from appliance.bus.codec import decode, encode
 from appliance.bus.schemas import MessageError
 from appliance.bus.session import BusError, BusSettings, open_session, shm_provider
 from appliance.errors import ApplianceError, ConfigError
+from appliance.service import profiling
 from appliance.service.config import Setting, Settings, load_config, service_section
 
 #: exit code of a service that stopped on a configuration or data error (do not restart)
