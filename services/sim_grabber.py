@@ -24,6 +24,9 @@ Settings ([services.<name>], module = "sim_grabber"):
     dataset = ""           simulated dataset folder [required]
     camera = ""            camera name in its calibration [required]
     fps = 30.0             trigger rate, frames per second [0.01..1000.0]
+    loop = "wrap"          live: after the last frame "wrap" to the first (people jump) or "bounce"
+                           (play backwards, then forwards again: people move on and keep their
+                           tracks) [one of "wrap", "bounce"]
     max_frames = 0         replay: publish at most this many frames (0: all) [>= 0]
     blank_images = false   publish mid-grey frames when the dataset has no images (for runs that
                            only need the timing, e.g. with the sim detector)
