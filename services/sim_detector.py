@@ -132,9 +132,12 @@ class SimDetector(Service):
         self.names = self.data.cameras.names
         self.T = self.data.num_frames
         # complete frame sets only (the simulated detections cover every view); replay: never
-        # expire a set (lossless), live: give it up after complete_timeout_s
-        self.sync = FrameSetSynchronizer(self.names, self.complete_timeout_s if self.mode == "live" else 0.0,
-                                         incomplete="drop")
+        # expire a set (lossless) and hold as many open as the grabbers need -- one that starts
+        # late (a cold start) finds the others hundreds of frames ahead; only the trigger time
+        # of each frame is held -- live: give it up after complete_timeout_s
+        live = self.mode == "live"
+        self.sync = FrameSetSynchronizer(self.names, self.complete_timeout_s if live else 0.0, incomplete="drop",
+                                         max_open=64 if live else 1 << 30)
         self._frames_of_seq: dict[int, tuple[int, int]] = {}   # frame field -> (scene frame, t_trigger)
         self._scene_of_seq: dict[int, int] = {}                # seq -> frame_id of its camera frames
         self._ended: set[str] = set()

@@ -95,6 +95,24 @@ def test_bounce_playback_moves_on_without_a_jump_and_the_detector_follows_frame_
         det._on_frame({"camera": "0", "seq": 6, "t_trigger_ns": 6000, "frame_id": 99}, "k")
 
 
+def test_replay_detector_waits_for_a_grabber_that_starts_hundreds_of_frames_late(dataset):
+    """Lossless: one camera's frames all arrive before the others' (a grabber that started
+    late); every frame set still completes, none is dropped."""
+    from services.sim_detector import SimDetector
+
+    root, _, rig = dataset
+    det = SimDetector(_config(root), "sim_detector")
+    det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
+        _Capture("hand_detections")
+    det.pub_calib, det._calib_before_first = _Capture("calibration"), False
+    n = 200
+    for cam in rig:
+        for seq_no in range(n):
+            det._on_frame({"camera": cam.name, "seq": seq_no, "t_trigger_ns": 1000 * seq_no}, "k")
+    assert [b["seq"] for b in det.pub_body.bodies] == list(range(n))
+    assert det.dropped == 0 and det.sync.stats.dropped == 0 and det.sync.stats.late == 0
+
+
 def test_detector_answers_like_the_dataset(dataset):
     from services.sim_detector import SimDetector
 
