@@ -220,16 +220,17 @@ class RingReader:
         return mm, slots, slot_bytes, False
 
     def read(self, ref: dict) -> bytes:
-        for recheck in (False, True):
-            with self._lock:   # the lookup only: the copies of several threads run side by side
-                mm, slots, slot_bytes, cached = self._ring(ref.get("ring"), recheck)
-            try:
-                return self._copy(mm, slots, slot_bytes, ref)
-            except (MessageError, StaleFrame):
-                if not cached:
-                    raise
-                # the ring may have been replaced since it was last checked: check, read again
-        raise AssertionError("unreachable")
+        with self._lock:   # the lookup only: the copies of several threads run side by side
+            mm, slots, slot_bytes, cached = self._ring(ref.get("ring"))
+        try:
+            return self._copy(mm, slots, slot_bytes, ref)
+        except (MessageError, StaleFrame):
+            if not cached:
+                raise
+        # the ring may have been replaced since it was last checked: check it, read again
+        with self._lock:
+            mm, slots, slot_bytes, _ = self._ring(ref.get("ring"), recheck=True)
+        return self._copy(mm, slots, slot_bytes, ref)
 
     @staticmethod
     def _copy(mm, slots: int, slot_bytes: int, ref: dict) -> bytes:

@@ -339,6 +339,9 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     if kill_only:
         unknown = [n for n in kill_only if n not in names]
         if unknown:
+            import shutil
+
+            shutil.rmtree(workdir, ignore_errors=True)
             raise ApplianceError(f"soak: cannot kill {', '.join(unknown)}: not a service of this config "
                               f"(services: {', '.join(names)})")
         names = list(dict.fromkeys(kill_only))
