@@ -114,6 +114,8 @@ class InferenceService(Service):
         if not calib:
             raise ConfigError(f"[services.{self.section}] calibration: required (the rig's calibration.json)")
         self.cameras = CameraGroup.load(calib)
+        #: the calibration message, stamped with this service's name
+        self._calib_body = dict(calibration_body(self.cameras), source=self.section)
         self.names = self.cameras.names
         self.publish_calibration = s.get("publish_calibration", False, bool)
         self.grabbers = list(s.get("grabbers", [], list))
@@ -154,10 +156,10 @@ class InferenceService(Service):
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
         if self.publish_calibration:
             ck = keys.calibration(rig)
-            self._calib_bytes = encode("calibration", dict(calibration_body(self.cameras), source=self.section))
+            self._calib_bytes = encode("calibration", self._calib_body)
             self._calib_q = self.session.declare_queryable(ck, lambda q: q.reply(ck, self._calib_bytes))
             self.pub_calib = self.publisher(ck, "calibration", control=True)
-            self.pub_calib.put(dict(calibration_body(self.cameras), source=self.section))
+            self.pub_calib.put(self._calib_body)
         self._calib_t = time.monotonic()
         for name in self.names:
             self.subscribe(keys.camera_frame(rig, name), "camera_frame", self._on_frame)
@@ -216,7 +218,7 @@ class InferenceService(Service):
         if self.publish_calibration and not self.n_body:
             # again right before the first detections: services that subscribed after start-up
             # (and, in replay mode, do not query) get the rig before they get detections
-            self.pub_calib.put(dict(calibration_body(self.cameras), source=self.section))
+            self.pub_calib.put(self._calib_body)
         t_trigger = min(t for _, t in entry.values())
         blank = None
         images = []
@@ -271,7 +273,7 @@ class InferenceService(Service):
         if self.mode == "live":
             if self.publish_calibration and now - self._calib_t > 2.0:
                 self._calib_t = now
-                self.pub_calib.put(dict(calibration_body(self.cameras), source=self.section))
+                self.pub_calib.put(self._calib_body)
             for seq in sorted(s for s, t0 in self._first_seen.items() if now - t0 > self.window_s):
                 if seq in self._pending:
                     self._run_frame_set(seq)

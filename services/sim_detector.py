@@ -130,6 +130,8 @@ class SimDetector(Service):
         self.data = load_sim_dataset(self.dataset_dir)
         self.seed = int(self.data.info.get("seed", 0)) if seed < 0 else int(seed)
         self.names = self.data.cameras.names
+        #: the calibration message, stamped with this service's name
+        self._calib_body = dict(calibration_body(self.data.cameras), source=self.section)
         self.T = self.data.num_frames
         # complete frame sets only (the simulated detections cover every view); replay: never
         # expire a set (lossless) and hold as many open as the grabbers need -- one that starts
@@ -154,10 +156,10 @@ class SimDetector(Service):
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
         if self.publish_calibration:
             calib_key = keys.calibration(rig)
-            self._calib_bytes = encode("calibration", dict(calibration_body(self.data.cameras), source=self.section))
+            self._calib_bytes = encode("calibration", self._calib_body)
             self._calib_q = self.session.declare_queryable(calib_key, lambda q: q.reply(calib_key, self._calib_bytes))
             self.pub_calib = self.publisher(calib_key, "calibration", control=True)
-            self.pub_calib.put(dict(calibration_body(self.data.cameras), source=self.section))
+            self.pub_calib.put(self._calib_body)
         self._calib_sent_at = time.monotonic()
         self._calib_before_first = self.publish_calibration
         for name in self.names:
@@ -193,7 +195,7 @@ class SimDetector(Service):
             # again right before the first detections: services that subscribed after start-up
             # (and missed the queryable) get the rig before they get detections
             self._calib_before_first = False
-            self.pub_calib.put(dict(calibration_body(self.data.cameras), source=self.section))
+            self.pub_calib.put(self._calib_body)
         t_trigger = min(entry.values())
         k = self._scene_of_seq.pop(seq, seq % self.T)
         self._frames_of_seq[seq] = (k, t_trigger)
@@ -243,7 +245,7 @@ class SimDetector(Service):
         now = time.monotonic()
         if self.mode == "live" and self.publish_calibration and now - self._calib_sent_at > 2.0:
             self._calib_sent_at = now
-            self.pub_calib.put(dict(calibration_body(self.data.cameras), source=self.section))
+            self.pub_calib.put(self._calib_body)
         if self.mode == "live":
             self._emit(self.sync.poll(now))
         # on_end_of_stream comes once a grabber's announced frames were handled, or after the

@@ -675,10 +675,10 @@ def _chain(type_name: str, check: Callable[[dict], None]) -> None:
     mt.extra_check = both
 
 
-def _time(body: dict, name: str) -> None:
+def _time(body: dict, name: str, path: str = "") -> None:
     v = body[name]
     if not 0 <= v < MAX_TIME_NS:
-        raise _Bad(name, f"{v} ns is not a plausible time (0 <= t < {MAX_TIME_NS:.0e})")
+        raise _Bad(_join(path, name), f"{v} ns is not a plausible time (0 <= t < {MAX_TIME_NS:.0e})")
 
 
 def _finite(arr, path: str) -> None:
@@ -718,13 +718,10 @@ _PLANAR = ("mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8")
 
 
 def _camera_frame_header_values(body: dict, path: str = "") -> None:
-    p = f"{path}." if path else ""
-    for name in ("t_trigger_ns", "t_host_ns"):
-        v = body[name]
-        if not 0 <= v < MAX_TIME_NS:
-            raise _Bad(p + name, f"{v} ns is not a plausible time (0 <= t < {MAX_TIME_NS:.0e})")
+    _time(body, "t_trigger_ns", path)
+    _time(body, "t_host_ns", path)
     if body["seq"] < 0:
-        raise _Bad(p + "seq", f"{body['seq']} is negative")
+        raise _Bad(_join(path, "seq"), f"{body['seq']} is negative")
 
 
 def _frame_ref_values(body: dict) -> None:

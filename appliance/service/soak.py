@@ -428,6 +428,24 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 with mon.lock:
                     return sum(int(mon.hb.get(n, {}).get("dropped", 0)) for n in assoc)
 
+            def record_recovery(pending: dict, took: float) -> None:
+                recoveries.append(took)
+                recovery_by[pending["name"]] = max(recovery_by.get(pending["name"], 0.0), round(took, 3))
+                kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
+                                 "recovery_s": round(took, 3)})
+                figures["recovered"] += 1
+
+            def record_unrecovered(pending: dict, now: float) -> None:
+                with mon.lock:  # what the service said last, to tell why
+                    hb = dict(mon.hb.get(pending["name"], {}))
+                    first = dict(mon.first.get((pending["name"], hb.get("pid")), {}))
+                kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
+                                 "recovery_s": None, "killed_pid": pending["pid"], "need": pending["need"],
+                                 "last_heartbeat": {k: hb.get(k) for k in ("pid", "state", "msgs_in", "msgs_out",
+                                                                           "last_error")},
+                                 "heartbeat_age_s": round(now - hb["received"], 1) if "received" in hb else None,
+                                 "new_process_first_s": {k: round(v - pending["t_kill"], 2) for k, v in first.items()}})
+
             while time.monotonic() < t_end and up.poll() is None:
                 now = time.monotonic()
                 # burst probes: quiet 1.5 s, `burst` garbage messages on the detections at once, then
@@ -497,24 +515,11 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 if pending is not None:
                     took = _recovered(mon, pending)
                     if took is not None:
-                        recoveries.append(took)
-                        recovery_by[pending["name"]] = max(recovery_by.get(pending["name"], 0.0), round(took, 3))
-                        kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
-                                         "recovery_s": round(took, 3)})
-                        figures["recovered"] += 1
+                        record_recovery(pending, took)
                         pending = None
                     elif now - pending["t_kill"] > recover_timeout_s:
                         log(f"soak: {pending['name']} did not recover within {recover_timeout_s:.0f} s")
-                        with mon.lock:  # what the service said last, to tell why
-                            hb = dict(mon.hb.get(pending["name"], {}))
-                            first = dict(mon.first.get((pending["name"], hb.get("pid")), {}))
-                        kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
-                                         "recovery_s": None, "killed_pid": pending["pid"], "need": pending["need"],
-                                         "last_heartbeat": {k: hb.get(k) for k in ("pid", "state", "msgs_in", "msgs_out",
-                                                                                   "last_error")},
-                                         "heartbeat_age_s": round(now - hb["received"], 1) if "received" in hb else None,
-                                         "new_process_first_s": {k: round(v - pending["t_kill"], 2)
-                                                                 for k, v in first.items()}})
+                        record_unrecovered(pending, now)
                         pending = None
                 elif now >= next_kill:
                     name = rng.choice(names)
@@ -542,21 +547,12 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
             while pending is not None and time.monotonic() - pending["t_kill"] < recover_timeout_s:
                 took = _recovered(mon, pending)  # the last kill: give it its time
                 if took is not None:
-                    recoveries.append(took)
-                    recovery_by[pending["name"]] = max(recovery_by.get(pending["name"], 0.0), round(took, 3))
-                    kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
-                                     "recovery_s": round(took, 3)})
-                    figures["recovered"] += 1
+                    record_recovery(pending, took)
                     break
                 time.sleep(0.05)
             else:
                 if pending is not None:
-                    with mon.lock:
-                        hb = dict(mon.hb.get(pending["name"], {}))
-                    kill_log.append({"service": pending["name"], "at_s": round(pending["t_kill"] - t0, 1),
-                                     "recovery_s": None, "killed_pid": pending["pid"], "need": pending["need"],
-                                     "last_heartbeat": {k: hb.get(k) for k in ("pid", "state", "msgs_in", "msgs_out",
-                                                                               "last_error")}})
+                    record_unrecovered(pending, time.monotonic())
             time.sleep(1.0)
             now = time.monotonic()
             with mon.lock:
