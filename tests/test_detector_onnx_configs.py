@@ -57,3 +57,27 @@ def test_onnx_configs_refuse_a_dataset_without_images(tmp_path):
         pipeline_config(ds, tmp_path / "rec.msgpack", tmp_path / "out.jsonl", DETECTOR_CONFIGS["onnx"])
     with pytest.raises(ApplianceError, match="no rendered images"):
         studio_config(ds, tmp_path / "studio.jsonl", None, ONNX_CONFIG)
+
+
+def test_demo_runs_the_real_networks_end_to_end(tmp_path):
+    """``appliance demo --detector onnx`` on 4 rendered frames: every frame set goes through the
+    inference service's networks and comes out fitted, with no error anywhere (this caught a
+    service method that shadowed the base class's queueing and dropped every frame)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from appliance.inference.models import load_manifest
+
+    if len(load_manifest().get("models", {})) < 6:
+        pytest.skip("models not installed (run `appliance models install`)")
+    res = subprocess.run([sys.executable, "-m", "appliance.cli", "demo", "--detector", "onnx", "--frames", "4",
+                          "--no-rrd", "--json", "--timeout", "120", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=240, env=dict(os.environ))
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["errors"] == 0 and out["dropped"] == 0, out
+    assert out["hand_detections"]["messages"] == 4 and out["hand_detections"]["hands"] > 0, out
+    assert out["face_detections"]["messages"] == 4, out
+    assert out["fitting"]["frames"] == 4 and out["num_tracks"] == 2, out

@@ -289,3 +289,59 @@ def test_heatmap_refinement_moves_points_to_the_blob_centre():
     out = refine_with_heatmaps(xy, logits)
     assert np.hypot(*(out[0, 0] / scale - (20.3, 30.6))) < 0.15
     assert np.array_equal(out[0, 1:], xy[0, 1:])
+
+
+def test_dropped_outputs_leave_their_nodes_out(tmp_path):
+    """BlazePose's segmentation and world-landmark heads are left out of the ONNX model with
+    every node only they need; what is kept equals the full conversion."""
+    _installed()
+    import onnx
+    import onnxruntime as ort
+
+    from appliance.inference.models import DEFAULT_MODELS
+    from appliance.inference.tflite_to_onnx import ConversionError, convert
+
+    spec = DEFAULT_MODELS["pose_landmark_full"]
+    tfl = models_dir() / "tflite" / "pose_landmark_full.tflite"
+    if not tfl.exists():
+        pytest.skip(f"{tfl}: the extracted .tflite is not kept here")
+    full, pruned = tmp_path / "full.onnx", tmp_path / "pruned.onnx"
+    convert(tfl, full)
+    info = convert(tfl, pruned, spec.drop_outputs)
+    assert set(spec.drop_outputs) and not set(spec.drop_outputs) & set(info["outputs"])
+    n_full, n_pruned = len(onnx.load(str(full)).graph.node), len(onnx.load(str(pruned)).graph.node)
+    assert n_pruned < n_full - 20, (n_full, n_pruned)
+    x = np.random.default_rng(0).uniform(0, 1, (2, 3, 256, 256)).astype(np.float32)
+    a = ort.InferenceSession(str(full), providers=["CPUExecutionProvider"])
+    b = ort.InferenceSession(str(pruned), providers=["CPUExecutionProvider"])
+    ra = dict(zip([o.name for o in a.get_outputs()], a.run(None, {"image": x})))
+    rb = dict(zip([o.name for o in b.get_outputs()], b.run(None, {"image": x})))
+    assert set(rb) == set(ra) - set(spec.drop_outputs)
+    for name, v in rb.items():
+        np.testing.assert_allclose(v, ra[name], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ConversionError, match="no output named"):
+        convert(tfl, tmp_path / "bad.onnx", ("Identity_9",))
+    # the installed model is the pruned one
+    entry = load_manifest()["models"]["pose_landmark_full"]
+    assert entry["dropped_outputs"] == list(spec.drop_outputs)
+    assert not set(spec.drop_outputs) & set(entry["outputs"])
+
+
+def test_hand_regressor_moves_with_the_hand_and_turns_with_its_crop():
+    """The published hand keypoints: rows of the fitted map sum to 1 (a shifted hand gives
+    shifted keypoints) and the offsets live in the crop's axes (a rotated hand and crop give
+    rotated keypoints)."""
+    from appliance.inference.hands import HAND_REGRESSOR
+
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(400, 460, (21, 2))
+    a = 0.7
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    out = HAND_REGRESSOR.apply(pts, np.eye(2), 40.0)
+    np.testing.assert_allclose(HAND_REGRESSOR.dense(21).sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(HAND_REGRESSOR.apply(pts + (35.0, -12.0), np.eye(2), 40.0), out + (35.0, -12.0),
+                               atol=1e-9)
+    # rotating the points about the origin by R, and the crop with them (image -> crop axes
+    # R^T), rotates the result
+    np.testing.assert_allclose(HAND_REGRESSOR.apply(pts @ R.T, R.T, 40.0), out @ R.T, atol=1e-9)
+    assert np.abs(out - pts).max() > 0.5      # it is not the identity

@@ -17,14 +17,16 @@ from pathlib import Path
 def register(sub, groups) -> None:
     p = groups["eval"].add_parser("inference", help="real models on rendered frames: 2D errors vs ground truth",
                                   description=__doc__)
-    p.add_argument("--data", required=True, help="dataset folder written by appliance sim --images")
+    p.add_argument("--data", required=True, nargs="+",
+                   help="dataset folder(s) written by appliance sim --images (several: one report over all)")
     p.add_argument("--frames", type=int, default=30, help="consecutive frames from the first (default 30)")
     p.add_argument("--start", type=int, default=0, help="first frame (default 0)")
     p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,cpu")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
     p.add_argument("--pictures", default=None, help="write annotated first/last frames of camera 0 here")
     p.add_argument("--fit-mapping", action="store_true",
-                   help="also print the BODY25 / hand regressor tables fitted on this dataset (fit on another seed than the scored one)")
+                   help="also print the BODY25 / hand regressor tables fitted on these datasets (fit on other seeds "
+                        "than the scored one)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -37,14 +39,21 @@ def run(args) -> int:
     from appliance.inference.frameset import FrameSetInference, load_role_models
     from appliance.sim.export import load_sim_dataset
 
-    data = load_sim_dataset(args.data)
-    images = Path(args.data) / "images"
-    if not images.is_dir():
-        raise ApplianceError(f"{images}: no rendered images (make the dataset with `appliance sim ... --images`)")
-    frames = list(range(args.start, min(data.num_frames, args.start + args.frames)))
+    sets = []
+    for folder in args.data:
+        data = load_sim_dataset(folder)
+        images = Path(folder) / "images"
+        if not images.is_dir():
+            raise ApplianceError(f"{images}: no rendered images (make the dataset with `appliance sim ... --images`)")
+        sets.append((data, images))
     cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads)
     models = load_role_models(cfg)
-    rep = evaluate(data, images, frames, FrameSetInference(models), Path(args.pictures) if args.pictures else None)
+    rep = None
+    for k, (data, images) in enumerate(sets):
+        frames = list(range(args.start, min(data.num_frames, args.start + args.frames)))
+        # a fresh tracking state per dataset (their people and cameras differ)
+        rep = evaluate(data, images, frames, FrameSetInference(models),
+                       Path(args.pictures) if args.pictures and k == 0 else None, rep)
     res = rep.summary()
     res["providers"] = {role: m.provider for role, m in models.items()}
     if args.fit_mapping:
@@ -60,7 +69,7 @@ def run(args) -> int:
         print_figures(res, True)
         return 0
     b, h, f = res["body"], res["hands"], res["face"]
-    print(f"{res['frames']} frames x {len(data.cameras)} views, providers {sorted(set(res['providers'].values()))}")
+    print(f"{res['frames']} frames x {len(sets[0][0].cameras)} views, providers {sorted(set(res['providers'].values()))}")
     print(f"body  {b['joints']:6d} visible joints: {b['within_10px_pct']} % within 10 px, {b['within_15px_pct']} % "
           f"within 15 px, median {b['median_px']} px = {b['median_rel_person']} of the person ({b['person_px_median']} px)")
     print(f"hands {h['keypoints']:6d} visible keypoints: {h['within_5px_pct']} % within 5 px, {h['within_10px_pct']} % "

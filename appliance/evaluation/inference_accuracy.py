@@ -46,8 +46,8 @@ class AccuracyReport:
         from appliance.inference.regressor import fit_point_regressor
 
         return (fit_point_regressor(self.body_samples, body.BODY25_SOURCES, defaults=body.BODY25_MAPPING),
-                fit_point_regressor(self.hand_samples, hands.HAND_SOURCES, fit_x_offset=False,
-                                    defaults=hands.HAND_MAPPING))
+                fit_point_regressor(self.hand_samples, hands.HAND_OUTPUT_SOURCES, fit_x_offset=False,
+                                    ridge=hands.HAND_FIT_RIDGE, defaults=hands.HAND_OUTPUT_MAPPING))
 
     def summary(self) -> dict:
         def pct(a, t):
@@ -77,15 +77,17 @@ def _diag(uv: np.ndarray) -> float:
     return float(np.linalg.norm(uv.max(axis=0) - uv.min(axis=0))) if len(uv) else np.nan
 
 
-def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | None = None) -> AccuracyReport:
-    """Score ``infer`` (a FrameSetInference) on ``frames`` (consecutive) of a SimDataset."""
+def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | None = None,
+             rep: AccuracyReport | None = None) -> AccuracyReport:
+    """Score ``infer`` (a FrameSetInference) on ``frames`` (consecutive) of a SimDataset; the
+    scores are added to ``rep`` when given (several datasets in one report)."""
     import cv2
 
     from appliance.bootstrap.rois import hand_rois_for_view
 
     gt, vis = data.groundtruth, data.visibility
     ids = np.asarray(gt["person_ids"])
-    rep = AccuracyReport()
+    rep = AccuracyReport() if rep is None else rep
     cams = list(data.cameras)
     for n, t in enumerate(frames):
         images = []

@@ -45,6 +45,8 @@ class ModelSpec:
     tflite_sha256: str
     input_range: tuple[float, float]
     doc: str
+    #: outputs left out of the ONNX model with the nodes only they need (never read here)
+    drop_outputs: tuple[str, ...] = ()
 
 
 DEFAULT_MODELS: dict[str, ModelSpec] = {m.name: m for m in (
@@ -55,7 +57,9 @@ DEFAULT_MODELS: dict[str, ModelSpec] = {m.name: m for m in (
     ModelSpec("pose_landmark_full", "mediapipe/modules/pose_landmark/pose_landmark_full.tflite",
               "e9a5c5cb17f736fafd4c2ec1da3b3d331d6edbe8a0d32395855aeb2cdfd64b9f", (0.0, 1.0),
               "BlazePose full landmarks, 256x256: 39 x (x, y, z, visibility, presence), pose flag, "
-              "segmentation, 64x64 heatmaps of the 39 points, world landmarks"),
+              "64x64 heatmaps of the 39 points (the segmentation mask and world landmarks are dropped: "
+              "never read, and the mask's decoder was ~30 % of the run time)",
+              drop_outputs=("Identity_2", "Identity_4")),
     ModelSpec("palm_detection_full", "mediapipe/modules/palm_detection/palm_detection_full.tflite",
               "1b14e9422c6ad006cde6581a46c8b90dd573c07ab7f3934b5589e7cea3f89a54", (0.0, 1.0),
               "palm detector, 192x192, 2016 anchors: box + 7 keypoints"),
@@ -163,7 +167,8 @@ def install(root: str | Path | None = None, force: bool = False, log=print) -> d
     models = manifest.get("models", {})
     todo = [s for s in DEFAULT_MODELS.values()
             if s.name not in models or not (root / models[s.name]["file"]).exists()
-            or sha256_file(root / models[s.name]["file"]) != models[s.name]["sha256"]]
+            or sha256_file(root / models[s.name]["file"]) != models[s.name]["sha256"]
+            or models[s.name].get("dropped_outputs", []) != list(s.drop_outputs)]
     if not todo:
         log(f"models: {len(models)} models up to date in {root}")
         return manifest
@@ -179,7 +184,7 @@ def install(root: str | Path | None = None, force: bool = False, log=print) -> d
             if got != spec.tflite_sha256:
                 raise ApplianceError(f"{tfl}: SHA-256 {got} differs from the pinned {spec.tflite_sha256}")
             out = root / f"{spec.name}.onnx"
-            info = convert(tfl, out)
+            info = convert(tfl, out, spec.drop_outputs)
             diff = check_against_reference(tfl, out)
             if diff > CHECK_TOLERANCE:
                 raise ApplianceError(f"{out}: differs from {tfl.name} in ai_edge_litert by {diff:.3g} "
@@ -187,7 +192,7 @@ def install(root: str | Path | None = None, force: bool = False, log=print) -> d
             models[spec.name] = {"file": out.name, "sha256": sha256_file(out), "input": info["inputs"]["image"],
                                  "outputs": info["outputs"], "source": f"{WHEEL_REQ}:{spec.member}",
                                  "tflite_sha256": spec.tflite_sha256, "input_range": list(spec.input_range),
-                                 "check_max_rel_diff": diff}
+                                 "check_max_rel_diff": diff, "dropped_outputs": list(spec.drop_outputs)}
             log(f"models: {spec.name}: converted and checked against ai_edge_litert "
                 f"(max rel diff {diff:.2g}) in {time.perf_counter() - t0:.1f} s")
     manifest = {"source": WHEEL_REQ, "licence": "Apache-2.0 (MediaPipe)", "models": models}

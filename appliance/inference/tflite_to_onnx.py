@@ -97,10 +97,13 @@ def _same_pads(in_hw, k_hw, s_hw, d_hw) -> list[int]:
     return pads_begin + pads_end
 
 
-def convert(tflite_path: str | Path, onnx_path: str | Path) -> dict:
+def convert(tflite_path: str | Path, onnx_path: str | Path, drop_outputs: tuple[str, ...] = ()) -> dict:
     """Convert one ``.tflite`` file; returns {inputs, outputs} with their ONNX shapes.
 
-    Raises ConversionError naming an unsupported operator or option.
+    ``drop_outputs``: output names left out of the ONNX model, with every node and constant
+    only they need (a head the appliance never reads costs its compute on every run: BlazePose's
+    256x256 segmentation decoder is ~30 % of ``pose_landmark_full``). An unknown name is a
+    ConversionError. Raises ConversionError naming an unsupported operator or option.
     """
     import onnx
     from onnx import TensorProto
@@ -293,14 +296,21 @@ def convert(tflite_path: str | Path, onnx_path: str | Path) -> dict:
         return onnx.helper.make_tensor_value_info(nm, TensorProto.FLOAT, ["batch", *nchw[1:]])
 
     outputs, out_info = [], {}
+    unknown = set(drop_outputs) - {tname(i) for i in g.outputs}
+    if unknown:
+        raise ConversionError(f"{path.name}: no output named {sorted(unknown)} to drop "
+                              f"(outputs: {[tname(i) for i in g.outputs]})")
     for i in g.outputs:
         s = shape[i]
         s_onnx = tuple(s[j] for j in _NHWC_TO_NCHW) if len(s) == 4 else s
         nm = tname(i)
+        if nm in drop_outputs:
+            continue
         G.node("Identity", [val(i)], [nm])
         outputs.append(vinfo(nm, i, s_onnx))
         out_info[nm] = [None, *s_onnx[1:]]
-    graph = onnx.helper.make_graph(G.nodes, path.stem, [vinfo("image", None, (n_, c_, h_, w_))], outputs, G.inits)
+    nodes, inits = _live(G.nodes, G.inits, [o.name for o in outputs])
+    graph = onnx.helper.make_graph(nodes, path.stem, [vinfo("image", None, (n_, c_, h_, w_))], outputs, inits)
     m = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", OPSET)],
                                producer_name="appliance.inference.tflite_to_onnx")
     m.ir_version = 8
@@ -308,6 +318,17 @@ def convert(tflite_path: str | Path, onnx_path: str | Path) -> dict:
     Path(onnx_path).parent.mkdir(parents=True, exist_ok=True)
     onnx.save(m, str(onnx_path))
     return {"inputs": {"image": [None, c_, h_, w_]}, "outputs": out_info}
+
+
+def _live(nodes: list, inits: list, outputs: list[str]) -> tuple[list, list]:
+    """The nodes (in order) and initializers that the named outputs depend on."""
+    needed = set(outputs)
+    keep = []
+    for n in reversed(nodes):
+        if any(o in needed for o in n.output):
+            keep.append(n)
+            needed.update(n.input)
+    return keep[::-1], [t for t in inits if t.name in needed]
 
 
 def reference_outputs(tflite_path: str | Path, image_nhwc: np.ndarray) -> list[np.ndarray]:

@@ -534,7 +534,7 @@ class Service:
                         self._reject(key, exc)
                     return
                 if header is not None:
-                    self._queue(sub, key, t, dict(header))
+                    self._enqueue_message(sub, key, t, dict(header))
                     return
             try:
                 data = frame_ring.resolve(data)   # a live frame waiting in its shared-memory ring
@@ -558,9 +558,9 @@ class Service:
                 self._handled_by_key[key] = self._handled_by_key.get(key, 0) + 1
                 self._reject(key, exc)
             return
-        self._queue(sub, key, t, body)
+        self._enqueue_message(sub, key, t, body)
 
-    def _queue(self, sub: _Subscription, key: str, t: float, body: dict) -> None:
+    def _enqueue_message(self, sub: _Subscription, key: str, t: float, body: dict) -> None:
         with self._cond:
             self._seq += 1
             if not sub.lossless and len(sub.queue) >= sub.capacity:
