@@ -180,3 +180,26 @@ def test_pre_decode_checks_reject_wrong_types_and_non_maps_but_not_other_key_ord
     other = msgpack.packb({"v": 1, "body": {"source": "s", "stream": "x", "frames": 5}, "type": "end_of_stream"})
     svc._on_sample(data, fake_sample("d", other))
     assert decoded == ["end_of_stream"] and drain(svc) == [("d", 5)] and svc.rejected == 4
+
+
+def test_no_service_shadows_a_private_method_of_the_base():
+    """A service class that defines a name the base class uses privately (``_queue``, ``_pop``,
+    ...) silently replaces the base's machinery: an inference service's own ``_queue`` once
+    dropped every frame it was sent. Public hooks (``on_*``, ``handle``) are for overriding."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    import services
+
+    private = {n for n in dir(Service) if n.startswith("_") and not n.startswith("__")}
+    assert "_pop" in private and "_enqueue_message" in private
+    checked, clashes = 0, []
+    for m in pkgutil.iter_modules(services.__path__):
+        mod = importlib.import_module(f"services.{m.name}")
+        for name, cls in inspect.getmembers(mod, inspect.isclass):
+            if issubclass(cls, Service) and cls is not Service and cls.__module__ == mod.__name__:
+                checked += 1
+                clashes += [f"services.{m.name}.{name}.{n}" for n in cls.__dict__ if n in private]
+    assert checked >= 10
+    assert not clashes, clashes
