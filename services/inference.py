@@ -9,8 +9,11 @@ and the face role, one batch per role across all views and crops, and publishes
 hand RoIs of the tracked skeletons on that frame's images (kept for ``keep_frames``) with
 ``hand_detections`` (box, 21 keypoints, chirality, pose regression, the RoI), as the paper's
 bootstrapping asks. The models, their checks and the execution providers: appliance.inference
-(engine, models, frameset); the heartbeat adds ``providers`` {role: provider really used} and
-``batches`` {role: {batch size: median ms}}.
+(engine, models, frameset); the heartbeat adds ``providers`` {role: provider really used},
+``batches`` {role: {batch size: median ms}}, ``frame_sets`` (run so far) and
+``crops_per_frame_set`` {role: mean crops}. Live, a system that fell behind does not crop
+where people were: skeletons older than ``max_skeleton_age_ms`` than the frame set place no
+body crops, the person detector finds the people instead.
 
 Inputs:
     mocap/<rig>/cam/<camera>/frame    camera_frame, every camera of the calibration (one queue each)
@@ -50,6 +53,9 @@ Settings ([services.inference]):
     detect_every = 30            run the person detector on every view every N frame sets (0: only
                                  on views where tracking gives no body crop) [>= 0]
     body_crop_scale = 1.0        side of a body crop / the projected skeleton's extent [>= 0.01]
+    max_skeleton_age_ms = 500.0  skeletons older than this (trigger times) place no body crops: a
+                                 live system that fell behind runs the person detector instead [>=
+                                 0.0]
     hand_refine = 1              re-crop passes of each hand on its own keypoints [>= 0]
 """
 
@@ -104,6 +110,8 @@ class InferenceService(Service):
         Setting("detect_every", 30, "run the person detector on every view every N frame sets (0: only on views "
                 "where tracking gives no body crop)", min=0),
         Setting("body_crop_scale", 1.0, "side of a body crop / the projected skeleton's extent", min=0.01),
+        Setting("max_skeleton_age_ms", 500.0, "skeletons older than this (trigger times) place no body crops: a "
+                "live system that fell behind runs the person detector instead", min=0.0),
         Setting("hand_refine", 1, "re-crop passes of each hand on its own keypoints", min=0),
     )
 
@@ -128,6 +136,7 @@ class InferenceService(Service):
         settings = InferenceSettings(detect_every=s.get("detect_every", 30, int),
                                      body_crop_scale=s.get("body_crop_scale", 1.0, float),
                                      hand_refine=s.get("hand_refine", 1, int), max_batch=cfg.max_batch,
+                                     max_skeleton_age_s=s.get("max_skeleton_age_ms", 500.0, float) / 1e3,
                                      body_kind=s.get("body_kind", "blazepose", str))
         # a missing / corrupt model or a missing provider stops the start-up here, naming it
         self.models = load_role_models(cfg, s.get("user_models", {}, dict), Path(models_dir) if models_dir else None)
@@ -169,6 +178,9 @@ class InferenceService(Service):
         body = super().heartbeat_body()
         body["providers"] = {role: m.provider for role, m in self.models.items()}
         body["batches"] = self.infer.timings()
+        n = max(1, self.n_body)
+        body["frame_sets"] = self.n_body
+        body["crops_per_frame_set"] = {role: round(m.spent["crops"] / n, 2) for role, m in self.models.items()}
         return body
 
     # -- frames -> body + faces -----------------------------------------------------------------
@@ -228,7 +240,7 @@ class InferenceService(Service):
             else:                                              # missing view: nothing seen there
                 blank = blank if blank is not None else np.zeros((cam.height, cam.width, 3), np.uint8)
                 images.append(blank)
-        bodies = self.infer.body(images, list(self.cameras))
+        bodies = self.infer.body(images, list(self.cameras), t_trigger)
         faces = self.infer.faces(images, bodies)
         self._images[seq] = (images, t_trigger, bodies)
         while len(self._images) > self.keep_frames:
@@ -248,7 +260,7 @@ class InferenceService(Service):
         joints = np.stack([np.asarray(p["joints"], float) for p in people]) if people else np.zeros((0, 25, 4))
         j3 = joints[..., :3].copy()
         j3[joints[..., 3] <= 0] = np.nan
-        self.infer.set_skeletons(j3, ids)
+        self.infer.set_skeletons(j3, ids, int(body["timestamp_ns"]))
         if self._awaiting is not None and frame >= self._awaiting[0]:
             self._awaiting = None
         kept = self._images.get(frame)

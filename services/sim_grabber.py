@@ -30,6 +30,9 @@ Settings ([services.<name>], module = "sim_grabber"):
     max_frames = 0         replay: publish at most this many frames (0: all) [>= 0]
     blank_images = false   publish mid-grey frames when the dataset has no images (for runs that
                            only need the timing, e.g. with the sim detector)
+    cache_mb = 0.0         keep decoded frames up to this many MiB (the first ones read; a camera
+                           delivers pixels without a JPEG decode, so a looping live run should not
+                           pay one per frame) [>= 0.0]
     wait_for = []          service sections whose "ready" heartbeat must be seen first
     wait_timeout_s = 60.0  give up (exit code 1) if they are not all ready by then [>= 0.0]
 """
@@ -67,6 +70,9 @@ class SimGrabber(Service):
         Setting("max_frames", 0, "replay: publish at most this many frames (0: all)", min=0),
         Setting("blank_images", False, "publish mid-grey frames when the dataset has no images (for runs that "
                 "only need the timing, e.g. with the sim detector)"),
+        Setting("cache_mb", 0.0, "keep decoded frames up to this many MiB (the first ones read; a camera "
+                "delivers pixels without a JPEG decode, so a looping live run should not pay one per frame)",
+                min=0.0),
         *wait_for_settings(60.0),
     )
 
@@ -85,6 +91,9 @@ class SimGrabber(Service):
         max_frames = s.get("max_frames", 0, int)
         self.blank = s.get("blank_images", False, bool)
         self.loop = s.get("loop")
+        self.cache_bytes = int(s.get("cache_mb", 0.0, float) * (1 << 20))
+        self._cache: dict[int, np.ndarray] = {}
+        self._cached_bytes = 0
         self.configure_wait_for(s, 60.0)
         cams = CameraGroup.load(self.dataset_dir / "calibration.json")
         if self.camera not in cams.names:
@@ -115,7 +124,18 @@ class SimGrabber(Service):
         self.subscribe_wait_for()
 
     def load_image(self, frame: int) -> np.ndarray:
-        """RGB (H, W, 3) uint8 of scene frame ``frame``."""
+        """RGB (H, W, 3) uint8 of scene frame ``frame`` (read-only when it comes from the cache)."""
+        hit = self._cache.get(frame)
+        if hit is not None:
+            return hit
+        img = self._read_image(frame)
+        if img is not getattr(self, "_blank_image", None) and self._cached_bytes + img.nbytes <= self.cache_bytes:
+            img.flags.writeable = False
+            self._cache[frame] = img
+            self._cached_bytes += img.nbytes
+        return img
+
+    def _read_image(self, frame: int) -> np.ndarray:
         path = self.image_dir / f"{frame:06d}.{IMAGE_EXT}"
         if not path.exists():
             if self.blank:  # one grey image, made once (read-only: it is only published)

@@ -345,3 +345,23 @@ def test_hand_regressor_moves_with_the_hand_and_turns_with_its_crop():
     # R^T), rotates the result
     np.testing.assert_allclose(HAND_REGRESSOR.apply(pts @ R.T, R.T, 40.0), out @ R.T, atol=1e-9)
     assert np.abs(out - pts).max() > 0.5      # it is not the identity
+
+
+def test_skeletons_too_old_for_a_frame_set_place_no_body_crops():
+    """Live, behind: skeletons more than ``max_skeleton_age_s`` older than the frame set (trigger
+    times) place no crops (the person detector takes over); fresh ones, or untimed ones, do."""
+    from appliance.inference.frameset import FrameSetInference, InferenceSettings
+    from tests._synthetic_scene import make_rig
+
+    cam = list(make_rig(2))[0]
+    infer = FrameSetInference({}, InferenceSettings(max_skeleton_age_s=0.5))
+    assert infer._skeleton_crops(cam, 0) == []                       # none yet
+    j = np.zeros((1, 25, 3))
+    j[0, :, 1] = np.linspace(0.1, 1.7, 25)                           # a standing person at the origin
+    infer.set_skeletons(j, [4], t_ns=10_000_000_000)
+    fresh = infer._skeleton_crops(cam, 10_000_000_000 + 400_000_000)
+    assert len(fresh) == 1 and fresh[0].tag == 4
+    assert infer._skeleton_crops(cam, 10_000_000_000 + 600_000_000) == []
+    assert infer.skeletons_fresh(None)
+    infer.set_skeletons(j, [4])                                      # untimed (offline scoring)
+    assert len(infer._skeleton_crops(cam, 10**15)) == 1

@@ -56,6 +56,25 @@ def test_grabber_frames_are_camera_frame_messages(dataset):
     assert body["image"].std() > 5  # a rendered scene, not a blank frame
 
 
+def test_grabber_cache_keeps_decoded_frames_within_its_budget(dataset):
+    """``cache_mb``: frames decoded once are published again from memory (read-only), up to the
+    budget; frames beyond it are decoded each time; 0 (the default) caches nothing."""
+    from services.sim_grabber import SimGrabber
+
+    root, _, rig = dataset
+    frame_bytes = 160 * 200 * 3
+    cfg = _config(root)
+    cfg["services"]["g0"]["cache_mb"] = 2.5 * frame_bytes / (1 << 20)      # room for two frames
+    g = SimGrabber(cfg, "g0")
+    a0, a1, a2 = (g.load_image(k) for k in range(3))
+    assert g.load_image(0) is a0 and g.load_image(1) is a1 and not a0.flags.writeable
+    assert g.load_image(2) is not a2 and a2.flags.writeable                  # over the budget
+    np.testing.assert_array_equal(g.load_image(2), a2)
+    plain = SimGrabber(_config(root), "g0")
+    assert plain.load_image(0) is not plain.load_image(0)
+    np.testing.assert_array_equal(plain.load_image(0), a0)
+
+
 def test_bounce_playback_moves_on_without_a_jump_and_the_detector_follows_frame_id(dataset):
     """``loop = "bounce"``: a live grabber plays 0..T-1, then T-2..0, ...; every frame says
     which dataset frame it is (``frame_id``), and the sim detector answers that frame."""

@@ -217,6 +217,8 @@ class LiveStudio:
         except Exception:  # noqa: BLE001
             return
         self.pids[hb["service"]] = int(hb["pid"])
+        if "batches" in hb:                  # the inference service: where its time goes
+            self.inference_hb = {k: hb.get(k) for k in ("batches", "crops_per_frame_set", "frame_sets")}
 
     def wait(self, seconds: float, what: str = "stopped") -> None:
         """Let the studio run ``seconds`` (ApplianceError if it stops meanwhile)."""
@@ -264,7 +266,8 @@ class LiveStudio:
                 "publish_latency_ms_p99": round(float(np.percentile(pub, 99)), 1) if pub else None,
                 "dropped_pct": round(100.0 * max(0.0, 1.0 - len(set(frames)) / expected), 1),
                 "cpu_pct_per_service": dict(sorted(cpu.items())), "seconds": round(span, 1),
-                "trigger_fps": self.fps_trigger}
+                "trigger_fps": self.fps_trigger,
+                **({"inference": getattr(self, "inference_hb")} if getattr(self, "inference_hb", None) else {})}
 
 
 def run(args) -> int:

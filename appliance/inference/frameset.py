@@ -60,6 +60,7 @@ class InferenceSettings:
     face_pose_scale: float = 1.6
     face_track_scale: float = 1.5
     face_track: bool = False
+    max_skeleton_age_s: float = 0.5
     max_batch: int = 32
     body_kind: str = "blazepose"
     user_models: dict = field(default_factory=dict)
@@ -104,6 +105,7 @@ class FrameSetInference:
         rng = {r: DEFAULT_MODELS[n].input_range for r, n in DEFAULT_ROLE_MODELS.items()}
         self.ranges = rng
         self._skeletons: tuple[np.ndarray, np.ndarray] | None = None   # (P, 25, 3) world m, ids
+        self._skeletons_ns: int | None = None                            # their trigger time
         self._frame_sets = 0
         self._prev_faces: dict[tuple[int, int], np.ndarray] = {}        # (view, person) -> (68, 3)
         self._last_body: list[ViewBody] = []
@@ -113,13 +115,26 @@ class FrameSetInference:
             self.openpose = OpenPoseDecoder()
 
     # -- tracking inputs ----------------------------------------------------------------------
-    def set_skeletons(self, joints: np.ndarray, ids) -> None:
-        """Latest tracked skeletons: (P, 25, 3) world metres (NaN = missing), ids (P,)."""
+    def set_skeletons(self, joints: np.ndarray, ids, t_ns: int | None = None) -> None:
+        """Latest tracked skeletons: (P, 25, 3) world metres (NaN = missing), ids (P,);
+        ``t_ns``: the trigger time of their frame (None: always fresh enough)."""
         self._skeletons = (np.asarray(joints, float).reshape(-1, 25, 3), np.asarray(ids, np.int64).reshape(-1))
+        self._skeletons_ns = None if t_ns is None else int(t_ns)
+
+    def skeletons_fresh(self, t_ns: int | None) -> bool:
+        """Whether the latest skeletons may place the body crops of a frame set triggered at
+        ``t_ns``: at most ``max_skeleton_age_s`` older (a live system that fell behind would
+        otherwise crop where people were seconds ago: every crop misses, and the misses make
+        ghost tracks that make more crops)."""
+        if self._skeletons is None:
+            return False
+        if t_ns is None or self._skeletons_ns is None:
+            return True
+        return (int(t_ns) - self._skeletons_ns) * 1e-9 <= self.s.max_skeleton_age_s
 
     # -- body -------------------------------------------------------------------------------------
-    def _skeleton_crops(self, camera) -> list[Crop]:
-        if self._skeletons is None:
+    def _skeleton_crops(self, camera, t_ns: int | None = None) -> list[Crop]:
+        if not self.skeletons_fresh(t_ns):
             return []
         joints, ids = self._skeletons
         out = []
@@ -147,12 +162,13 @@ class FrameSetInference:
             batch.submit(images[v], Crop(np.array([w / 2.0, h / 2.0]), float(max(w, h))))
         return {v: [B.crop_from_detection(d) for d in dets] for v, dets in zip(views, batch.run())}
 
-    def body(self, images: list[np.ndarray], cameras) -> list[ViewBody]:
-        """BODY25 candidates and PAFs of every view (``images[v]`` RGB uint8 of ``cameras[v]``)."""
+    def body(self, images: list[np.ndarray], cameras, t_ns: int | None = None) -> list[ViewBody]:
+        """BODY25 candidates and PAFs of every view (``images[v]`` RGB uint8 of ``cameras[v]``);
+        ``t_ns``: the frame set's trigger time (skeletons too old for it place no crops)."""
         self._frame_sets += 1
         if self.s.body_kind == "openpose":
             return self._body_openpose(images)
-        crops = [self._skeleton_crops(cam) for cam in cameras]
+        crops = [self._skeleton_crops(cam, t_ns) for cam in cameras]
         need = [v for v in range(len(images)) if not crops[v]
                 or (self.s.detect_every > 0 and self._frame_sets % self.s.detect_every == 1)]
         if need:
