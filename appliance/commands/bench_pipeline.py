@@ -112,6 +112,8 @@ class LiveStudio:
         self._window: tuple[list, list] | None = None
         self.received = 0                  # last-stage messages since the start
         self.pids: dict[str, int] = {}
+        #: the inference service's last heartbeat figures (batches, crops_per_frame_set, frame_sets)
+        self.inference_hb: dict | None = None
         self._tmp = self._proc = self._z = None
 
     def __enter__(self) -> "LiveStudio":
@@ -267,7 +269,7 @@ class LiveStudio:
                 "dropped_pct": round(100.0 * max(0.0, 1.0 - len(set(frames)) / expected), 1),
                 "cpu_pct_per_service": dict(sorted(cpu.items())), "seconds": round(span, 1),
                 "trigger_fps": self.fps_trigger,
-                **({"inference": getattr(self, "inference_hb")} if getattr(self, "inference_hb", None) else {})}
+                **({"inference": self.inference_hb} if self.inference_hb else {})}
 
 
 def run(args) -> int:

@@ -83,7 +83,7 @@ HAND_OUTPUT_SOURCES: tuple[tuple[int, ...], ...] = tuple((k,) + tuple(j for j in
 HAND_OUTPUT_MAPPING = PointRegressor(HAND_OUTPUT_SOURCES, tuple((1.0,) + (0.0,) * 20 for _ in range(21)),
                                      np.zeros((21, 2)))
 #: Ridge of the output regressor's fit (``appliance eval inference --fit-mapping``): weak, the
-#: fit has ~2000 hands for 21 weights per keypoint.
+#: fit has thousands of hands for 21 weights per keypoint.
 HAND_FIT_RIDGE = 1e-4
 
 #: The output regressor (the keypoints published): keypoint k = sum_j W[k, j] p_j + s * (0, o_k)
@@ -142,9 +142,8 @@ _HAND_O = np.array([
     +0.1269,   # pinky_dip
     +0.1427,   # pinky_tip
 ])
-# each row's own weight is 1 - the others (exactly: the map moves with the points)
-_HAND_W[np.arange(21), np.arange(21)] = 0.0
-_HAND_W[np.arange(21), np.arange(21)] = 1.0 - _HAND_W.sum(axis=1)
+# rows sum to 1 exactly (the table's 4 decimals leave up to ~1e-4, i.e. ~0.1 px at 1000 px)
+_HAND_W[np.arange(21), np.arange(21)] += 1.0 - _HAND_W.sum(axis=1)
 HAND_REGRESSOR = PointRegressor(
     HAND_OUTPUT_SOURCES,
     tuple(tuple(float(_HAND_W[k, j]) for j in src) for k, src in enumerate(HAND_OUTPUT_SOURCES)),
