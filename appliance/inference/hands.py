@@ -142,13 +142,11 @@ _HAND_O = np.array([
     +0.1269,   # pinky_dip
     +0.1427,   # pinky_tip
 ])
-# rows sum to 1 exactly (the table's 4 decimals leave up to ~1e-4, i.e. ~0.1 px at 1000 px)
-_HAND_W[np.arange(21), np.arange(21)] += 1.0 - _HAND_W.sum(axis=1)
 HAND_REGRESSOR = PointRegressor(
     HAND_OUTPUT_SOURCES,
     tuple(tuple(float(_HAND_W[k, j]) for j in src) for k, src in enumerate(HAND_OUTPUT_SOURCES)),
     np.stack([np.zeros(21), _HAND_O], axis=1),
-)
+).exact()
 #: Box of the keypoints grown by this fraction of its side on each side.
 BOX_MARGIN = 0.1
 #: BlazePose (wrist, pinky, index) of the left and right hand.

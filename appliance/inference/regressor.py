@@ -32,6 +32,13 @@ class PointRegressor:
         pts = np.asarray(pts, float)
         return self.dense(len(pts)) @ pts + (np.asarray(self.offsets, float) * scale) @ axes
 
+    def exact(self) -> "PointRegressor":
+        """The same table with each row's first weight set to 1 - the others, so that rows sum
+        to 1 exactly (a table printed to 4 decimals is off by up to ~1e-4 a row: ~0.1 px at
+        1000 px, since the weights multiply image positions)."""
+        w = tuple((1.0 - float(sum(r[1:])),) + tuple(float(x) for x in r[1:]) for r in self.weights)
+        return PointRegressor(self.sources, w, np.asarray(self.offsets, float))
+
     def dense(self, n: int) -> np.ndarray:
         """(K, n) weight matrix of the table over ``n`` source points (cached per n)."""
         cache = self.__dict__.setdefault("_dense", {})
