@@ -15,9 +15,15 @@ export ANNY_CACHE_DIR ?= $(CURDIR)/.cache/anny
 # camera the tests use, and what building PyGObject needs)
 ARAVIS_DEB := libaravis-0.8-0 gir1.2-aravis-0.8 aravis-tools libcairo2-dev libgirepository1.0-dev
 
-.PHONY: install demo test bench clean
+.PHONY: install models demo test bench clean
 
-install: $(STAMP)
+install: $(STAMP) models
+
+# inference models: the mediapipe wheel's .tflite files -> ONNX, checked, under .cache/models;
+# run every time (idempotent, ~0.5 s when up to date): a checkout whose conversion changed
+# gets its models converted again without a new virtual environment
+models: $(STAMP)
+	$(BIN)/appliance models install
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -36,8 +42,6 @@ $(STAMP): pyproject.toml
 	else echo "make install: no gobject-introspection/cairo dev files: Aravis (PyGObject) skipped"; fi
 	# body-model cache (anny, ~1-2 min the first time) and compiled kernels (numba)
 	$(BIN)/appliance warmup
-	# inference models: the mediapipe wheel's .tflite files -> ONNX, checked, under .cache/models
-	$(BIN)/appliance models install
 	touch $(STAMP)
 
 demo: install
