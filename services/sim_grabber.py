@@ -92,8 +92,8 @@ class SimGrabber(Service):
         self.blank = s.get("blank_images", False, bool)
         self.loop = s.get("loop")
         self.cache_bytes = int(s.get("cache_mb", 0.0, float) * (1 << 20))
-        self._cache: dict[int, np.ndarray] = {}
-        self._cached_bytes = 0
+        self._cache: dict[int, np.ndarray] = {}        # scene frame -> decoded image (read-only)
+        self._blank_image: np.ndarray | None = None     # the one grey frame, made on first use
         self.configure_wait_for(s, 60.0)
         cams = CameraGroup.load(self.dataset_dir / "calibration.json")
         if self.camera not in cams.names:
@@ -129,17 +129,17 @@ class SimGrabber(Service):
         if hit is not None:
             return hit
         img = self._read_image(frame)
-        if img is not getattr(self, "_blank_image", None) and self._cached_bytes + img.nbytes <= self.cache_bytes:
+        if img is not self._blank_image and \
+                sum(a.nbytes for a in self._cache.values()) + img.nbytes <= self.cache_bytes:
             img.flags.writeable = False
             self._cache[frame] = img
-            self._cached_bytes += img.nbytes
         return img
 
     def _read_image(self, frame: int) -> np.ndarray:
         path = self.image_dir / f"{frame:06d}.{IMAGE_EXT}"
         if not path.exists():
             if self.blank:  # one grey image, made once (read-only: it is only published)
-                if getattr(self, "_blank_image", None) is None:
+                if self._blank_image is None:
                     self._blank_image = np.full(self.size + (3,), 128, np.uint8)
                     self._blank_image.flags.writeable = False
                 return self._blank_image
