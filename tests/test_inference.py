@@ -365,3 +365,37 @@ def test_skeletons_too_old_for_a_frame_set_place_no_body_crops():
     assert infer.skeletons_fresh(None)
     infer.set_skeletons(j, [4])                                      # untimed (offline scoring)
     assert len(infer._skeleton_crops(cam, 10**15)) == 1
+
+
+def test_prelu_runs_as_depthwise_convolutions_with_the_same_outputs(tmp_path):
+    """The converter writes PRelu (per-channel slope, NCHW) as s * x + (1 - s) * relu(x) with
+    depthwise 1x1 convolutions (ONNX Runtime's PRelu leaves its blocked layout and was ~2/3 of
+    the face mesh's time); it equals ONNX's PRelu, and the installed face mesh has none left."""
+    import onnx
+    import onnxruntime as ort
+
+    from appliance.inference.tflite_to_onnx import _Graph, _prelu_as_convs
+
+    rng = np.random.default_rng(1)
+    slope = rng.uniform(-1.6, 1.4, 8).astype(np.float32)   # the face mesh's slopes span this
+    x = rng.normal(0, 2, (2, 8, 5, 7)).astype(np.float32)
+
+    def run(build) -> np.ndarray:
+        G = _Graph()
+        y = build(G)
+        G.node("Identity", [y], ["y"])
+        graph = helper.make_graph(G.nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, x.shape)],
+                                  [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], G.inits)
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+        model.ir_version = 8
+        path = tmp_path / f"m{len(list(tmp_path.iterdir()))}.onnx"
+        onnx.save(model, str(path))
+        return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+
+    ours = run(lambda G: _prelu_as_convs(G, "x", slope))
+    ref = run(lambda G: G.node("PRelu", ["x", G.const(slope.reshape(8, 1, 1), "k")]))
+    np.testing.assert_allclose(ours, np.where(x > 0, x, slope[None, :, None, None] * x), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-5)
+    _installed()
+    face = onnx.load(str(models_dir() / load_manifest()["models"]["face_landmark"]["file"]))
+    assert not [n for n in face.graph.node if n.op_type == "PRelu"]

@@ -6,8 +6,8 @@ extracted file against the SHA-256 pinned here, converts each model to ONNX
 (:mod:`appliance.inference.tflite_to_onnx`), compares the ONNX model with the original in the
 reference interpreter (``ai_edge_litert``) on one random input, and writes
 ``<models dir>/manifest.json``: per model its ONNX file, SHA-256, input shape and the check's
-max abs difference. Idempotent: a model whose ONNX file matches the manifest is skipped, the
-wheel is downloaded once.
+max abs difference. Idempotent: a model whose ONNX file matches the manifest (checksum,
+dropped outputs, converter version) is skipped, the wheel is downloaded once.
 
 The models dir is ``<repo>/.cache/models`` unless ``APPLIANCE_MODELS_DIR`` says otherwise.
 The engine (:mod:`appliance.inference.engine`) verifies file and checksum at start-up.
@@ -159,7 +159,7 @@ CHECK_TOLERANCE = 1e-3
 
 def install(root: str | Path | None = None, force: bool = False, log=print) -> dict:
     """Install the default models (see the module docstring); returns the manifest."""
-    from appliance.inference.tflite_to_onnx import convert
+    from appliance.inference.tflite_to_onnx import CONVERTER_VERSION, convert
 
     root = Path(root or models_dir())
     root.mkdir(parents=True, exist_ok=True)
@@ -168,7 +168,8 @@ def install(root: str | Path | None = None, force: bool = False, log=print) -> d
     todo = [s for s in DEFAULT_MODELS.values()
             if s.name not in models or not (root / models[s.name]["file"]).exists()
             or sha256_file(root / models[s.name]["file"]) != models[s.name]["sha256"]
-            or models[s.name].get("dropped_outputs", []) != list(s.drop_outputs)]
+            or models[s.name].get("dropped_outputs", []) != list(s.drop_outputs)
+            or models[s.name].get("converter") != CONVERTER_VERSION]
     if not todo:
         log(f"models: {len(models)} models up to date in {root}")
         return manifest
@@ -192,7 +193,8 @@ def install(root: str | Path | None = None, force: bool = False, log=print) -> d
             models[spec.name] = {"file": out.name, "sha256": sha256_file(out), "input": info["inputs"]["image"],
                                  "outputs": info["outputs"], "source": f"{WHEEL_REQ}:{spec.member}",
                                  "tflite_sha256": spec.tflite_sha256, "input_range": list(spec.input_range),
-                                 "check_max_rel_diff": diff, "dropped_outputs": list(spec.drop_outputs)}
+                                 "check_max_rel_diff": diff, "dropped_outputs": list(spec.drop_outputs),
+                                 "converter": CONVERTER_VERSION}
             log(f"models: {spec.name}: converted and checked against ai_edge_litert "
                 f"(max rel diff {diff:.2g}) in {time.perf_counter() - t0:.1f} s")
     manifest = {"source": WHEEL_REQ, "licence": "Apache-2.0 (MediaPipe)", "models": models}

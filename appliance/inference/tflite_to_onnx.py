@@ -97,6 +97,25 @@ def _same_pads(in_hw, k_hw, s_hw, d_hw) -> list[int]:
     return pads_begin + pads_end
 
 
+#: Version of what :func:`convert` writes, recorded per model in the manifest: ``appliance
+#: models install`` converts a model again when it differs (1: the first converter; 2: PRelu as
+#: depthwise convolutions, :func:`_prelu_as_convs`).
+CONVERTER_VERSION = 2
+
+
+def _prelu_as_convs(G: "_Graph", x: str, slope: np.ndarray) -> str:
+    """PRelu with a per-channel slope s on an NCHW tensor, as ``s * x + (1 - s) * relu(x)``:
+    two depthwise 1x1 convolutions and a Relu, which ONNX Runtime's CPU kernels run in their
+    blocked (NCHWc) layout. ONNX Runtime's own PRelu leaves that layout (a reorder before and
+    after each one) and took ~65 % of the face mesh's time; this form is ~2.3x faster on the
+    whole model, the same outputs to float rounding (tests/test_tflite_convert.py)."""
+    c = len(slope)
+    a = G.node("Conv", [x, G.const(slope.reshape(c, 1, 1, 1), "w")], kernel_shape=[1, 1], group=c)
+    b = G.node("Conv", [G.node("Relu", [x]), G.const((1.0 - slope).reshape(c, 1, 1, 1), "w")],
+               kernel_shape=[1, 1], group=c)
+    return G.node("Add", [a, b])
+
+
 def convert(tflite_path: str | Path, onnx_path: str | Path, drop_outputs: tuple[str, ...] = ()) -> dict:
     """Convert one ``.tflite`` file; returns {inputs, outputs} with their ONNX shapes.
 
@@ -236,7 +255,11 @@ def convert(tflite_path: str | Path, onnx_path: str | Path, drop_outputs: tuple[
             out(op, G.node("Sigmoid", [val(ins[0])]))
         elif name == "PRELU":
             rank = len(shape[ins[0]])
-            out(op, G.node("PRelu", [val(ins[0]), chan_const(ins[1], rank)]))
+            slope = consts.get(ins[1])
+            if rank == 4 and slope is not None and slope.size == shape[ins[0]][3]:
+                out(op, _prelu_as_convs(G, val(ins[0]), slope.astype(np.float32).reshape(-1)))
+            else:
+                out(op, G.node("PRelu", [val(ins[0]), chan_const(ins[1], rank)]))
         elif name == "PAD":
             p = consts[ins[1]].astype(np.int64).reshape(-1, 2)
             if len(p) == 4:
