@@ -399,3 +399,34 @@ def test_prelu_runs_as_depthwise_convolutions_with_the_same_outputs(tmp_path):
     _installed()
     face = onnx.load(str(models_dir() / load_manifest()["models"]["face_landmark"]["file"]))
     assert not [n for n in face.graph.node if n.op_type == "PRelu"]
+
+
+def test_eval_hand_crops_from_the_ground_truth_answer_every_visible_hand(tmp_path):
+    """``appliance eval inference --hand-crops ground-truth`` (the bound for crop placement):
+    one hand_keypoints pass per visible hand on the crop of its true keypoints; every visible
+    hand is answered and lands near the truth, and it scores at least the service's crops."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from appliance.evaluation.inference_accuracy import evaluate
+    from appliance.inference.frameset import FrameSetInference, load_role_models
+    from appliance.sim.export import load_sim_dataset
+
+    _installed()
+    ds = tmp_path / "studio"
+    res = subprocess.run([sys.executable, "-m", "appliance.cli", "sim", "--scene", "studio", "--frames", "2",
+                          "--images", "--out", str(ds)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = load_sim_dataset(ds)
+    models = load_role_models(EngineConfig(providers="auto"))
+    truth = evaluate(data, Path(ds) / "images", [0, 1], FrameSetInference(models), hand_crops="ground-truth")
+    service = evaluate(data, Path(ds) / "images", [0, 1], FrameSetInference(models))
+    n_visible = int(data.visibility["hands"][:2].sum())
+    assert len(truth.hand_err) == len(service.hand_err) == n_visible > 100
+    err = np.asarray(truth.hand_err)
+    assert np.isfinite(err).all() and np.median(err) < 5.0, np.median(err)
+    t, s = truth.summary()["hands"], service.summary()["hands"]
+    assert t["within_5px_pct"] >= s["within_5px_pct"] - 2.0, (t, s)
+    with pytest.raises(ValueError, match="hand_crops"):
+        evaluate(data, Path(ds) / "images", [0], FrameSetInference(models), hand_crops="oracle")

@@ -7,6 +7,8 @@ prints: body joints within 10 / 15 px, hand keypoints within 5 / 10 px, face lan
 within 5 px, median errors in px and relative to the person / hand / face size, and the
 median time per frame set. ``--pictures DIR`` writes annotated frames. ``--json`` keys:
 ``frames``, ``body``, ``hands``, ``face``, ``frame_set_ms_median``, ``providers``.
+``--hand-crops ground-truth`` scores the hand network on crops made from the ground-truth
+hand keypoints instead (one pass, no locate): how far better crop placement could go.
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ def register(sub, groups) -> None:
     p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,cpu")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
     p.add_argument("--pictures", default=None, help="write annotated first/last frames of camera 0 here")
+    p.add_argument("--hand-crops", choices=("inference", "ground-truth"), default="inference",
+                   help="inference (default: the service's crops) or ground-truth: one hand_keypoints pass on crops "
+                        "made from the ground-truth keypoints, the bound that better crop placement could reach")
     p.add_argument("--fit-mapping", action="store_true",
                    help="also print the BODY25 / hand regressor tables fitted on these datasets (fit on other seeds "
                         "than the scored one)")
@@ -53,7 +58,7 @@ def run(args) -> int:
         frames = list(range(args.start, min(data.num_frames, args.start + args.frames)))
         # a fresh tracking state per dataset (their people and cameras differ)
         rep = evaluate(data, images, frames, FrameSetInference(models),
-                       Path(args.pictures) if args.pictures and k == 0 else None, rep)
+                       Path(args.pictures) if args.pictures and k == 0 else None, rep, args.hand_crops)
     res = rep.summary()
     res["providers"] = {role: m.provider for role, m in models.items()}
     if args.fit_mapping:

@@ -78,9 +78,17 @@ def _diag(uv: np.ndarray) -> float:
 
 
 def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | None = None,
-             rep: AccuracyReport | None = None) -> AccuracyReport:
+             rep: AccuracyReport | None = None, hand_crops: str = "inference") -> AccuracyReport:
     """Score ``infer`` (a FrameSetInference) on ``frames`` (consecutive) of a SimDataset; the
-    scores are added to ``rep`` when given (several datasets in one report)."""
+    scores are added to ``rep`` when given (several datasets in one report).
+
+    ``hand_crops``: ``"inference"`` (what the service does: crops from this frame's body
+    landmarks, located and re-cropped) or ``"ground-truth"``: one ``hand_keypoints`` pass on
+    each visible hand's crop made from its ground-truth keypoints (``crop_from_keypoints`` at
+    the service's ``hand_crop_scale``), an upper bound for crop placement; the frame set time
+    then counts that pass instead of the service's hands."""
+    if hand_crops not in ("inference", "ground-truth"):
+        raise ValueError(f"hand_crops: 'inference' or 'ground-truth', got {hand_crops!r}")
     import cv2
 
     from appliance.bootstrap.rois import hand_rois_for_view
@@ -105,8 +113,11 @@ def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | 
         t0 = time.perf_counter()
         bodies = infer.body(images, cams)
         faces = infer.faces(images, bodies)
-        rois = [hand_rois_for_view(cam, j3[present], ids[present]) for cam in cams]
-        hands = infer.hands(images, rois, bodies)
+        if hand_crops == "ground-truth":
+            hands = _hands_on_truth_crops(infer, images, cams, gt, vis, t, ids)
+        else:
+            rois = [hand_rois_for_view(cam, j3[present], ids[present]) for cam in cams]
+            hands = infer.hands(images, rois, bodies)
         rep.ms.append(1e3 * (time.perf_counter() - t0))
         rep.frames += 1
         for v, cam in enumerate(cams):
@@ -159,6 +170,29 @@ def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | 
         if pictures is not None and n in (0, len(frames) - 1):
             _picture(pictures / f"frame{t:06d}_cam{cams[0].name}.jpg", images[0], bodies[0], hands[0], faces[0])
     return rep
+
+
+def _hands_on_truth_crops(infer, images, cams, gt, vis, t: int, ids) -> list[list]:
+    """Per view [(HandRoi, [HandResult])] of one ``hand_keypoints`` pass on crops made from
+    the ground-truth keypoints of every visible hand (``evaluate(hand_crops="ground-truth")``)."""
+    from appliance.bootstrap.rois import HandRoi
+    from appliance.inference.hands import crop_from_keypoints
+
+    present = np.flatnonzero(np.asarray(gt["present"][t], bool))
+    keys, crops = [], []
+    for v, cam in enumerate(cams):
+        kv, cv = [], []
+        for p in present:
+            for side in (0, 1):
+                if vis["hands"][t, v, p, side].any():
+                    huv = cam.project(np.asarray(gt["hands"][t, p, side], float))
+                    c = crop_from_keypoints(huv, infer.s.hand_crop_scale)
+                    kv.append(HandRoi(person=int(ids[p]), side=side, center=c.center, radius=0.5 * c.size))
+                    cv.append(c)
+        keys.append(kv)
+        crops.append(cv)
+    results = infer.hands_on_crops(images, crops)
+    return [[(roi, [r]) for roi, r in zip(kv, rv)] for kv, rv in zip(keys, results)]
 
 
 def _picture(path: Path, image, vb, hands, faces) -> None:

@@ -298,6 +298,19 @@ class FrameSetInference:
                 out[v][ri] = (roi, kept)
         return out
 
+    def hands_on_crops(self, images: list[np.ndarray], crops_per_view: list[list[Crop]]) -> list[list]:
+        """``hand_keypoints`` on given crops, one pass (no locate, no re-crop): per view a
+        HandResult per crop. For evaluation: crops made from the ground-truth keypoints bound
+        what better crop placement could give (``appliance eval inference --hand-crops
+        ground-truth``)."""
+        batch = RoleBatch(self.models["hand_keypoints"], lambda o, c, m: H.decode_hands(o, c),
+                          self.ranges["hand_keypoints"], self.s.max_batch)
+        for v, crops in enumerate(crops_per_view):
+            for c in crops:
+                batch.submit(images[v], c)
+        results = iter(batch.run())
+        return [[next(results) for _ in crops] for crops in crops_per_view]
+
     def timings(self) -> dict[str, dict[str, float]]:
         """{role: {batch size: median ms}} of the runs so far."""
         return {role: m.times.summary() for role, m in self.models.items()}
