@@ -29,6 +29,8 @@ def register(sub, groups) -> None:
     p.add_argument("--hand-crops", choices=("inference", "ground-truth"), default="inference",
                    help="inference (default: the service's crops) or ground-truth: one hand_keypoints pass on crops "
                         "made from the ground-truth keypoints, the bound that better crop placement could reach")
+    p.add_argument("--hand-crop-scale", type=float, default=None,
+                   help="hand crop side / keypoint box side (default: the inference service's hand_crop_scale, 1.4)")
     p.add_argument("--fit-mapping", action="store_true",
                    help="also print the BODY25 / hand regressor tables fitted on these datasets (fit on other seeds "
                         "than the scored one)")
@@ -41,7 +43,7 @@ def run(args) -> int:
     from appliance.errors import ApplianceError
     from appliance.evaluation.inference_accuracy import evaluate
     from appliance.inference.engine import EngineConfig
-    from appliance.inference.frameset import FrameSetInference, load_role_models
+    from appliance.inference.frameset import FrameSetInference, InferenceSettings, load_role_models
     from appliance.sim.export import load_sim_dataset
 
     sets = []
@@ -53,11 +55,16 @@ def run(args) -> int:
         sets.append((data, images))
     cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads)
     models = load_role_models(cfg)
+    settings = InferenceSettings()
+    if args.hand_crop_scale is not None:
+        if not args.hand_crop_scale > 0:
+            raise ApplianceError(f"--hand-crop-scale must be > 0, got {args.hand_crop_scale}")
+        settings.hand_crop_scale = args.hand_crop_scale
     rep = None
     for k, (data, images) in enumerate(sets):
         frames = list(range(args.start, min(data.num_frames, args.start + args.frames)))
         # a fresh tracking state per dataset (their people and cameras differ)
-        rep = evaluate(data, images, frames, FrameSetInference(models),
+        rep = evaluate(data, images, frames, FrameSetInference(models, settings),
                        Path(args.pictures) if args.pictures and k == 0 else None, rep, args.hand_crops)
     res = rep.summary()
     res["providers"] = {role: m.provider for role, m in models.items()}
