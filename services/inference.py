@@ -26,37 +26,46 @@ Outputs:
     mocap/<rig>/detections/hands      hand_detections, each hand with its ``roi``
     mocap/<rig>/control/eos           end_of_stream for each output stream
 Settings ([services.inference]):
-    calibration = ""             calibration.json of the rig (required: camera names and the
-                                 projections of the skeletons)
-    publish_calibration = false  publish it (true when no other service does, e.g. rendered frames)
-    grabbers = []                grabber sections: their end_of_stream ends the input
-    providers = "auto"           "auto" (what this onnxruntime has: tensorrt, cuda, cpu) or a list,
-                                 demanded in order: start-up fails if one is missing
-    threads = 0                  intra-op threads per model (0: one per core) [>= 0]
-    max_batch = 32               largest batch per run (TensorRT profile maximum) [>= 1]
-    trt_cache = ".cache/trt"     TensorRT engine cache folder
-    fp16 = true                  TensorRT fp16
-    models_dir = ""              installed models (default .cache/models, `appliance models
-                                 install`)
-    user_models = {}             per role {path = "x.onnx", sha256 = "..."} replacing a default
-                                 (roles: person_detector, body, hand_locate, hand_keypoints,
-                                 face_landmarks)
-    body_kind = "blazepose"      "openpose": the body model is an OpenPose BODY_25-style bottom-up
-                                 network (heatmaps + PAFs, appliance.inference.openpose) [one of
-                                 "blazepose", "openpose"]
-    window_ms = 50.0             live: a frame set still missing cameras this long after its first
-                                 frame is run with the views that came (the others empty) [>= 0.0]
-    keep_frames = 8              frame sets whose images are kept for the hand RoIs [>= 1]
-    await_skeletons_s = 30.0     replay mode: run the next frame set once the skeletons of the last
-                                 one came (its body crops and its hand RoIs come from them), or
-                                 after this many seconds (0: do not wait) [>= 0.0]
-    detect_every = 30            run the person detector on every view every N frame sets (0: only
-                                 on views where tracking gives no body crop) [>= 0]
-    body_crop_scale = 1.0        side of a body crop / the projected skeleton's extent [>= 0.01]
-    max_skeleton_age_ms = 500.0  skeletons older than this (trigger times) place no body crops: a
-                                 live system that fell behind runs the person detector instead [>=
-                                 0.0]
-    hand_refine = 1              re-crop passes of each hand on its own keypoints [>= 0]
+    calibration = ""                calibration.json of the rig (required: camera names and the
+                                    projections of the skeletons)
+    publish_calibration = false     publish it (true when no other service does, e.g. rendered
+                                    frames)
+    grabbers = []                   grabber sections: their end_of_stream ends the input
+    providers = "auto"              "auto" (what this onnxruntime has: tensorrt, cuda, cpu) or a
+                                    list, demanded in order: start-up fails if one is missing
+    threads = 0                     intra-op threads per model (0: one per core) [>= 0]
+    max_batch = 32                  largest batch per run (TensorRT profile maximum) [>= 1]
+    trt_cache = ".cache/trt"        TensorRT engine cache folder
+    fp16 = true                     TensorRT fp16
+    models_dir = ""                 installed models (default .cache/models, `appliance models
+                                    install`)
+    user_models = {}                per role {path = "x.onnx", sha256 = "..."} replacing a default
+                                    (roles: person_detector, body, hand_locate, hand_keypoints,
+                                    face_landmarks)
+    body_kind = "blazepose"         "openpose": the body model is an OpenPose BODY_25-style bottom-
+                                    up network (heatmaps + PAFs, appliance.inference.openpose) [one
+                                    of "blazepose", "openpose"]
+    window_ms = 50.0                live: a frame set still missing cameras this long after its
+                                    first frame is run with the views that came (the others empty)
+                                    [>= 0.0]
+    keep_frames = 8                 frame sets whose images are kept for the hand RoIs [>= 1]
+    await_skeletons_s = 30.0        replay mode: run the next frame set once the skeletons of the
+                                    last one came (its body crops and its hand RoIs come from them),
+                                    or after this many seconds (0: do not wait) [>= 0.0]
+    detect_every = 30               run the person detector on every view every N frame sets (0:
+                                    only on views where tracking gives no body crop) [>= 0]
+    body_crop_scale = 1.0           side of a body crop / the projected skeleton's extent [>= 0.01]
+    max_skeleton_age_ms = 500.0     skeletons older than this (trigger times) place no body crops: a
+                                    live system that fell behind runs the person detector instead
+                                    [>= 0.0]
+    hand_refine = 1                 re-crop passes of each hand on its own keypoints [>= 0]
+    hand_crop_scale = 1.6           side of a hand re-crop / the side of its keypoints' box [>= 0.5]
+    hand_multiview_views = 3        a hand seen in at least this many views is re-cropped on its
+                                    keypoints triangulated over them and reprojected (0: each view
+                                    on its own keypoints) [>= 0]
+    hand_multiview_residual = 0.08  in that triangulation, a view whose median reprojection error is
+                                    above this fraction of the hand's side is dropped (worst first)
+                                    [>= 0.0]
 """
 
 from __future__ import annotations
@@ -113,6 +122,11 @@ class InferenceService(Service):
         Setting("max_skeleton_age_ms", 500.0, "skeletons older than this (trigger times) place no body crops: a "
                 "live system that fell behind runs the person detector instead", min=0.0),
         Setting("hand_refine", 1, "re-crop passes of each hand on its own keypoints", min=0),
+        Setting("hand_crop_scale", 1.6, "side of a hand re-crop / the side of its keypoints' box", min=0.5),
+        Setting("hand_multiview_views", 3, "a hand seen in at least this many views is re-cropped on its keypoints "
+                "triangulated over them and reprojected (0: each view on its own keypoints)", min=0),
+        Setting("hand_multiview_residual", 0.08, "in that triangulation, a view whose median reprojection error "
+                "is above this fraction of the hand's side is dropped (worst first)", min=0.0),
     )
 
     idle_wait_s = 0.002
@@ -136,6 +150,9 @@ class InferenceService(Service):
         settings = InferenceSettings(detect_every=s.get("detect_every", 30, int),
                                      body_crop_scale=s.get("body_crop_scale", 1.0, float),
                                      hand_refine=s.get("hand_refine", 1, int), max_batch=cfg.max_batch,
+                                     hand_crop_scale=s.get("hand_crop_scale", 1.6, float),
+                                     hand_multiview_views=s.get("hand_multiview_views", 3, int),
+                                     hand_multiview_residual=s.get("hand_multiview_residual", 0.08, float),
                                      max_skeleton_age_s=s.get("max_skeleton_age_ms", 500.0, float) / 1e3,
                                      body_kind=s.get("body_kind", "blazepose", str))
         # a missing / corrupt model or a missing provider stops the start-up here, naming it
@@ -269,7 +286,7 @@ class InferenceService(Service):
             return
         images, t_trigger, bodies = kept
         rois = [hand_rois_for_view(cam, j3, ids) for cam in self.cameras]
-        answers = self.infer.hands(images, rois, bodies)
+        answers = self.infer.hands(images, rois, bodies, self.cameras)
         self.pub_hand.put({"frame": frame, "seq": frame, "timestamp_ns": t_trigger,
                            "views": [hand_view_body(n, a) for n, a in zip(self.names, answers)]})
         self.n_hand += 1

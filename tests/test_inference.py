@@ -430,3 +430,28 @@ def test_eval_hand_crops_from_the_ground_truth_answer_every_visible_hand(tmp_pat
     assert t["within_5px_pct"] >= s["within_5px_pct"] - 2.0, (t, s)
     with pytest.raises(ValueError, match="hand_crops"):
         evaluate(data, Path(ds) / "images", [0], FrameSetInference(models), hand_crops="oracle")
+
+
+def test_multiview_points_reproject_one_hand_consistently_and_drop_an_outlier_view():
+    """Each hand's located keypoints, triangulated over its views (a wrong view dropped) and
+    reprojected: every view, the wrong one too, gets points near the hand's true projection."""
+    from appliance.inference.hands import multiview_points
+    from tests._synthetic_scene import make_rig
+
+    rig = make_rig(6)
+    rng = np.random.default_rng(3)
+    hand = np.array([0.2, -0.1, 1.1]) + rng.normal(0, 0.04, (21, 3))     # metres, a hand-sized cloud
+    truth = [c.project(hand) for c in rig]
+    sides = [float(np.ptp(t, axis=0).max()) for t in truth]
+    located = [t + rng.normal(0, 0.03 * s, t.shape) for t, s in zip(truth, sides)]   # 3 % of the hand
+    located[2] = truth[2] + np.array([0.6 * sides[2], -0.4 * sides[2]])               # a wrong hand
+    out = multiview_points(rig, list(range(6)), located, [0.9] * 6, sides, max_residual=0.08, min_views=3)
+    assert out is not None and len(out) == 6
+    for v in range(6):
+        err = np.median(np.linalg.norm(out[v] - truth[v], axis=1)) / sides[v]
+        assert err < 0.03, (v, err)
+    # the wrong view's own points were far off; its reprojection is not
+    assert np.median(np.linalg.norm(located[2] - truth[2], axis=1)) / sides[2] > 0.5
+    # too few views, or a view twice: nothing to make consistent
+    assert multiview_points(rig, [0, 1], located[:2], [0.9] * 2, sides[:2], min_views=3) is None
+    assert multiview_points(rig, [0, 0, 1], located[:3], [0.9] * 3, sides[:3], min_views=3) is None

@@ -103,7 +103,7 @@ def run(args) -> int:
         t0, c0 = time.perf_counter(), time.process_time()
         bodies = infer.body(images, cams)
         infer.faces(images, bodies)
-        infer.hands(images, rois, bodies)
+        infer.hands(images, rois, bodies, data.cameras)
         if k:                                    # the first one warms up
             wall.append(1e3 * (time.perf_counter() - t0))
             cpu.append(1e3 * (time.process_time() - c0))

@@ -30,7 +30,7 @@ def register(sub, groups) -> None:
                    help="inference (default: the service's crops) or ground-truth: one hand_keypoints pass on crops "
                         "made from the ground-truth keypoints, the bound that better crop placement could reach")
     p.add_argument("--hand-crop-scale", type=float, default=None,
-                   help="hand crop side / keypoint box side (default: the inference service's hand_crop_scale, 1.4)")
+                   help="hand crop side / keypoint box side (default: the inference service's hand_crop_scale, 1.6)")
     p.add_argument("--fit-mapping", action="store_true",
                    help="also print the BODY25 / hand regressor tables fitted on these datasets (fit on other seeds "
                         "than the scored one)")

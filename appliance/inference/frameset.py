@@ -15,9 +15,11 @@
 3. ``hand_keypoints`` / ``hand_regression`` / ``hand_box``: for the skeleton hand RoIs of a
    frame (:meth:`hands`), a crop per hand found in the RoI (the wrists of this frame's body
    landmarks inside the RoI, else the RoI square), one ``hand_landmark_full`` batch, then
-   ``hand_refine`` batches re-cropped on the previous pass's keypoints
-   (:mod:`appliance.inference.hands`). Crops from the previous frame's hands were tried and
-   scored worse on the studio (they lag the motion).
+   ``hand_refine`` batches re-cropped on the previous pass's keypoints, which each hand's
+   views first make consistent (triangulated and reprojected,
+   :func:`appliance.inference.hands.multiview_points`) (:mod:`appliance.inference.hands`).
+   Crops from the previous frame's hands were tried and scored worse on the studio (they lag
+   the motion), also tracked in 3D.
 
 Pixels are OpenCV pixels of each full camera image; 3D inputs are world metres.
 """
@@ -55,8 +57,10 @@ class InferenceSettings:
     min_joint_score: float = 0.05
     hand_pose_scale: float = 4.0
     hand_pose_shift: float = 1.0
-    hand_crop_scale: float = 1.4
+    hand_crop_scale: float = 1.6
     hand_refine: int = 1
+    hand_multiview_views: int = 3
+    hand_multiview_residual: float = 0.08
     face_pose_scale: float = 1.6
     face_track_scale: float = 1.5
     face_track: bool = False
@@ -235,11 +239,14 @@ class FrameSetInference:
         return out
 
     # -- hands ------------------------------------------------------------------------------------
-    def hands(self, images: list[np.ndarray], rois_per_view: list, bodies: list[ViewBody] | None = None):
+    def hands(self, images: list[np.ndarray], rois_per_view: list, bodies: list[ViewBody] | None = None,
+              cameras=None):
         """Answers to skeleton hand RoIs: per view a list of (roi, [HandResult, ...]).
 
         ``rois_per_view[v]``: :class:`appliance.bootstrap.rois.HandRoi` list of view v;
-        ``bodies``: this frame's body results (default: the last :meth:`body` call)."""
+        ``bodies``: this frame's body results (default: the last :meth:`body` call);
+        ``cameras``: the rig (CameraGroup): with it each hand's re-crops come from its located
+        keypoints triangulated over the views and reprojected (``hand_multiview_views``)."""
         bodies = bodies if bodies is not None else self._last_body
         model = self.models["hand_keypoints"]
         batch = RoleBatch(model, lambda o, c, m: H.decode_hands(o, c), self.ranges["hand_keypoints"],
@@ -282,8 +289,9 @@ class FrameSetInference:
         # refinement passes: re-crop every hand on its own keypoints of this frame (a crop
         # from the previous frame lags the motion; one from the body points is loose)
         for _ in range(int(self.s.hand_refine)):
-            for (v, _), r in zip(crops, results):
-                batch.submit(images[v], H.crop_from_keypoints(r.crop_points, self.s.hand_crop_scale))
+            points = self._consistent_points(crops, slots, rois_per_view, results, cameras)
+            for (v, _), p in zip(crops, points):
+                batch.submit(images[v], H.crop_from_keypoints(p, self.s.hand_crop_scale))
             results = batch.run()
         out = [[(roi, []) for roi in rois] for rois in rois_per_view]
         for v, ri, q in slots:
@@ -297,6 +305,31 @@ class FrameSetInference:
                         kept.append(r)
                 out[v][ri] = (roi, kept)
         return out
+
+    def _consistent_points(self, crops, slots, rois_per_view, results, cameras) -> list[np.ndarray]:
+        """The points each hand's re-crop is made from: its crop points, or, for a hand (one
+        person's one side) seen in at least ``hand_multiview_views`` views, their multi-view
+        reprojection (:func:`appliance.inference.hands.multiview_points`). A crop answering
+        RoIs of two hands (hands close together) keeps its own points."""
+        points = [r.crop_points for r in results]
+        if cameras is None or self.s.hand_multiview_views < 2:
+            return points
+        owners: dict[int, set] = {}
+        for v, ri, q in slots:
+            roi = rois_per_view[v][ri]
+            owners.setdefault(q, set()).add((int(roi.person), int(roi.side)))
+        hands: dict[tuple, list[int]] = {}
+        for q, who in owners.items():
+            if len(who) == 1:
+                hands.setdefault(next(iter(who)), []).append(q)
+        for qs in hands.values():
+            proj = H.multiview_points(cameras, [crops[q][0] for q in qs], [results[q].crop_points for q in qs],
+                                      [results[q].score for q in qs], [results[q].side_px for q in qs],
+                                      self.s.hand_multiview_residual, self.s.hand_multiview_views)
+            if proj is not None:
+                for q, p in zip(qs, proj):
+                    points[q] = p
+        return points
 
     def hands_on_crops(self, images: list[np.ndarray], crops_per_view: list[list[Crop]]) -> list[list]:
         """``hand_keypoints`` on given crops, one pass (no locate, no re-crop): per view a
