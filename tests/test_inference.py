@@ -445,13 +445,15 @@ def test_multiview_points_reproject_one_hand_consistently_and_drop_an_outlier_vi
     sides = [float(np.ptp(t, axis=0).max()) for t in truth]
     located = [t + rng.normal(0, 0.03 * s, t.shape) for t, s in zip(truth, sides)]   # 3 % of the hand
     located[2] = truth[2] + np.array([0.6 * sides[2], -0.4 * sides[2]])               # a wrong hand
-    out = multiview_points(rig, list(range(6)), located, [0.9] * 6, sides, max_residual=0.08, min_views=3)
-    assert out is not None and len(out) == 6
+    other = [t + 5.0 for t in truth[:3]]                 # a second hand, in three views
+    out, out2 = multiview_points(rig, [(list(range(6)), located, [0.9] * 6, sides),
+                                       ([0, 1, 2], other, [0.9] * 3, sides[:3])], max_residual=0.08, min_views=3)
+    assert out is not None and len(out) == 6 and out2 is not None and len(out2) == 3
     for v in range(6):
         err = np.median(np.linalg.norm(out[v] - truth[v], axis=1)) / sides[v]
         assert err < 0.03, (v, err)
     # the wrong view's own points were far off; its reprojection is not
     assert np.median(np.linalg.norm(located[2] - truth[2], axis=1)) / sides[2] > 0.5
     # too few views, or a view twice: nothing to make consistent
-    assert multiview_points(rig, [0, 1], located[:2], [0.9] * 2, sides[:2], min_views=3) is None
-    assert multiview_points(rig, [0, 0, 1], located[:3], [0.9] * 3, sides[:3], min_views=3) is None
+    assert multiview_points(rig, [([0, 1], located[:2], [0.9] * 2, sides[:2]),
+                                  ([0, 0, 1], located[:3], [0.9] * 3, sides[:3])], min_views=3) == [None, None]

@@ -322,10 +322,12 @@ class FrameSetInference:
         for q, who in owners.items():
             if len(who) == 1:
                 hands.setdefault(next(iter(who)), []).append(q)
-        for qs in hands.values():
-            proj = H.multiview_points(cameras, [crops[q][0] for q in qs], [results[q].crop_points for q in qs],
-                                      [results[q].score for q in qs], [results[q].side_px for q in qs],
-                                      self.s.hand_multiview_residual, self.s.hand_multiview_views)
+        groups = list(hands.values())
+        projected = H.multiview_points(
+            cameras, [([crops[q][0] for q in qs], [results[q].crop_points for q in qs], [results[q].score for q in qs],
+                       [results[q].side_px for q in qs]) for qs in groups],
+            self.s.hand_multiview_residual, self.s.hand_multiview_views)
+        for qs, proj in zip(groups, projected):
             if proj is not None:
                 for q, p in zip(qs, proj):
                     points[q] = p

@@ -185,45 +185,71 @@ def crop_from_keypoints(kp: np.ndarray, scale: float = 1.4, shift_y: float = -0.
     return Crop(center=center_r @ R, size=max(side * scale, 8.0), angle=a)
 
 
-def multiview_points(cameras, views: list[int], points: list[np.ndarray], scores: list[float],
-                     sides_px: list[float], max_residual: float = 0.08, min_views: int = 3
-                     ) -> list[np.ndarray] | None:
-    """One hand's keypoints in several views made consistent: triangulated and reprojected.
+def multiview_points(cameras, hands: list[tuple], max_residual: float = 0.08, min_views: int = 3
+                     ) -> list[list[np.ndarray] | None]:
+    """Each hand's keypoints in its views made consistent: triangulated and reprojected.
 
     Args:
-        cameras: the rig (:class:`appliance.geometry.CameraGroup`); ``views``: the view index
-            of each item (distinct); ``points``: (21, 2) px keypoints per item (the located
-            crop points); ``scores``: hand presence per item (the triangulation's weights,
-            floored at 0.05); ``sides_px``: the hand's longer side per item (px).
+        cameras: the rig (:class:`appliance.geometry.CameraGroup`).
+        hands: per hand ``(views, points, scores, sides_px)``: the view index of each of its
+            items (distinct), (21, 2) px keypoints per item (the located crop points), hand
+            presence per item (the triangulation's weights, floored at 0.05) and the hand's
+            longer side per item (px).
         max_residual: a view whose median reprojection error is above this fraction of its
             hand's side is dropped (worst first) while more than two views remain.
-        min_views: fewer items than this: None (nothing to make consistent).
+        min_views: a hand with fewer items gets None (nothing to make consistent).
 
     Returns:
-        per item the (21, 2) px projection of the triangulated hand (every item, the dropped
-        views too: their own points were the outliers), or None when it cannot be
-        triangulated.
+        per hand, per item the (21, 2) px projection of the triangulated hand (the dropped
+        views too: their own points were the outliers), or None when it has too few views or
+        cannot be triangulated. Each camera undistorts and projects once for all hands.
     """
-    if len(views) < max(min_views, 2) or len(set(views)) != len(views):
-        return None
-    V = len(cameras)
-    keep = list(range(len(views)))
-    while True:
-        pts = np.full((V, 21, 2), np.nan)
-        w = np.zeros((V, 21))
-        for i in keep:
-            pts[views[i]] = points[i]
-            w[views[i]] = max(float(scores[i]), 0.05)
-        X = cameras.triangulate(pts, w)
-        if not np.isfinite(X).all():
-            return None
-        proj = [cameras[views[i]].project(X) for i in range(len(views))]
-        res = {i: float(np.median(np.linalg.norm(proj[i] - points[i], axis=1))) / max(float(sides_px[i]), 1.0)
-               for i in keep}
-        worst = max(res, key=res.get)
-        if res[worst] <= max_residual or len(keep) <= 2:
-            return proj if all(np.isfinite(p).all() for p in proj) else None
-        keep.remove(worst)
+    from appliance.geometry.camera import triangulate_normalized
+
+    ok = [len(h[0]) >= max(min_views, 2) and len(set(h[0])) == len(h[0]) for h in hands]
+    # undistort every camera's points of all hands at once
+    per_cam: dict[int, list[tuple[int, int]]] = {}
+    for k, h in enumerate(hands):
+        if ok[k]:
+            for i, v in enumerate(h[0]):
+                per_cam.setdefault(int(v), []).append((k, i))
+    xy = {}
+    for v, items in per_cam.items():
+        n = cameras[v].pixels_to_normalized(np.concatenate([np.asarray(hands[k][1][i], float) for k, i in items]))
+        for m, (k, i) in enumerate(items):
+            xy[k, i] = n[21 * m: 21 * (m + 1)]
+    X_of: dict[int, np.ndarray] = {}
+    for k, (views, _, scores, sides) in enumerate(hands):
+        if not ok[k]:
+            continue
+        cams = [cameras[v] for v in views]
+        xk = np.stack([xy[k, i] for i in range(len(views))])                                  # (n, 21, 2)
+        Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])                          # (n, 3, 4)
+        scale = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams]) / np.maximum(np.asarray(sides, float), 1.0)
+        w_all = np.maximum(np.asarray(scores, float), 0.05)
+        keep = np.ones(len(views), bool)
+        while True:
+            X = triangulate_normalized(xk, np.repeat(np.where(keep, w_all, 0.0)[:, None], 21, axis=1), Rt)
+            Xc = np.einsum("nij,kj->nki", Rt[:, :, :3], X) + Rt[:, None, :, 3]                  # (n, 21, 3)
+            if not np.isfinite(X).all() or (Xc[..., 2] <= 1e-6).any():
+                break
+            # the outlier test in normalized coordinates x focal length (px) / the hand's side
+            err = np.median(np.linalg.norm(Xc[..., :2] / Xc[..., 2:] - xk, axis=2), axis=1) * scale
+            err[~keep] = -np.inf
+            worst = int(np.argmax(err))
+            if err[worst] <= max_residual or keep.sum() <= 2:
+                X_of[k] = X
+                break
+            keep[worst] = False
+    # project every camera's hands at once
+    out: list[list | None] = [[None] * len(h[0]) if k in X_of else None for k, h in enumerate(hands)]
+    for v, items in per_cam.items():
+        items = [(k, i) for k, i in items if k in X_of]
+        if items:
+            uv = cameras[v].project(np.concatenate([X_of[k] for k, _ in items]))
+            for m, (k, i) in enumerate(items):
+                out[k][i] = uv[21 * m: 21 * (m + 1)]
+    return [o if o is not None and all(np.isfinite(p).all() for p in o) else None for o in out]
 
 
 @dataclass
