@@ -286,8 +286,9 @@ class FrameSetInference:
         for v, c in crops:
             first.submit(images[v], c)
         results = first.run()
-        # refinement passes: re-crop every hand on its own keypoints of this frame (a crop
-        # from the previous frame lags the motion; one from the body points is loose)
+        # refinement passes: re-crop every hand on its keypoints of this frame, made consistent
+        # over its views (a crop from the previous frame lags the motion; one from the body
+        # points is loose; one view's located keypoints put the centre ~6 % of the crop off)
         for _ in range(int(self.s.hand_refine)):
             points = self._consistent_points(crops, slots, rois_per_view, results, cameras)
             for (v, _), p in zip(crops, points):
