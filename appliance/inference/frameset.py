@@ -248,13 +248,10 @@ class FrameSetInference:
         ``cameras``: the rig (CameraGroup): with it each hand's re-crops come from its located
         keypoints triangulated over the views and reprojected (``hand_multiview_views``)."""
         bodies = bodies if bodies is not None else self._last_body
-        model = self.models["hand_keypoints"]
-        batch = RoleBatch(model, lambda o, c, m: H.decode_hands(o, c), self.ranges["hand_keypoints"],
-                          self.s.max_batch)
+        batch = self._hand_batch("hand_keypoints")
         # the first pass only places the re-crop: the cheaper locate model when there is a re-crop
-        locate = self.models.get("hand_locate") if self.s.hand_refine >= 1 else None
-        first = batch if locate is None else RoleBatch(locate, lambda o, c, m: H.decode_hands(o, c),
-                                                        self.ranges["hand_locate"], self.s.max_batch)
+        use_locate = self.s.hand_refine >= 1 and "hand_locate" in self.models
+        first = self._hand_batch("hand_locate") if use_locate else batch
         # one crop per hand: a wrist inside two RoIs (the person's two RoIs overlap when the hands
         # are close, or another person's RoI) is run once and answers both
         index: dict[tuple, int] = {}
@@ -307,6 +304,10 @@ class FrameSetInference:
                 out[v][ri] = (roi, kept)
         return out
 
+    def _hand_batch(self, role: str) -> RoleBatch:
+        """A batch of a hand role (``hand_keypoints`` or ``hand_locate``) decoded as HandResults."""
+        return RoleBatch(self.models[role], lambda o, c, m: H.decode_hands(o, c), self.ranges[role], self.s.max_batch)
+
     def _consistent_points(self, crops, slots, rois_per_view, results, cameras) -> list[np.ndarray]:
         """The points each hand's re-crop is made from: its crop points, or, for a hand (one
         person's one side) seen in at least ``hand_multiview_views`` views, their multi-view
@@ -339,8 +340,7 @@ class FrameSetInference:
         HandResult per crop. For evaluation: crops made from the ground-truth keypoints bound
         what better crop placement could give (``appliance eval inference --hand-crops
         ground-truth``)."""
-        batch = RoleBatch(self.models["hand_keypoints"], lambda o, c, m: H.decode_hands(o, c),
-                          self.ranges["hand_keypoints"], self.s.max_batch)
+        batch = self._hand_batch("hand_keypoints")
         for v, crops in enumerate(crops_per_view):
             for c in crops:
                 batch.submit(images[v], c)
