@@ -63,9 +63,17 @@ Settings ([services.inference]):
     hand_multiview_views = 3        a hand seen in at least this many views is re-cropped on its
                                     keypoints triangulated over them and reprojected (0: each view
                                     on its own keypoints) [>= 0]
-    hand_multiview_residual = 0.08  in that triangulation, a view whose median reprojection error is
-                                    above this fraction of the hand's side is dropped (worst first)
-                                    [>= 0.0]
+    hand_multiview_residual = 0.15  in those triangulations, per keypoint the view with the largest
+                                    reprojection error is left out while it is above this fraction
+                                    of the hand's side (and more than two views remain) [>= 0.0]
+    hand_locate_views = 3           such a hand is located (hand_landmark_lite) in this many of its
+                                    views, those that show it largest (BlazePose hand size x
+                                    visibility) (0: all) [>= 0]
+    hand_keypoint_views = 2         and run through hand_landmark_full in this many, those located
+                                    largest and surest (0: all located) [>= 0]
+    hand_consensus = true           such a hand answers in every view with its final keypoints
+                                    triangulated over the views and projected there (false: each
+                                    view its own network output)
 """
 
 from __future__ import annotations
@@ -125,8 +133,15 @@ class InferenceService(Service):
         Setting("hand_crop_scale", 1.6, "side of a hand re-crop / the side of its keypoints' box", min=0.5),
         Setting("hand_multiview_views", 3, "a hand seen in at least this many views is re-cropped on its keypoints "
                 "triangulated over them and reprojected (0: each view on its own keypoints)", min=0),
-        Setting("hand_multiview_residual", 0.08, "in that triangulation, a view whose median reprojection error "
-                "is above this fraction of the hand's side is dropped (worst first)", min=0.0),
+        Setting("hand_multiview_residual", 0.15, "in those triangulations, per keypoint the view with the largest "
+                "reprojection error is left out while it is above this fraction of the hand's side (and more "
+                "than two views remain)", min=0.0),
+        Setting("hand_locate_views", 3, "such a hand is located (hand_landmark_lite) in this many of its views, "
+                "those that show it largest (BlazePose hand size x visibility) (0: all)", min=0),
+        Setting("hand_keypoint_views", 2, "and run through hand_landmark_full in this many, those located "
+                "largest and surest (0: all located)", min=0),
+        Setting("hand_consensus", True, "such a hand answers in every view with its final keypoints "
+                "triangulated over the views and projected there (false: each view its own network output)"),
     )
 
     idle_wait_s = 0.002
@@ -152,7 +167,10 @@ class InferenceService(Service):
                                      hand_refine=s.get("hand_refine", 1, int), max_batch=cfg.max_batch,
                                      hand_crop_scale=s.get("hand_crop_scale", 1.6, float),
                                      hand_multiview_views=s.get("hand_multiview_views", 3, int),
-                                     hand_multiview_residual=s.get("hand_multiview_residual", 0.08, float),
+                                     hand_multiview_residual=s.get("hand_multiview_residual", 0.15, float),
+                                     hand_locate_views=s.get("hand_locate_views", 3, int),
+                                     hand_keypoint_views=s.get("hand_keypoint_views", 2, int),
+                                     hand_consensus=s.get("hand_consensus", True, bool),
                                      max_skeleton_age_s=s.get("max_skeleton_age_ms", 500.0, float) / 1e3,
                                      body_kind=s.get("body_kind", "blazepose", str))
         # a missing / corrupt model or a missing provider stops the start-up here, naming it

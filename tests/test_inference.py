@@ -404,13 +404,14 @@ def test_prelu_runs_as_depthwise_convolutions_with_the_same_outputs(tmp_path):
 def test_eval_hand_crops_from_the_ground_truth_answer_every_visible_hand(tmp_path):
     """``appliance eval inference --hand-crops ground-truth`` (the bound for crop placement):
     one hand_keypoints pass per visible hand on the crop of its true keypoints; every visible
-    hand is answered and lands near the truth, and it scores at least the service's crops."""
+    hand is answered and lands near the truth, and it scores at least the service's crops
+    answered view by view; the service's answers from the views score above both."""
     import subprocess
     import sys
     from pathlib import Path
 
     from appliance.evaluation.inference_accuracy import evaluate
-    from appliance.inference.frameset import FrameSetInference, load_role_models
+    from appliance.inference.frameset import FrameSetInference, InferenceSettings, load_role_models
     from appliance.sim.export import load_sim_dataset
 
     _installed()
@@ -421,13 +422,25 @@ def test_eval_hand_crops_from_the_ground_truth_answer_every_visible_hand(tmp_pat
     data = load_sim_dataset(ds)
     models = load_role_models(EngineConfig(providers="auto"))
     truth = evaluate(data, Path(ds) / "images", [0, 1], FrameSetInference(models), hand_crops="ground-truth")
+    per_view = evaluate(data, Path(ds) / "images", [0, 1], FrameSetInference(models, InferenceSettings(
+        hand_consensus=False, hand_locate_views=0, hand_keypoint_views=0)))
     service = evaluate(data, Path(ds) / "images", [0, 1], FrameSetInference(models))
     n_visible = int(data.visibility["hands"][:2].sum())
-    assert len(truth.hand_err) == len(service.hand_err) == n_visible > 100
+    assert len(truth.hand_err) == len(per_view.hand_err) == len(service.hand_err) == n_visible > 100
     err = np.asarray(truth.hand_err)
     assert np.isfinite(err).all() and np.median(err) < 5.0, np.median(err)
-    t, s = truth.summary()["hands"], service.summary()["hands"]
-    assert t["within_5px_pct"] >= s["within_5px_pct"] - 2.0, (t, s)
+    t, p, s = truth.summary()["hands"], per_view.summary()["hands"], service.summary()["hands"]
+    assert t["within_5px_pct"] >= p["within_5px_pct"] - 2.0, (t, p)
+    assert s["within_5px_pct"] > max(t["within_5px_pct"], p["within_5px_pct"]), (t, p, s)
+    # the per-view run's hand networks ran in every view, the service's in at most 3 / 2 of
+    # a grouped hand's views (each view still answered: the counts above)
+    inf = FrameSetInference(models)
+    for m in models.values():
+        m.spent.update(crops=0)
+    evaluate(data, Path(ds) / "images", [0], inf)
+    n_hands = int(data.visibility["hands"][0].any(axis=-1).sum())      # (view, person, side) seen
+    located, ran = models["hand_locate"].spent["crops"], models["hand_keypoints"].spent["crops"]
+    assert ran < located < n_hands, (ran, located, n_hands)
     with pytest.raises(ValueError, match="hand_crops"):
         evaluate(data, Path(ds) / "images", [0], FrameSetInference(models), hand_crops="oracle")
 
@@ -457,3 +470,18 @@ def test_multiview_points_reproject_one_hand_consistently_and_drop_an_outlier_vi
     # too few views, or a view twice: nothing to make consistent
     assert multiview_points(rig, [([0, 1], located[:2], [0.9] * 2, sides[:2]),
                                   ([0, 0, 1], located[:3], [0.9] * 3, sides[:3])], min_views=3) == [None, None]
+    # one finger wrong in two views (taken for another finger): only those keypoints are left out
+    fingers = [t + rng.normal(0, 0.01 * s, t.shape) for t, s in zip(truth, sides)]
+    for v in (1, 4):
+        fingers[v][8] = truth[v][12] + 0.3 * sides[v]
+    (fixed,) = multiview_points(rig, [(list(range(6)), fingers, [0.9] * 6, sides)], max_residual=0.15)
+    for v in range(6):
+        e = np.linalg.norm(fixed[v] - truth[v], axis=1) / sides[v]
+        assert e[8] < 0.03 and e.max() < 0.05, (v, e[8], e.max())
+    # a hand projected into views it was not given in; a weight of 0 leaves a view out
+    (into,) = multiview_points(rig, [([0, 1, 2, 3], located[:2] + [located[2], located[3]], [0.9, 0.9, 0.0, 0.9],
+                                      sides[:4])], min_views=3, targets=[[4, 5, 2]])
+    assert len(into) == 3
+    for k, v in enumerate((4, 5, 2)):
+        assert np.median(np.linalg.norm(into[k] - truth[v], axis=1)) < 0.05 * sides[v], v     # 3 views of 3 % noise
+    assert multiview_points(rig, [([0, 1, 2], located[:3], [0.9, 0.9, 0.0], sides[:3])], min_views=3) == [None]

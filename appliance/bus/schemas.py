@@ -35,7 +35,9 @@ Message types:
   [x px, y px, score], ``chirality`` left/right/unknown, ``chirality_score`` float,
   ``pose``? {``params`` (P,) pose-regression parameters, ``joints_2d`` (21,2) px},
   ``roi``? {``person`` track id, ``side`` left/right, ``center`` (2,) px, ``radius`` px}: the
-  skeleton RoI the box was found in (the pose regression ran for roi.side) }}.
+  skeleton RoI the box was found in (the pose regression ran for roi.side), ``source``?
+  crop/views: the hand network ran on this view's crop, or the hand triangulated from its
+  other views is projected here (appliance.inference.frameset, ``hand_consensus``) }}.
 - ``hand_associations``: ``frame``, ``timestamp_ns``, ``hands``: list of {``id`` track id,
   ``side`` left/right, ``views``: list of {``camera``, ``box`` (4,) px, ``keypoints`` (21,3)
   [x px, y px, score], ``joints_2d``? (21,2) px regressed, ``zeta``, ``xi`` consistency scores},
@@ -415,6 +417,7 @@ register(
                                         ),
                                         "roi": Struct({"person": Int(), "side": Str(("left", "right")),
                                                        "center": Array(F, (2,)), "radius": Float()}),
+                                        "source": Str(("crop", "views")),
                                     },
                                 )
                             ),

@@ -151,7 +151,7 @@ def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | 
                     if res and res[0]:
                         r = min(res[0], key=lambda r: np.linalg.norm(r.keypoints[0, :2] - huv[0]))
                         e = np.linalg.norm(r.keypoints[:, :2] - huv, axis=1)[vh]
-                        if np.median(e) < 0.3 * hs:
+                        if np.median(e) < 0.3 * hs and r.raw is not None:
                             from appliance.inference.body import crop_axes
 
                             rep.hand_samples.append((r.raw, crop_axes(r.crop), max(r.side_px, 1e-6), huv, vh))

@@ -14,12 +14,14 @@
    previous landmarks of that person in that view), one ``face_landmark`` batch.
 3. ``hand_keypoints`` / ``hand_regression`` / ``hand_box``: for the skeleton hand RoIs of a
    frame (:meth:`hands`), a crop per hand found in the RoI (the wrists of this frame's body
-   landmarks inside the RoI, else the RoI square), one ``hand_landmark_full`` batch, then
-   ``hand_refine`` batches re-cropped on the previous pass's keypoints, which each hand's
-   views first make consistent (triangulated and reprojected,
-   :func:`appliance.inference.hands.multiview_points`) (:mod:`appliance.inference.hands`).
-   Crops from the previous frame's hands were tried and scored worse on the studio (they lag
-   the motion), also tracked in 3D.
+   landmarks inside the RoI, else the RoI square), one ``hand_landmark_lite`` batch that
+   locates them, then ``hand_refine`` ``hand_landmark_full`` batches re-cropped on the
+   previous pass's keypoints, which each hand's views first make consistent (triangulated and
+   reprojected, :func:`appliance.inference.hands.multiview_points`). A hand seen in several
+   views is located in its 3 best-shown views and run in its 2 best-located ones; every view
+   then answers with its keypoints triangulated over those runs and projected there
+   (:mod:`appliance.inference.hands`). Crops from the previous frame's hands were tried and
+   scored worse on the studio (they lag the motion), also tracked in 3D.
 
 Pixels are OpenCV pixels of each full camera image; 3D inputs are world metres.
 """
@@ -46,6 +48,11 @@ DEFAULT_ROLE_MODELS = {"person_detector": "pose_detection", "body": "pose_landma
 ROLES = ("person_detector", "body", "hand_locate", "hand_keypoints", "face_landmarks")
 
 
+#: Weight, relative to its presence, of a view that was only located (not run through
+#: ``hand_keypoints``) in the triangulation that answers a hand's views (``hand_consensus``).
+LOCATED_WEIGHT = 0.3
+
+
 @dataclass
 class InferenceSettings:
     """Settings of the frame set inference (defaults documented in services/inference.py)."""
@@ -60,7 +67,10 @@ class InferenceSettings:
     hand_crop_scale: float = 1.6
     hand_refine: int = 1
     hand_multiview_views: int = 3
-    hand_multiview_residual: float = 0.08
+    hand_multiview_residual: float = 0.15
+    hand_locate_views: int = 3
+    hand_keypoint_views: int = 2
+    hand_consensus: bool = True
     face_pose_scale: float = 1.6
     face_track_scale: float = 1.5
     face_track: bool = False
@@ -245,8 +255,12 @@ class FrameSetInference:
 
         ``rois_per_view[v]``: :class:`appliance.bootstrap.rois.HandRoi` list of view v;
         ``bodies``: this frame's body results (default: the last :meth:`body` call);
-        ``cameras``: the rig (CameraGroup): with it each hand's re-crops come from its located
-        keypoints triangulated over the views and reprojected (``hand_multiview_views``)."""
+        ``cameras``: the rig (CameraGroup). With it, a hand (one person's one side) seen in at
+        least ``hand_multiview_views`` views is located in its ``hand_locate_views`` best
+        views, re-cropped in every view on its located keypoints triangulated and reprojected,
+        run through ``hand_keypoints`` in its ``hand_keypoint_views`` best-located views, and
+        (``hand_consensus``) answered in every view with the projection of its keypoints
+        triangulated over those runs (:func:`appliance.inference.hands.multiview_points`)."""
         bodies = bodies if bodies is not None else self._last_body
         batch = self._hand_batch("hand_keypoints")
         # the first pass only places the re-crop: the cheaper locate model when there is a re-crop
@@ -256,12 +270,15 @@ class FrameSetInference:
         # are close, or another person's RoI) is run once and answers both
         index: dict[tuple, int] = {}
         crops: list[tuple[int, Crop]] = []
+        rank: list[float] = []     # how well a view shows the hand: crop side (px) x pose visibility
         slots = []          # (view, roi index, crop index)
 
         def crop_of(key, v, make) -> int:
             if key not in index:
                 index[key] = len(crops)
-                crops.append((v, make()))
+                crop, r = make()
+                crops.append((v, crop))
+                rank.append(r)
             return index[key]
 
         for v, rois in enumerate(rois_per_view):
@@ -272,28 +289,59 @@ class FrameSetInference:
                     if lm.flag < self.s.min_pose_flag:
                         continue
                     for side in (0, 1):
-                        w, pk, ix = (lm.points[i] for i in H.POSE_HAND_POINTS[side])
+                        idx = list(H.POSE_HAND_POINTS[side])
+                        w, pk, ix = (lm.points[i] for i in idx)
                         if np.all(np.abs(w - roi.center) <= roi.radius):
-                            slots.append((v, ri, crop_of((v, li, side), v, lambda w=w, pk=pk, ix=ix: H.crop_from_pose(
-                                w, pk, ix, self.s.hand_pose_scale, self.s.hand_pose_shift))))
+                            slots.append((v, ri, crop_of((v, li, side), v, lambda w=w, pk=pk, ix=ix, lm=lm, idx=idx: (
+                                c := H.crop_from_pose(w, pk, ix, self.s.hand_pose_scale, self.s.hand_pose_shift),
+                                c.size * float(np.mean(lm.visibility[idx]))))))
                             found = True
                 if not found:
-                    slots.append((v, ri, crop_of((v, "roi", ri), v, lambda roi=roi: Crop(
-                        np.asarray(roi.center, float), 2.0 * roi.radius))))
-        for v, c in crops:
-            first.submit(images[v], c)
-        results = first.run()
+                    slots.append((v, ri, crop_of((v, "roi", ri), v, lambda roi=roi: (
+                        Crop(np.asarray(roi.center, float), 2.0 * roi.radius), 0.0))))
+        groups = []
+        if cameras is not None:
+            groups, slots = self._hand_groups(crops, slots, rois_per_view, rank)
+        # the located views: all, but a grouped hand's best-shown hand_locate_views (and no crop
+        # folded into another)
+        located = {q for _, _, q in slots}
+        if self.s.hand_locate_views > 0:
+            for qs in groups:
+                located -= set(sorted(qs, key=lambda q: -rank[q])[self.s.hand_locate_views:])
+        located = sorted(located)
+        for q in located:
+            first.submit(images[crops[q][0]], crops[q][1])
+        results: list[H.HandResult | None] = [None] * len(crops)
+        for q, r in zip(located, first.run()):
+            results[q] = r
         # refinement passes: re-crop every hand on its keypoints of this frame, made consistent
         # over its views (a crop from the previous frame lags the motion; one from the body
         # points is loose; one view's located keypoints put the centre ~6 % of the crop off)
+        run = located
         for _ in range(int(self.s.hand_refine)):
-            points = self._consistent_points(crops, slots, rois_per_view, results, cameras)
-            for (v, _), p in zip(crops, points):
-                batch.submit(images[v], H.crop_from_keypoints(p, self.s.hand_crop_scale))
-            results = batch.run()
+            points = [r.crop_points if r is not None else None for r in results]
+            for qs, proj in zip(groups, self._multiview(cameras, crops, groups, results, "crop_points")):
+                if proj is not None:
+                    for q, p in zip(qs, proj):
+                        points[q] = p
+            run = [q for q in sorted({q for _, _, q in slots}) if points[q] is not None]
+            if self.s.hand_keypoint_views > 0:
+                # a grouped hand runs in its best-located views only (presence x size)
+                best = {q for qs in groups for q in sorted(
+                    (q for q in qs if results[q] is not None),
+                    key=lambda q: -results[q].score * results[q].side_px)[:self.s.hand_keypoint_views]}
+                grouped = {q for qs in groups for q in qs}
+                run = [q for q in run if q not in grouped or q in best]
+            for q in run:
+                batch.submit(images[crops[q][0]], H.crop_from_keypoints(points[q], self.s.hand_crop_scale))
+            for q, r in zip(run, batch.run()):
+                results[q] = r
+        if self.s.hand_consensus and groups:
+            self._answer_from_views(cameras, crops, groups, results, set(run))
         out = [[(roi, []) for roi in rois] for rois in rois_per_view]
         for v, ri, q in slots:
-            out[v][ri][1].append(results[q])
+            if results[q] is not None:
+                out[v][ri][1].append(results[q])
         for v, rois in enumerate(rois_per_view):
             for ri, roi in enumerate(rois):
                 # drop duplicates (two crops on the same hand) and keep the best first
@@ -308,32 +356,78 @@ class FrameSetInference:
         """A batch of a hand role (``hand_keypoints`` or ``hand_locate``) decoded as HandResults."""
         return RoleBatch(self.models[role], lambda o, c, m: H.decode_hands(o, c), self.ranges[role], self.s.max_batch)
 
-    def _consistent_points(self, crops, slots, rois_per_view, results, cameras) -> list[np.ndarray]:
-        """The points each hand's re-crop is made from: its crop points, or, for a hand (one
-        person's one side) seen in at least ``hand_multiview_views`` views, their multi-view
-        reprojection (:func:`appliance.inference.hands.multiview_points`). A crop answering
-        RoIs of two hands (hands close together) keeps its own points."""
-        points = [r.crop_points for r in results]
-        if cameras is None or self.s.hand_multiview_views < 2:
-            return points
-        owners: dict[int, set] = {}
+    def _hand_groups(self, crops, slots, rois_per_view, rank) -> tuple[list[list[int]], list]:
+        """(groups, slots): the crop indices of each hand (one person's one side) seen in at
+        least ``hand_multiview_views`` distinct views, and the slots with duplicates folded.
+
+        A crop answering RoIs of two hands (hands close together) belongs to the hand whose RoI
+        centre is nearest (relative to its radius); of a hand's crops in one view the best shown
+        (``rank``) is in the group and one on the same place (centres within half its side) is
+        not run: its slots answer with the kept crop."""
+        if self.s.hand_multiview_views < 2:
+            return [], slots
+        near: dict[int, tuple[float, tuple]] = {}
         for v, ri, q in slots:
             roi = rois_per_view[v][ri]
-            owners.setdefault(q, set()).add((int(roi.person), int(roi.side)))
-        hands: dict[tuple, list[int]] = {}
-        for q, who in owners.items():
-            if len(who) == 1:
-                hands.setdefault(next(iter(who)), []).append(q)
-        groups = list(hands.values())
-        projected = H.multiview_points(
-            cameras, [([crops[q][0] for q in qs], [results[q].crop_points for q in qs], [results[q].score for q in qs],
-                       [results[q].side_px for q in qs]) for qs in groups],
-            self.s.hand_multiview_residual, self.s.hand_multiview_views)
-        for qs, proj in zip(groups, projected):
-            if proj is not None:
-                for q, p in zip(qs, proj):
-                    points[q] = p
-        return points
+            d = float(np.linalg.norm(crops[q][1].center - np.asarray(roi.center, float))) / max(float(roi.radius), 1e-6)
+            if q not in near or d < near[q][0]:
+                near[q] = (d, (int(roi.person), int(roi.side)))
+        per_view: dict[tuple, dict[int, list[int]]] = {}
+        for q in sorted(near):
+            per_view.setdefault(near[q][1], {}).setdefault(crops[q][0], []).append(q)
+        groups, fold = [], {}
+        for views in per_view.values():
+            qs = []
+            for v, cands in views.items():
+                cands = sorted(cands, key=lambda q: -rank[q])
+                qs.append(cands[0])
+                for q in cands[1:]:
+                    keep = crops[cands[0]][1]
+                    if np.linalg.norm(crops[q][1].center - keep.center) < 0.5 * keep.size:
+                        fold[q] = cands[0]
+            if len(qs) >= self.s.hand_multiview_views:
+                groups.append(qs)
+        return groups, list(dict.fromkeys((v, ri, fold.get(q, q)) for v, ri, q in slots))
+
+    def _multiview(self, cameras, crops, groups, results, field: str, weights=None) -> list:
+        """Per group the projection, into each of its views, of its results' ``field``
+        keypoints triangulated (views without a result or of weight 0 left out)."""
+        items = []
+        for gi, qs in enumerate(groups):
+            w = [0.0 if results[q] is None else (results[q].score if weights is None else weights[gi][i])
+                 for i, q in enumerate(qs)]
+            items.append(([crops[q][0] for q in qs],
+                          [getattr(results[q], field) if results[q] is not None else np.zeros((21, 2)) for q in qs],
+                          w, [results[q].side_px if results[q] is not None else 1.0 for q in qs]))
+        # (a group has hand_multiview_views views; any two with a result triangulate it)
+        return H.multiview_points(cameras, items, self.s.hand_multiview_residual, min_views=2)
+
+    def _answer_from_views(self, cameras, crops, groups, results, final: set) -> None:
+        """Every view of a grouped hand answered with its final keypoints triangulated over the
+        views (the views of the last pass at their presence, the views only located at
+        ``LOCATED_WEIGHT`` x theirs) and projected; a view the network did not run in gets a
+        HandResult of ``source`` "views" (the hand's presence, handedness and world shape)."""
+        weights = [[(results[q].score if q in final else LOCATED_WEIGHT * results[q].score)
+                    if results[q] is not None else 0.0 for q in qs] for qs in groups]
+        for qs, proj in zip(groups, self._multiview(cameras, crops, groups, results, "keypoints", weights)):
+            if proj is None:
+                continue
+            ran = [results[q] for q in qs if q in final and results[q] is not None]
+            if not ran:
+                continue
+            score = float(np.mean([r.score for r in ran]))
+            right = float(np.mean([r.right_prob for r in ran]))
+            for q, uv in zip(qs, proj):
+                r = results[q]
+                if r is None or q not in final:
+                    lo, hi = uv.min(axis=0), uv.max(axis=0)
+                    m = H.BOX_MARGIN * (hi - lo)
+                    results[q] = H.HandResult(
+                        np.concatenate([uv, np.full((21, 1), score)], axis=1), np.concatenate([lo - m, hi + m]),
+                        score, right, ran[0].world, H.crop_from_keypoints(uv, self.s.hand_crop_scale),
+                        float(np.ptp(uv, axis=0).max()), None, uv, "views")
+                else:
+                    r.keypoints = np.concatenate([uv, r.keypoints[:, 2:]], axis=1)
 
     def hands_on_crops(self, images: list[np.ndarray], crops_per_view: list[list[Crop]]) -> list[list]:
         """``hand_keypoints`` on given crops, one pass (no locate, no re-crop): per view a

@@ -185,70 +185,79 @@ def crop_from_keypoints(kp: np.ndarray, scale: float = 1.4, shift_y: float = -0.
     return Crop(center=center_r @ R, size=max(side * scale, 8.0), angle=a)
 
 
-def multiview_points(cameras, hands: list[tuple], max_residual: float = 0.08, min_views: int = 3
-                     ) -> list[list[np.ndarray] | None]:
-    """Each hand's keypoints in its views made consistent: triangulated and reprojected.
+def multiview_points(cameras, hands: list[tuple], max_residual: float = 0.15, min_views: int = 3,
+                     targets: list | None = None) -> list[list[np.ndarray] | None]:
+    """Each hand's 21 keypoints made consistent over its views: triangulated and reprojected.
 
     Args:
         cameras: the rig (:class:`appliance.geometry.CameraGroup`).
-        hands: per hand ``(views, points, scores, sides_px)``: the view index of each of its
-            items (distinct), (21, 2) px keypoints per item (the located crop points), hand
-            presence per item (the triangulation's weights, floored at 0.05) and the hand's
-            longer side per item (px).
-        max_residual: a view whose median reprojection error is above this fraction of its
-            hand's side is dropped (worst first) while more than two views remain.
-        min_views: a hand with fewer items gets None (nothing to make consistent).
+        hands: per hand ``(views, points, weights, sides_px)``: the view index of each of its
+            items (distinct), (21, 2) px keypoints per item, a weight per item (the hand
+            presence: positive weights are floored at 0.05, 0 leaves the item out) and the
+            hand's longer side per item (px, the scale of the outlier test).
+        max_residual: per keypoint, the view with the largest reprojection error is left out
+            while that error is above this fraction of its hand's side and more than two views
+            remain (a wrong hand, a finger taken for another in one view).
+        min_views: a hand with fewer items of positive weight gets None.
+        targets: per hand the views to project it into (default: its own views).
 
     Returns:
-        per hand, per item the (21, 2) px projection of the triangulated hand (the dropped
-        views too: their own points were the outliers), or None when it has too few views or
-        cannot be triangulated. Each camera undistorts and projects once for all hands.
+        per hand, per target view the (21, 2) px projection of the triangulated hand, or None
+        when it has too few views or cannot be triangulated. Each camera undistorts and
+        projects once for all hands.
     """
     from appliance.geometry.camera import triangulate_normalized
 
-    ok = [len(h[0]) >= max(min_views, 2) and len(set(h[0])) == len(h[0]) for h in hands]
+    weights = [np.asarray(h[2], float) for h in hands]
+    ok = [len(set(h[0])) == len(h[0]) and int((w > 0).sum()) >= max(min_views, 2) for h, w in zip(hands, weights)]
     # undistort every camera's points of all hands at once
     per_cam: dict[int, list[tuple[int, int]]] = {}
     for k, h in enumerate(hands):
         if ok[k]:
             for i, v in enumerate(h[0]):
-                per_cam.setdefault(int(v), []).append((k, i))
+                if weights[k][i] > 0:
+                    per_cam.setdefault(int(v), []).append((k, i))
     xy = {}
     for v, items in per_cam.items():
-        n = cameras[v].pixels_to_normalized(np.concatenate([np.asarray(hands[k][1][i], float) for k, i in items]))
+        n = cameras[v].pixels_to_normalized(np.concatenate([np.asarray(hands[k][1][i], float)[:, :2] for k, i in items]))
         for m, (k, i) in enumerate(items):
             xy[k, i] = n[21 * m: 21 * (m + 1)]
     X_of: dict[int, np.ndarray] = {}
-    for k, (views, _, scores, sides) in enumerate(hands):
+    for k, (views, _, _, sides) in enumerate(hands):
         if not ok[k]:
             continue
-        cams = [cameras[v] for v in views]
-        xk = np.stack([xy[k, i] for i in range(len(views))])                                  # (n, 21, 2)
+        use = np.flatnonzero(weights[k] > 0)
+        cams = [cameras[views[i]] for i in use]
+        xk = np.stack([xy[k, i] for i in use])                                                # (n, 21, 2)
         Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])                          # (n, 3, 4)
-        scale = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams]) / np.maximum(np.asarray(sides, float), 1.0)
-        w_all = np.maximum(np.asarray(scores, float), 0.05)
-        keep = np.ones(len(views), bool)
-        while True:
-            X = triangulate_normalized(xk, np.repeat(np.where(keep, w_all, 0.0)[:, None], 21, axis=1), Rt)
+        scale = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams]) / np.maximum(np.asarray(sides, float)[use], 1.0)
+        w = np.repeat(np.maximum(weights[k][use], 0.05)[:, None], 21, axis=1)                 # (n, 21)
+        for _ in range(len(use)):
+            X = triangulate_normalized(xk, w, Rt)
             Xc = np.einsum("nij,kj->nki", Rt[:, :, :3], X) + Rt[:, None, :, 3]                  # (n, 21, 3)
             if not np.isfinite(X).all() or (Xc[..., 2] <= 1e-6).any():
+                X = None
                 break
             # the outlier test in normalized coordinates x focal length (px) / the hand's side
-            err = np.median(np.linalg.norm(Xc[..., :2] / Xc[..., 2:] - xk, axis=2), axis=1) * scale
-            err[~keep] = -np.inf
-            worst = int(np.argmax(err))
-            if err[worst] <= max_residual or keep.sum() <= 2:
-                X_of[k] = X
+            err = np.where(w > 0, np.linalg.norm(Xc[..., :2] / Xc[..., 2:] - xk, axis=2) * scale[:, None], -np.inf)
+            worst = np.argmax(err, axis=0)
+            drop = (err[worst, np.arange(21)] > max_residual) & ((w > 0).sum(axis=0) > 2)
+            if not drop.any():
                 break
-            keep[worst] = False
+            w[worst[drop], np.flatnonzero(drop)] = 0.0
+        if X is not None:
+            X_of[k] = X
     # project every camera's hands at once
-    out: list[list | None] = [[None] * len(h[0]) if k in X_of else None for k, h in enumerate(hands)]
-    for v, items in per_cam.items():
-        items = [(k, i) for k, i in items if k in X_of]
-        if items:
-            uv = cameras[v].project(np.concatenate([X_of[k] for k, _ in items]))
-            for m, (k, i) in enumerate(items):
-                out[k][i] = uv[21 * m: 21 * (m + 1)]
+    targets = [list(h[0]) for h in hands] if targets is None else [list(t) for t in targets]
+    out: list[list | None] = [[None] * len(targets[k]) if k in X_of else None for k in range(len(hands))]
+    to_cam: dict[int, list[tuple[int, int]]] = {}
+    for k in X_of:
+        for i, v in enumerate(targets[k]):
+            to_cam.setdefault(int(v), []).append((k, i))
+    for v, items in to_cam.items():
+        uv = cameras[v].project(np.concatenate([X_of[k] for k, _ in items]))
+        for m, (k, i) in enumerate(items):
+            out[k][i] = uv[21 * m: 21 * (m + 1)]
     return [o if o is not None and all(np.isfinite(p).all() for p in o) else None for o in out]
 
 
@@ -258,7 +267,9 @@ class HandResult:
     right_prob: probability that it is the person's right hand; world (21, 3) metres; the
     crop; side_px: the longer side of the keypoints' box in crop axes (image px); raw: the
     network's 21 landmarks (image px) before :data:`HAND_REGRESSOR`; crop_points: the
-    landmarks through :data:`HAND_CROP_REGRESSOR` (what re-crops are made from)."""
+    landmarks through :data:`HAND_CROP_REGRESSOR` (what re-crops are made from); source:
+    ``"crop"`` (the network ran on this view's crop) or ``"views"`` (not run in this view: the
+    hand triangulated from its other views and projected here, raw None)."""
 
     keypoints: np.ndarray
     box: np.ndarray
@@ -269,6 +280,7 @@ class HandResult:
     side_px: float = 0.0
     raw: np.ndarray | None = None
     crop_points: np.ndarray | None = None
+    source: str = "crop"
 
 
 def hand_side(xy_crop: np.ndarray) -> float:

@@ -26,7 +26,8 @@ def face_view_body(camera: str, faces) -> dict:
 def hand_view_body(camera: str, answers) -> dict:
     """(roi, [HandResult]) pairs of a view -> {"camera", "hands": [...]}; each hand carries the
     keypoints (chirality-blind), the regression posed for the RoI's side (see
-    appliance.inference.hands), the network's chirality and the RoI it answers."""
+    appliance.inference.hands), the network's chirality, the RoI it answers and its source
+    ("crop": the network ran on this view; "views": the hand's other views, projected here)."""
     hands = []
     for roi, results in answers:
         side = "left" if roi.side == 0 else "right"
@@ -36,5 +37,6 @@ def hand_view_body(camera: str, answers) -> dict:
             params, j2d = place_regression(r.world, r.keypoints, mirror=(chir != side))
             hands.append({"box": _f(r.box), "score": float(r.score), "keypoints": _f(r.keypoints),
                           "chirality": chir, "chirality_score": float(max(r.right_prob, 1.0 - r.right_prob)),
-                          "pose": {"params": _f(params), "joints_2d": _f(j2d)}, "roi": r_json})
+                          "pose": {"params": _f(params), "joints_2d": _f(j2d)}, "roi": r_json,
+                          "source": r.source})
     return {"camera": camera, "hands": hands}
