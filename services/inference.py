@@ -63,17 +63,25 @@ Settings ([services.inference]):
     hand_multiview_views = 3        a hand seen in at least this many views is re-cropped on its
                                     keypoints triangulated over them and reprojected (0: each view
                                     on its own keypoints) [>= 0]
-    hand_multiview_residual = 0.15  in those triangulations, per keypoint the view with the largest
-                                    reprojection error is left out while it is above this fraction
-                                    of the hand's side (and more than two views remain) [>= 0.0]
+    hand_multiview_residual = 0.15  in those triangulations a keypoint farther than this fraction of
+                                    the hand's side from a view's point is an outlier there (each
+                                    keypoint from the pair of views that explains its views best,
+                                    then from the views within this) [>= 0.0]
     hand_locate_views = 3           such a hand is located (hand_landmark_lite) in this many of its
                                     views, those that show it largest (BlazePose hand size x
                                     visibility) (0: all) [>= 0]
-    hand_keypoint_views = 2         and run through hand_landmark_full in this many, those located
-                                    largest and surest (0: all located) [>= 0]
-    hand_consensus = true           such a hand answers in every view with its final keypoints
-                                    triangulated over the views and projected there (false: each
-                                    view its own network output)
+    hand_keypoint_views = 2         and run through hand_landmark_full in this many of those: the
+                                    best located (presence x size), the next also far apart (0: in
+                                    every view, located or not; the best 3D hands, ~2.5x the hand
+                                    cost) [>= 0]
+    hand_recheck = true             a hand with a view (run or only located) farther from that
+                                    triangulation than hand_multiview_residual is run in its other
+                                    located views too (a third view outvotes a wrong one; two runs
+                                    alone always nearly agree)
+    hand_consensus = "unrun"        the views such a hand's network did not run in answer with its
+                                    final keypoints triangulated over the views and projected there;
+                                    all: every view does; off: no answer in those views [one of
+                                    "all", "unrun", "off"]
 """
 
 from __future__ import annotations
@@ -133,15 +141,20 @@ class InferenceService(Service):
         Setting("hand_crop_scale", 1.6, "side of a hand re-crop / the side of its keypoints' box", min=0.5),
         Setting("hand_multiview_views", 3, "a hand seen in at least this many views is re-cropped on its keypoints "
                 "triangulated over them and reprojected (0: each view on its own keypoints)", min=0),
-        Setting("hand_multiview_residual", 0.15, "in those triangulations, per keypoint the view with the largest "
-                "reprojection error is left out while it is above this fraction of the hand's side (and more "
-                "than two views remain)", min=0.0),
+        Setting("hand_multiview_residual", 0.15, "in those triangulations a keypoint farther than this fraction of "
+                "the hand's side from a view's point is an outlier there (each keypoint from the pair of views "
+                "that explains its views best, then from the views within this)", min=0.0),
         Setting("hand_locate_views", 3, "such a hand is located (hand_landmark_lite) in this many of its views, "
                 "those that show it largest (BlazePose hand size x visibility) (0: all)", min=0),
-        Setting("hand_keypoint_views", 2, "and run through hand_landmark_full in this many, those located "
-                "largest and surest (0: all located)", min=0),
-        Setting("hand_consensus", True, "such a hand answers in every view with its final keypoints "
-                "triangulated over the views and projected there (false: each view its own network output)"),
+        Setting("hand_keypoint_views", 2, "and run through hand_landmark_full in this many of those: the best "
+                "located (presence x size), the next also far apart (0: in every view, located or not; the "
+                "best 3D hands, ~2.5x the hand cost)", min=0),
+        Setting("hand_recheck", True, "a hand with a view (run or only located) farther from that triangulation "
+                "than hand_multiview_residual is run in its other located views too (a third view outvotes a "
+                "wrong one; two runs alone always nearly agree)"),
+        Setting("hand_consensus", "unrun", "the views such a hand's network did not run in answer with its final "
+                "keypoints triangulated over the views and projected there; all: every view does; off: no "
+                "answer in those views", choices=("all", "unrun", "off")),
     )
 
     idle_wait_s = 0.002
@@ -170,7 +183,8 @@ class InferenceService(Service):
                                      hand_multiview_residual=s.get("hand_multiview_residual", 0.15, float),
                                      hand_locate_views=s.get("hand_locate_views", 3, int),
                                      hand_keypoint_views=s.get("hand_keypoint_views", 2, int),
-                                     hand_consensus=s.get("hand_consensus", True, bool),
+                                     hand_consensus=s.get("hand_consensus", "unrun", str),
+                                     hand_recheck=s.get("hand_recheck", True, bool),
                                      max_skeleton_age_s=s.get("max_skeleton_age_ms", 500.0, float) / 1e3,
                                      body_kind=s.get("body_kind", "blazepose", str))
         # a missing / corrupt model or a missing provider stops the start-up here, naming it

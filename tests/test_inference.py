@@ -423,7 +423,7 @@ def test_eval_hand_crops_from_the_ground_truth_answer_every_visible_hand(tmp_pat
     models = load_role_models(EngineConfig(providers="auto"))
     truth = evaluate(data, Path(ds) / "images", [0, 1], FrameSetInference(models), hand_crops="ground-truth")
     per_view = evaluate(data, Path(ds) / "images", [0, 1], FrameSetInference(models, InferenceSettings(
-        hand_consensus=False, hand_locate_views=0, hand_keypoint_views=0)))
+        hand_consensus="off", hand_locate_views=0, hand_keypoint_views=0)))
     service = evaluate(data, Path(ds) / "images", [0, 1], FrameSetInference(models))
     n_visible = int(data.visibility["hands"][:2].sum())
     assert len(truth.hand_err) == len(per_view.hand_err) == len(service.hand_err) == n_visible > 100
@@ -460,7 +460,7 @@ def test_multiview_points_reproject_one_hand_consistently_and_drop_an_outlier_vi
     located[2] = truth[2] + np.array([0.6 * sides[2], -0.4 * sides[2]])               # a wrong hand
     other = [t + 5.0 for t in truth[:3]]                 # a second hand, in three views
     out, out2 = multiview_points(rig, [(list(range(6)), located, [0.9] * 6, sides),
-                                       ([0, 1, 2], other, [0.9] * 3, sides[:3])], max_residual=0.08, min_views=3)
+                                       ([0, 1, 2], other, [0.9] * 3, sides[:3])], max_residual=0.15, min_views=3)
     assert out is not None and len(out) == 6 and out2 is not None and len(out2) == 3
     for v in range(6):
         err = np.median(np.linalg.norm(out[v] - truth[v], axis=1)) / sides[v]

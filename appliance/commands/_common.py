@@ -43,3 +43,34 @@ def _print_nested(d: dict, indent: int) -> None:
             print(f"{pad}{key}: {value:.3f}")
         else:
             print(f"{pad}{key}: {value}")
+
+
+def inference_settings(pairs: list[str] | None):
+    """InferenceSettings with ``NAME=VALUE`` overrides (the ``--set`` option of the inference
+    commands; names and defaults: appliance.inference.frameset.InferenceSettings, documented
+    with the inference service's settings). A value takes its default's type."""
+    import dataclasses
+
+    from appliance.errors import ApplianceError
+    from appliance.inference.frameset import InferenceSettings
+
+    settings = InferenceSettings()
+    fields = {f.name: f for f in dataclasses.fields(settings)}
+    for pair in pairs or []:
+        name, sep, text = pair.partition("=")
+        name = name.strip()
+        if not sep or name not in fields or name == "user_models":
+            raise ApplianceError(f"--set {pair!r}: expected NAME=VALUE with NAME one of "
+                                 f"{', '.join(n for n in fields if n != 'user_models')}")
+        kind = type(getattr(settings, name))
+        try:
+            if kind is bool:
+                if text.strip().lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value = text.strip().lower() in ("true", "1")
+            else:
+                value = kind(text.strip())
+        except ValueError:
+            raise ApplianceError(f"--set {pair!r}: {name} takes a {kind.__name__}, got {text!r}") from None
+        setattr(settings, name, value)
+    return settings

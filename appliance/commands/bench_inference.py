@@ -34,6 +34,9 @@ def register(sub, groups) -> None:
     p.add_argument("--batches", default="1,2,4,8,12,24", help="batch sizes per role (default 1,2,4,8,12,24)")
     p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,cpu")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="an inference setting for this run (repeatable; names and defaults: the inference "
+                        "service's settings, e.g. hand_keypoint_views=2)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -50,7 +53,7 @@ def _device() -> str:
 
 def run(args) -> int:
     from appliance.bootstrap.rois import hand_rois_for_view
-    from appliance.commands._common import print_figures
+    from appliance.commands._common import inference_settings, print_figures
     from appliance.inference.engine import EngineConfig
     from appliance.inference.frameset import FrameSetInference, load_role_models
     from appliance.sim.export import load_sim_dataset
@@ -91,7 +94,7 @@ def run(args) -> int:
     ids = np.asarray(gt["person_ids"])[present]
     j_prev = np.asarray(gt["joints_body25"][t - 1], float)[present]
     j_now = np.asarray(gt["joints_body25"][t], float)[present]
-    infer = FrameSetInference(models)
+    infer = FrameSetInference(models, inference_settings(args.set))
     rois = [hand_rois_for_view(c, j_now, ids) for c in cams]
     wall, cpu, crops = [], [], {}
     spent = {role: {"wall": [], "cpu": []} for role in models}

@@ -6,7 +6,9 @@ over consecutive frames (see appliance.evaluation.inference_accuracy for the pro
 prints: body joints within 10 / 15 px, hand keypoints within 5 / 10 px, face landmarks
 within 5 px, median errors in px and relative to the person / hand / face size, and the
 median time per frame set. ``--pictures DIR`` writes annotated frames. ``--json`` keys:
-``frames``, ``body``, ``hands``, ``face``, ``frame_set_ms_median``, ``providers``.
+``frames``, ``body``, ``hands``, ``face``, ``frame_set_ms_median``, ``providers``,
+``crops_per_frame_set`` (per role, the mean number of crops its network ran on). ``--set
+NAME=VALUE`` changes an inference setting for the run (the service's names).
 ``--hand-crops ground-truth`` scores the hand network on crops made from the ground-truth
 hand keypoints instead (one pass, no locate): how far better crop placement could go.
 """
@@ -34,12 +36,15 @@ def register(sub, groups) -> None:
     p.add_argument("--fit-mapping", action="store_true",
                    help="also print the BODY25 / hand regressor tables fitted on these datasets (fit on other seeds "
                         "than the scored one)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="an inference setting for this run (repeatable; names and defaults: the inference "
+                        "service's settings, e.g. hand_keypoint_views=2)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from appliance.commands._common import print_figures
+    from appliance.commands._common import inference_settings, print_figures
     from appliance.errors import ApplianceError
     from appliance.evaluation.inference_accuracy import evaluate
     from appliance.inference.engine import EngineConfig
@@ -55,12 +60,14 @@ def run(args) -> int:
         sets.append((data, images))
     cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads)
     models = load_role_models(cfg)
-    settings = InferenceSettings()
+    settings = inference_settings(args.set)
     if args.hand_crop_scale is not None:
         if not args.hand_crop_scale > 0:
             raise ApplianceError(f"--hand-crop-scale must be > 0, got {args.hand_crop_scale}")
         settings.hand_crop_scale = args.hand_crop_scale
     rep = None
+    for m in models.values():
+        m.spent.update(crops=0)
     for k, (data, images) in enumerate(sets):
         frames = list(range(args.start, min(data.num_frames, args.start + args.frames)))
         # a fresh tracking state per dataset (their people and cameras differ)
@@ -68,6 +75,8 @@ def run(args) -> int:
                        Path(args.pictures) if args.pictures and k == 0 else None, rep, args.hand_crops)
     res = rep.summary()
     res["providers"] = {role: m.provider for role, m in models.items()}
+    # crops each role's network ran on, per frame set (the cost side of the settings)
+    res["crops_per_frame_set"] = {role: round(m.spent["crops"] / max(res["frames"], 1), 2) for role, m in models.items()}
     if args.fit_mapping:
         from appliance.skeletons import body25, hand21
 

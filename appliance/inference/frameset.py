@@ -70,7 +70,8 @@ class InferenceSettings:
     hand_multiview_residual: float = 0.15
     hand_locate_views: int = 3
     hand_keypoint_views: int = 2
-    hand_consensus: bool = True
+    hand_consensus: str = "unrun"
+    hand_recheck: bool = True
     face_pose_scale: float = 1.6
     face_track_scale: float = 1.5
     face_track: bool = False
@@ -326,18 +327,33 @@ class FrameSetInference:
                         points[q] = p
             run = [q for q in sorted({q for _, _, q in slots}) if points[q] is not None]
             if self.s.hand_keypoint_views > 0:
-                # a grouped hand runs in its best-located views only (presence x size)
-                best = {q for qs in groups for q in sorted(
-                    (q for q in qs if results[q] is not None),
-                    key=lambda q: -results[q].score * results[q].side_px)[:self.s.hand_keypoint_views]}
+                # a grouped hand runs in its best-located views only (presence x size, views
+                # apart: each next one also weighted by the sine of its ray's angle to the others)
+                best = {q for qs in groups for q in self._pick_views(cameras, crops, qs, results)}
                 grouped = {q for qs in groups for q in qs}
                 run = [q for q in run if q not in grouped or q in best]
             for q in run:
                 batch.submit(images[crops[q][0]], H.crop_from_keypoints(points[q], self.s.hand_crop_scale))
             for q, r in zip(run, batch.run()):
                 results[q] = r
-        if self.s.hand_consensus and groups:
-            self._answer_from_views(cameras, crops, groups, results, set(run))
+        if self.s.hand_consensus not in ("all", "unrun", "off"):
+            raise ValueError(f"hand_consensus: 'all', 'unrun' or 'off', got {self.s.hand_consensus!r}")
+        final, proj = set(run), None
+        if groups and self.s.hand_refine >= 1 and self.s.hand_keypoint_views > 0:
+            proj = self._final_projections(cameras, crops, groups, results, final)
+            extra = self._rechecks(groups, proj, results, final) if self.s.hand_recheck else []
+            if extra:
+                # a hand whose runs disagree: its other located views too (they outvote a wrong one)
+                for q in extra:
+                    batch.submit(images[crops[q][0]], H.crop_from_keypoints(points[q], self.s.hand_crop_scale))
+                for q, r in zip(extra, batch.run()):
+                    results[q] = r
+                final |= set(extra)
+                proj = self._final_projections(cameras, crops, groups, results, final)
+        if self.s.hand_consensus != "off" and groups:
+            if proj is None:
+                proj = self._final_projections(cameras, crops, groups, results, final)
+            self._answer_from_views(groups, results, final, proj)
         out = [[(roi, []) for roi in rois] for rois in rois_per_view]
         for v, ri, q in slots:
             if results[q] is not None:
@@ -402,14 +418,65 @@ class FrameSetInference:
         # (a group has hand_multiview_views views; any two with a result triangulate it)
         return H.multiview_points(cameras, items, self.s.hand_multiview_residual, min_views=2)
 
-    def _answer_from_views(self, cameras, crops, groups, results, final: set) -> None:
-        """Every view of a grouped hand answered with its final keypoints triangulated over the
-        views (the views of the last pass at their presence, the views only located at
-        ``LOCATED_WEIGHT`` x theirs) and projected; a view the network did not run in gets a
-        HandResult of ``source`` "views" (the hand's presence, handedness and world shape)."""
+    def _pick_views(self, cameras, crops, qs, results) -> list[int]:
+        """The ``hand_keypoint_views`` crops of a hand's located ones to run ``hand_keypoints``
+        on: the best located first (presence x size, px), then greedily the one that maximises
+        presence x size x the sine of the smallest angle between its ray to the hand (through
+        its located wrist) and those of the views taken (two views side by side triangulate
+        depth badly)."""
+        located = [q for q in qs if results[q] is not None]
+        k = self.s.hand_keypoint_views
+        if len(located) <= k:
+            return located
+        good = np.array([results[q].score * results[q].side_px for q in located])
+        rays = []
+        for q in located:
+            cam = cameras[crops[q][0]]
+            x = cam.pixels_to_normalized(np.asarray(results[q].crop_points[:1], float))[0]
+            d = cam.R.T @ np.array([x[0], x[1], 1.0])
+            rays.append(d / np.linalg.norm(d))
+        rays = np.asarray(rays)
+        taken = [int(np.argmax(good))]
+        while len(taken) < k:
+            cos = np.abs(rays @ rays[taken].T).max(axis=1)
+            gain = good * np.sqrt(np.clip(1.0 - cos ** 2, 0.0, 1.0))
+            gain[taken] = -1.0
+            taken.append(int(np.argmax(gain)))
+        return [located[i] for i in taken]
+
+    def _final_projections(self, cameras, crops, groups, results, final: set) -> list:
+        """Per group, into each of its views, its final keypoints triangulated over the views (the
+        views of the last pass at their presence, the views only located at ``LOCATED_WEIGHT`` x
+        theirs) and projected (None: not triangulated)."""
         weights = [[(results[q].score if q in final else LOCATED_WEIGHT * results[q].score)
                     if results[q] is not None else 0.0 for q in qs] for qs in groups]
-        for qs, proj in zip(groups, self._multiview(cameras, crops, groups, results, "keypoints", weights)):
+        return self._multiview(cameras, crops, groups, results, "keypoints", weights)
+
+    def _rechecks(self, groups, projections, results, final: set) -> list[int]:
+        """The located views not run yet of every hand whose views disagree: one of them (run or
+        only located) has a median distance to the triangulation's projection above
+        ``hand_multiview_residual`` x its hand's side, or there is no triangulation. (Two runs
+        alone always nearly agree: an error along their epipolar line moves the point, not
+        the residual; a third view is the check.)"""
+        extra = []
+        for qs, proj in zip(groups, projections):
+            rest = [q for q in qs if q not in final and results[q] is not None]
+            if not rest:
+                continue
+            bad = proj is None or any(
+                np.median(np.linalg.norm(p - results[q].keypoints[:, :2], axis=1))
+                > self.s.hand_multiview_residual * max(results[q].side_px, 1.0)
+                for q, p in zip(qs, proj) if results[q] is not None)
+            if bad:
+                extra.extend(rest)
+        return extra
+
+    def _answer_from_views(self, groups, results, final: set, projections: list) -> None:
+        """Every view of a grouped hand answered from ``projections`` (:meth:`_final_projections`):
+        a view the network did not run in gets a HandResult of ``source`` "views" (the hand's
+        presence, handedness and world shape); with ``hand_consensus`` "all" the views it ran
+        in take the projected keypoints too."""
+        for qs, proj in zip(groups, projections):
             if proj is None:
                 continue
             ran = [results[q] for q in qs if q in final and results[q] is not None]
@@ -426,7 +493,7 @@ class FrameSetInference:
                         np.concatenate([uv, np.full((21, 1), score)], axis=1), np.concatenate([lo - m, hi + m]),
                         score, right, ran[0].world, H.crop_from_keypoints(uv, self.s.hand_crop_scale),
                         float(np.ptp(uv, axis=0).max()), None, uv, "views")
-                else:
+                elif self.s.hand_consensus == "all":
                     r.keypoints = np.concatenate([uv, r.keypoints[:, 2:]], axis=1)
 
     def hands_on_crops(self, images: list[np.ndarray], crops_per_view: list[list[Crop]]) -> list[list]:

@@ -195,9 +195,11 @@ def multiview_points(cameras, hands: list[tuple], max_residual: float = 0.15, mi
             items (distinct), (21, 2) px keypoints per item, a weight per item (the hand
             presence: positive weights are floored at 0.05, 0 leaves the item out) and the
             hand's longer side per item (px, the scale of the outlier test).
-        max_residual: per keypoint, the view with the largest reprojection error is left out
-            while that error is above this fraction of its hand's side and more than two views
-            remain (a wrong hand, a finger taken for another in one view).
+        max_residual: per keypoint, a view whose reprojection error is above this fraction of
+            its hand's side is an outlier (a wrong hand, a finger taken for another in one
+            view): each keypoint is triangulated from the pair of views that explains its views
+            best (the least weighted sum of squared errors, each capped at this) and then from
+            all the views that pair leaves within it (:func:`_triangulate_robust`).
         min_views: a hand with fewer items of positive weight gets None.
         targets: per hand the views to project it into (default: its own views).
 
@@ -232,19 +234,7 @@ def multiview_points(cameras, hands: list[tuple], max_residual: float = 0.15, mi
         Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])                          # (n, 3, 4)
         scale = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams]) / np.maximum(np.asarray(sides, float)[use], 1.0)
         w = np.repeat(np.maximum(weights[k][use], 0.05)[:, None], 21, axis=1)                 # (n, 21)
-        for _ in range(len(use)):
-            X = triangulate_normalized(xk, w, Rt)
-            Xc = np.einsum("nij,kj->nki", Rt[:, :, :3], X) + Rt[:, None, :, 3]                  # (n, 21, 3)
-            if not np.isfinite(X).all() or (Xc[..., 2] <= 1e-6).any():
-                X = None
-                break
-            # the outlier test in normalized coordinates x focal length (px) / the hand's side
-            err = np.where(w > 0, np.linalg.norm(Xc[..., :2] / Xc[..., 2:] - xk, axis=2) * scale[:, None], -np.inf)
-            worst = np.argmax(err, axis=0)
-            drop = (err[worst, np.arange(21)] > max_residual) & ((w > 0).sum(axis=0) > 2)
-            if not drop.any():
-                break
-            w[worst[drop], np.flatnonzero(drop)] = 0.0
+        X = _triangulate_robust(xk, w, Rt, scale, max_residual)
         if X is not None:
             X_of[k] = X
     # project every camera's hands at once
@@ -259,6 +249,49 @@ def multiview_points(cameras, hands: list[tuple], max_residual: float = 0.15, mi
         for m, (k, i) in enumerate(items):
             out[k][i] = uv[21 * m: 21 * (m + 1)]
     return [o if o is not None and all(np.isfinite(p).all() for p in o) else None for o in out]
+
+
+def _triangulate_robust(xy: np.ndarray, w: np.ndarray, Rt: np.ndarray, scale: np.ndarray, thr: float
+                        ) -> np.ndarray | None:
+    """Points seen in a few views, each triangulated robustly (MSAC over the pairs of views).
+
+    ``xy`` (n, N, 2) undistorted normalized coordinates, ``w`` (n, N) weights (> 0), ``Rt``
+    (n, 3, 4), ``scale`` (n,) converts a normalized error of each view to the unit of ``thr``.
+    Every pair of views triangulates each point; the pair with the least sum over the views of
+    weight x min(error, thr)^2 wins, and the point is triangulated again from the views it leaves
+    within ``thr`` (weighted DLT). None when a point cannot be placed in front of the cameras."""
+    from itertools import combinations
+
+    from appliance.geometry.camera import triangulate_normalized
+
+    n, N = w.shape
+    if n < 3:
+        X = triangulate_normalized(xy, w, Rt)
+        return X if np.isfinite(X).all() else None
+    I, J = (np.array(a) for a in zip(*combinations(range(n), 2)))
+    rows_x = xy[..., 0:1] * Rt[:, None, 2, :] - Rt[:, None, 0, :]                              # (n, N, 4)
+    rows_y = xy[..., 1:2] * Rt[:, None, 2, :] - Rt[:, None, 1, :]
+    A = np.stack([rows_x[I], rows_y[I], rows_x[J], rows_y[J]], axis=2)                        # (P, N, 4, 4)
+    Xh = np.linalg.svd(A)[2][..., -1, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Xp = Xh[..., :3] / Xh[..., 3:]                                                          # (P, N, 3)
+        Xc = np.einsum("nij,pkj->pnki", Rt[:, :, :3], Xp) + Rt[None, :, None, :, 3]              # (P, n, N, 3)
+        z = Xc[..., 2]
+        err = np.linalg.norm(Xc[..., :2] / z[..., None] - xy[None], axis=-1) * scale[None, :, None]
+    err = np.where(z > 1e-6, err, np.inf)
+    P = len(I)
+    cost = np.sum(w[None] * np.minimum(err, thr) ** 2, axis=1)                                 # (P, N)
+    own_ok = np.isfinite(err[np.arange(P), I]) & np.isfinite(err[np.arange(P), J])            # (P, N)
+    cost = np.where(own_ok, cost, np.inf)
+    best = np.argmin(cost, axis=0)                                                            # (N,)
+    cols = np.arange(N)
+    if not np.isfinite(cost[best, cols]).all():
+        return None
+    inlier = err[best, :, cols].T < thr                                                       # (n, N)
+    inlier[I[best], cols] = True
+    inlier[J[best], cols] = True
+    X = triangulate_normalized(xy, np.where(inlier, w, 0.0), Rt)
+    return X if np.isfinite(X).all() else None
 
 
 @dataclass
