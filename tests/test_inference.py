@@ -485,3 +485,36 @@ def test_multiview_points_reproject_one_hand_consistently_and_drop_an_outlier_vi
     for k, v in enumerate((4, 5, 2)):
         assert np.median(np.linalg.norm(into[k] - truth[v], axis=1)) < 0.05 * sides[v], v     # 3 views of 3 % noise
     assert multiview_points(rig, [([0, 1, 2], located[:3], [0.9, 0.9, 0.0], sides[:3])], min_views=3) == [None]
+
+
+def test_hand_recheck_runs_the_other_located_views_of_a_hand_whose_views_disagree():
+    """Two runs of a hand nearly always agree with their own triangulation; a located third
+    view that does not is the check: its crop is run too. Views that all agree add nothing."""
+    from appliance.inference.crops import Crop
+    from appliance.inference.frameset import FrameSetInference, InferenceSettings
+    from appliance.inference.hands import HandResult
+    from tests._synthetic_scene import make_rig
+
+    rig = make_rig(6)
+    rng = np.random.default_rng(5)
+    hand = np.array([0.1, 0.0, 1.0]) + rng.normal(0, 0.04, (21, 3))
+
+    def result(v, shift=0.0, score=0.9):
+        uv = rig[v].project(hand)
+        side = float(np.ptp(uv, axis=0).max())
+        kp = np.concatenate([uv + shift * side, np.full((21, 1), score)], axis=1)
+        return HandResult(kp, np.r_[uv.min(0), uv.max(0)], score, 0.2, hand.copy(), Crop(uv.mean(0), 2 * side), side,
+                          uv, uv)
+
+    infer = FrameSetInference({}, InferenceSettings())
+    crops = [(v, Crop(np.zeros(2), 10.0)) for v in range(3)]
+    groups = [[0, 1, 2]]
+    final = {0, 1}
+    agree = [result(0), result(1), result(2)]
+    proj = infer._final_projections(rig, crops, groups, agree, final)
+    assert infer._rechecks(groups, proj, agree, final) == []
+    wrong = [result(0), result(1, shift=0.5), result(2)]            # run view 1 found another hand
+    proj = infer._final_projections(rig, crops, groups, wrong, final)
+    assert infer._rechecks(groups, proj, wrong, final) == [2]
+    # nothing left to run: no recheck
+    assert infer._rechecks(groups, proj, wrong, {0, 1, 2}) == []
