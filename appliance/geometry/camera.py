@@ -91,16 +91,15 @@ class Camera:
         """Invert :meth:`distort_normalized` by fixed-point iteration (..., 2)."""
         if not self.has_distortion:
             return xyd
-        k1, k2, p1, p2, k3 = self.dist
-        xy = xyd.copy()
+        k1, k2, p1, p2, k3 = (float(c) for c in self.dist)
+        xd, yd = xyd[..., 0], xyd[..., 1]
+        x, y = xd.copy(), yd.copy()
         for _ in range(iterations):
-            x, y = xy[..., 0], xy[..., 1]
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            xy = np.stack([(xyd[..., 0] - dx) / radial, (xyd[..., 1] - dy) / radial], axis=-1)
-        return xy
+            x2, y2, xy2 = x * x, y * y, 2.0 * x * y
+            r2 = x2 + y2
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            x, y = (xd - (p1 * xy2 + p2 * (r2 + 2.0 * x2))) / radial, (yd - (p1 * (r2 + 2.0 * y2) + p2 * xy2)) / radial
+        return np.stack([x, y], axis=-1)
 
     def project(self, X: np.ndarray, return_depth: bool = False):
         """Project world points (..., 3) in metres to pixels (..., 2), with distortion.

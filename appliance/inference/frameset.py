@@ -349,7 +349,11 @@ class FrameSetInference:
                 for q, r in zip(extra, batch.run()):
                     results[q] = r
                 final |= set(extra)
-                proj = self._final_projections(cameras, crops, groups, results, final)
+                # again for the hands that had a recheck
+                again = [g for g, qs in enumerate(groups) if set(qs) & set(extra)]
+                for g, p in zip(again, self._final_projections(cameras, crops, [groups[g] for g in again], results,
+                                                              final)):
+                    proj[g] = p
         if self.s.hand_consensus != "off" and groups:
             if proj is None:
                 proj = self._final_projections(cameras, crops, groups, results, final)

@@ -208,8 +208,6 @@ def multiview_points(cameras, hands: list[tuple], max_residual: float = 0.15, mi
         when it has too few views or cannot be triangulated. Each camera undistorts and
         projects once for all hands.
     """
-    from appliance.geometry.camera import triangulate_normalized
-
     weights = [np.asarray(h[2], float) for h in hands]
     ok = [len(set(h[0])) == len(h[0]) and int((w > 0).sum()) >= max(min_views, 2) for h, w in zip(hands, weights)]
     # undistort every camera's points of all hands at once
@@ -272,9 +270,8 @@ def _triangulate_robust(xy: np.ndarray, w: np.ndarray, Rt: np.ndarray, scale: np
     rows_x = xy[..., 0:1] * Rt[:, None, 2, :] - Rt[:, None, 0, :]                              # (n, N, 4)
     rows_y = xy[..., 1:2] * Rt[:, None, 2, :] - Rt[:, None, 1, :]
     A = np.stack([rows_x[I], rows_y[I], rows_x[J], rows_y[J]], axis=2)                        # (P, N, 4, 4)
-    Xh = np.linalg.svd(A)[2][..., -1, :]
+    Xp = _solve_dlt(A)                                                                         # (P, N, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
-        Xp = Xh[..., :3] / Xh[..., 3:]                                                          # (P, N, 3)
         Xc = np.einsum("nij,pkj->pnki", Rt[:, :, :3], Xp) + Rt[None, :, None, :, 3]              # (P, n, N, 3)
         z = Xc[..., 2]
         err = np.linalg.norm(Xc[..., :2] / z[..., None] - xy[None], axis=-1) * scale[None, :, None]
@@ -290,8 +287,21 @@ def _triangulate_robust(xy: np.ndarray, w: np.ndarray, Rt: np.ndarray, scale: np
     inlier = err[best, :, cols].T < thr                                                       # (n, N)
     inlier[I[best], cols] = True
     inlier[J[best], cols] = True
-    X = triangulate_normalized(xy, np.where(inlier, w, 0.0), Rt)
+    wi = np.where(inlier, w, 0.0)[..., None]                                                    # (n, N, 1)
+    X = _solve_dlt(np.concatenate([rows_x * wi, rows_y * wi], axis=0).transpose(1, 0, 2))
     return X if np.isfinite(X).all() else None
+
+
+def _solve_dlt(A: np.ndarray) -> np.ndarray:
+    """Points (..., 3) from DLT rows A (..., m, 4) with the homogeneous coordinate fixed to 1:
+    the least-squares solution of A[:, :3] X = -A[:, 3] (normal equations; NaN where singular).
+    Much cheaper than an SVD per point, and the same for points in front of the cameras."""
+    M = np.einsum("...mi,...mj->...ij", A, A)
+    lhs, rhs = M[..., :3, :3], -M[..., :3, 3]
+    ok = np.abs(np.linalg.det(lhs)) > 1e-18
+    safe = np.where(ok[..., None, None], lhs, np.eye(3))
+    X = np.linalg.solve(safe, rhs[..., None])[..., 0]
+    return np.where(ok[..., None], X, np.nan)
 
 
 @dataclass
