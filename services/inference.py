@@ -55,6 +55,13 @@ Settings ([services.inference]):
     detect_every = 30               run the person detector on every view every N frame sets (0:
                                     only on views where tracking gives no body crop) [>= 0]
     body_crop_scale = 1.0           side of a body crop / the projected skeleton's extent [>= 0.01]
+    body_consensus = "outliers"     a tracked person's BODY25 joints in 3 or more views are
+                                    triangulated per joint (robustly, over view pairs); outliers: a
+                                    view's joint farther than body_consensus_residual from the
+                                    projection takes it; all: every joint does; off: each view its
+                                    own [one of "outliers", "all", "off"]
+    body_consensus_residual = 0.02  that distance, as a fraction of the view's body crop side [>=
+                                    0.0]
     max_skeleton_age_ms = 500.0     skeletons older than this (trigger times) place no body crops: a
                                     live system that fell behind runs the person detector instead
                                     [>= 0.0]
@@ -135,6 +142,11 @@ class InferenceService(Service):
         Setting("detect_every", 30, "run the person detector on every view every N frame sets (0: only on views "
                 "where tracking gives no body crop)", min=0),
         Setting("body_crop_scale", 1.0, "side of a body crop / the projected skeleton's extent", min=0.01),
+        Setting("body_consensus", "outliers", "a tracked person's BODY25 joints in 3 or more views are triangulated "
+                "per joint (robustly, over view pairs); outliers: a view's joint farther than "
+                "body_consensus_residual from the projection takes it; all: every joint does; off: each view its "
+                "own", choices=("outliers", "all", "off")),
+        Setting("body_consensus_residual", 0.02, "that distance, as a fraction of the view's body crop side", min=0.0),
         Setting("max_skeleton_age_ms", 500.0, "skeletons older than this (trigger times) place no body crops: a "
                 "live system that fell behind runs the person detector instead", min=0.0),
         Setting("hand_refine", 1, "re-crop passes of each hand on its own keypoints", min=0),
@@ -177,6 +189,8 @@ class InferenceService(Service):
         models_dir = s.get("models_dir", "", str)
         settings = InferenceSettings(detect_every=s.get("detect_every", 30, int),
                                      body_crop_scale=s.get("body_crop_scale", 1.0, float),
+                                     body_consensus=s.get("body_consensus", "outliers", str),
+                                     body_consensus_residual=s.get("body_consensus_residual", 0.02, float),
                                      hand_refine=s.get("hand_refine", 1, int), max_batch=cfg.max_batch,
                                      hand_crop_scale=s.get("hand_crop_scale", 1.6, float),
                                      hand_multiview_views=s.get("hand_multiview_views", 3, int),

@@ -58,6 +58,8 @@ class InferenceSettings:
     """Settings of the frame set inference (defaults documented in services/inference.py)."""
 
     body_crop_scale: float = 1.0
+    body_consensus: str = "outliers"
+    body_consensus_residual: float = 0.02
     detect_every: int = 30
     min_person_score: float = 0.5
     min_pose_flag: float = 0.5
@@ -202,12 +204,53 @@ class FrameSetInference:
         for v, cs in enumerate(crops):
             per_view[v] = results[k:k + len(cs)]
             k += len(cs)
+        if self.s.body_consensus != "off":
+            self._body_consensus(per_view, cameras)
         out = []
         for lms in per_view:
             joints, pafs = B.body_view(lms, self.s.min_pose_flag, self.s.min_joint_score)
             out.append(ViewBody(lms, joints, pafs))
         self._last_body = out
         return out
+
+    def _body_consensus(self, per_view: list[list[B.BodyLandmarks]], cameras) -> None:
+        """BODY25 joints of each tracked person made consistent over the views (in place).
+
+        The landmarks of the crops placed by one track (``crop.tag``) in at least 3 distinct
+        views, pose flag >= ``min_pose_flag``, are triangulated per joint robustly (weights: the
+        joint scores; :func:`appliance.inference.hands._triangulate_robust`, errors in units of
+        each crop's side); with ``body_consensus`` "outliers" a view's joint farther than
+        ``body_consensus_residual`` x its crop side from the projection takes the projection
+        (a limb taken for the other one, a joint guessed behind an occluder), with "all" every
+        joint does. Detector crops (new people, no track) keep their own joints."""
+        if self.s.body_consensus not in ("outliers", "all"):
+            raise ValueError(f"body_consensus: 'off', 'outliers' or 'all', got {self.s.body_consensus!r}")
+        people: dict[int, list[tuple[int, B.BodyLandmarks]]] = {}
+        for v, lms in enumerate(per_view):
+            for lm in lms:
+                tag = getattr(lm.crop, "tag", None)
+                if tag is not None and lm.flag >= self.s.min_pose_flag:
+                    people.setdefault(int(tag), []).append((v, lm))
+        thr = self.s.body_consensus_residual
+        for items in people.values():
+            views = [v for v, _ in items]
+            if len(items) < 3 or len(set(views)) != len(views):
+                continue
+            cams = [cameras[v] for v in views]
+            xy = np.stack([c.pixels_to_normalized(lm.body25[:, :2]) for c, (_, lm) in zip(cams, items)])
+            w = np.stack([np.maximum(lm.body25[:, 2], 0.05) for _, lm in items])
+            Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])
+            side = np.array([max(lm.crop.size, 1.0) for _, lm in items])
+            scale = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams]) / side
+            X = H._triangulate_robust(xy, w, Rt, scale, thr)
+            if X is None:
+                continue
+            for (_, lm), cam, sd in zip(items, cams, side):
+                uv = cam.project(X)
+                take = np.isfinite(uv).all(axis=1)
+                if self.s.body_consensus == "outliers":
+                    take &= np.linalg.norm(uv - lm.body25[:, :2], axis=1) > thr * sd
+                lm.body25[take, :2] = uv[take]
 
     def _body_openpose(self, images):
         model = self.models["body"]
