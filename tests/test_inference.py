@@ -518,3 +518,38 @@ def test_hand_recheck_runs_the_other_located_views_of_a_hand_whose_views_disagre
     assert infer._rechecks(groups, proj, wrong, final) == [2]
     # nothing left to run: no recheck
     assert infer._rechecks(groups, proj, wrong, {0, 1, 2}) == []
+
+
+def test_body_consensus_moves_only_a_tracked_persons_outlier_joints_to_the_projection():
+    """A track's BODY25 joints in 4 views, one joint wrong in one view (a limb taken for the
+    other): with "outliers" that joint takes the projection of the robust triangulation, the
+    others keep the network's points; a detector crop (no track) is left alone."""
+    from appliance.inference.body import BodyLandmarks
+    from appliance.inference.crops import Crop
+    from appliance.inference.frameset import FrameSetInference, InferenceSettings
+    from tests._synthetic_scene import make_rig
+
+    rig = make_rig(4)
+    rng = np.random.default_rng(2)
+    body = np.array([0.0, 0.0, 1.0]) + rng.normal(0, 0.3, (25, 3))      # metres, a person-sized cloud
+
+    def lm(v, tag):
+        uv = rig[v].project(body) + rng.normal(0, 0.5, (25, 2))
+        crop = Crop(uv.mean(axis=0), float(np.ptp(uv, axis=0).max()))
+        if tag is not None:
+            crop.tag = tag
+        return BodyLandmarks(np.zeros((33, 2)), np.ones(33), 0.9, crop, np.concatenate([uv, np.full((25, 1), 0.8)], 1))
+
+    per_view = [[lm(v, 7)] for v in range(4)]
+    per_view[0].append(lm(0, None))
+    per_view[2][0].body25[4, :2] += 0.2 * per_view[2][0].crop.size                      # the wrong wrist
+    before = [[b.body25.copy() for b in lms] for lms in per_view]
+    FrameSetInference({}, InferenceSettings(body_consensus="outliers"))._body_consensus(per_view, rig)
+    truth = rig[2].project(body)
+    assert np.linalg.norm(per_view[2][0].body25[4, :2] - truth[4]) < 0.01 * per_view[2][0].crop.size
+    moved = [np.flatnonzero(np.any(b.body25 != o, axis=1)).tolist() for lms, olds in zip(per_view, before)
+             for b, o in zip(lms, olds)]
+    # (view 0's track and detector crops, views 1, 2, 3)
+    assert moved == [[], [], [], [4], []], moved
+    with pytest.raises(ValueError, match="body_consensus"):
+        FrameSetInference({}, InferenceSettings(body_consensus="yes"))._body_consensus(per_view, rig)
