@@ -552,4 +552,23 @@ def test_body_consensus_moves_only_a_tracked_persons_outlier_joints_to_the_proje
     # (view 0's track and detector crops, views 1, 2, 3)
     assert moved == [[], [], [], [4], []], moved
     with pytest.raises(ValueError, match="body_consensus"):
-        FrameSetInference({}, InferenceSettings(body_consensus="yes"))._body_consensus(per_view, rig)
+        InferenceSettings(body_consensus="yes")
+    with pytest.raises(ValueError, match="hand_consensus"):
+        InferenceSettings(hand_consensus="every")
+
+
+def test_set_option_of_the_inference_commands_types_and_checks_each_setting():
+    """``--set NAME=VALUE``: the value takes its default's type; an unknown name, a value of the
+    wrong type or a choice not offered is an error naming it."""
+    from appliance.commands._common import inference_settings
+    from appliance.errors import ApplianceError
+
+    s = inference_settings(["hand_keypoint_views=0", "hand_recheck=false", "hand_crop_scale=1.8",
+                            "hand_consensus=all"])
+    assert (s.hand_keypoint_views, s.hand_recheck, s.hand_crop_scale, s.hand_consensus) == (0, False, 1.8, "all")
+    assert inference_settings([]).hand_keypoint_views == 2
+    for bad, word in (("hand_views=2", "hand_views"), ("hand_recheck=maybe", "bool"),
+                      ("hand_keypoint_views=two", "int"), ("body_consensus=some", "body_consensus"),
+                      ("hand_refine", "NAME=VALUE")):
+        with pytest.raises(ApplianceError, match=word):
+            inference_settings([bad])

@@ -73,4 +73,8 @@ def inference_settings(pairs: list[str] | None):
         except ValueError:
             raise ApplianceError(f"--set {pair!r}: {name} takes a {kind.__name__}, got {text!r}") from None
         setattr(settings, name, value)
+    try:
+        settings.__post_init__()           # the choices of the settings that have them
+    except ValueError as e:
+        raise ApplianceError(f"--set: {e}") from None
     return settings

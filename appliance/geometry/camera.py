@@ -250,6 +250,62 @@ def triangulate_normalized(xy: np.ndarray, w: np.ndarray, Rt: np.ndarray) -> np.
     return out
 
 
+def triangulate_robust(xy: np.ndarray, w: np.ndarray, Rt: np.ndarray, scale: np.ndarray, thr: float
+                        ) -> np.ndarray | None:
+    """Points seen in a few views, each triangulated robustly (MSAC over the pairs of views).
+
+    Used for the hands' and bodies' keypoints of one person in the inference service
+    (appliance.inference.frameset).
+
+    ``xy`` (n, N, 2) undistorted normalized coordinates, ``w`` (n, N) weights (> 0), ``Rt``
+    (n, 3, 4), ``scale`` (n,) converts a normalized error of each view to the unit of ``thr``.
+    Every pair of views triangulates each point; the pair with the least sum over the views of
+    weight x min(error, thr)^2 wins, and the point is triangulated again from the views it leaves
+    within ``thr`` (weighted DLT). None when a point cannot be placed in front of the cameras."""
+    from itertools import combinations
+
+    n, N = w.shape
+    if n < 3:
+        X = triangulate_normalized(xy, w, Rt)
+        return X if np.isfinite(X).all() else None
+    I, J = (np.array(a) for a in zip(*combinations(range(n), 2)))
+    rows_x = xy[..., 0:1] * Rt[:, None, 2, :] - Rt[:, None, 0, :]                              # (n, N, 4)
+    rows_y = xy[..., 1:2] * Rt[:, None, 2, :] - Rt[:, None, 1, :]
+    A = np.stack([rows_x[I], rows_y[I], rows_x[J], rows_y[J]], axis=2)                        # (P, N, 4, 4)
+    Xp = _solve_dlt(A)                                                                         # (P, N, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Xc = np.einsum("nij,pkj->pnki", Rt[:, :, :3], Xp) + Rt[None, :, None, :, 3]              # (P, n, N, 3)
+        z = Xc[..., 2]
+        err = np.linalg.norm(Xc[..., :2] / z[..., None] - xy[None], axis=-1) * scale[None, :, None]
+    err = np.where(z > 1e-6, err, np.inf)
+    P = len(I)
+    cost = np.sum(w[None] * np.minimum(err, thr) ** 2, axis=1)                                 # (P, N)
+    own_ok = np.isfinite(err[np.arange(P), I]) & np.isfinite(err[np.arange(P), J])            # (P, N)
+    cost = np.where(own_ok, cost, np.inf)
+    best = np.argmin(cost, axis=0)                                                            # (N,)
+    cols = np.arange(N)
+    if not np.isfinite(cost[best, cols]).all():
+        return None
+    inlier = err[best, :, cols].T < thr                                                       # (n, N)
+    inlier[I[best], cols] = True
+    inlier[J[best], cols] = True
+    wi = np.where(inlier, w, 0.0)[..., None]                                                    # (n, N, 1)
+    X = _solve_dlt(np.concatenate([rows_x * wi, rows_y * wi], axis=0).transpose(1, 0, 2))
+    return X if np.isfinite(X).all() else None
+
+
+def _solve_dlt(A: np.ndarray) -> np.ndarray:
+    """Points (..., 3) from DLT rows A (..., m, 4) with the homogeneous coordinate fixed to 1:
+    the least-squares solution of A[:, :3] X = -A[:, 3] (normal equations; NaN where singular).
+    Much cheaper than an SVD per point, and the same for points in front of the cameras."""
+    M = np.einsum("...mi,...mj->...ij", A, A)
+    lhs, rhs = M[..., :3, :3], -M[..., :3, 3]
+    ok = np.abs(np.linalg.det(lhs)) > 1e-18
+    safe = np.where(ok[..., None, None], lhs, np.eye(3))
+    X = np.linalg.solve(safe, rhs[..., None])[..., 0]
+    return np.where(ok[..., None], X, np.nan)
+
+
 def _camera_from_4da(path: Path, name: str, entry) -> Camera:
     where = f"{path}: camera {name!r}"
     if not isinstance(entry, dict):

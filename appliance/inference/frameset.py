@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from appliance.geometry.camera import triangulate_robust
 from appliance.inference import body as B
 from appliance.inference import face as F
 from appliance.inference import hands as H
@@ -81,6 +82,12 @@ class InferenceSettings:
     max_batch: int = 32
     body_kind: str = "blazepose"
     user_models: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name, allowed in (("body_consensus", ("outliers", "all", "off")),
+                              ("hand_consensus", ("all", "unrun", "off"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: one of {', '.join(allowed)}, got {getattr(self, name)!r}")
 
 
 def load_role_models(cfg: EngineConfig, user_models: dict | None = None, root=None) -> dict[str, Model]:
@@ -218,13 +225,11 @@ class FrameSetInference:
 
         The landmarks of the crops placed by one track (``crop.tag``) in at least 3 distinct
         views, pose flag >= ``min_pose_flag``, are triangulated per joint robustly (weights: the
-        joint scores; :func:`appliance.inference.hands._triangulate_robust`, errors in units of
+        joint scores; :func:`appliance.geometry.camera.triangulate_robust`, errors in units of
         each crop's side); with ``body_consensus`` "outliers" a view's joint farther than
         ``body_consensus_residual`` x its crop side from the projection takes the projection
         (a limb taken for the other one, a joint guessed behind an occluder), with "all" every
         joint does. Detector crops (new people, no track) keep their own joints."""
-        if self.s.body_consensus not in ("outliers", "all"):
-            raise ValueError(f"body_consensus: 'off', 'outliers' or 'all', got {self.s.body_consensus!r}")
         people: dict[int, list[tuple[int, B.BodyLandmarks]]] = {}
         for v, lms in enumerate(per_view):
             for lm in lms:
@@ -242,7 +247,7 @@ class FrameSetInference:
             Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])
             side = np.array([max(lm.crop.size, 1.0) for _, lm in items])
             scale = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams]) / side
-            X = H._triangulate_robust(xy, w, Rt, scale, thr)
+            X = triangulate_robust(xy, w, Rt, scale, thr)
             if X is None:
                 continue
             for (_, lm), cam, sd in zip(items, cams, side):
@@ -379,8 +384,6 @@ class FrameSetInference:
                 batch.submit(images[crops[q][0]], H.crop_from_keypoints(points[q], self.s.hand_crop_scale))
             for q, r in zip(run, batch.run()):
                 results[q] = r
-        if self.s.hand_consensus not in ("all", "unrun", "off"):
-            raise ValueError(f"hand_consensus: 'all', 'unrun' or 'off', got {self.s.hand_consensus!r}")
         final, proj = set(run), None
         if groups and self.s.hand_refine >= 1 and self.s.hand_keypoint_views > 0:
             proj = self._final_projections(cameras, crops, groups, results, final)
