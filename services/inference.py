@@ -54,6 +54,10 @@ Settings ([services.inference]):
                                     or after this many seconds (0: do not wait) [>= 0.0]
     detect_every = 30               run the person detector on every view every N frame sets (0:
                                     only on views where tracking gives no body crop) [>= 0]
+    detect_same_person = 0.08       a person detection whose centre is closer than this fraction of
+                                    the larger crop side to a crop already placed (a tracked
+                                    skeleton's or another detection's) is that person (was 0.25: two
+                                    people side by side were one) [>= 0.0]
     body_crop_scale = 1.0           side of a body crop / the projected skeleton's extent [>= 0.01]
     body_consensus = "outliers"     a tracked person's BODY25 joints in 3 or more views are
                                     triangulated per joint (robustly, over view pairs); outliers: a
@@ -141,6 +145,9 @@ class InferenceService(Service):
                 "wait)", min=0.0),
         Setting("detect_every", 30, "run the person detector on every view every N frame sets (0: only on views "
                 "where tracking gives no body crop)", min=0),
+        Setting("detect_same_person", 0.08, "a person detection whose centre is closer than this fraction of the "
+                "larger crop side to a crop already placed (a tracked skeleton's or another detection's) is that "
+                "person (was 0.25: two people side by side were one)", min=0.0),
         Setting("body_crop_scale", 1.0, "side of a body crop / the projected skeleton's extent", min=0.01),
         Setting("body_consensus", "outliers", "a tracked person's BODY25 joints in 3 or more views are triangulated "
                 "per joint (robustly, over view pairs); outliers: a view's joint farther than "
@@ -188,6 +195,7 @@ class InferenceService(Service):
                            trt_cache=s.get("trt_cache", ".cache/trt", str), fp16=s.get("fp16", True, bool))
         models_dir = s.get("models_dir", "", str)
         settings = InferenceSettings(detect_every=s.get("detect_every", 30, int),
+                                     detect_same_person=s.get("detect_same_person", 0.08, float),
                                      body_crop_scale=s.get("body_crop_scale", 1.0, float),
                                      body_consensus=s.get("body_consensus", "outliers", str),
                                      body_consensus_residual=s.get("body_consensus_residual", 0.02, float),

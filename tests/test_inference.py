@@ -572,3 +572,43 @@ def test_set_option_of_the_inference_commands_types_and_checks_each_setting():
                       ("hand_refine", "NAME=VALUE")):
         with pytest.raises(ApplianceError, match=word):
             inference_settings([bad])
+
+
+def test_two_people_side_by_side_both_get_a_body_crop():
+    """Person detections ~0.15 of a crop apart are two people (two people within 0.5 m were one
+    with the old 0.25 rule); a second detection on the same place is the same person."""
+    from appliance.inference.crops import Crop
+    from appliance.inference.frameset import FrameSetInference, InferenceSettings, load_role_models
+    from tests._synthetic_scene import make_rig
+
+    _installed()
+    models = load_role_models(EngineConfig(providers="auto"))
+    rig = make_rig(1)
+    image = np.zeros((rig[0].height, rig[0].width, 3), np.uint8)
+    for rule, expected in ((0.08, 2), (0.25, 1)):
+        infer = FrameSetInference(models, InferenceSettings(detect_same_person=rule))
+        infer._detect = lambda images, views: {0: [Crop(np.array([300.0, 300.0]), 600.0),
+                                                   Crop(np.array([390.0, 300.0]), 600.0),      # 0.15 apart
+                                                   Crop(np.array([310.0, 305.0]), 600.0)]}     # the first again
+        models["body"].spent.update(crops=0)
+        infer.body([image], rig)
+        assert models["body"].spent["crops"] == expected, rule
+
+
+def test_distinct_people_keeps_one_answer_per_person_and_prefers_the_tracked_crop():
+    from appliance.inference.body import BodyLandmarks
+    from appliance.inference.crops import Crop
+    from appliance.inference.frameset import _distinct_people
+
+    rng = np.random.default_rng(4)
+    joints = rng.uniform(200, 600, (25, 2))
+
+    def lm(offset, tag, flag):
+        crop = Crop(np.array([400.0, 400.0]), 500.0)
+        crop.tag = tag
+        return BodyLandmarks(np.zeros((33, 2)), np.ones(33), flag, crop,
+                             np.concatenate([joints + offset, np.ones((25, 1))], axis=1))
+
+    tracked, again, neighbour = lm(0.0, 3, 0.8), lm(4.0, None, 0.99), lm(90.0, None, 0.9)
+    kept = _distinct_people([again, neighbour, tracked])
+    assert kept[0] is tracked and neighbour in kept and again not in kept and len(kept) == 2

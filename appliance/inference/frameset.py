@@ -62,6 +62,7 @@ class InferenceSettings:
     body_consensus: str = "outliers"
     body_consensus_residual: float = 0.02
     detect_every: int = 30
+    detect_same_person: float = 0.08
     min_person_score: float = 0.5
     min_pose_flag: float = 0.5
     min_joint_score: float = 0.05
@@ -198,7 +199,11 @@ class FrameSetInference:
         if need:
             for v, dcrops in self._detect(images, need).items():
                 for d in dcrops:
-                    if all(np.linalg.norm(d.center - c.center) > 0.25 * max(c.size, d.size) for c in crops[v]):
+                    # the same person: centres closer than detect_same_person x the larger side
+                    # (two people side by side are ~0.15 of a crop apart; the detector's own
+                    # NMS already merged its boxes of one person)
+                    if all(np.linalg.norm(d.center - c.center) > self.s.detect_same_person * max(c.size, d.size)
+                           for c in crops[v]):
                         crops[v].append(d)
         batch = RoleBatch(self.models["body"], lambda o, c, m: B.decode_landmarks(o, c), self.ranges["body"],
                           self.s.max_batch)
@@ -209,7 +214,7 @@ class FrameSetInference:
         per_view: list[list] = [[] for _ in images]
         k = 0
         for v, cs in enumerate(crops):
-            per_view[v] = results[k:k + len(cs)]
+            per_view[v] = _distinct_people(results[k:k + len(cs)])
             k += len(cs)
         if self.s.body_consensus != "off":
             self._body_consensus(per_view, cameras)
@@ -561,6 +566,19 @@ class FrameSetInference:
     def timings(self) -> dict[str, dict[str, float]]:
         """{role: {batch size: median ms}} of the runs so far."""
         return {role: m.times.summary() for role, m in self.models.items()}
+
+
+def _distinct_people(landmarks: list[B.BodyLandmarks], same: float = 0.05) -> list[B.BodyLandmarks]:
+    """One view's body landmarks without a second answer for one person: of two crops whose
+    BODY25 joints lie a median of less than ``same`` x the larger crop side apart (two crops on
+    one person, or BlazePose answering with the neighbour of the person it was centred on), the
+    one placed by a track is kept, else the surer one."""
+    kept: list[B.BodyLandmarks] = []
+    for lm in sorted(landmarks, key=lambda b: (getattr(b.crop, "tag", None) is None, -b.flag)):
+        if all(np.median(np.linalg.norm(lm.body25[:, :2] - o.body25[:, :2], axis=1))
+               >= same * max(lm.crop.size, o.crop.size) for o in kept):
+            kept.append(lm)
+    return kept
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
