@@ -611,4 +611,4 @@ def test_distinct_people_keeps_one_answer_per_person_and_prefers_the_tracked_cro
 
     tracked, again, neighbour = lm(0.0, 3, 0.8), lm(4.0, None, 0.99), lm(90.0, None, 0.9)
     kept = _distinct_people([again, neighbour, tracked])
-    assert kept[0] is tracked and neighbour in kept and again not in kept and len(kept) == 2
+    assert [id(k) for k in kept] == [id(tracked), id(neighbour)]
