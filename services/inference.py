@@ -97,6 +97,7 @@ Settings ([services.inference]):
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from collections import OrderedDict
@@ -194,21 +195,12 @@ class InferenceService(Service):
         cfg = EngineConfig(providers=providers, threads=s.get("threads", 0, int), max_batch=s.get("max_batch", 32, int),
                            trt_cache=s.get("trt_cache", ".cache/trt", str), fp16=s.get("fp16", True, bool))
         models_dir = s.get("models_dir", "", str)
-        settings = InferenceSettings(detect_every=s.get("detect_every", 30, int),
-                                     detect_same_person=s.get("detect_same_person", 0.08, float),
-                                     body_crop_scale=s.get("body_crop_scale", 1.0, float),
-                                     body_consensus=s.get("body_consensus", "outliers", str),
-                                     body_consensus_residual=s.get("body_consensus_residual", 0.02, float),
-                                     hand_refine=s.get("hand_refine", 1, int), max_batch=cfg.max_batch,
-                                     hand_crop_scale=s.get("hand_crop_scale", 1.6, float),
-                                     hand_multiview_views=s.get("hand_multiview_views", 3, int),
-                                     hand_multiview_residual=s.get("hand_multiview_residual", 0.15, float),
-                                     hand_locate_views=s.get("hand_locate_views", 3, int),
-                                     hand_keypoint_views=s.get("hand_keypoint_views", 2, int),
-                                     hand_consensus=s.get("hand_consensus", "unrun", str),
-                                     hand_recheck=s.get("hand_recheck", True, bool),
-                                     max_skeleton_age_s=s.get("max_skeleton_age_ms", 500.0, float) / 1e3,
-                                     body_kind=s.get("body_kind", "blazepose", str))
+        # the frame set settings: every InferenceSettings field declared here, by the same name
+        declared = {d.name for d in self.SETTINGS}
+        settings = InferenceSettings(
+            **{f.name: s.get(f.name) for f in dataclasses.fields(InferenceSettings)
+               if f.name in declared and f.name != "user_models"},
+            max_skeleton_age_s=s.get("max_skeleton_age_ms") / 1e3)
         # a missing / corrupt model or a missing provider stops the start-up here, naming it
         self.models = load_role_models(cfg, s.get("user_models", {}, dict), Path(models_dir) if models_dir else None)
         self.infer = FrameSetInference(self.models, settings)

@@ -612,3 +612,20 @@ def test_distinct_people_keeps_one_answer_per_person_and_prefers_the_tracked_cro
     tracked, again, neighbour = lm(0.0, 3, 0.8), lm(4.0, None, 0.99), lm(90.0, None, 0.9)
     kept = _distinct_people([again, neighbour, tracked])
     assert [id(k) for k in kept] == [id(tracked), id(neighbour)]
+
+
+def test_inference_service_settings_have_the_frame_set_defaults():
+    """The service passes every InferenceSettings field it declares by name: the declared
+    defaults are the frame set's (no second copy to drift)."""
+    import dataclasses
+
+    from appliance.inference.frameset import InferenceSettings
+    from services.inference import InferenceService
+
+    base = InferenceSettings()
+    shared = [d for d in InferenceService.SETTINGS if d.name in {f.name for f in dataclasses.fields(base)}]
+    assert len(shared) >= 15
+    for d in shared:
+        assert d.default == getattr(base, d.name), d.name
+    assert dict((d.name, d.default) for d in InferenceService.SETTINGS)["max_skeleton_age_ms"] == \
+        1e3 * base.max_skeleton_age_s
