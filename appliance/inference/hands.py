@@ -26,7 +26,9 @@ Crops (pixels): from the BlazePose wrist, index and pinky points of the person's
 in the same frame (:func:`crop_from_pose`), else the skeleton RoI square; then the re-crop
 (:func:`crop_from_keypoints`) on the located keypoints, made consistent across the views by
 :func:`multiview_points` (each hand's located keypoints triangulated over the views that see
-it, outlier views dropped, and reprojected: the crop's centre was the lever).
+it, per keypoint without the views that disagree, and reprojected: the crop's centre was the
+lever). The same function answers the views a hand's network did not run in
+(appliance.inference.frameset, ``hand_keypoint_views``).
 """
 
 from __future__ import annotations
