@@ -93,6 +93,11 @@ Settings ([services.inference]):
                                     final keypoints triangulated over the views and projected there;
                                     all: every view does; off: no answer in those views [one of
                                     "all", "unrun", "off"]
+    hand_arm_gate = 1.0             in those triangulations and view choices a view whose result's
+                                    wrist is farther than this many of the hand's sides from the
+                                    person's skeleton wrist is left out (the network answered with
+                                    another hand in its crop: handshakes); it then answers from the
+                                    views (0: no gate) [>= 0.0]
 """
 
 from __future__ import annotations
@@ -175,6 +180,10 @@ class InferenceService(Service):
         Setting("hand_consensus", "unrun", "the views such a hand's network did not run in answer with its final "
                 "keypoints triangulated over the views and projected there; all: every view does; off: no "
                 "answer in those views", choices=("all", "unrun", "off")),
+        Setting("hand_arm_gate", 1.0, "in those triangulations and view choices a view whose result's wrist is "
+                "farther than this many of the hand's sides from the person's skeleton wrist is left out (the "
+                "network answered with another hand in its crop: handshakes); it then answers from the views "
+                "(0: no gate)", min=0.0),
     )
 
     idle_wait_s = 0.002

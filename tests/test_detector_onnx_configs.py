@@ -81,3 +81,18 @@ def test_demo_runs_the_real_networks_end_to_end(tmp_path):
     assert out["hand_detections"]["messages"] == 4 and out["hand_detections"]["hands"] > 0, out
     assert out["face_detections"]["messages"] == 4, out
     assert out["fitting"]["frames"] == 4 and out["num_tracks"] == 2, out
+
+
+def test_onnx_pipeline_fits_without_detector_offsets_and_its_ablation_refits_alike(tmp_path):
+    """The real networks' BODY25 points are mapped to the model's joint centres: the onnx
+    pipeline's fitting turns the detector observation model off, the run config carries that
+    to the fitting service, and eval sim's ablation refits with the same table."""
+    from appliance.commands.eval_sim import DETECTOR_CONFIGS, _fitting_table, pipeline_config
+    from appliance.fitting import FittingConfig
+
+    ds = _dataset(tmp_path, images=True)
+    cfg = pipeline_config(ds, tmp_path / "rec.msgpack", tmp_path / "out.jsonl", DETECTOR_CONFIGS["onnx"])
+    assert FittingConfig.from_table(cfg.get("fitting", {})).offset_frames == 0
+    assert _fitting_table(DETECTOR_CONFIGS["onnx"]) == cfg["fitting"]
+    # the sim detector keeps the default (offsets off there: body 8.2 -> 7.9 mm, hands 2.0 -> 2.1 mm)
+    assert FittingConfig.from_table(_fitting_table(DETECTOR_CONFIGS["sim"])).offset_frames == FittingConfig().offset_frames > 0

@@ -520,6 +520,51 @@ def test_hand_recheck_runs_the_other_located_views_of_a_hand_whose_views_disagre
     assert infer._rechecks(groups, proj, wrong, {0, 1, 2}) == []
 
 
+def test_hand_arm_gate_leaves_out_a_view_that_answered_with_another_hand():
+    """A handshake: in one of a hand's three views the network answered with the other
+    person's hand (its wrist far from this person's skeleton wrist). The gate leaves that view
+    out of the triangulation, which then lands on the right hand, and the view answers with
+    the projection ("views"); without the gate (0) the wrong view pulls the answer off."""
+    from appliance.inference.crops import Crop
+    from appliance.inference.frameset import FrameSetInference, InferenceSettings
+    from appliance.inference.hands import HandResult
+    from tests._synthetic_scene import make_rig
+
+    rig = make_rig(6)
+    rng = np.random.default_rng(3)
+    hand = np.array([0.1, 0.0, 1.0]) + rng.normal(0, 0.03, (21, 3))
+    hand[0] = [0.1, 0.0, 1.0]                                         # the wrist
+    other = hand + np.array([0.25, 0.0, 0.0])                         # the other person's hand
+    skeleton = np.full((1, 25, 3), np.nan)
+    skeleton[0, 4] = hand[0] + 0.01                                   # right wrist (BODY25 4), 1 cm off
+
+    def result(v, pts, score=0.9):
+        uv = rig[v].project(pts)
+        side = float(np.ptp(uv, axis=0).max())
+        kp = np.concatenate([uv, np.full((21, 1), score)], axis=1)
+        return HandResult(kp, np.r_[uv.min(0), uv.max(0)], score, 0.9, pts.copy(), Crop(uv.mean(0), 2 * side), side,
+                          uv, uv)
+
+    crops = [(v, Crop(np.zeros(2), 10.0)) for v in range(3)]
+    groups, keys, final = [[0, 1, 2]], [(7, 1)], {0, 1, 2}
+    errors = {}
+    for gate in (1.0, 0.0):
+        infer = FrameSetInference({}, InferenceSettings(hand_arm_gate=gate))
+        infer.set_skeletons(skeleton, [7])
+        results = [result(0, hand), result(1, other, score=0.95), result(2, hand)]
+        arms = infer._arm_points(rig, crops, groups, keys)
+        on_arm = infer._on_arm(groups, arms, results)
+        assert on_arm == ([[1.0, 0.0, 1.0]] if gate else [[1.0, 1.0, 1.0]])
+        proj = infer._final_projections(rig, crops, groups, results, final, on_arm)
+        infer._answer_from_views(groups, results, final, proj, on_arm)
+        truth = rig[1].project(hand)
+        errors[gate] = np.median(np.linalg.norm(results[1].keypoints[:, :2] - truth, axis=1)) / results[0].side_px
+        if gate:
+            assert results[1].source == "views" and results[0].source == "crop"
+    assert errors[1.0] < 0.02, errors
+    assert errors[0.0] > 0.3, errors
+
+
 def test_body_consensus_moves_only_a_tracked_persons_outlier_joints_to_the_projection():
     """A track's BODY25 joints in 4 views, one joint wrong in one view (a limb taken for the
     other): with "outliers" that joint takes the projection of the robust triangulation, the

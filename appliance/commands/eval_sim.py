@@ -195,15 +195,22 @@ def streamed_fits(frames: dict[int, dict], model) -> dict:
     return out
 
 
-def refit(frames: dict[int, dict], cameras, model, mode: str) -> tuple[dict, float]:
+def refit(frames: dict[int, dict], cameras, model, mode: str, fitting: dict | None = None) -> tuple[dict, float]:
     """frame -> FittedPerson list from fitting the recorded inputs again in this process, and
-    the fitting time in ms per person-frame (wall, this process)."""
+    the fitting time in ms per person-frame (wall, this process). ``fitting``: the pipeline
+    config's ``[fitting]`` table (``mode`` replaced). Each person is scored as the stream
+    carries it: posed from its ``smplx`` record (the model's own landmarks, without the
+    detector observation model's offsets)."""
     from appliance.bus.convert import fitting_observations
     from appliance.evaluation.fitting import FittedPerson
     from appliance.fitting import FittingConfig, TotalFitter
+    from appliance.fitting.fitter import BLOCK
+    from appliance.fitting.posing import Poser
+    from appliance.fitting.stream import person_record
 
-    fitter = TotalFitter(cameras, FittingConfig.from_table({"mode": mode}), model)
+    fitter = TotalFitter(cameras, FittingConfig.from_table({**(fitting or {}), "mode": mode}), model)
     fitter.shapes.warm_up()
+    poser = Poser(model, landmarks="fitting")
     out, seconds, n = {}, 0.0, 0
     for t in sorted(frames):
         fr = frames[t]
@@ -215,8 +222,21 @@ def refit(frames: dict[int, dict], cameras, model, mode: str) -> tuple[dict, flo
         res = fitter.fit(t, people)
         seconds += time.perf_counter() - t0
         n += len(people)
-        out[t] = [FittedPerson(r.track_id, r.body25, r.hands, r.face68) for r in res]
+        out[t] = []
+        for r in res:
+            pts = poser.joints(person_record(r, model.expression_labels))
+            out[t].append(FittedPerson(r.track_id, pts[BLOCK["body25"]],
+                                       np.stack([pts[BLOCK["left_hand"]], pts[BLOCK["right_hand"]]]),
+                                       pts[BLOCK["face68"]]))
     return out, (1000.0 * seconds / n if n else 0.0)
+
+
+def _fitting_table(config: Path) -> dict:
+    """The ``[fitting]`` table of a pipeline config (empty: the defaults)."""
+    import tomllib
+
+    with open(config, "rb") as fh:
+        return dict(tomllib.load(fh).get("fitting", {}))
 
 
 def _finite(x):
@@ -252,7 +272,7 @@ def write_joints(path: Path, fits: dict, gt: dict) -> None:
             fh.write(json.dumps({"frame": t, "people": people}, separators=(",", ":")) + "\n")
 
 
-def evaluate(dataset: Path, recording: Path, ablation: bool = True) -> dict:
+def evaluate(dataset: Path, recording: Path, ablation: bool = True, fitting: dict | None = None) -> dict:
     from appliance.bodymodels.anny_model import load_anny_model
     from appliance.evaluation.fitting import hand_assignment_pct, hand_reprojection_px, mpjpe
     from appliance.sim.export import load_sim_dataset
@@ -277,7 +297,7 @@ def evaluate(dataset: Path, recording: Path, ablation: bool = True) -> dict:
     if ablation:
         figures["ablation"] = {}
         for mode in MODES:
-            refits, ms = refit(frames, ds.cameras, model, mode)
+            refits, ms = refit(frames, ds.cameras, model, mode, fitting)
             figures["ablation"][mode] = {**mpjpe(refits, gt), "hand_reprojection_px_median":
                                          hand_reprojection_px(refits, gt, vis, ds.cameras), "fit_ms_per_person_frame": ms}
             if mode == "two_stage":
@@ -295,7 +315,8 @@ def run(args) -> int:
     dataset, generated = sim_dataset(out_dir, args.scene, args.frames, args.seed, args.cameras, images=onnx)
     t_sim = time.perf_counter() - t0
     recording, t_pipe = run_pipeline(dataset, out_dir, args.timeout, DETECTOR_CONFIGS[args.detector])
-    figures, fits, gt = evaluate(dataset, recording, ablation=not args.no_ablation)
+    figures, fits, gt = evaluate(dataset, recording, ablation=not args.no_ablation,
+                                 fitting=_fitting_table(DETECTOR_CONFIGS[args.detector]))
     figures.update({"detector": args.detector, "dataset": str(dataset), "dataset_generated": generated, "seconds_dataset": round(t_sim, 2),
                     "seconds_pipeline": round(t_pipe, 2), "recording": str(recording)})
     path = out_dir / f"{args.scene}-joints.jsonl"

@@ -52,6 +52,12 @@ ROLES = ("person_detector", "body", "hand_locate", "hand_keypoints", "face_landm
 #: Weight, relative to its presence, of a view that was only located (not run through
 #: ``hand_keypoints``) in the triangulation that answers a hand's views (``hand_consensus``).
 LOCATED_WEIGHT = 0.3
+#: Weight factor, in a hand's triangulations and view choice, of a view whose result lies off
+#: the person's arm (``hand_arm_gate``): the network found another hand in that crop (0: left
+#: out; 0.01, floored at 0.05 in the triangulation, gained half as much on duo_close).
+OFF_ARM_WEIGHT = 0.0
+#: BODY25 (elbow, wrist) of the left and right arm.
+ARM_JOINTS = {0: (6, 7), 1: (3, 4)}
 
 
 @dataclass
@@ -76,6 +82,7 @@ class InferenceSettings:
     hand_keypoint_views: int = 2
     hand_consensus: str = "unrun"
     hand_recheck: bool = True
+    hand_arm_gate: float = 1.0
     face_pose_scale: float = 1.6
     face_track_scale: float = 1.5
     face_track: bool = False
@@ -353,9 +360,10 @@ class FrameSetInference:
                 if not found:
                     slots.append((v, ri, crop_of((v, "roi", ri), v, lambda roi=roi: (
                         Crop(np.asarray(roi.center, float), 2.0 * roi.radius), 0.0))))
-        groups = []
+        groups, keys = [], []
         if cameras is not None:
-            groups, slots = self._hand_groups(crops, slots, rois_per_view, rank)
+            groups, slots, keys = self._hand_groups(crops, slots, rois_per_view, rank)
+        arms = self._arm_points(cameras, crops, groups, keys)
         # the located views: all, but a grouped hand's best-shown hand_locate_views (and no crop
         # folded into another)
         located = {q for _, _, q in slots}
@@ -374,7 +382,10 @@ class FrameSetInference:
         run = located
         for _ in range(int(self.s.hand_refine)):
             points = [r.crop_points if r is not None else None for r in results]
-            for qs, proj in zip(groups, self._multiview(cameras, crops, groups, results, "crop_points")):
+            on_arm = self._on_arm(groups, arms, results)
+            weights = [[0.0 if results[q] is None else results[q].score * f for q, f in zip(qs, fs)]
+                       for qs, fs in zip(groups, on_arm)]
+            for qs, proj in zip(groups, self._multiview(cameras, crops, groups, results, "crop_points", weights)):
                 if proj is not None:
                     for q, p in zip(qs, proj):
                         points[q] = p
@@ -382,7 +393,7 @@ class FrameSetInference:
             if self.s.hand_keypoint_views > 0:
                 # a grouped hand runs in its best-located views only (presence x size, views
                 # apart: each next one also weighted by the sine of its ray's angle to the others)
-                best = {q for qs in groups for q in self._pick_views(cameras, crops, qs, results)}
+                best = {q for qs, fs in zip(groups, on_arm) for q in self._pick_views(cameras, crops, qs, results, fs)}
                 grouped = {q for qs in groups for q in qs}
                 run = [q for q in run if q not in grouped or q in best]
             for q in run:
@@ -390,8 +401,9 @@ class FrameSetInference:
             for q, r in zip(run, batch.run()):
                 results[q] = r
         final, proj = set(run), None
+        on_arm = self._on_arm(groups, arms, results)
         if groups and self.s.hand_refine >= 1 and self.s.hand_keypoint_views > 0:
-            proj = self._final_projections(cameras, crops, groups, results, final)
+            proj = self._final_projections(cameras, crops, groups, results, final, on_arm)
             extra = self._rechecks(groups, proj, results, final) if self.s.hand_recheck else []
             if extra:
                 # a hand whose runs disagree: its other located views too (they outvote a wrong one)
@@ -400,15 +412,16 @@ class FrameSetInference:
                 for q, r in zip(extra, batch.run()):
                     results[q] = r
                 final |= set(extra)
+                on_arm = self._on_arm(groups, arms, results)
                 # again for the hands that had a recheck
                 again = [g for g, qs in enumerate(groups) if set(qs) & set(extra)]
                 for g, p in zip(again, self._final_projections(cameras, crops, [groups[g] for g in again], results,
-                                                              final)):
+                                                              final, [on_arm[g] for g in again])):
                     proj[g] = p
         if self.s.hand_consensus != "off" and groups:
             if proj is None:
-                proj = self._final_projections(cameras, crops, groups, results, final)
-            self._answer_from_views(groups, results, final, proj)
+                proj = self._final_projections(cameras, crops, groups, results, final, on_arm)
+            self._answer_from_views(groups, results, final, proj, on_arm)
         out = [[(roi, []) for roi in rois] for rois in rois_per_view]
         for v, ri, q in slots:
             if results[q] is not None:
@@ -427,16 +440,17 @@ class FrameSetInference:
         """A batch of a hand role (``hand_keypoints`` or ``hand_locate``) decoded as HandResults."""
         return RoleBatch(self.models[role], lambda o, c, m: H.decode_hands(o, c), self.ranges[role], self.s.max_batch)
 
-    def _hand_groups(self, crops, slots, rois_per_view, rank) -> tuple[list[list[int]], list]:
-        """(groups, slots): the crop indices of each hand (one person's one side) seen in at
-        least ``hand_multiview_views`` distinct views, and the slots with duplicates folded.
+    def _hand_groups(self, crops, slots, rois_per_view, rank) -> tuple[list[list[int]], list, list[tuple]]:
+        """(groups, slots, keys): the crop indices of each hand (one person's one side) seen in at
+        least ``hand_multiview_views`` distinct views, the slots with duplicates folded, and
+        each group's (person id, side).
 
         A crop answering RoIs of two hands (hands close together) belongs to the hand whose RoI
         centre is nearest (relative to its radius); of a hand's crops in one view the best shown
         (``rank``) is in the group and one on the same place (centres within half its side) is
         not run: its slots answer with the kept crop."""
         if self.s.hand_multiview_views < 2:
-            return [], slots
+            return [], slots, []
         near: dict[int, tuple[float, tuple]] = {}
         for v, ri, q in slots:
             roi = rois_per_view[v][ri]
@@ -446,8 +460,8 @@ class FrameSetInference:
         per_view: dict[tuple, dict[int, list[int]]] = {}
         for q in sorted(near):
             per_view.setdefault(near[q][1], {}).setdefault(crops[q][0], []).append(q)
-        groups, fold = [], {}
-        for views in per_view.values():
+        groups, keys, fold = [], [], {}
+        for key, views in per_view.items():
             qs = []
             for v, cands in views.items():
                 cands = sorted(cands, key=lambda q: -rank[q])
@@ -458,7 +472,39 @@ class FrameSetInference:
                         fold[q] = cands[0]
             if len(qs) >= self.s.hand_multiview_views:
                 groups.append(qs)
-        return groups, list(dict.fromkeys((v, ri, fold.get(q, q)) for v, ri, q in slots))
+                keys.append(key)
+        return groups, list(dict.fromkeys((v, ri, fold.get(q, q)) for v, ri, q in slots)), keys
+
+    def _arm_points(self, cameras, crops, groups, keys) -> list:
+        """Per group, per view, the person's skeleton wrist projected there (px; None where the
+        skeletons lack the person, the joint or ``hand_arm_gate`` is 0)."""
+        out = []
+        skel = self._skeletons if self.s.hand_arm_gate > 0 else None
+        for qs, (pid, side) in zip(groups, keys):
+            row = [None] * len(qs)
+            if skel is not None and np.any(skel[1] == pid):
+                wrist = skel[0][int(np.flatnonzero(skel[1] == pid)[0]), ARM_JOINTS[side][1]]
+                if np.all(np.isfinite(wrist)):
+                    for i, q in enumerate(qs):
+                        uv = cameras[crops[q][0]].project(wrist[None])[0]
+                        row[i] = uv if np.all(np.isfinite(uv)) else None
+            out.append(row)
+        return out
+
+    def _on_arm(self, groups, arms, results) -> list[list[float]]:
+        """Per group, per view, a weight factor: 1, or ``OFF_ARM_WEIGHT`` where the result's
+        wrist lies farther than ``hand_arm_gate`` x its hand's side from the person's skeleton
+        wrist (the crop held two hands, a handshake, and the network answered with the other)."""
+        out = []
+        for qs, row in zip(groups, arms):
+            fs = []
+            for q, wr in zip(qs, row):
+                r = results[q]
+                off = (r is not None and wr is not None and np.linalg.norm(r.keypoints[0, :2] - wr)
+                       > self.s.hand_arm_gate * max(r.side_px, 1.0))
+                fs.append(OFF_ARM_WEIGHT if off else 1.0)
+            out.append(fs)
+        return out
 
     def _multiview(self, cameras, crops, groups, results, field: str, weights=None) -> list:
         """Per group the projection, into each of its views, of its results' ``field``
@@ -473,17 +519,18 @@ class FrameSetInference:
         # (a group has hand_multiview_views views; any two with a result triangulate it)
         return H.multiview_points(cameras, items, self.s.hand_multiview_residual, min_views=2)
 
-    def _pick_views(self, cameras, crops, qs, results) -> list[int]:
+    def _pick_views(self, cameras, crops, qs, results, on_arm=None) -> list[int]:
         """The ``hand_keypoint_views`` crops of a hand's located ones to run ``hand_keypoints``
         on: the best located first (presence x size, px), then greedily the one that maximises
         presence x size x the sine of the smallest angle between its ray to the hand (through
         its located wrist) and those of the views taken (two views side by side triangulate
         depth badly)."""
+        factor = dict(zip(qs, on_arm if on_arm is not None else [1.0] * len(qs)))
         located = [q for q in qs if results[q] is not None]
         k = self.s.hand_keypoint_views
         if len(located) <= k:
             return located
-        good = np.array([results[q].score * results[q].side_px for q in located])
+        good = np.array([results[q].score * results[q].side_px * factor[q] for q in located])
         rays = []
         for q in located:
             cam = cameras[crops[q][0]]
@@ -499,12 +546,13 @@ class FrameSetInference:
             taken.append(int(np.argmax(gain)))
         return [located[i] for i in taken]
 
-    def _final_projections(self, cameras, crops, groups, results, final: set) -> list:
+    def _final_projections(self, cameras, crops, groups, results, final: set, on_arm=None) -> list:
         """Per group, into each of its views, its final keypoints triangulated over the views (the
         views of the last pass at their presence, the views only located at ``LOCATED_WEIGHT`` x
         theirs) and projected (None: not triangulated)."""
-        weights = [[(results[q].score if q in final else LOCATED_WEIGHT * results[q].score)
-                    if results[q] is not None else 0.0 for q in qs] for qs in groups]
+        on_arm = on_arm if on_arm is not None else [[1.0] * len(qs) for qs in groups]
+        weights = [[f * (results[q].score if q in final else LOCATED_WEIGHT * results[q].score)
+                    if results[q] is not None else 0.0 for q, f in zip(qs, fs)] for qs, fs in zip(groups, on_arm)]
         return self._multiview(cameras, crops, groups, results, "keypoints", weights)
 
     def _rechecks(self, groups, projections, results, final: set) -> list[int]:
@@ -526,22 +574,27 @@ class FrameSetInference:
                 extra.extend(rest)
         return extra
 
-    def _answer_from_views(self, groups, results, final: set, projections: list) -> None:
+    def _answer_from_views(self, groups, results, final: set, projections: list, on_arm=None) -> None:
         """Every view of a grouped hand answered from ``projections`` (:meth:`_final_projections`):
         a view the network did not run in gets a HandResult of ``source`` "views" (the hand's
-        presence, handedness and world shape); with ``hand_consensus`` "all" the views it ran
-        in take the projected keypoints too."""
-        for qs, proj in zip(groups, projections):
+        presence, handedness and world shape), and so does a view it ran in whose result lies off
+        the person's arm (``on_arm``) while another run is on it; with ``hand_consensus`` "all"
+        the views it ran in take the projected keypoints too."""
+        on_arm = on_arm if on_arm is not None else [[1.0] * len(qs) for qs in groups]
+        for qs, proj, fs in zip(groups, projections, on_arm):
             if proj is None:
                 continue
-            ran = [results[q] for q in qs if q in final and results[q] is not None]
+            ran = [results[q] for q, f in zip(qs, fs) if q in final and results[q] is not None and f == 1.0]
+            off = {q for q, f in zip(qs, fs) if f != 1.0} if ran else set()
+            if not ran:
+                ran = [results[q] for q in qs if q in final and results[q] is not None]
             if not ran:
                 continue
             score = float(np.mean([r.score for r in ran]))
             right = float(np.mean([r.right_prob for r in ran]))
             for q, uv in zip(qs, proj):
                 r = results[q]
-                if r is None or q not in final:
+                if r is None or q not in final or q in off:
                     lo, hi = uv.min(axis=0), uv.max(axis=0)
                     m = H.BOX_MARGIN * (hi - lo)
                     results[q] = H.HandResult(
