@@ -154,3 +154,38 @@ def test_noisy_pafs_between_people_do_not_merge_them():
     assert len(people) == 4
     assert len({pid for pid, _ in matched.values()}) == 4
     assert all(err < 0.02 for _, err in matched.values())
+
+
+def test_a_bad_first_frame_bone_does_not_lock_in_through_the_clamp():
+    """A new track whose first frame has its hips 2.5 cm from the pelvis instead of 10 cm (a
+    birth in a crowded frame): with ``bone_birth_frames`` its bone lengths are the median of
+    its first frames' triangulated bones, so the true width wins by the third frame; with 0,
+    the clamp (every later frame limited to +-5 % of the running bone) keeps the bad width."""
+    from appliance.association import AssociationConfig
+    from appliance.association.tracking import Tracker
+    from appliance.association.triangulation import clamp_bones
+    from appliance.skeletons import body25
+
+    J = body25.NUM_JOINTS
+    parents = np.asarray(body25.PARENTS, np.int64)
+    rng = np.random.default_rng(1)
+    true = np.array([0.0, 0.0, 1.0]) + rng.normal(0, 0.3, (J, 3))
+    r_hip, mid_hip = body25.JOINT_INDEX["r_hip"], body25.JOINT_INDEX["mid_hip"]
+    true[r_hip] = true[mid_hip] + np.array([0.10, 0.0, 0.0])
+    bad = true.copy()
+    bad[r_hip] = true[mid_hip] + np.array([0.025, 0.0, 0.0])
+    widths = {}
+    for n in (15, 0):
+        tr = Tracker(AssociationConfig(bone_birth_frames=n))
+        multi = np.ones((1, J), bool)
+        for t in range(6):
+            X = (bad if t == 0 else true)[None].copy()
+            ptrk = np.array([0 if t else -1])
+            raw = X.copy()
+            if t:
+                clamp_bones(X, np.ones(1, bool), ptrk, parents, tr.bone, 0.05)
+            tr.update(X, np.ones((1, J)), multi, ptrk, np.ones(1, bool), X_raw=raw)
+            if t == 2:
+                widths[n] = float(tr.bone[0, r_hip])
+    assert abs(widths[15] - 0.10) < 0.005, widths
+    assert widths[0] < 0.03, widths

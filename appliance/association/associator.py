@@ -166,10 +166,11 @@ class Associator:
             triangulation.complete_single_view(pn, alive, ptrk, X, conf, node_view, rays, self._centers, scores,
                                                self._parents, self.tracker.bone, track_joints, track_valid,
                                                cfg.single_view_confidence, cfg.bone_tolerance)
+        X_raw = X.copy()  # the young tracks' bone statistics (Tracker.update)
         if T and cfg.bone_clamp > 0:
             # the clamped bones also feed the running bone lengths: a slowly adapting shape prior
             triangulation.clamp_bones(X, alive, ptrk, self._parents, self.tracker.bone, cfg.bone_clamp)
-        person_id = self.tracker.update(X, conf, multi, ptrk, alive)
+        person_id = self.tracker.update(X, conf, multi, ptrk, alive, X_raw=X_raw)
         self._last = (owner, person_id, cnt, off)
         slots = self.tracker.reported_slots()
         out = self.tracker.joints_of(slots)

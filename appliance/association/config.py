@@ -72,6 +72,11 @@ class AssociationConfig:
     #: Bones of tracked persons are limited to (1 +- bone_clamp) x the track's running bone
     #: length (the child joint moves along the bone); 0 disables.
     bone_clamp: float = 0.05
+    #: A track's running bone lengths start as the median of its bones triangulated (in >= 3
+    #: views, before the clamp) over its first this many frames, so a bad first frame does not
+    #: lock in through the clamp; then the slowly adapting mean of the clamped bones. 0: from
+    #: the first frame only.
+    bone_birth_frames: int = 15
     #: 1: the arms and legs of tracked persons get fixed bone lengths, template proportions
     #: scaled to the person (appliance.association.limb_fit); 0 disables.
     limb_fit: int = 1
@@ -153,7 +158,7 @@ class AssociationConfig:
             raise ConfigError(f"[association] fragment_max_joints must be >= -1, got {self.fragment_max_joints}")
         for key in ("max_limb_partners", "min_check_count", "min_assign_count", "birth_min_joints", "birth_frames",
                     "death_frames", "hold_frames", "limb_fit", "limb_fit_sweeps", "feedback", "max_bundles",
-                    "reid_frames", "reid_min_bones", "reid_speed_m_per_frame"):
+                    "reid_frames", "reid_min_bones", "reid_speed_m_per_frame", "bone_birth_frames"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"[association] {key} must be >= 0, got {getattr(self, key)}")
         if not 0.0 <= self.single_view_confidence <= 1.0:

@@ -7,8 +7,10 @@ person the solver attached to it. A new person becomes a track when it has at le
 ``birth_frames`` frames and dies after ``death_frames`` frames unseen. A joint that is not
 triangulated in a frame is carried for up to ``hold_frames`` frames, moved with the mean
 displacement of the person's triangulated joints, its confidence multiplied by
-``hold_confidence`` per frame. Each track also keeps a running mean of its bone lengths
-(joint to kinematic parent, metres), used to place joints seen in one view only.
+``hold_confidence`` per frame. Each track also keeps its bone lengths (joint to kinematic
+parent, metres), used to place joints seen in one view only and to clamp the others: over
+its first ``bone_birth_frames`` frames the median of its bones triangulated in >= 3 views
+(before the clamp), then a slowly adapting mean (bounded steps) of the clamped bones.
 
 A reported track that dies waits ``reid_frames`` frames among the absent tracks
 (:mod:`appliance.association.reid`); a newcomer matching one by bone lengths and by where it
@@ -19,6 +21,8 @@ calls plus one compiled kernel.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 from numba import njit
@@ -101,6 +105,8 @@ class Tracker:
         self.hits = np.zeros(0, np.int64)
         self.missed = np.zeros(0, np.int64)
         self.bone = np.zeros((0, J))
+        #: track id -> its first frames' bone lengths (bone_birth_frames)
+        self.bone_history: dict[int, list[np.ndarray]] = {}
         self.next_id = 0
         #: tracks that died less than ``reid_frames`` frames ago (identity across absences)
         self.absent = AbsentTracks(J)
@@ -114,7 +120,7 @@ class Tracker:
         return np.ascontiguousarray(np.where(valid[..., None], self.joints, 0.0)), valid
 
     def update(self, X: np.ndarray, C: np.ndarray, multi: np.ndarray, person_track: np.ndarray,
-               alive: np.ndarray, X_bones: np.ndarray | None = None) -> np.ndarray:
+               alive: np.ndarray, X_bones: np.ndarray | None = None, X_raw: np.ndarray | None = None) -> np.ndarray:
         """Feed one frame's persons; returns person -> track id (P,), -1 where none.
 
         Args:
@@ -122,6 +128,8 @@ class Tracker:
             multi: (P, 25) joint trusted for bone-length statistics;
             person_track: (P,) track slot (-1 = new person); alive: (P,);
             X_bones: joints for the bone-length statistics (default X).
+            X_raw: the joints before any bone clamp (default X_bones): a track's first
+                ``bone_birth_frames`` frames set its bone lengths to the median of their bones.
         """
         cfg = self.config
         if X_bones is None:
@@ -161,8 +169,11 @@ class Tracker:
             s = slots[q]
             if not alive[q] or s < 0 or n_ok[q] == 0:
                 continue
+            young = self.hits[s] < cfg.bone_birth_frames
             _absorb(self.joints, self.conf, self.age, self.hits, self.missed, self.bone, s, X[q], C[q],
                     multi[q], X_bones[q], _PARENTS, cfg.hold_frames, cfg.hold_confidence, 0.1)
+            if young:
+                self._birth_bones(s, (X_bones if X_raw is None else X_raw)[q], multi[q])
             seen[s] = True
             person_id[q] = self.ids[s]
         self.absent.tick(cfg.reid_frames)
@@ -177,10 +188,29 @@ class Tracker:
                 if cfg.reid_frames > 0 and gone.any():
                     self.absent.add(self.ids[gone], self.bone[gone], floor_position(self.joints[gone]),
                                     self.missed[gone], self.hits[gone])
+                for tid in self.ids[~keep]:
+                    self.bone_history.pop(int(tid), None)
                 for name in ("ids", "joints", "conf", "age", "hits", "missed", "bone"):
                     setattr(self, name, getattr(self, name)[keep])
                 self.absent.forget_live(np.concatenate([self.ids, self.absent.ids]))
         return person_id
+
+    def _birth_bones(self, slot: int, X: np.ndarray, multi: np.ndarray) -> None:
+        """A young track's bone lengths: the median over its frames so far of the bones whose
+        two joints were triangulated in >= 3 views (``X`` (25, 3) before any clamp)."""
+        tid = int(self.ids[slot])
+        p = np.asarray(_PARENTS)
+        has = (p >= 0) & multi & multi[np.maximum(p, 0)]
+        lengths = np.where(has, np.linalg.norm(X - X[np.maximum(p, 0)], axis=1), np.nan)
+        hist = self.bone_history.setdefault(tid, [])
+        hist.append(lengths)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)           # all-NaN bones stay NaN
+            med = np.nanmedian(np.stack(hist), axis=0)
+        ok = np.isfinite(med)
+        self.bone[slot, ok] = med[ok]
+        if self.hits[slot] >= self.config.bone_birth_frames:
+            del self.bone_history[tid]
 
     def set_fitted_bones(self, track_id: int, joints: np.ndarray) -> None:
         """Give a track the bone lengths of its fitted body model, from the model's BODY25

@@ -32,6 +32,12 @@ from appliance.fitting.layout import ParamLayout, make_layout
 from appliance.fitting.observations import FitResult, PersonObservation
 from appliance.skeletons import body25 as B25
 
+#: A new track's shape is estimated at these frames of it (from the median bone lengths so far)
+#: and at its ``shape_frames``-th, then held: by the third frame the association's young-track
+#: bone medians have outvoted a bad first frame (duo_close on the real networks: body 37.9 ->
+#: 35.8 mm; Shelf fitted PCP unchanged; every frame of the first 10 or frames 1, 3, 6 gained
+#: more on duo_close but lost 1-3 parts on Shelf).
+SHAPE_FRAMES_AT = (1, 3)
 #: landmark blocks of the fitter's landmark set, in order
 BLOCKS = (("body25", 25), ("left_hand", 21), ("right_hand", 21), ("face68", 68))
 
@@ -362,15 +368,16 @@ class TotalFitter:
 
     # ------------------------------------------------------------------ shape
     def _update_shapes(self, people: list[PersonObservation], states: list[TrackState]) -> None:
-        """Shape from the median bone lengths of a track's skeletons: at its first frame, then
-        over its first ``shape_frames`` frames, then held (:meth:`ShapeEstimator.estimate`)."""
+        """Shape from the median bone lengths of a track's skeletons so far: at its frames
+        :data:`SHAPE_FRAMES_AT` and its ``shape_frames``-th, then held
+        (:meth:`ShapeEstimator.estimate`)."""
         n = self.config.shape_frames
         for obs, st in zip(people, states):
             if st.shape_final or n <= 0:
                 continue
             st.lengths.append(self.shapes.bone_lengths(obs.joints, self.config.min_joint_confidence))
             k = len(st.lengths)
-            if k == 1 or k >= n:
+            if k in SHAPE_FRAMES_AT or k >= n:
                 rest = self.shapes.estimate(np.array(st.lengths))
                 st.shape_base = self.kin.body_shape(rest)
                 st.shape = self.kin.with_offsets(st.shape_base, st.offsets)  # keep the detector offsets
