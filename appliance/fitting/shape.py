@@ -12,6 +12,8 @@ Lengths in metres.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -101,7 +103,8 @@ class ShapeEstimator:
         """Rest body (P = 1) whose BODY25 segments best match ``lengths`` ((frames, pairs), NaN
         allowed: the median over frames of each observed segment is used)."""
         lengths = np.atleast_2d(np.asarray(lengths, dtype=np.float64))
-        with np.errstate(all="ignore"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)           # a segment never seen stays NaN
             target = np.nanmedian(lengths, axis=0) if np.isfinite(lengths).any() else np.full(lengths.shape[1], np.nan)
         ok = np.isfinite(target)
         if ok.sum() < 3:
