@@ -80,3 +80,25 @@ def test_missing_ears_fall_back_and_missing_limb_is_wrong():
     parts = res["pcp_parts"]["actor1"]
     assert parts["head"] == 100.0 and parts["torso"] == 100.0   # eye centre stands in for the ears
     assert parts["l_upper_leg"] == 0.0 and parts["l_lower_leg"] == 0.0
+
+
+def test_eval_shelf_scores_a_cpp_skel19_file_and_lists_its_missed_parts(shelf_dir, capsys):
+    """``appliance eval shelf --reference FILE --missed``: the public C++ output scored with the
+    same protocol, and per actor and part the frames it gets wrong (as many as the PCP says)."""
+    from appliance.cli import main
+    from appliance.evaluation.shelf_pcp import evaluate_pcp_skel19
+
+    _, gt = read_skeleton_file(shelf_dir / "gt.txt")
+    res = evaluate_pcp_skel19(shelf_dir / "skel_linux_branch.txt", gt)
+    assert round(res["pcp"]["average"], 1) == 97.9
+    for actor, parts in res["missed_parts"].items():
+        n_missed = sum(len(f) for f in parts.values())
+        scored = res["frames_scored"][actor]
+        assert abs(100.0 * (10 * scored - n_missed) / (10 * scored) - res["pcp"][actor]) < 1e-9
+    assert res["missed_parts"]["actor3"]["r_upper_arm"] == list(range(13))
+    assert main(["eval", "shelf", "--data", str(shelf_dir), "--reference", str(shelf_dir / "skel_linux_branch.txt"),
+                 "--missed"]) == 0
+    out = capsys.readouterr().out
+    assert "average  PCP  97.92" in out and "missed actor3 r_upper_arm: frames 0-12" in out
+    with pytest.raises(Exception, match="SKEL19"):
+        evaluate_pcp_skel19(shelf_dir / "gt.txt", gt)

@@ -46,6 +46,11 @@ def register(sub, groups) -> None:
                         "models (appliance.feedback.loop, what the feedback renderer service does); default off")
     p.add_argument("--feedback-falloff-px", type=float, default=40.0,
                    help="with --feedback on: tau fall-off, full-resolution pixels (default 40, the renderer's)")
+    p.add_argument("--reference", default=None, metavar="SKEL19_FILE",
+                   help="score a SKEL19 skeleton file of the public C++ 4D Association (e.g. DATA/skel.txt) "
+                        "instead of running the Associator")
+    p.add_argument("--missed", action="store_true",
+                   help="also list, per actor and part, the frames (0-based) where the part is wrong")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=run)
 
@@ -233,16 +238,56 @@ def _reentry(data: str, joints, present, matches) -> dict:
     return reentry_figures(matches, present, two_view_frames(joints, present, visible, cams))
 
 
+def _print_pcp(res: dict, source: str, frames: int, args, head_rule: str) -> int:
+    """The PCP table (and with ``--missed`` the missed parts' frames); with ``--json`` (for
+    ``--reference``) one JSON object."""
+    from appliance.commands._common import print_figures
+
+    if args.json:
+        figures = {"pcp": res["pcp"], "pcp_strict": res["pcp_strict"], "frames_scored": res["frames_scored"]}
+        if args.missed:
+            figures["missed_parts"] = res["missed_parts"]
+        print_figures(figures, True)
+        return 0
+    print(f"Shelf PCP of {source} over {frames} frames ({args.data}); head rule {head_rule}")
+    print("lenient = 4D Association protocol (unmatched GT person drops out); strict = it scores 0")
+    for name in [k for k in res["pcp"] if k != "average"] + ["average"]:
+        print(f"  {name:8s} PCP {res['pcp'][name]:6.2f}   strict {res['pcp_strict'][name]:6.2f}")
+    if args.missed:
+        for actor, parts in res["missed_parts"].items():
+            for part, frames_ in parts.items():
+                print(f"  missed {actor} {part}: frames {_ranges(frames_)}")
+    return 0
+
+
+def _ranges(frames: list[int]) -> str:
+    """[1, 2, 3, 7] -> "1-3, 7"."""
+    out, start = [], None
+    for i, f in enumerate(frames):
+        if start is None:
+            start = f
+        if i + 1 == len(frames) or frames[i + 1] != f + 1:
+            out.append(f"{start}" if start == f else f"{start}-{f}")
+            start = None
+    return ", ".join(out)
+
+
 def run(args) -> int:
     from appliance.commands._common import print_figures
     from appliance.datasets.groundtruth import read_skeleton_file
     from appliance.evaluation.head_rules import choose_head_rule
-    from appliance.evaluation.shelf_pcp import evaluate_pcp, read_replay_jsonl, scored_actors
+    from appliance.evaluation.shelf_pcp import evaluate_pcp, evaluate_pcp_skel19, read_replay_jsonl, scored_actors
 
     gt_path = Path(args.data) / "gt.txt"
     if not gt_path.exists():
         raise ApplianceError(f"{gt_path}: ground truth not found (need a Shelf-layout gt.txt)")
     _, gt = read_skeleton_file(gt_path)
+    if args.reference:
+        if args.pred or args.fitted or args.feedback == "on" or args.drop_camera:
+            raise ApplianceError("--reference scores a file as it is: no --pred, --fitted, --feedback on or --drop-camera")
+        gt = gt[: args.max_frames] if args.max_frames else gt
+        res = evaluate_pcp_skel19(args.reference, gt, actors=scored_actors(gt, "shelf" if args.actors == "auto" else args.actors))
+        return _print_pcp(res, f"SKEL19 file {args.reference}", len(gt), args, "skel19")
     if args.pred:
         preds = read_replay_jsonl(args.pred)
         source = f"replay output {args.pred}"
@@ -271,11 +316,10 @@ def run(args) -> int:
     if fit_ms is not None:
         figures["fit_ms_per_person_frame"] = fit_ms
     tracking = _tracking_figures(args.data, preds, args.max_frames)
+    if args.missed:
+        figures["missed_parts"] = res["missed_parts"]
     if not args.json:
-        print(f"Shelf PCP of {source} over {len(gt)} frames ({args.data}); head rule {head_rule}")
-        print("lenient = 4D Association protocol (unmatched GT person drops out); strict = it scores 0")
-        for name in [k for k in res["pcp"] if k != "average"] + ["average"]:
-            print(f"  {name:8s} PCP {res['pcp'][name]:6.2f}   strict {res['pcp_strict'][name]:6.2f}")
+        _print_pcp(res, source, len(gt), args, head_rule)
         if tracking:
             print(f"  against groundtruth.npz: MPJPE {tracking['mpjpe_mm']:.1f} mm, false person-frames "
                   f"{tracking['false_person_frames']} of {tracking['true_person_frames']}, missed "

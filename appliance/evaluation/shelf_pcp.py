@@ -120,7 +120,8 @@ def evaluate_pcp_shelf15(pred_frames: list[list[np.ndarray]], gt_frames: list[di
     scored = {a: 0 for a in actors}      # lenient denominator (matched frames)
     present = {a: 0 for a in actors}     # strict denominator (frames with the GT person)
     per_part = {a: np.zeros(10) for a in actors}
-    for preds, gts in zip(pred_frames, gt_frames):
+    missed = {a: {pn: [] for pn in S.PCP_PART_NAMES} for a in actors}   # frames of each wrong part
+    for t, (preds, gts) in enumerate(zip(pred_frames, gt_frames)):
         gt_ids = sorted(gts)
         for gid in gt_ids:
             if gid in present:
@@ -142,6 +143,8 @@ def evaluate_pcp_shelf15(pred_frames: list[list[np.ndarray]], gt_frames: list[di
             correct[gid] += ok
             per_part[gid] += ok
             scored[gid] += 1
+            for i_part in np.flatnonzero(~ok):
+                missed[gid][S.PCP_PART_NAMES[i_part]].append(t)
 
     def pct(num: float, den: int) -> float:
         return float(100.0 * num / den) if den else float("nan")
@@ -161,6 +164,8 @@ def evaluate_pcp_shelf15(pred_frames: list[list[np.ndarray]], gt_frames: list[di
         "frames_scored": {n: scored[a] for n, a in zip(names, actors)},
         "frames_present": {n: present[a] for n, a in zip(names, actors)},
         "pcp_parts": parts,
+        # per actor, per part: the frames (0-based) where the matched prediction got it wrong
+        "missed_parts": {n: {pn: f for pn, f in missed[a].items() if f} for n, a in zip(names, actors)},
     }
 
 
@@ -193,6 +198,20 @@ def evaluate_pcp(pred_frames: list[dict[int, np.ndarray]], gt_frames: list[dict[
     if protocol != "4da":
         raise ValueError(f"unknown PCP protocol {protocol!r} (only '4da')")
     shelf = [[body25_to_shelf(j, head_rule) for _, j in sorted(frame.items())] for frame in pred_frames]
+    return evaluate_pcp_shelf15(shelf, gt_frames, actors=tuple(actors))
+
+
+def evaluate_pcp_skel19(path: str | Path, gt_frames: list[dict[int, np.ndarray]],
+                        actors: tuple[int, ...] = (0, 1, 2)) -> dict:
+    """Shelf PCP of a SKEL19 skeleton file in the 4D Association layout (the public C++
+    release's ``skel.txt``), scored like :func:`evaluate_pcp` (its head from its own joints,
+    :func:`skel19_to_shelf`)."""
+    from appliance.datasets.groundtruth import read_skeleton_file
+
+    joints, frames = read_skeleton_file(path)
+    if joints != 19:
+        raise DataFormatError(f"{path}: {joints} joints per skeleton, a SKEL19 file has 19")
+    shelf = [[skel19_to_shelf(np.asarray(p)) for _, p in sorted(frame.items())] for frame in frames]
     return evaluate_pcp_shelf15(shelf, gt_frames, actors=tuple(actors))
 
 
