@@ -11,7 +11,8 @@ instead: the grabbers publish the rendered pixels and the inference service (the
 
 - the **two-stage** fit as streamed: every ``smplx`` person is posed from its message
   (appliance.fitting.posing.Poser), BODY25 / hands / face landmarks against groundtruth.npz;
-- the paper's ablation, refitted in this process on the recorded inputs: ``regression_only``
+- the paper's ablation, refitted in this process on the recorded inputs (with the pipeline
+  config's ``[fitting]`` table, each person scored as the stream would carry it): ``regression_only``
   (hands from the pose regression, its 2D joints in stage 2), ``keypoints_only`` (no
   regression), ``two_stage`` (the same as the service; its time is the fitting time);
 - MPJPE (mm) of body (BODY25), head (68 face landmarks), left and right hand (21 joints);

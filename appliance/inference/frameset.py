@@ -56,8 +56,8 @@ LOCATED_WEIGHT = 0.3
 #: the person's arm (``hand_arm_gate``): the network found another hand in that crop (0: left
 #: out; 0.01, floored at 0.05 in the triangulation, gained half as much on duo_close).
 OFF_ARM_WEIGHT = 0.0
-#: BODY25 (elbow, wrist) of the left and right arm.
-ARM_JOINTS = {0: (6, 7), 1: (3, 4)}
+#: BODY25 wrist of the left (0) and right (1) hand.
+WRISTS = {0: 7, 1: 4}
 
 
 @dataclass
@@ -483,7 +483,7 @@ class FrameSetInference:
         for qs, (pid, side) in zip(groups, keys):
             row = [None] * len(qs)
             if skel is not None and np.any(skel[1] == pid):
-                wrist = skel[0][int(np.flatnonzero(skel[1] == pid)[0]), ARM_JOINTS[side][1]]
+                wrist = skel[0][int(np.flatnonzero(skel[1] == pid)[0]), WRISTS[side]]
                 if np.all(np.isfinite(wrist)):
                     for i, q in enumerate(qs):
                         uv = cameras[crops[q][0]].project(wrist[None])[0]
