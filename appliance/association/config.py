@@ -72,11 +72,13 @@ class AssociationConfig:
     #: Bones of tracked persons are limited to (1 +- bone_clamp) x the track's running bone
     #: length (the child joint moves along the bone); 0 disables.
     bone_clamp: float = 0.05
-    #: A track's running bone lengths start as the median of its bones triangulated (in >= 3
-    #: views, before the clamp) over its first this many frames, so a bad first frame does not
-    #: lock in through the clamp; then the slowly adapting mean of the clamped bones. 0: from
-    #: the first frame only.
+    #: Over a track's first this many frames, a running bone length that the median of its
+    #: bones triangulated so far (in >= 3 views, before the clamp) contradicts by more than
+    #: ``bone_birth_tolerance`` is set to that median, so a bad first frame does not lock in
+    #: through the clamp; otherwise (and later) the slowly adapting mean of the clamped bones.
+    #: 0: off.
     bone_birth_frames: int = 15
+    bone_birth_tolerance: float = 0.2
     #: 1: the arms and legs of tracked persons get fixed bone lengths, template proportions
     #: scaled to the person (appliance.association.limb_fit); 0 disables.
     limb_fit: int = 1
@@ -165,6 +167,8 @@ class AssociationConfig:
             raise ConfigError(f"[association] single_view_confidence must be in [0, 1], got {self.single_view_confidence}")
         if not 0.0 <= self.track_claim <= 1.0:
             raise ConfigError(f"[association] track_claim must be in [0, 1], got {self.track_claim}")
+        if self.bone_birth_tolerance < 0:
+            raise ConfigError(f"[association] bone_birth_tolerance must be >= 0, got {self.bone_birth_tolerance}")
         if not 0.0 <= self.hold_confidence <= 1.0:
             raise ConfigError(f"[association] hold_confidence must be in [0, 1], got {self.hold_confidence}")
 

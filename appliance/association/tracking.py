@@ -8,9 +8,10 @@ person the solver attached to it. A new person becomes a track when it has at le
 triangulated in a frame is carried for up to ``hold_frames`` frames, moved with the mean
 displacement of the person's triangulated joints, its confidence multiplied by
 ``hold_confidence`` per frame. Each track also keeps its bone lengths (joint to kinematic
-parent, metres), used to place joints seen in one view only and to clamp the others: over
-its first ``bone_birth_frames`` frames the median of its bones triangulated in >= 3 views
-(before the clamp), then a slowly adapting mean (bounded steps) of the clamped bones.
+parent, metres), used to place joints seen in one view only and to clamp the others: a
+slowly adapting mean (bounded steps) of the clamped bones, except that over its first
+``bone_birth_frames`` frames a bone that the median of its bones triangulated in >= 3 views
+(before the clamp) contradicts by more than ``bone_birth_tolerance`` becomes that median.
 
 A reported track that dies waits ``reid_frames`` frames among the absent tracks
 (:mod:`appliance.association.reid`); a newcomer matching one by bone lengths and by where it
@@ -196,8 +197,9 @@ class Tracker:
         return person_id
 
     def _birth_bones(self, slot: int, X: np.ndarray, multi: np.ndarray) -> None:
-        """A young track's bone lengths: the median over its frames so far of the bones whose
-        two joints were triangulated in >= 3 views (``X`` (25, 3) before any clamp)."""
+        """A young track's bone lengths that the median over its frames so far of the bones
+        whose two joints were triangulated in >= 3 views (``X`` (25, 3) before any clamp)
+        contradicts by more than ``bone_birth_tolerance`` become that median."""
         tid = int(self.ids[slot])
         p = np.asarray(_PARENTS)
         has = (p >= 0) & multi & multi[np.maximum(p, 0)]
@@ -207,7 +209,9 @@ class Tracker:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)           # all-NaN bones stay NaN
             med = np.nanmedian(np.stack(hist), axis=0)
-        ok = np.isfinite(med)
+        cur = self.bone[slot]
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(med) & ~(np.abs(med - cur) <= self.config.bone_birth_tolerance * cur)
         self.bone[slot, ok] = med[ok]
         if self.hits[slot] >= self.config.bone_birth_frames:
             del self.bone_history[tid]
