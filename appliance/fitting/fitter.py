@@ -34,9 +34,9 @@ from appliance.skeletons import body25 as B25
 
 #: A new track's shape is estimated at these frames of it (from the median bone lengths so far)
 #: and at its ``shape_frames``-th, then held: by the third frame the association's young-track
-#: bone medians have outvoted a bad first frame (duo_close on the real networks: body 37.9 ->
-#: 35.8 mm; Shelf fitted PCP unchanged; every frame of the first 10 or frames 1, 3, 6 gained
-#: more on duo_close but lost 1-3 parts on Shelf).
+#: bone medians have outvoted a bad first frame (duo_close on the real networks: body 35.8 ->
+#: 29.5 mm; Shelf fitted PCP unchanged; re-estimating at every one of the first 10 frames, or
+#: at frames 1, 3, 6, lost 1-3 parts on Shelf).
 SHAPE_FRAMES_AT = (1, 3)
 #: landmark blocks of the fitter's landmark set, in order
 BLOCKS = (("body25", 25), ("left_hand", 21), ("right_hand", 21), ("face68", 68))
