@@ -157,10 +157,11 @@ def test_noisy_pafs_between_people_do_not_merge_them():
 
 
 def test_a_bad_first_frame_bone_does_not_lock_in_through_the_clamp():
-    """A new track whose first frame has its hips 2.5 cm from the pelvis instead of 10 cm (a
-    birth in a crowded frame): with ``bone_birth_frames`` its bone lengths are the median of
+    """A new track whose first frame has its right hip 2.5 cm from the pelvis instead of 10 cm
+    (a birth in a crowded frame): with ``bone_birth_frames`` that bone becomes the median of
     its first frames' triangulated bones, so the true width wins by the third frame; with 0,
-    the clamp (every later frame limited to +-5 % of the running bone) keeps the bad width."""
+    the clamp (every later frame limited to +-5 % of the running bone) keeps the bad width. The
+    left hip, 8 % short at birth (within ``bone_birth_tolerance``), keeps its slow update."""
     from appliance.association import AssociationConfig
     from appliance.association.tracking import Tracker
     from appliance.association.triangulation import clamp_bones
@@ -172,9 +173,12 @@ def test_a_bad_first_frame_bone_does_not_lock_in_through_the_clamp():
     true = np.array([0.0, 0.0, 1.0]) + rng.normal(0, 0.3, (J, 3))
     r_hip, mid_hip = body25.JOINT_INDEX["r_hip"], body25.JOINT_INDEX["mid_hip"]
     true[r_hip] = true[mid_hip] + np.array([0.10, 0.0, 0.0])
+    l_hip = body25.JOINT_INDEX["l_hip"]
+    true[l_hip] = true[mid_hip] + np.array([-0.10, 0.0, 0.0])
     bad = true.copy()
     bad[r_hip] = true[mid_hip] + np.array([0.025, 0.0, 0.0])
-    widths = {}
+    bad[l_hip] = true[mid_hip] + np.array([-0.092, 0.0, 0.0])
+    widths, left = {}, {}
     for n in (15, 0):
         tr = Tracker(AssociationConfig(bone_birth_frames=n))
         multi = np.ones((1, J), bool)
@@ -186,6 +190,7 @@ def test_a_bad_first_frame_bone_does_not_lock_in_through_the_clamp():
                 clamp_bones(X, np.ones(1, bool), ptrk, parents, tr.bone, 0.05)
             tr.update(X, np.ones((1, J)), multi, ptrk, np.ones(1, bool), X_raw=raw)
             if t == 2:
-                widths[n] = float(tr.bone[0, r_hip])
+                widths[n], left[n] = float(tr.bone[0, r_hip]), float(tr.bone[0, l_hip])
     assert abs(widths[15] - 0.10) < 0.005, widths
     assert widths[0] < 0.03, widths
+    assert abs(left[15] - left[0]) < 1e-9 and left[15] < 0.095, left
