@@ -58,6 +58,11 @@ Settings ([services.inference]):
                                     the larger crop side to a crop already placed (a tracked
                                     skeleton's or another detection's) is that person (was 0.25: two
                                     people side by side were one) [>= 0.0]
+    min_person_score = 0.2          person detector: the least score of a detection that places a
+                                    body crop (the body network's pose flag then decides whether a
+                                    person is in it; was 0.5: of two people 0.75 m apart the second
+                                    scored 0.23-0.45 in the views that separate them and was never
+                                    tracked) [>= 0.0]
     body_crop_scale = 1.0           side of a body crop / the projected skeleton's extent [>= 0.01]
     body_consensus = "outliers"     a tracked person's BODY25 joints in 3 or more views are
                                     triangulated per joint (robustly, over view pairs); outliers: a
@@ -98,6 +103,12 @@ Settings ([services.inference]):
                                     person's skeleton wrist is left out (the network answered with
                                     another hand in its crop: handshakes); it then answers from the
                                     views (0: no gate) [>= 0.0]
+    hand_lift_near = 0.5            a hand within this many metres of another person's skeleton
+                                    (close interaction) that only one located view shows (presence
+                                    >= 0.5) is re-cropped in its other views from that view at the
+                                    depth of the skeleton wrist, not triangulated with the weak
+                                    views (in a handshake they hold the other hand), and run in that
+                                    view and the next best shown (0: off) [>= 0.0]
 """
 
 from __future__ import annotations
@@ -154,6 +165,10 @@ class InferenceService(Service):
         Setting("detect_same_person", 0.08, "a person detection whose centre is closer than this fraction of the "
                 "larger crop side to a crop already placed (a tracked skeleton's or another detection's) is that "
                 "person (was 0.25: two people side by side were one)", min=0.0),
+        Setting("min_person_score", 0.2, "person detector: the least score of a detection that places a body "
+                "crop (the body network's pose flag then decides whether a person is in it; was 0.5: of two people "
+                "0.75 m apart the second scored 0.23-0.45 in the views that separate them and was never tracked)",
+                min=0.0),
         Setting("body_crop_scale", 1.0, "side of a body crop / the projected skeleton's extent", min=0.01),
         Setting("body_consensus", "outliers", "a tracked person's BODY25 joints in 3 or more views are triangulated "
                 "per joint (robustly, over view pairs); outliers: a view's joint farther than "
@@ -184,6 +199,11 @@ class InferenceService(Service):
                 "farther than this many of the hand's sides from the person's skeleton wrist is left out (the "
                 "network answered with another hand in its crop: handshakes); it then answers from the views "
                 "(0: no gate)", min=0.0),
+        Setting("hand_lift_near", 0.5, "a hand within this many metres of another person's skeleton (close "
+                "interaction) that only one located view shows (presence >= 0.5) is re-cropped in its other "
+                "views from that view at the depth of the skeleton wrist, not triangulated with the weak views "
+                "(in a handshake they hold the other hand), and run in that view and the next best shown (0: off)",
+                min=0.0),
     )
 
     idle_wait_s = 0.002

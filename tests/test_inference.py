@@ -565,6 +565,64 @@ def test_hand_arm_gate_leaves_out_a_view_that_answered_with_another_hand():
     assert errors[0.0] > 0.3, errors
 
 
+def test_hand_lift_places_a_hand_that_one_view_shows_at_the_skeleton_wrist_depth():
+    """A handshake: of a hand's three located views only one shows it (presence 0.9); the
+    other two hold the other person's hand, weakly. With another person's skeleton within
+    ``hand_lift_near`` the hand is placed in those views from the good one, at the depth of
+    the skeleton wrist plus the network's relative depths, and run in the good view and the
+    best-shown other one; with nobody near, or two good views, nothing is lifted."""
+    from appliance.inference.crops import Crop
+    from appliance.inference.frameset import FrameSetInference, InferenceSettings
+    from appliance.inference.hands import HandResult
+    from tests._synthetic_scene import make_rig
+
+    rig = make_rig(6)
+    rng = np.random.default_rng(4)
+    wrist = np.array([0.1, 0.0, 1.0])
+    hand = wrist + rng.normal(0, 0.04, (21, 3))
+    hand[0] = wrist
+    other = hand + np.array([0.0, 0.3, 0.05])                        # the other person's hand
+
+    def result(v, pts, score):
+        uv = rig[v].project(pts)
+        side = float(np.ptp(uv, axis=0).max())
+        cam_pts = rig[v].world_to_camera(pts)                        # the network's world landmarks:
+        kp = np.concatenate([uv, np.full((21, 1), score)], axis=1)   # camera axes about the hand's centre
+        return HandResult(kp, np.r_[uv.min(0), uv.max(0)], score, 0.9, cam_pts - cam_pts.mean(0),
+                          Crop(uv.mean(0), 2 * side), side, uv, uv)
+
+    def skeletons(near_m):
+        s = np.full((2, 25, 3), np.nan)
+        s[0, 4] = wrist + np.array([0.0, 0.0, 0.01])                  # person 7's right wrist, 1 cm off
+        s[1, 1] = wrist + np.array([near_m, 0.0, 0.0])                # person 8's neck
+        return s
+
+    crops = [(v, Crop(np.zeros(2), 10.0)) for v in range(3)]
+    groups, keys, rank, on_arm = [[0, 1, 2]], [(7, 1)], [3.0, 1.0, 2.0], [[1.0, 1.0, 1.0]]
+    infer = FrameSetInference({}, InferenceSettings())
+    results = [result(0, hand, 0.9), result(1, other, 0.05), result(2, other, 0.1)]
+    infer.set_skeletons(skeletons(0.3), [7, 8])
+    points = [r.crop_points.copy() for r in results]
+    assert infer._lift_single_views(rig, crops, groups, keys, results, on_arm, points, rank) == {0: [0, 2]}
+    for v in (1, 2):
+        truth = rig[v].project(hand)
+        err = np.median(np.linalg.norm(points[v] - truth, axis=1)) / results[0].side_px
+        before = np.median(np.linalg.norm(results[v].crop_points - truth, axis=1)) / results[0].side_px
+        assert err < 0.05 < 0.3 < before, (v, err, before)
+    # nobody within hand_lift_near (0.5 m): the views are left as they are
+    infer.set_skeletons(skeletons(1.5), [7, 8])
+    points = [r.crop_points.copy() for r in results]
+    assert infer._lift_single_views(rig, crops, groups, keys, results, on_arm, points, rank) == {}
+    assert all(np.array_equal(p, r.crop_points) for p, r in zip(points, results))
+    # two views show it: they triangulate it (no lift); and hand_lift_near = 0 turns it off
+    infer.set_skeletons(skeletons(0.3), [7, 8])
+    two = [result(0, hand, 0.9), result(1, hand, 0.8), result(2, other, 0.1)]
+    assert infer._lift_single_views(rig, crops, groups, keys, two, on_arm, [r.crop_points for r in two], rank) == {}
+    off = FrameSetInference({}, InferenceSettings(hand_lift_near=0.0))
+    off.set_skeletons(skeletons(0.3), [7, 8])
+    assert off._lift_single_views(rig, crops, groups, keys, results, on_arm, [r.crop_points for r in results],
+                                  rank) == {}
+
 def test_body_consensus_moves_only_a_tracked_persons_outlier_joints_to_the_projection():
     """A track's BODY25 joints in 4 views, one joint wrong in one view (a limb taken for the
     other): with "outliers" that joint takes the projection of the robust triangulation, the

@@ -117,6 +117,8 @@ def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | 
             hands = _hands_on_truth_crops(infer, images, cams, gt, vis, t, ids)
         else:
             rois = [hand_rois_for_view(cam, j3[present], ids[present]) for cam in cams]
+            # as the service: a frame's hands are answered once its own skeletons came
+            infer.set_skeletons(j3[present], ids[present])
             hands = infer.hands(images, rois, bodies, data.cameras)
         rep.ms.append(1e3 * (time.perf_counter() - t0))
         rep.frames += 1

@@ -58,6 +58,8 @@ LOCATED_WEIGHT = 0.3
 OFF_ARM_WEIGHT = 0.0
 #: BODY25 wrist of the left (0) and right (1) hand.
 WRISTS = {0: 7, 1: 4}
+#: Presence from which a located view counts as showing its hand (``hand_lift_near``).
+LIFT_PRESENCE = 0.5
 
 
 @dataclass
@@ -69,7 +71,7 @@ class InferenceSettings:
     body_consensus_residual: float = 0.02
     detect_every: int = 30
     detect_same_person: float = 0.08
-    min_person_score: float = 0.5
+    min_person_score: float = 0.2
     min_pose_flag: float = 0.5
     min_joint_score: float = 0.05
     hand_pose_scale: float = 4.0
@@ -83,6 +85,7 @@ class InferenceSettings:
     hand_consensus: str = "unrun"
     hand_recheck: bool = True
     hand_arm_gate: float = 1.0
+    hand_lift_near: float = 0.5
     face_pose_scale: float = 1.6
     face_track_scale: float = 1.5
     face_track: bool = False
@@ -389,11 +392,13 @@ class FrameSetInference:
                 if proj is not None:
                     for q, p in zip(qs, proj):
                         points[q] = p
+            lifted = self._lift_single_views(cameras, crops, groups, keys, results, on_arm, points, rank)
             run = [q for q in sorted({q for _, _, q in slots}) if points[q] is not None]
             if self.s.hand_keypoint_views > 0:
                 # a grouped hand runs in its best-located views only (presence x size, views
                 # apart: each next one also weighted by the sine of its ray's angle to the others)
-                best = {q for qs, fs in zip(groups, on_arm) for q in self._pick_views(cameras, crops, qs, results, fs)}
+                best = {q for gi, (qs, fs) in enumerate(zip(groups, on_arm))
+                        for q in (lifted[gi] if gi in lifted else self._pick_views(cameras, crops, qs, results, fs))}
                 grouped = {q for qs in groups for q in qs}
                 run = [q for q in run if q not in grouped or q in best]
             for q in run:
@@ -504,6 +509,50 @@ class FrameSetInference:
                        > self.s.hand_arm_gate * max(r.side_px, 1.0))
                 fs.append(OFF_ARM_WEIGHT if off else 1.0)
             out.append(fs)
+        return out
+
+    def _lift_single_views(self, cameras, crops, groups, keys, results, on_arm, points, rank) -> dict[int, list[int]]:
+        """Close interaction: re-crops of the hands that one located view alone shows.
+
+        A grouped hand whose person's skeleton wrist is within ``hand_lift_near`` metres of a
+        joint of another person's skeleton, and of whose located views exactly one (on the
+        arm) has presence >= ``LIFT_PRESENCE``, is placed in its other views from that view:
+        its located keypoints (``crop_points``) are lifted along their rays to the depth of the
+        skeleton wrist in that camera plus the network's relative depths (world landmarks,
+        metres) and projected (``points[q]``, in place). The weak views are left out: in a
+        handshake they hold the other person's hand, and triangulated with them the hand lands
+        at a wrong depth that the one good view cannot see. Returns, per such group (index),
+        the two views to run ``hand_keypoints`` in: the good one and the other view that shows
+        the hand best (``rank``)."""
+        out: dict[int, list[int]] = {}
+        if self.s.hand_lift_near <= 0 or self._skeletons is None or cameras is None:
+            return out
+        joints, ids = self._skeletons
+        for gi, (qs, fs, (pid, side)) in enumerate(zip(groups, on_arm, keys)):
+            good = [q for q, f in zip(qs, fs) if results[q] is not None and f == 1.0
+                    and results[q].score >= LIFT_PRESENCE]
+            mine = np.flatnonzero(ids == pid)
+            if len(good) != 1 or not len(mine):
+                continue
+            wrist = joints[int(mine[0]), WRISTS[side]]
+            near = np.linalg.norm(joints[ids != pid].reshape(-1, 3) - wrist, axis=1)
+            if not np.all(np.isfinite(wrist)) or not np.any(near[np.isfinite(near)] < self.s.hand_lift_near):
+                continue
+            q0 = good[0]
+            cam, r = cameras[crops[q0][0]], results[q0]
+            depth = float(cam.world_to_camera(wrist[None])[0, 2]) + (r.world[:, 2] - r.world[0, 2])
+            if np.any(depth <= 0):
+                continue
+            xy = cam.pixels_to_normalized(np.asarray(r.crop_points, float))
+            X = (np.concatenate([xy * depth[:, None], depth[:, None]], axis=1) - cam.t) @ cam.R   # world m
+            for q in qs:
+                if q != q0:
+                    uv = cameras[crops[q][0]].project(X)
+                    if np.all(np.isfinite(uv)):
+                        points[q] = uv
+            rest = [q for q in qs if q != q0 and points[q] is not None]
+            if rest:
+                out[gi] = [q0, max(rest, key=lambda q: rank[q])]
         return out
 
     def _multiview(self, cameras, crops, groups, results, field: str, weights=None) -> list:
