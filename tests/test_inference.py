@@ -623,6 +623,7 @@ def test_hand_lift_places_a_hand_that_one_view_shows_at_the_skeleton_wrist_depth
     assert off._lift_single_views(rig, crops, groups, keys, results, on_arm, [r.crop_points for r in results],
                                   rank) == {}
 
+
 def test_body_consensus_moves_only_a_tracked_persons_outlier_joints_to_the_projection():
     """A track's BODY25 joints in 4 views, one joint wrong in one view (a limb taken for the
     other): with "outliers" that joint takes the projection of the robust triangulation, the

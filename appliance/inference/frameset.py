@@ -484,17 +484,23 @@ class FrameSetInference:
         """Per group, per view, the person's skeleton wrist projected there (px; None where the
         skeletons lack the person, the joint or ``hand_arm_gate`` is 0)."""
         out = []
-        skel = self._skeletons if self.s.hand_arm_gate > 0 else None
         for qs, (pid, side) in zip(groups, keys):
             row = [None] * len(qs)
-            if skel is not None and np.any(skel[1] == pid):
-                wrist = skel[0][int(np.flatnonzero(skel[1] == pid)[0]), WRISTS[side]]
-                if np.all(np.isfinite(wrist)):
-                    for i, q in enumerate(qs):
-                        uv = cameras[crops[q][0]].project(wrist[None])[0]
-                        row[i] = uv if np.all(np.isfinite(uv)) else None
+            wrist = self._skeleton_wrist(pid, side) if self.s.hand_arm_gate > 0 else None
+            if wrist is not None:
+                for i, q in enumerate(qs):
+                    uv = cameras[crops[q][0]].project(wrist[None])[0]
+                    row[i] = uv if np.all(np.isfinite(uv)) else None
             out.append(row)
         return out
+
+    def _skeleton_wrist(self, pid: int, side: int) -> np.ndarray | None:
+        """(3,) world m: the wrist of ``side`` of track ``pid`` in the latest skeletons (None
+        where they lack the person or the joint)."""
+        if self._skeletons is None or not np.any(self._skeletons[1] == pid):
+            return None
+        wrist = self._skeletons[0][int(np.flatnonzero(self._skeletons[1] == pid)[0]), WRISTS[side]]
+        return wrist if np.all(np.isfinite(wrist)) else None
 
     def _on_arm(self, groups, arms, results) -> list[list[float]]:
         """Per group, per view, a weight factor: 1, or ``OFF_ARM_WEIGHT`` where the result's
@@ -531,12 +537,11 @@ class FrameSetInference:
         for gi, (qs, fs, (pid, side)) in enumerate(zip(groups, on_arm, keys)):
             good = [q for q, f in zip(qs, fs) if results[q] is not None and f == 1.0
                     and results[q].score >= LIFT_PRESENCE]
-            mine = np.flatnonzero(ids == pid)
-            if len(good) != 1 or not len(mine):
+            wrist = self._skeleton_wrist(pid, side) if len(good) == 1 else None
+            if wrist is None:
                 continue
-            wrist = joints[int(mine[0]), WRISTS[side]]
             near = np.linalg.norm(joints[ids != pid].reshape(-1, 3) - wrist, axis=1)
-            if not np.all(np.isfinite(wrist)) or not np.any(near[np.isfinite(near)] < self.s.hand_lift_near):
+            if not np.any(near[np.isfinite(near)] < self.s.hand_lift_near):
                 continue
             q0 = good[0]
             cam, r = cameras[crops[q0][0]], results[q0]
