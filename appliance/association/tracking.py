@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from appliance.association.config import AssociationConfig
-from appliance.association.reid import AbsentTracks, floor_position
+from appliance.association.reid import AbsentTracks, bone_lengths, floor_position
 from appliance.skeletons import body25
 
 NUM_JOINTS = body25.NUM_JOINTS
@@ -201,9 +201,7 @@ class Tracker:
         whose two joints were triangulated in >= 3 views (``X`` (25, 3) before any clamp)
         contradicts by more than ``bone_birth_tolerance`` become that median."""
         tid = int(self.ids[slot])
-        p = np.asarray(_PARENTS)
-        has = (p >= 0) & multi & multi[np.maximum(p, 0)]
-        lengths = np.where(has, np.linalg.norm(X - X[np.maximum(p, 0)], axis=1), np.nan)
+        lengths = np.where(multi & multi[np.maximum(_PARENTS, 0)], bone_lengths(X, _PARENTS), np.nan)
         hist = self.bone_history.setdefault(tid, [])
         hist.append(lengths)
         with warnings.catch_warnings():
@@ -219,8 +217,6 @@ class Tracker:
     def set_fitted_bones(self, track_id: int, joints: np.ndarray) -> None:
         """Give a track the bone lengths of its fitted body model, from the model's BODY25
         joints (25, >=3) metres; they identify the person if the track is lost and comes back."""
-        from appliance.association.reid import bone_lengths
-
         self.absent.set_fitted_bones(track_id, bone_lengths(np.asarray(joints, np.float64)[:, :3], _PARENTS))
 
     def reported_slots(self) -> np.ndarray:

@@ -234,10 +234,9 @@ def refit(frames: dict[int, dict], cameras, model, mode: str, fitting: dict | No
 
 def _fitting_table(config: Path) -> dict:
     """The ``[fitting]`` table of a pipeline config (empty: the defaults)."""
-    import tomllib
+    from appliance.service.config import load_config
 
-    with open(config, "rb") as fh:
-        return dict(tomllib.load(fh).get("fitting", {}))
+    return dict(load_config(config).get("fitting", {}))
 
 
 def _finite(x):

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from appliance.bootstrap.rois import wrist_index
 from appliance.geometry.camera import triangulate_robust
 from appliance.inference import body as B
 from appliance.inference import face as F
@@ -56,8 +57,6 @@ LOCATED_WEIGHT = 0.3
 #: the person's arm (``hand_arm_gate``): the network found another hand in that crop (0: left
 #: out; 0.01, floored at 0.05 in the triangulation, gained half as much on duo_close).
 OFF_ARM_WEIGHT = 0.0
-#: BODY25 wrist of the left (0) and right (1) hand.
-WRISTS = {0: 7, 1: 4}
 #: Presence from which a located view counts as showing its hand (``hand_lift_near``).
 LIFT_PRESENCE = 0.5
 
@@ -499,7 +498,7 @@ class FrameSetInference:
         where they lack the person or the joint)."""
         if self._skeletons is None or not np.any(self._skeletons[1] == pid):
             return None
-        wrist = self._skeletons[0][int(np.flatnonzero(self._skeletons[1] == pid)[0]), WRISTS[side]]
+        wrist = self._skeletons[0][int(np.flatnonzero(self._skeletons[1] == pid)[0]), wrist_index(side)]
         return wrist if np.all(np.isfinite(wrist)) else None
 
     def _on_arm(self, groups, arms, results) -> list[list[float]]:
