@@ -537,18 +537,46 @@ class TotalFitter:
             E += (hw * (x - hp) ** 2).sum(1)
         return E, Lam, g3
 
-    def _normal_equations(self, blocks, Js, Lam, g3, N):
-        """Gauss-Newton H (B, N, N) and gradient g (B, N) of the data terms, block by block."""
+    @staticmethod
+    def _free_plan(blocks, free: np.ndarray, N: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per block: its local columns that are free, and their flat (row * nf + col) places in
+        the (nf, nf) normal matrix over ``free`` (in ``free``'s order)."""
+        where = np.full(N, -1, dtype=np.int64)
+        where[free] = np.arange(len(free))
+        plan = []
+        for blk in blocks:
+            pos = where[blk.cols]
+            sel = np.nonzero(pos >= 0)[0]
+            pos = pos[sel]
+            # contiguous runs of free places: a block of few runs is added slice by slice
+            cuts = np.nonzero(np.diff(pos) != 1)[0] + 1
+            runs = [(int(a[0]), int(a[-1]) + 1, int(i), int(i) + len(a))
+                    for a, i in zip(np.split(pos, cuts), np.r_[0, cuts])]
+            flat = (pos[:, None] * len(free) + pos[None, :]).reshape(-1)
+            plan.append((None if len(sel) == len(blk.cols) else sel, pos, runs if len(runs) <= 4 else flat))
+        return plan
+
+    def _normal_equations(self, plan, Js, Lam, g3, nf, blocks):
+        """Gauss-Newton H (B, nf, nf) and gradient g (B, nf) of the data terms over the free
+        parameters (``plan``: :meth:`_free_plan`), block by block."""
         B = Lam.shape[0]
-        H = np.zeros((B, N, N))
-        g = np.zeros((B, N))
-        for blk, Jb in zip(blocks, Js):
-            k, n = Jb.shape[1], Jb.shape[3]
-            M = Lam[:, blk.rows] @ Jb
-            Hb = np.swapaxes(Jb.reshape(B, 3 * k, n), 1, 2) @ M.reshape(B, 3 * k, n)
-            gb = (np.swapaxes(Jb.reshape(B, 3 * k, n), 1, 2) @ g3[:, blk.rows].reshape(B, 3 * k, 1))[..., 0]
-            H[:, blk.cols[:, None], blk.cols[None, :]] += Hb
-            g[:, blk.cols] += gb
+        H = np.zeros((B, nf, nf))
+        Hf = H.reshape(B, nf * nf)
+        g = np.zeros((B, nf))
+        for blk, Jb, (sel, pos, place) in zip(blocks, Js, plan):
+            k = Jb.shape[1]
+            Jsel = Jb if sel is None else Jb[..., sel]
+            n = Jsel.shape[-1]
+            M = (Lam[:, blk.rows] @ Jsel).reshape(B, 3 * k, n)
+            Jt = np.swapaxes(Jsel.reshape(B, 3 * k, n), 1, 2)
+            Hb = Jt @ M
+            if isinstance(place, list):
+                for r0, r1, i0, i1 in place:
+                    for c0, c1, j0, j1 in place:
+                        H[:, r0:r1, c0:c1] += Hb[:, i0:i1, j0:j1]
+            else:
+                Hf[:, place] += Hb.reshape(B, -1)
+            g[:, pos] += (Jt @ g3[:, blk.rows].reshape(B, 3 * k, 1))[..., 0]
         return H, g
 
     def _solve(self, shapes, x, x_prev, fresh, body_target, body_w, obs, hand, free, active, iterations):
@@ -566,16 +594,16 @@ class TotalFitter:
         if hand is not None:
             hp, hw = hand
             hwf = hw[free]
-        L, Js = block_jacobians(self.kin, shapes, x, blocks)
+        plan = self._free_plan(blocks, free, N)
+        ev = self.kin.evaluate(shapes, x)
+        L, Js = block_jacobians(self.kin, shapes, x, blocks, ev)
         E, Lam, g3 = self._energy_terms(L, body_target, body_w, obs, x, x_prev, fresh, hand)
         n_run = 0
         done = np.zeros(B, dtype=bool)
         eye = np.eye(len(free))
         for it in range(iterations):
             n_run = it + 1
-            Hfull, gfull = self._normal_equations(blocks, Js, Lam, g3, N)
-            H = Hfull[:, free][:, :, free]
-            g = gfull[:, free]
+            H, g = self._normal_equations(plan, Js, Lam, g3, len(free), blocks)
             xf = x[:, free]
             diag = pw + tw
             g = g + pw * xf + tw * (xf - x_prev[:, free])
@@ -590,11 +618,16 @@ class TotalFitter:
                 step[~pending] = 0.0
                 xn = x.copy()
                 xn[:, free] += step
-                En, _, _ = self._energy_terms(self.kin.points(shapes, xn), body_target, body_w, obs, xn,
-                                              x_prev, fresh, hand)
+                ev_n = self.kin.evaluate(shapes, xn)
+                En, Lam_n, g3_n = self._energy_terms(ev_n.landmarks, body_target, body_w, obs, xn,
+                                                     x_prev, fresh, hand)
                 better = pending & (En < E)
                 rel = (E - En) / np.maximum(E, 1e-12)
                 x[better] = xn[better]
+                # the accepted people's kinematics and data terms are the trial's: kept, not recomputed
+                ev = ev_n.where(better, ev)
+                Lam = np.where(better[:, None, None, None], Lam_n, Lam)
+                g3 = np.where(better[:, None, None], g3_n, g3)
                 done |= better & (rel < c.tolerance)
                 E = np.where(better, En, E)
                 mu = np.where(better, mu * 0.3, np.where(pending, mu * 10.0, mu))
@@ -604,6 +637,5 @@ class TotalFitter:
             done |= pending  # no step lowered the energy: converged
             if done.all():
                 break
-            L, Js = block_jacobians(self.kin, shapes, x, blocks)
-            E, Lam, g3 = self._energy_terms(L, body_target, body_w, obs, x, x_prev, fresh, hand)
+            L, Js = block_jacobians(self.kin, shapes, x, blocks, ev)
         return x, E, n_run

@@ -130,6 +130,25 @@ class Posed:
     drive_rotvec: np.ndarray
 
 
+@dataclass
+class Evaluated:
+    """The kinematics of B people at one parameter vector each (:meth:`Kinematics.evaluate`):
+    posed bones, (B, n, 3) pair contributions T_k a~_lk, (B, K, 3) landmarks (metres, world)."""
+
+    posed: Posed
+    contributions: np.ndarray
+    landmarks: np.ndarray
+
+    def where(self, mask: np.ndarray, other: "Evaluated") -> "Evaluated":
+        """Person b from ``self`` where ``mask[b]``, else from ``other``."""
+        def pick(a, b):
+            return np.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+        p, q = self.posed, other.posed
+        posed = Posed(*(pick(getattr(p, f), getattr(q, f)) for f in ("rot", "heads", "skin_rot", "skin_t", "drive_rotvec")))
+        return Evaluated(posed, pick(self.contributions, other.contributions), pick(self.landmarks, other.landmarks))
+
+
 class Kinematics:
     """Kinematics of one body model restricted to a landmark set and a parameter layout.
 
@@ -312,6 +331,13 @@ class Kinematics:
         posed = posed or self.forward(shapes, x)
         return self._landmark_sums(self._contributions(shapes, posed, x))
 
+    def evaluate(self, shapes: ShapeBatch, x: np.ndarray) -> "Evaluated":
+        """Everything :func:`block_jacobians` needs at ``x`` that does not depend on the blocks:
+        the posed bones, the pairs' contributions and the landmarks (B, K, 3) metres, world."""
+        posed = self.forward(shapes, x)
+        C = self._contributions(shapes, posed, x)
+        return Evaluated(posed, C, self._landmark_sums(C))
+
     def _pair_jacobians(self, posed: Posed, S: np.ndarray, pl: np.ndarray, pf: np.ndarray) -> np.ndarray:
         """(B, q, 3 param components, 3 rows): d landmark pl / d the rotation parameters of
         driven bone pf, from the subtree sums S (B, q, 3) (see the module docstring)."""
@@ -415,13 +441,13 @@ def plan_blocks(kin: Kinematics, groups: list[np.ndarray]) -> list[JacobianBlock
     return out
 
 
-def block_jacobians(kin: Kinematics, shapes: ShapeBatch, x: np.ndarray, blocks: list[JacobianBlock]
-                    ) -> tuple[np.ndarray, list[np.ndarray]]:
+def block_jacobians(kin: Kinematics, shapes: ShapeBatch, x: np.ndarray, blocks: list[JacobianBlock],
+                    evaluated: Evaluated | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
     """Landmarks (B, K, 3) and, per block, its Jacobian (B, k, 3, n) over the block's columns
-    (the same numbers as :meth:`Kinematics.points_and_jacobian`, without the zeros)."""
-    posed = kin.forward(shapes, x)
-    C = kin._contributions(shapes, posed, x)
-    L = kin._landmark_sums(C)
+    (the same numbers as :meth:`Kinematics.points_and_jacobian`, without the zeros).
+    ``evaluated``: :meth:`Kinematics.evaluate` at ``x`` when the caller has it (not recomputed)."""
+    ev = evaluated if evaluated is not None else kin.evaluate(shapes, x)
+    posed, C, L = ev.posed, ev.contributions, ev.landmarks
     B = x.shape[0]
     pl, pf, _ = kin._pairs
     need = np.unique(np.concatenate([b.pairs for b in blocks])) if blocks else np.zeros(0, np.int64)
