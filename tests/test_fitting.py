@@ -130,6 +130,30 @@ def test_a_person_never_seen_by_hands_or_face_still_gets_a_body_fit(fitter_parts
     assert np.isfinite(r.joints55).all() and r.joints55.shape == (55, 3)
 
 
+def test_a_tracked_persons_fit_does_not_depend_on_a_new_track_beside_it(fitter_parts):
+    # people of a frame are fitted in one batch, but each with its own iteration limits: a new
+    # track (30 stage-1 iterations, a second stage 2 with its first detector offsets) must not
+    # change the fit of a person tracked for frames (1 stage-1 iteration)
+    model, rig = fitter_parts
+    xs = _true_motion(TotalFitter(rig, FittingConfig(), model).layout, 4, np.random.default_rng(5))
+    out = []
+    for with_new in (False, True):
+        fitter = TotalFitter(rig, FittingConfig(), model)
+        shape = fitter.kin.body_shape(fitter.shapes.default_rest())
+        for t, x in enumerate(xs):
+            people = [_observe(fitter, shape, x, rig, track_id=1)[0]]
+            if with_new and t == len(xs) - 1:
+                moved = x + np.r_[1.5, 0, 0, np.zeros(fitter.layout.size - 3)]
+                people.append(_observe(fitter, shape, moved, rig, track_id=2)[0])
+            res = {r.track_id: r for r in fitter.fit(t, people)}
+        out.append(res)
+    alone, beside = out
+    assert set(beside) == {1, 2}
+    for part in ("transl", "global_orient", "body_pose", "left_hand_pose", "expression"):
+        np.testing.assert_allclose(beside[1].params[part], alone[1].params[part], atol=1e-9, err_msg=part)
+    assert beside[2].energy["iterations"][0] > 1  # the new track did run its longer stage 1
+
+
 def test_body_only_fitting_ignores_hands_and_faces(fitter_parts):
     model, rig = fitter_parts
     fitter = TotalFitter(rig, FittingConfig(hands=False, face=False), model)

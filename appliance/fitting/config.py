@@ -37,8 +37,10 @@ class FittingConfig:
     #: std (radians) of the zero-mean body pose prior; collars are stiffer
     prior_sigma_rad: float = 3.0
     collar_sigma_rad: float = 0.15
-    #: Levenberg-Marquardt iterations: stage 1 (body from the 3D skeleton), stage 2 (total)
+    #: Levenberg-Marquardt iterations: stage 1 (body from the 3D skeleton; x3 for a new
+    #: track), stage 1 of a track fitted before (it starts at its last pose), stage 2 (total)
     stage1_iterations: int = 10
+    stage1_iterations_tracked: int = 1
     stage2_iterations: int = 20
     #: stop when the relative decrease of the energy falls below this
     tolerance: float = 3e-3

@@ -290,9 +290,11 @@ class TotalFitter:
         free1 = np.r_[0:lay.slice("body_pose").stop]
         active1 = np.zeros(NUM_LANDMARKS, dtype=bool)
         active1[BLOCK["body25"]] = True
-        iters1 = np.where(fresh, 3 * c.stage1_iterations, c.stage1_iterations)
+        # a track fitted in the previous frames starts at that pose: one step towards the
+        # skeleton, then stage 2 refines the body with everything else
+        iters1 = np.where(fresh, 3 * c.stage1_iterations, c.stage1_iterations_tracked)
         x, e1, n1 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, _Obs2D.empty(), None,
-                                free1, active1, int(iters1.max()))
+                                free1, active1, iters1)
         # stage 2: total
         obs2d = self._obs_2d(people)
         free2 = self._free_stage2()
@@ -307,13 +309,15 @@ class TotalFitter:
         sampled = np.zeros(len(people), dtype=bool)
         if c.offset_frames > 0 and fresh.any():
             # a new track: its first detector offsets from this frame's residuals, then the
-            # frame refitted with them (stage 2 again, from the solution)
+            # frame refitted with them (stage 2 again for the new tracks, from the solution)
             posed = self.kin.forward(shapes, x)
             self._update_offsets(states, posed, self.kin.points(shapes, x, posed), body_target, body_w, fresh)
             sampled = fresh
             shapes = ShapeBatch.stack([s.shape for s in states])
-            x, e2, n2 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d,
-                                    (hand_prior, hand_w), free2, active2, c.stage2_iterations)
+            x, e2f, n2 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d,
+                                     (hand_prior, hand_w), free2, active2,
+                                     np.where(fresh, c.stage2_iterations, 0))
+            e2 = np.where(fresh, e2f, e2)
         # results
         posed = self.kin.forward(shapes, x)
         pts = self.kin.points(shapes, x, posed)
@@ -581,7 +585,8 @@ class TotalFitter:
 
     def _solve(self, shapes, x, x_prev, fresh, body_target, body_w, obs, hand, free, active, iterations):
         """Levenberg-Marquardt over the ``free`` parameters (indices) with the landmarks
-        ``active``; returns (x, energy per person, iterations run)."""
+        ``active``, at most ``iterations`` (an int, or one per person); returns (x, energy per
+        person, iterations run)."""
         from appliance.fitting.kinematics import block_jacobians
 
         c = self.config
@@ -599,9 +604,10 @@ class TotalFitter:
         L, Js = block_jacobians(self.kin, shapes, x, blocks, ev)
         E, Lam, g3 = self._energy_terms(L, body_target, body_w, obs, x, x_prev, fresh, hand)
         n_run = 0
-        done = np.zeros(B, dtype=bool)
+        limit = np.broadcast_to(np.asarray(iterations, dtype=np.int64), (B,))
+        done = limit <= 0
         eye = np.eye(len(free))
-        for it in range(iterations):
+        for it in range(int(limit.max(initial=0))):
             n_run = it + 1
             H, g = self._normal_equations(plan, Js, Lam, g3, len(free), blocks)
             xf = x[:, free]
@@ -635,6 +641,7 @@ class TotalFitter:
                 if not pending.any():
                     break
             done |= pending  # no step lowered the energy: converged
+            done |= limit <= it + 1
             if done.all():
                 break
             L, Js = block_jacobians(self.kin, shapes, x, blocks, ev)
