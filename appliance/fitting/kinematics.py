@@ -27,8 +27,85 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numba import njit
 
 from appliance.fitting.layout import BoneDrive, ParamLayout, bone_drive
+
+
+@njit(cache=True)
+def _chain_transforms(Krot, k_t, parents, order, G, t):
+    """Posed global rotations G (B, J, 3, 3) and heads t (B, J, 3) down the tree, in place:
+    for each bone c of ``order`` (parents before children; the root's rows are set by the
+    caller) G_c = G_p Krot_c, t_c = t_p + G_p k_t_c, p its parent."""
+    for b in range(G.shape[0]):
+        for i in range(order.shape[0]):
+            c = order[i]
+            p = parents[c]
+            for r in range(3):
+                g0, g1, g2 = G[b, p, r, 0], G[b, p, r, 1], G[b, p, r, 2]
+                for s in range(3):
+                    G[b, c, r, s] = g0 * Krot[b, c, 0, s] + g1 * Krot[b, c, 1, s] + g2 * Krot[b, c, 2, s]
+                t[b, c, r] = t[b, p, r] + g0 * k_t[b, c, 0] + g1 * k_t[b, c, 1] + g2 * k_t[b, c, 2]
+
+
+@njit(cache=True)
+def _fill_block(S, q_of, f_of, bone_of, bsub, heads, M, local_rows, local_cols, add, U0, out):
+    """One Jacobian block (B, k, 3 rows, n columns), zeroed by the caller, in place: for each
+    (landmark, driven bone) pair i of the block, d landmark / d the bone's 3 parameters is
+    -[V]_x M_f with V = S_q - bsub_i * head (see the module docstring); pairs whose ``add``
+    is set add to the cell (a bone that drives two joints), after every plain write. Then the
+    translation columns (0..2): U_0^T."""
+    B = out.shape[0]
+    for b in range(B):
+        for phase in range(2):
+            for i in range(local_rows.shape[0]):
+                if add[i] != (phase == 1):
+                    continue
+                q, f, r = q_of[i], f_of[i], local_rows[i]
+                hb = bone_of[i]
+                v0 = S[b, q, 0] - bsub[i] * heads[b, hb, 0]
+                v1 = S[b, q, 1] - bsub[i] * heads[b, hb, 1]
+                v2 = S[b, q, 2] - bsub[i] * heads[b, hb, 2]
+                for comp in range(3):
+                    col = local_cols[i, comp]
+                    m0, m1, m2 = M[b, f, 0, comp], M[b, f, 1, comp], M[b, f, 2, comp]
+                    j0 = v2 * m1 - v1 * m2
+                    j1 = v0 * m2 - v2 * m0
+                    j2 = v1 * m0 - v0 * m1
+                    if phase == 1:
+                        out[b, r, 0, col] += j0
+                        out[b, r, 1, col] += j1
+                        out[b, r, 2, col] += j2
+                    else:
+                        out[b, r, 0, col] = j0
+                        out[b, r, 1, col] = j1
+                        out[b, r, 2, col] = j2
+        for r in range(out.shape[1]):
+            for row in range(3):
+                for c in range(3):
+                    out[b, r, row, c] = U0[c, row]
+
+
+@njit(cache=True)
+def _fill_expression(vals, ex_rows, ex_cols, out):
+    """out[b, ex_rows[i], row, ex_cols[e]] = vals[b, i, e, row] (the expression columns)."""
+    for b in range(vals.shape[0]):
+        for i in range(ex_rows.shape[0]):
+            for e in range(ex_cols.shape[0]):
+                for row in range(3):
+                    out[b, ex_rows[i], row, ex_cols[e]] = vals[b, i, e, row]
+
+
+def warm_up_kernels() -> None:
+    """Compile (or load from numba's cache beside this file) the kernels above with the
+    argument types the fitter passes (``appliance warmup`` runs it)."""
+    f8, i8 = np.float64, np.int64
+    G, t = np.zeros((1, 2, 3, 3)), np.zeros((1, 2, 3))
+    _chain_transforms(np.zeros((1, 2, 3, 3)), np.zeros((1, 2, 3)), np.array([-1, 0], i8), np.array([1], i8), G, t)
+    one = np.zeros(1, i8)
+    _fill_block(np.zeros((1, 1, 3)), one, one, one, np.zeros(1, f8), np.zeros((1, 1, 3)), np.zeros((1, 1, 3, 3)),
+                one, np.zeros((1, 3), i8), np.zeros(1, bool), np.eye(3), np.zeros((1, 1, 3, 3)))
+    _fill_expression(np.zeros((1, 1, 1, 3)), one, one, np.zeros((1, 1, 3, 3)))
 
 
 # ----------------------------------------------------------------------------- SO(3)
@@ -174,6 +251,7 @@ class Kinematics:
         for c in range(1, J):  # parents come before children (anny's and SMPL-X's order)
             depth[c] = depth[self.parents[c]] + 1
         self.levels = [np.nonzero(depth == d)[0] for d in range(1, int(depth.max()) + 1)]
+        self._order = np.concatenate(self.levels).astype(np.int64) if self.levels else np.zeros(0, np.int64)
         self.drive: BoneDrive = bone_drive(model, layout)
         F = len(self.drive.bones)
         desc = np.zeros((J, F))  # desc[k, f]: bone k is in the subtree of driven bone f
@@ -300,11 +378,7 @@ class Kinematics:
         U0 = self.U[0]
         G[:, 0] = U0.T @ rotvec_to_matrix(rv[:, 0]) @ U0 if d.bones[0] == 0 else Krot[:, 0]
         t[:, 0] = x[:, 0:3] @ U0
-        for lev in self.levels:
-            p = par[lev]
-            Gp = G[:, p]
-            G[:, lev] = Gp @ Krot[:, lev]
-            t[:, lev] = t[:, p] + (Gp @ shapes.k_t[:, lev, :, None])[..., 0]
+        _chain_transforms(Krot, np.ascontiguousarray(shapes.k_t, dtype=np.float64), par, self._order, G, t)
         skin_rot = G @ np.swapaxes(shapes.rest_rot, -1, -2)
         skin_t = t - (skin_rot @ shapes.heads[..., None])[..., 0]
         return Posed(G, t, skin_rot, skin_t, rv)
@@ -338,22 +412,26 @@ class Kinematics:
         C = self._contributions(shapes, posed, x)
         return Evaluated(posed, C, self._landmark_sums(C))
 
-    def _pair_jacobians(self, posed: Posed, S: np.ndarray, pl: np.ndarray, pf: np.ndarray) -> np.ndarray:
-        """(B, q, 3 param components, 3 rows): d landmark pl / d the rotation parameters of
-        driven bone pf, from the subtree sums S (B, q, 3) (see the module docstring)."""
+    def drive_frames(self, posed: Posed) -> np.ndarray:
+        """(B, F, 3, 3) M_f = Q_p J_l(s theta) s per driven bone: a parameter change d of bone f
+        is the world rotation M_f d about its head (see the module docstring)."""
         d = self.drive
-        B, F = S.shape[0], len(d.bones)
-        # V_lf = sum over the subtree of f of C_lk - c_f * (subtree weight)
-        V = S - self.blend_sub[pl, pf][None, :, None] * posed.heads[:, d.bones[pf]]
-        # world -> parameter: M_f = Q_p J_l(s theta) s
+        B, F = posed.rot.shape[0], len(d.bones)
         par = self.parents[d.bones]
         Q = np.empty((B, F, 3, 3))
         root = par < 0
         Q[:, root] = self.U[0].T
         nr = ~root
         Q[:, nr] = posed.rot[:, par[nr]] @ self.U[par[nr]][None].swapaxes(-1, -2)
-        M = (Q @ left_jacobian(posed.drive_rotvec)) * d.share[None, :, None, None]  # (B, F, 3, 3)
-        Mp = M[:, pf]
+        return (Q @ left_jacobian(posed.drive_rotvec)) * d.share[None, :, None, None]
+
+    def _pair_jacobians(self, posed: Posed, S: np.ndarray, pl: np.ndarray, pf: np.ndarray) -> np.ndarray:
+        """(B, q, 3 param components, 3 rows): d landmark pl / d the rotation parameters of
+        driven bone pf, from the subtree sums S (B, q, 3) (see the module docstring)."""
+        d = self.drive
+        # V_lf = sum over the subtree of f of C_lk - c_f * (subtree weight)
+        V = S - self.blend_sub[pl, pf][None, :, None] * posed.heads[:, d.bones[pf]]
+        Mp = self.drive_frames(posed)[:, pf]
         # -[V]_x M, row by row
         v0, v1, v2 = (V[..., i, None] for i in range(3))
         M0, M1, M2 = Mp[:, :, 0], Mp[:, :, 1], Mp[:, :, 2]
@@ -413,6 +491,10 @@ class JacobianBlock:
     ex_rows: np.ndarray  # local rows of the expressive landmarks
     ex_landmarks: np.ndarray  # their landmark indices
     ex_cols: np.ndarray  # local columns of the expression weights
+    # per pair: its driven bone (index into the drive), that bone's index, its subtree weight
+    pair_f: np.ndarray = None
+    pair_bone: np.ndarray = None
+    pair_bsub: np.ndarray = None
 
 
 def plan_blocks(kin: Kinematics, groups: list[np.ndarray]) -> list[JacobianBlock]:
@@ -437,6 +519,8 @@ def plan_blocks(kin: Kinematics, groups: list[np.ndarray]) -> list[JacobianBlock
             rows=rows, cols=cols, pairs=sel, local_rows=local_rows, local_cols=local_cols, add=pc[sel],
             ex_rows=np.array([row_pos[int(r)] for r in ex_l], dtype=np.int64), ex_landmarks=ex_l,
             ex_cols=np.array([col_pos[int(c)] for c in ex_cols_all], dtype=np.int64) if len(ex_l) else np.zeros(0, np.int64),
+            pair_f=pf[sel].astype(np.int64), pair_bone=d.bones[pf[sel]].astype(np.int64),
+            pair_bsub=np.ascontiguousarray(kin.blend_sub[pl[sel], pf[sel]], dtype=np.float64),
         ))
     return out
 
@@ -453,29 +537,23 @@ def block_jacobians(kin: Kinematics, shapes: ShapeBatch, x: np.ndarray, blocks: 
     need = np.unique(np.concatenate([b.pairs for b in blocks])) if blocks else np.zeros(0, np.int64)
     n = C.shape[1]
     flat = np.ascontiguousarray(np.swapaxes(C, 0, 1).reshape(n, B * 3))
-    S = np.swapaxes((kin._sum_sub[need] @ flat).reshape(-1, B, 3), 0, 1)  # (B, q, 3)
-    Jp = kin._pair_jacobians(posed, S, pl[need], pf[need])  # (B, q, comp, row)
+    S = np.ascontiguousarray(np.swapaxes((kin._sum_sub[need] @ flat).reshape(-1, B, 3), 0, 1))  # (B, q, 3)
+    M = np.ascontiguousarray(kin.drive_frames(posed))
+    heads = np.ascontiguousarray(posed.heads)
     where = np.full(len(pl), -1, dtype=np.int64)
     where[need] = np.arange(len(need))
     J_all = kin.num_bones
+    U0 = np.ascontiguousarray(kin.U[0], dtype=np.float64)
     out = []
     for blk in blocks:
-        Jb = np.zeros((B, len(blk.rows), len(blk.cols), 3))
-        src = Jp[:, where[blk.pairs]]  # (B, p, 3, 3)
-        wr = ~blk.add
-        r = np.repeat(blk.local_rows[wr], 3)
-        c = blk.local_cols[wr].reshape(-1)
-        Jb[:, r, c] = src[:, wr].reshape(B, -1, 3)
-        if blk.add.any():
-            r = np.repeat(blk.local_rows[blk.add], 3)
-            c = blk.local_cols[blk.add].reshape(-1)
-            Jb[:, r, c] += src[:, blk.add].reshape(B, -1, 3)
-        Jb[:, :, 0:3] = kin.U[0]
+        Jb = np.zeros((B, len(blk.rows), 3, len(blk.cols)))
+        _fill_block(S, where[blk.pairs], blk.pair_f, blk.pair_bone, blk.pair_bsub, heads, M,
+                    blk.local_rows, blk.local_cols, blk.add, U0, Jb)
         if len(blk.ex_rows):
             ex = blk.ex_landmarks
             rb = (posed.skin_rot.reshape(B, J_all, 9).transpose(0, 2, 1) @ kin.blend[:, ex])
             rb = rb.transpose(0, 2, 1).reshape(B, len(ex), 3, 3)
             vals = np.swapaxes(rb @ np.swapaxes(kin.expression[ex], 1, 2)[None], 2, 3)  # (B, k, E, 3)
-            Jb[:, blk.ex_rows[:, None], blk.ex_cols[None, :]] = vals
-        out.append(np.swapaxes(Jb, 2, 3))
+            _fill_expression(np.ascontiguousarray(vals), blk.ex_rows, blk.ex_cols, Jb)
+        out.append(Jb)
     return L, out
