@@ -285,6 +285,19 @@ def test_body_detections_cross_checks():
         encode("body_detections", msg)
 
 
+def test_body_detections_with_a_nan_name_the_array():
+    # the finite check runs over every array of the message at once; a failure still names
+    # the one array that holds the NaN or infinity
+    for field, index, bad in (("pafs", 7, np.nan), ("joints", 12, np.inf)):
+        msg = body_detections_msg()
+        arr = np.array(msg["views"][1][field][index], dtype=np.float64)
+        arr.flat[arr.size - 1] = bad
+        msg["views"][1][field][index] = arr
+        with pytest.raises(MessageError, match=rf"views\[1\]\.{field}\[{index}\]: has NaN or infinite"):
+            encode("body_detections", msg)
+    assert decode(encode("body_detections", body_detections_msg()), "body_detections")["views"]
+
+
 def test_big_endian_arrays_are_normalised():
     j = np.arange(100, dtype=">f8").reshape(25, 4)
     body = decode(encode("skeletons", {"frame": 0, "timestamp_ns": 0, "people": [{"id": 0, "joints": j}]}), "skeletons")

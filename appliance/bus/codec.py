@@ -68,14 +68,18 @@ def _object_hook(obj: dict):
         dt = _DTYPES.get(dtype) if type(dtype) is str else None
         if dt is None:
             raise _BadArray(f"array dtype {dtype!r} not allowed")
-        if type(shape) is not list or not all(type(s) is int and s >= 0 for s in shape):
+        if type(shape) is not list:
             raise _BadArray(f"array shape {shape!r} is not a list of non-negative ints")
+        want = dt.itemsize
+        for s in shape:
+            if type(s) is not int or s < 0:
+                raise _BadArray(f"array shape {shape!r} is not a list of non-negative ints")
+            want *= s
         if type(data) is not bytes:
             raise _BadArray("array data is not bytes")
-        want = dt.itemsize * math.prod(shape)
         if len(data) != want:
             raise _BadArray(f"array of {dtype} {tuple(shape)} needs {want} bytes, got {len(data)}")
-        return np.frombuffer(data, dtype=dt).reshape(shape)
+        return np.ndarray(shape, dt, data)  # read-only: a view of the message's bytes
     return obj
 
 

@@ -746,7 +746,11 @@ def _camera_frame_values(body: dict) -> None:
 
 def _detections_values(body: dict) -> None:
     _time(body, "timestamp_ns")
-    for v, view in enumerate(body["views"]):
+    views = body["views"]
+    arrays = [a for view in views for a in (*view["joints"], *view["pafs"])]
+    if not arrays or np.isfinite(np.concatenate(arrays, axis=None)).all():
+        return  # one check of every value (a few hundred small arrays); on failure, name it
+    for v, view in enumerate(views):
         for j, arr in enumerate(view["joints"]):
             _finite(arr, f"views[{v}].joints[{j}]")
         for p, arr in enumerate(view["pafs"]):
