@@ -23,17 +23,26 @@ def body_points_2d(camera, person_ids, joints3d: np.ndarray, joints: tuple[int, 
     """
     out: dict[tuple[int, int], np.ndarray] = {}
     joints3d = np.asarray(joints3d, float)
+    P, J = len(person_ids), len(joints)
+    # every person's wanted joints projected at once (used where no detection is theirs)
+    seen = np.zeros((P, J), dtype=bool)
+    uv = np.zeros((P, J, 2))
+    if P and J and len(joints3d):
+        X = joints3d[:, list(joints), :3]
+        finite = np.isfinite(X).all(-1)
+        pix, z = camera.project(np.where(finite[..., None], X, 0.0).reshape(-1, 3), return_depth=True)
+        uv = pix.reshape(P, J, 2)
+        seen = finite & (z.reshape(P, J) > 1e-3) & np.isfinite(uv).all(-1)
+    cands = [np.asarray(c, float).reshape(-1, 3) for c in candidates]
+    owns = [np.asarray(o).reshape(-1) for o in owners]
     for k, pid in enumerate(person_ids):
         for jj, j in enumerate(joints):
-            cand = np.asarray(candidates[jj], float).reshape(-1, 3)
-            owner = np.asarray(owners[jj]).reshape(-1)
-            mine = np.nonzero(owner == pid)[0] if len(owner) == len(cand) else np.zeros(0, np.int64)
-            if len(mine):
-                out[(int(pid), j)] = cand[mine[np.argmax(cand[mine, 2])], :2].copy()
-                continue
-            X = joints3d[k, j, :3] if len(joints3d) else np.full(3, np.nan)
-            if np.isfinite(X).all():
-                uv, z = camera.project(X[None], return_depth=True)
-                if z[0] > 1e-3 and np.isfinite(uv).all():
-                    out[(int(pid), j)] = uv[0]
+            cand, owner = cands[jj], owns[jj]
+            if len(owner) and len(owner) == len(cand):
+                mine = np.nonzero(owner == pid)[0]
+                if len(mine):
+                    out[(int(pid), j)] = cand[mine[np.argmax(cand[mine, 2])], :2].copy()
+                    continue
+            if seen[k, jj]:
+                out[(int(pid), j)] = uv[k, jj].copy()
     return out
