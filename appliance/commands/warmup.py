@@ -32,7 +32,7 @@ def run(args) -> int:
         dataset = load_dataset(tmp)
         assoc = Associator(dataset.cameras)
         people = [len(assoc.step(frame)) for frame in dataset.frames]
-    from appliance.fitting.kinematics import warm_up_kernels
+    from appliance.fitting.fitter import warm_up_kernels
 
     warm_up_kernels()
     t_end = time.perf_counter()

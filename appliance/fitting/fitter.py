@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from numba import njit
 
 from appliance.fitting.config import FittingConfig
 from appliance.fitting.kinematics import BodyShape, Kinematics, ShapeBatch, matrix_to_rotvec
@@ -99,6 +100,50 @@ class TrackState:
     offsets: np.ndarray | None = None
     offset_samples: list = field(default_factory=list)
     offsets_final: bool = False
+
+
+@njit(cache=True)
+def _pixel_terms(L, ob, ol, ov, uv, w, R, t, K, sp2, E, Lam, g3):
+    """The 2D keypoint terms, added in place: per observation i (person ob, landmark ol, camera
+    ov, ideal pixel uv, weight w) the Cauchy energy w sp2 log(1 + |e|^2 / sp2) of the
+    reprojection error e (pixels) to E[b], and its Gauss-Newton information wr A^T A and
+    gradient wr A^T e to Lam[b, l], g3[b, l] (A = d pixel / d landmark, wr the Cauchy weight)."""
+    for i in range(ob.shape[0]):
+        b, l, v = ob[i], ol[i], ov[i]
+        X = L[b, l]
+        x = R[v, 0, 0] * X[0] + R[v, 0, 1] * X[1] + R[v, 0, 2] * X[2] + t[v, 0]
+        y = R[v, 1, 0] * X[0] + R[v, 1, 1] * X[1] + R[v, 1, 2] * X[2] + t[v, 1]
+        z = R[v, 2, 0] * X[0] + R[v, 2, 1] * X[1] + R[v, 2, 2] * X[2] + t[v, 2]
+        z = max(z, 1e-3)
+        fx, fy = K[v, 0, 0], K[v, 1, 1]
+        e0 = fx * x / z + K[v, 0, 2] - uv[i, 0]
+        e1 = fy * y / z + K[v, 1, 2] - uv[i, 1]
+        d2 = e0 * e0 + e1 * e1
+        E[b] += w[i] * sp2 * np.log1p(d2 / sp2)
+        wr = w[i] / (1.0 + d2 / sp2)
+        # A = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]] R
+        a00, a02 = fx / z, -fx * x / (z * z)
+        a11, a12 = fy / z, -fy * y / (z * z)
+        A0 = np.empty(3)
+        A1 = np.empty(3)
+        for k in range(3):
+            A0[k] = a00 * R[v, 0, k] + a02 * R[v, 2, k]
+            A1[k] = a11 * R[v, 1, k] + a12 * R[v, 2, k]
+        for r in range(3):
+            for s in range(3):
+                Lam[b, l, r, s] += wr * (A0[r] * A0[s] + A1[r] * A1[s])
+            g3[b, l, r] += wr * (A0[r] * e0 + A1[r] * e1)
+
+
+def warm_up_kernels() -> None:
+    """Compile (or load from numba's cache) the fitter's kernels with the argument types it
+    passes (``appliance warmup`` runs it)."""
+    from appliance.fitting.kinematics import warm_up_kernels as kinematics_kernels
+
+    kinematics_kernels()
+    one = np.zeros(1, np.int64)
+    _pixel_terms(np.ones((1, 1, 3)), one, one, one, np.zeros((1, 2)), np.ones(1), np.eye(3)[None], np.ones((1, 3)),
+                 np.eye(3)[None], 64.0, np.zeros(1), np.zeros((1, 1, 3, 3)), np.zeros((1, 1, 3)))
 
 
 class Cameras2D:
@@ -481,7 +526,9 @@ class TotalFitter:
         for cam in np.unique(v):
             sel = v == cam
             uv[sel] = self.cams.undistort(int(cam), raw[sel])
-        return _Obs2D(np.concatenate(bs), np.concatenate(ls), v, uv, np.concatenate(ws))
+        i8 = np.int64
+        return _Obs2D(np.concatenate(bs).astype(i8), np.concatenate(ls).astype(i8), v.astype(i8), uv,
+                      np.concatenate(ws).astype(np.float64))
 
     # ------------------------------------------------------------------ solver
     def _energy_terms(self, L, body_target, body_w, obs: _Obs2D, x, x_prev, fresh, hand):
@@ -504,33 +551,8 @@ class TotalFitter:
         g3[:, :25] += wr[..., None] * r
         # 2D keypoints (Cauchy in pixels)
         if len(obs.b):
-            P = L[obs.b, obs.l]
-            Xc = np.einsum("nij,nj->ni", self.cams.R[obs.v], P) + self.cams.t[obs.v]
-            z = np.maximum(Xc[:, 2], 1e-3)
-            Kv = self.cams.K[obs.v]
-            fx, fy = Kv[:, 0, 0], Kv[:, 1, 1]
-            u = fx * Xc[:, 0] / z + Kv[:, 0, 2]
-            v = fy * Xc[:, 1] / z + Kv[:, 1, 2]
-            e = np.stack([u, v], 1) - obs.uv
-            sp2 = c.robust_px ** 2
-            d2 = (e ** 2).sum(1)
-            np.add.at(E, obs.b, obs.w * sp2 * np.log1p(d2 / sp2))
-            w = obs.w / (1.0 + d2 / sp2)
-            A = np.zeros((len(z), 2, 3))
-            A[:, 0, 0] = fx / z
-            A[:, 0, 2] = -fx * Xc[:, 0] / z ** 2
-            A[:, 1, 1] = fy / z
-            A[:, 1, 2] = -fy * Xc[:, 1] / z ** 2
-            A = A @ self.cams.R[obs.v]
-            lam = w[:, None, None] * np.swapaxes(A, 1, 2) @ A
-            g = w[:, None] * np.einsum("nji,nj->ni", A, e)
-            flat = obs.b * K + obs.l
-            Lam_f = Lam.reshape(B * K, 9)
-            g_f = g3.reshape(B * K, 3)
-            for i in range(9):
-                Lam_f[:, i] += np.bincount(flat, lam.reshape(-1, 9)[:, i], minlength=B * K)
-            for i in range(3):
-                g_f[:, i] += np.bincount(flat, g[:, i], minlength=B * K)
+            _pixel_terms(np.ascontiguousarray(L), obs.b, obs.l, obs.v, obs.uv, obs.w, self.cams.R, self.cams.t, self.cams.K,
+                         float(c.robust_px) ** 2, E, Lam, g3)
         # priors (quadratic)
         pw = self._prior_w
         tw = np.full(x.shape[1], c.lambda_temporal)
