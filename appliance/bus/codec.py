@@ -38,15 +38,21 @@ ALLOWED_DTYPES = {
 }
 
 
+#: wire dtype string of each allowed (little-endian or byte-order-free) dtype
+_WIRE_STR = {np.dtype(d): np.dtype(d).str for d in ALLOWED_DTYPES}
+
+
 def _default(obj: Any):
     if isinstance(obj, np.ndarray):
         arr = obj
-        if arr.dtype.byteorder == ">":
-            arr = arr.astype(arr.dtype.newbyteorder("<"))
-        arr = np.ascontiguousarray(arr)
-        if arr.dtype.str not in ALLOWED_DTYPES:
-            raise TypeError(f"array dtype {arr.dtype} cannot go on the bus")
-        return {ND_KEY: [arr.dtype.str, list(arr.shape), arr.tobytes()]}
+        wire = _WIRE_STR.get(arr.dtype)
+        if wire is None:  # big-endian (normalised) or not allowed
+            if arr.dtype.byteorder == ">":
+                arr = arr.astype(arr.dtype.newbyteorder("<"))
+            wire = _WIRE_STR.get(arr.dtype)
+            if wire is None:
+                raise TypeError(f"array dtype {arr.dtype} cannot go on the bus")
+        return {ND_KEY: [wire, list(arr.shape), arr.tobytes()]}  # tobytes: C order
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot encode {type(obj).__name__}")

@@ -167,22 +167,29 @@ class Array(Spec):
 
     def __init__(self, dtypes: str | tuple[str, ...], *shapes: tuple):
         self.dtypes = tuple(np.dtype(d) for d in ((dtypes,) if isinstance(dtypes, str) else dtypes))
+        self._dtype_set = frozenset(self.dtypes)
         self._dtype_strs = frozenset(d.str for d in self.dtypes)
         self.shapes = shapes
+        # per pattern: its number of axes and the (axis, size) pairs it fixes
+        self._patterns = tuple((len(p), tuple((i, n) for i, n in enumerate(p) if n is not None)) for p in shapes)
 
     def check(self, value, path):
         if type(value) is not np.ndarray and not isinstance(value, np.ndarray):
             raise _Bad(path, f"expected array, got {type(value).__name__}")
         dt = value.dtype
-        if dt.str not in self._dtype_strs:
+        if dt not in self._dtype_set and dt.str not in self._dtype_strs:
             native = dt if dt.isnative else dt.newbyteorder("=")
             if native.str not in self._dtype_strs:
                 raise _Bad(path, f"dtype {value.dtype} not allowed (expected {'/'.join(str(d) for d in self.dtypes)})")
-        if self.shapes:
+        if self._patterns:
             shape = value.shape
-            for pattern in self.shapes:
-                if len(shape) == len(pattern) and all(p is None or p == s for s, p in zip(shape, pattern)):
-                    return
+            for ndim, fixed in self._patterns:
+                if len(shape) == ndim:
+                    for axis, size in fixed:
+                        if shape[axis] != size:
+                            break
+                    else:
+                        return
             want = " or ".join(_fmt_shape(s) for s in self.shapes)
             raise _Bad(path, f"shape {value.shape} does not match {want}")
 
