@@ -2,7 +2,7 @@
 
 Run by ``make install``. It builds the anny body-model data (about 1-2 min and ~1.8 GB RAM the
 first time, cached under ``<repo>/.cache/anny``) and compiles the numba kernels of the
-renderer, the detection simulator, the 4D association and the fitting's kinematics (cached in
+renderer, the detection simulator, the 4D association, the camera model and the fitting (cached in
 ``__pycache__`` next to their sources), by simulating a few frames of the studio with images
 and associating them.
 Idempotent: a second run only loads the caches (seconds).
@@ -33,8 +33,10 @@ def run(args) -> int:
         assoc = Associator(dataset.cameras)
         people = [len(assoc.step(frame)) for frame in dataset.frames]
     from appliance.fitting.fitter import warm_up_kernels
+    from appliance.geometry.camera import warm_up_kernels as camera_kernels
 
     warm_up_kernels()
+    camera_kernels()
     t_end = time.perf_counter()
     print(f"warmup: studio simulated in {t_sim - t0:.1f} s, associated in {t_end - t_sim:.1f} s "
           f"(people per frame {people})")

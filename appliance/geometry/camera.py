@@ -17,8 +17,46 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from appliance.errors import DataFormatError
+
+
+@njit(cache=True)
+def _distort(xy, k1, k2, p1, p2, k3, out):
+    """Brown-Conrady distortion of (n, 2) normalized points into ``out`` (NaN stays NaN)."""
+    for i in range(xy.shape[0]):
+        x, y = xy[i, 0], xy[i, 1]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        out[i, 0] = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        out[i, 1] = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+
+
+@njit(cache=True)
+def _undistort(xyd, k1, k2, p1, p2, k3, iterations, out):
+    """Its inverse by fixed-point iteration, (n, 2) -> ``out``."""
+    for i in range(xyd.shape[0]):
+        xd, yd = xyd[i, 0], xyd[i, 1]
+        x, y = xd, yd
+        for _ in range(iterations):
+            x2, y2, xy2 = x * x, y * y, 2.0 * x * y
+            r2 = x2 + y2
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            x, y = (xd - (p1 * xy2 + p2 * (r2 + 2.0 * x2))) / radial, (yd - (p1 * (r2 + 2.0 * y2) + p2 * xy2)) / radial
+        out[i, 0] = x
+        out[i, 1] = y
+
+
+def warm_up_kernels() -> None:
+    """Compile (or load from numba's cache) the distortion kernels (``appliance warmup``)."""
+    pts, out = np.zeros((1, 2)), np.zeros((1, 2))
+    _distort(pts, 0.1, 0.0, 0.0, 0.0, 0.0, out)
+    _undistort(pts, 0.1, 0.0, 0.0, 0.0, 0.0, 8, out)
+
+
+def _points(a) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, 2))
 
 
 @dataclass
@@ -79,27 +117,21 @@ class Camera:
         """Apply distortion to normalized camera coordinates (..., 2)."""
         if not self.has_distortion:
             return xy
-        k1, k2, p1, p2, k3 = self.dist
-        x, y = xy[..., 0], xy[..., 1]
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        return np.stack([xd, yd], axis=-1)
+        k1, k2, p1, p2, k3 = (float(c) for c in self.dist)
+        pts = _points(xy)
+        out = np.empty_like(pts)
+        _distort(pts, k1, k2, p1, p2, k3, out)
+        return out.reshape(np.shape(xy))
 
     def undistort_normalized(self, xyd: np.ndarray, iterations: int = 8) -> np.ndarray:
         """Invert :meth:`distort_normalized` by fixed-point iteration (..., 2)."""
         if not self.has_distortion:
             return xyd
         k1, k2, p1, p2, k3 = (float(c) for c in self.dist)
-        xd, yd = xyd[..., 0], xyd[..., 1]
-        x, y = xd.copy(), yd.copy()
-        for _ in range(iterations):
-            x2, y2, xy2 = x * x, y * y, 2.0 * x * y
-            r2 = x2 + y2
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            x, y = (xd - (p1 * xy2 + p2 * (r2 + 2.0 * x2))) / radial, (yd - (p1 * (r2 + 2.0 * y2) + p2 * xy2)) / radial
-        return np.stack([x, y], axis=-1)
+        pts = _points(xyd)
+        out = np.empty_like(pts)
+        _undistort(pts, k1, k2, p1, p2, k3, int(iterations), out)
+        return out.reshape(np.shape(xyd))
 
     def project(self, X: np.ndarray, return_depth: bool = False):
         """Project world points (..., 3) in metres to pixels (..., 2), with distortion.
