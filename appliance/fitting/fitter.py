@@ -551,7 +551,8 @@ class TotalFitter:
         g3[:, :25] += wr[..., None] * r
         # 2D keypoints (Cauchy in pixels)
         if len(obs.b):
-            _pixel_terms(np.ascontiguousarray(L), obs.b, obs.l, obs.v, obs.uv, obs.w, self.cams.R, self.cams.t, self.cams.K,
+            cams = self.cams
+            _pixel_terms(np.ascontiguousarray(L), obs.b, obs.l, obs.v, obs.uv, obs.w, cams.R, cams.t, cams.K,
                          float(c.robust_px) ** 2, E, Lam, g3)
         # priors (quadratic)
         pw = self._prior_w
@@ -564,9 +565,11 @@ class TotalFitter:
         return E, Lam, g3
 
     @staticmethod
-    def _free_plan(blocks, free: np.ndarray, N: int) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Per block: its local columns that are free, and their flat (row * nf + col) places in
-        the (nf, nf) normal matrix over ``free`` (in ``free``'s order)."""
+    def _free_plan(blocks, free: np.ndarray, N: int) -> list[tuple]:
+        """Per block ``(sel, pos, place)``: its local columns that are free (None: all), their
+        places in ``free`` (the (nf, nf) normal matrix's order) and how its (n, n) part is added:
+        a list of contiguous runs ``(r0, r1, i0, i1)`` (free places r0:r1 = local i0:i1) when
+        there are at most 4, else the flat (row * nf + col) places."""
         where = np.full(N, -1, dtype=np.int64)
         where[free] = np.arange(len(free))
         plan = []

@@ -222,8 +222,10 @@ class Evaluated:
             return np.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
 
         p, q = self.posed, other.posed
-        posed = Posed(*(pick(getattr(p, f), getattr(q, f)) for f in ("rot", "heads", "skin_rot", "skin_t", "drive_rotvec")))
-        return Evaluated(posed, pick(self.contributions, other.contributions), pick(self.landmarks, other.landmarks))
+        fields = ("rot", "heads", "skin_rot", "skin_t", "drive_rotvec")
+        posed = Posed(*(pick(getattr(p, f), getattr(q, f)) for f in fields))
+        return Evaluated(posed, pick(self.contributions, other.contributions),
+                         pick(self.landmarks, other.landmarks))
 
 
 class Kinematics:
@@ -492,9 +494,9 @@ class JacobianBlock:
     ex_landmarks: np.ndarray  # their landmark indices
     ex_cols: np.ndarray  # local columns of the expression weights
     # per pair: its driven bone (index into the drive), that bone's index, its subtree weight
-    pair_f: np.ndarray = None
-    pair_bone: np.ndarray = None
-    pair_bsub: np.ndarray = None
+    pair_f: np.ndarray
+    pair_bone: np.ndarray
+    pair_bsub: np.ndarray
 
 
 def plan_blocks(kin: Kinematics, groups: list[np.ndarray]) -> list[JacobianBlock]:
