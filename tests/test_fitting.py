@@ -154,6 +154,21 @@ def test_a_tracked_persons_fit_does_not_depend_on_a_new_track_beside_it(fitter_p
     assert beside[2].energy["iterations"][0] > 1  # the new track did run its longer stage 1
 
 
+def test_shape_lengths_from_the_affine_landmarks_equal_a_whole_rest_body(fitter_parts):
+    # the shape estimator evaluates the BODY25 segment lengths from anny's blendshapes at the
+    # landmarks' points only; they must be the lengths of the whole rest body it stands for
+    from appliance.fitting.shape import BONE_PAIRS
+
+    model, rig = fitter_parts
+    shapes = TotalFitter(rig, FittingConfig(), model).shapes
+    a, b = np.array(BONE_PAIRS).T
+    for phen in (PHENOTYPE, np.array([0.9, 0.1, 0.8, 0.2, 0.3, 0.7])):
+        pts = shapes._body25.apply(shapes.rest(phen, keep=False).points()[0].numpy().astype(np.float64))
+        whole = np.linalg.norm(pts[a] - pts[b], axis=1)
+        np.testing.assert_allclose(shapes.model_lengths(phen, keep=False), whole, atol=1e-5)
+    assert shapes._affine is not None  # the affine path ran
+
+
 def test_body_only_fitting_ignores_hands_and_faces(fitter_parts):
     model, rig = fitter_parts
     fitter = TotalFitter(rig, FittingConfig(hands=False, face=False), model)

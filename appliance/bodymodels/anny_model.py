@@ -285,13 +285,40 @@ class AnnyBodyModel(BodyModel):
         finally:
             torch.set_num_threads(before)
 
+    def blendshape_coefficients(self, phen: torch.Tensor) -> torch.Tensor:
+        """(P, C) anny's blendshape coefficients of (P, 6) phenotypes (no local changes, neutral
+        expression): the rest vertices and bone heads are the template plus these times the
+        blendshapes (:meth:`rest_points_affine`)."""
+        m = self.anny
+        phen = torch.as_tensor(phen, dtype=DTYPE).reshape(-1, len(self.phenotype_labels))
+        return m._get_phenotype_blendshape_coefficients(
+            phen,
+            torch.zeros((len(phen), len(m.local_change_labels)), dtype=DTYPE),
+            torch.zeros((len(phen), len(self.expression_labels)), dtype=DTYPE),
+        )
+
+    def rest_points_affine(self, point_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rest positions of the points ``point_ids`` (vertices, then V + bone for bone heads;
+        metres, canonical frame) as an affine function of :meth:`blendshape_coefficients`:
+        (N, 3) template and (C, N, 3) offsets per coefficient, float64. Anny's rest vertices
+        and bone heads are both linear blendshapes, so a few landmarks of any phenotype cost a
+        small product instead of a whole rest body."""
+        m = self.anny
+        ids = np.asarray(point_ids, dtype=np.int64)
+        V = int(m.template_vertices.shape[0])
+        vert, bone = ids < V, ids >= V
+        C = int(m.blendshapes.shape[0])
+        template = np.zeros((len(ids), 3))
+        offsets = np.zeros((C, len(ids), 3))
+        template[vert] = m.template_vertices[torch.as_tensor(ids[vert])].double().numpy()
+        template[bone] = m.template_bone_heads[torch.as_tensor(ids[bone] - V)].double().numpy()
+        offsets[:, vert] = m.blendshapes[:, torch.as_tensor(ids[vert])].double().numpy()
+        offsets[:, bone] = m.bone_heads_blendshapes[:, torch.as_tensor(ids[bone] - V)].double().numpy()
+        return template, offsets
+
     def _rest_one_anny(self, phen: torch.Tensor) -> RestBody:
         m = self.anny
-        coeffs = m._get_phenotype_blendshape_coefficients(
-            phen,
-            torch.zeros((1, len(m.local_change_labels)), dtype=DTYPE),
-            torch.zeros((1, len(self.expression_labels)), dtype=DTYPE),
-        )
+        coeffs = self.blendshape_coefficients(phen)
         rest = m.get_rest_model(coeffs)
         return RestBody(
             rest["rest_vertices"].to(DTYPE).contiguous(),

@@ -4,8 +4,10 @@ The skeleton's limb lengths (BODY25 joint-centre pairs, :data:`BONE_PAIRS`: limb
 hip and ear width, feet; no trunk segment, whose length changes as the spine bends) do not
 depend on the pose, so the shape is fitted to their medians over the track's first frames
 and then held. For anny the shape is the 6-value phenotype in [0, 1]; the lengths of the model's rest
-BODY25 landmarks are linearised around the default phenotype by finite differences (7 rest
-bodies, computed once per process), then one Gauss-Newton refinement at the solution;
+BODY25 landmarks are linearised around the default phenotype by finite differences (7
+evaluations, once per process), then Gauss-Newton refinements at the solution; each
+evaluation reads only the landmarks' points, affine in anny's blendshape coefficients
+(``rest_points_affine``), not a whole rest body (3 against 10 ms);
 E_beta = lambda_beta |phenotype - 0.5|^2 keeps unobserved directions at the default.
 Lengths in metres.
 """
@@ -45,6 +47,7 @@ class ShapeEstimator:
         self.dim = len(model.phenotype_labels)
         self.default = self._default()
         self._basis = None
+        self._affine = None  # (point ids, template, offsets) of the BODY25 landmarks' points
         from appliance.fitting.fitter import model_regressors
 
         self._body25 = model_regressors(model)["body25"]
@@ -72,8 +75,19 @@ class ShapeEstimator:
         return self.rest(self.default)
 
     def model_lengths(self, shape: np.ndarray, keep: bool = True) -> np.ndarray:
-        """(pairs,) segment lengths of the rest body of ``shape`` (metres)."""
-        pts = self._body25.apply(self.rest(shape, keep).points()[0].numpy().astype(np.float64))
+        """(pairs,) segment lengths of the rest body of ``shape`` (metres). For a model whose
+        rest points are affine in its blendshape coefficients (anny: ``rest_points_affine``)
+        only the BODY25 landmarks' points are evaluated, not a whole rest body."""
+        if hasattr(self.model, "rest_points_affine"):
+            if self._affine is None:
+                ids = self._body25.point_indices
+                self._affine = (ids, *self.model.rest_points_affine(ids))
+            ids, template, offsets = self._affine
+            coeffs = self.model.blendshape_coefficients(torch.tensor(np.asarray(shape, dtype=np.float32)[None]))
+            points = template + np.tensordot(coeffs[0].double().numpy(), offsets, axes=1)
+            pts = self._body25.apply(points, ids)
+        else:
+            pts = self._body25.apply(self.rest(shape, keep).points()[0].numpy().astype(np.float64))
         a, b = np.array(BONE_PAIRS).T
         return np.linalg.norm(pts[a] - pts[b], axis=1)
 
