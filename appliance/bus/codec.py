@@ -38,8 +38,9 @@ ALLOWED_DTYPES = {
 }
 
 
-#: wire dtype string of each allowed (little-endian or byte-order-free) dtype
-_WIRE_STR = {np.dtype(d): np.dtype(d).str for d in ALLOWED_DTYPES}
+#: wire dtype string -> dtype, and back (little-endian or byte-order-free dtypes only)
+_DTYPES = {d: np.dtype(d) for d in ALLOWED_DTYPES}
+_WIRE_STR = {dt: d for d, dt in _DTYPES.items()}
 
 
 def _default(obj: Any):
@@ -60,9 +61,6 @@ def _default(obj: Any):
 
 class _BadArray(Exception):
     pass
-
-
-_DTYPES = {d: np.dtype(d) for d in ALLOWED_DTYPES}
 
 
 def _object_hook(obj: dict):

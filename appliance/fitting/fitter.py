@@ -338,7 +338,7 @@ class TotalFitter:
         # a track fitted in the previous frames starts at that pose: one step towards the
         # skeleton, then stage 2 refines the body with everything else
         iters1 = np.where(fresh, 3 * c.stage1_iterations, c.stage1_iterations_tracked)
-        x, e1, n1 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, _Obs2D.empty(), None,
+        x, e1, n1, _ = self._solve(shapes, x, x_prev, fresh, body_target, body_w, _Obs2D.empty(), None,
                                 free1, active1, iters1)
         # stage 2: total
         obs2d = self._obs_2d(people)
@@ -349,23 +349,21 @@ class TotalFitter:
             active2[BLOCK["left_hand"]] = active2[BLOCK["right_hand"]] = True
         if c.face:
             active2[BLOCK["face68"]] = True
-        x, e2, n2 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d, (hand_prior, hand_w),
+        x, e2, n2, ev = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d, (hand_prior, hand_w),
                                 free2, active2, c.stage2_iterations)
         sampled = np.zeros(len(people), dtype=bool)
         if c.offset_frames > 0 and fresh.any():
             # a new track: its first detector offsets from this frame's residuals, then the
             # frame refitted with them (stage 2 again for the new tracks, from the solution)
-            posed = self.kin.forward(shapes, x)
-            self._update_offsets(states, posed, self.kin.points(shapes, x, posed), body_target, body_w, fresh)
+            self._update_offsets(states, ev.posed, ev.landmarks, body_target, body_w, fresh)
             sampled = fresh
             shapes = ShapeBatch.stack([s.shape for s in states])
-            x, e2f, n2 = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d,
+            x, e2f, n2, ev = self._solve(shapes, x, x_prev, fresh, body_target, body_w, obs2d,
                                      (hand_prior, hand_w), free2, active2,
                                      np.where(fresh, c.stage2_iterations, 0))
             e2 = np.where(fresh, e2f, e2)
-        # results
-        posed = self.kin.forward(shapes, x)
-        pts = self.kin.points(shapes, x, posed)
+        # results (the last solve's kinematics are those of x)
+        posed, pts = ev.posed, ev.landmarks
         self._update_offsets(states, posed, pts, body_target, body_w, ~sampled)
         out_shapes = ShapeBatch.stack([s.shape_out for s in states])
         joints55 = self.kin_out.points(out_shapes, x)
@@ -611,7 +609,7 @@ class TotalFitter:
     def _solve(self, shapes, x, x_prev, fresh, body_target, body_w, obs, hand, free, active, iterations):
         """Levenberg-Marquardt over the ``free`` parameters (indices) with the landmarks
         ``active``, at most ``iterations`` (an int, or one per person); returns (x, energy per
-        person, iterations run)."""
+        person, iterations run, the kinematics at the returned x)."""
         from appliance.fitting.kinematics import block_jacobians
 
         c = self.config
@@ -669,5 +667,5 @@ class TotalFitter:
             done |= limit <= it + 1
             if done.all():
                 break
-            L, Js = block_jacobians(self.kin, shapes, x, blocks, ev)
-        return x, E, n_run
+            _, Js = block_jacobians(self.kin, shapes, x, blocks, ev)
+        return x, E, n_run, ev
