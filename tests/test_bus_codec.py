@@ -298,6 +298,27 @@ def test_body_detections_with_a_nan_name_the_array():
     assert decode(encode("body_detections", body_detections_msg()), "body_detections")["views"]
 
 
+def test_the_finite_check_reads_every_dtype_and_layout():
+    # the check joins the arrays' bytes per dtype: float32 and float64 arrays, a Fortran-order
+    # (not C-contiguous) one and empty ones are all read as numbers, wherever the NaN is
+    from appliance.bus.schemas import _all_finite
+    base = [np.zeros((0, 3), np.float32), np.ones((2, 3), np.float32), np.ones((3, 2), np.float64),
+            np.asfortranarray(np.arange(12, dtype=np.float64).reshape(4, 3)), np.zeros((0, 0)),
+            np.full(2, 1.5 * 2.0 ** 1017)]   # finite, though its high word read as float32 is a NaN
+    assert _all_finite(base) and _all_finite([])
+    for k in (1, 2, 3):
+        for bad in (np.nan, np.inf, -np.inf):
+            arrays = [a.copy(order="K") for a in base]
+            arrays[k].flat[arrays[k].size - 1] = bad
+            assert not _all_finite(arrays), (k, bad)
+    msg = body_detections_msg(n_views=3, dtype=np.float32)
+    arr = np.asfortranarray(np.array(msg["views"][2]["joints"][3], dtype=np.float64))
+    arr[-1, 0] = np.nan
+    msg["views"][2]["joints"][3] = arr
+    with pytest.raises(MessageError, match=r"views\[2\]\.joints\[3\]: has NaN or infinite"):
+        encode("body_detections", msg)
+
+
 def test_big_endian_arrays_are_normalised():
     j = np.arange(100, dtype=">f8").reshape(25, 4)
     body = decode(encode("skeletons", {"frame": 0, "timestamp_ns": 0, "people": [{"id": 0, "joints": j}]}), "skeletons")
@@ -322,3 +343,21 @@ def test_bus_settings_loopback_only():
         BusSettings.from_dict({"endpoint": "tcp/0.0.0.0:7447"})
     with pytest.raises(ConfigError, match="unknown setting"):
         BusSettings.from_dict({"endpint": "tcp/127.0.0.1:1"})
+
+
+def test_bench_codec_times_valid_studio_messages(capsys):
+    # the benchmark's messages are valid ones that round-trip, and it prints every figure
+    import json
+
+    from appliance.cli import main
+    from appliance.commands.bench_codec import sample_messages
+
+    msgs = sample_messages(6, 2, np.random.default_rng(1))
+    det = decode(encode("body_detections", msgs["body_detections"]), "body_detections")
+    assert len(det["views"]) == 6 and all(len(v["pafs"]) == 26 for v in det["views"])
+    assert [p["id"] for p in decode(encode("smplx", msgs["smplx"]), "smplx")["people"]] == [0, 1]
+    assert main(["bench", "codec", "--repeats", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(out["messages"]) == {"body_detections", "skeletons", "smplx"}
+    for fig in out["messages"].values():
+        assert fig["bytes"] > 0 and 0 < fig["decode_ms"] and 0 < fig["decode_ms_busy"] <= fig["decode_ms_busy_p90"]

@@ -751,11 +751,23 @@ def _camera_frame_values(body: dict) -> None:
         raise _Bad("image", "empty JPEG")
 
 
+def _all_finite(arrays: list) -> bool:
+    """Whether every value of these numeric arrays is finite, in one numpy call per dtype over
+    their bytes joined in Python. (Not ``np.concatenate``: it lets go of the GIL around each
+    array's copy, and a bus callback thread decoding while its service's main thread runs
+    Python waits a switch interval, 5 ms, to get it back each time: a 6-view body_detections
+    message took 70-140 ms to decode instead of 1.)"""
+    groups: dict = {}
+    for a in arrays:
+        groups.setdefault(a.dtype, []).append(a.data if a.flags.c_contiguous else a.tobytes())
+    return all(np.isfinite(np.frombuffer(b"".join(bufs), dt)).all() for dt, bufs in groups.items())
+
+
 def _detections_values(body: dict) -> None:
     _time(body, "timestamp_ns")
     views = body["views"]
     arrays = [a for view in views for a in (*view["joints"], *view["pafs"])]
-    if not arrays or np.isfinite(np.concatenate(arrays, axis=None)).all():
+    if _all_finite(arrays):
         return  # one check of every value (a few hundred small arrays); on failure, name it
     for v, view in enumerate(views):
         for j, arr in enumerate(view["joints"]):
