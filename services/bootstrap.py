@@ -87,6 +87,13 @@ class BootstrapService(Service):
         self._skeletons_ended = False
         self._finished = False
 
+    def prepare(self):
+        """Before the bus (a warm standby: before it takes over):
+        the lens-distortion kernels its projections use."""
+        from appliance.geometry.camera import warm_up_kernels
+
+        self.warm_up(warm_up_kernels)
+
     def setup(self):
         rig = self.rig
         self.subscribe_calibration(self.on_calibration)

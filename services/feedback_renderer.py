@@ -60,6 +60,13 @@ class FeedbackRendererService(Service):
         self._published = 0
         self.render_seconds = 0.0
 
+    def prepare(self):
+        """Before the bus (a warm standby: before it takes over):
+        the lens-distortion kernels of its projections."""
+        from appliance.geometry.camera import warm_up_kernels
+
+        self.warm_up(warm_up_kernels)
+
     def setup(self):
         from appliance.fitting import FittingConfig
         from appliance.fitting.posing import Poser

@@ -249,6 +249,13 @@ class InferenceService(Service):
         for role, m in self.models.items():
             self.log.info("role %s: %s on %s", role, m.path.name, m.provider)
 
+    def prepare(self):
+        """Before the bus (a warm standby: before it takes over):
+        the lens-distortion kernels of its crops and triangulations."""
+        from appliance.geometry.camera import warm_up_kernels
+
+        self.warm_up(warm_up_kernels)
+
     def setup(self):
         rig = self.rig
         self.pub_body = self.publisher(keys.body_detections(rig), "body_detections")

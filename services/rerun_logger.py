@@ -153,6 +153,13 @@ class RerunLogger(Service):
         self._expect_assignment = False  # set once skeletons carry an assignment
         self.max_pending_frames = s.get("max_pending_frames", 30, int)
 
+    def prepare(self):
+        """Before the bus (a warm standby: before it takes over):
+        the lens-distortion kernels of its reprojected skeletons."""
+        from appliance.geometry.camera import warm_up_kernels
+
+        self.warm_up(warm_up_kernels)
+
     def setup(self):
         from pathlib import Path
 

@@ -148,6 +148,13 @@ class SimDetector(Service):
         self.n_body = self.n_face = self.n_hand = 0
         self.log.info("%s: %d frames, %d cameras, hands from %s", self.dataset_dir, self.T, len(self.names), self.hand_mode)
 
+    def prepare(self):
+        """Before the bus (a warm standby: before it takes over):
+        the lens-distortion kernels of its hand RoIs' projections."""
+        from appliance.geometry.camera import warm_up_kernels
+
+        self.warm_up(warm_up_kernels)
+
     def setup(self):
         rig = self.rig
         self.pub_body = self.publisher(keys.body_detections(rig), "body_detections")

@@ -203,3 +203,37 @@ def test_no_service_shadows_a_private_method_of_the_base():
                 clashes += [f"services.{m.name}.{name}.{n}" for n in cls.__dict__ if n in private]
     assert checked >= 10
     assert not clashes, clashes
+
+
+def test_warm_up_runs_every_step_and_outlives_a_failing_one(caplog):
+    svc = Service({"services": {"svc": {}}}, "svc")
+    ran = []
+
+    def broken():
+        raise RuntimeError("no cache")
+
+    with caplog.at_level("WARNING"):
+        svc.warm_up(lambda: ran.append(1), broken, lambda: ran.append(2))
+    assert ran == [1, 2]
+    assert "broken" in caplog.text and "no cache" in caplog.text
+
+
+def test_a_prepared_bootstrap_has_the_distortion_kernels_loaded():
+    # a promoted warm spare went from 0.1 s to ~2-4 s before its first output on a busy host when
+    # its first projection loaded numba's cache; prepare() (run before the take-over) does it now.
+    # In a fresh interpreter: nothing else has loaded them.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("from services.bootstrap import BootstrapService\n"
+            "from appliance.geometry import camera\n"
+            "svc = BootstrapService({'services': {'bootstrap': {}}}, 'bootstrap')\n"
+            "before = len(camera._distort.signatures) + len(camera._undistort.signatures)\n"
+            "svc.prepare()\n"
+            "print(before, len(camera._distort.signatures), len(camera._undistort.signatures))\n")
+    repo = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    before, distort, undistort = (int(x) for x in out.stdout.split())
+    assert before == 0 and distort >= 1 and undistort >= 1

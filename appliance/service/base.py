@@ -338,6 +338,17 @@ class Service:
         opens. A warm standby (``standby = true``) does it before it is promoted, so a
         take-over skips it. Runs once."""
 
+    def warm_up(self, *steps) -> None:
+        """Run ``steps`` (callables: a library's ``warm_up_kernels``) from :meth:`prepare`, so
+        their one-off cost -- compiled kernels loaded from numba's cache: ~0.3 s on an idle
+        host, seconds on a busy one -- is paid before the bus and not by the first frame after
+        a start or a take-over. A step that fails only costs that time later (logged)."""
+        for step in steps:
+            try:
+                step()
+            except Exception as exc:  # noqa: BLE001 - an optimisation only
+                self.log.warning("warm-up %s skipped: %s", getattr(step, "__qualname__", step), exc)
+
     def setup(self) -> None:
         """Declare subscriptions (:meth:`subscribe`) and publishers (:meth:`publisher`)."""
 
@@ -804,6 +815,12 @@ class Service:
 
     def _loop(self) -> None:
         while not self._stop.is_set():
+            # ask for the rig's calibration while it has none (every 2 s), also while inputs
+            # keep the queue busy: a spare promoted into a running stream has no idle moment
+            try:
+                self._request_calibration()
+            except Exception as exc:  # noqa: BLE001 - a failed query is retried, never fatal
+                self.record_error("calibration query failed", exc)
             item = self._pop()
             if item is not None:
                 if self.state == "ready":
@@ -814,7 +831,6 @@ class Service:
                     self._eos_check()
                 continue
             try:
-                self._request_calibration()
                 busy = self.tick()
             except Exception as exc:  # noqa: BLE001 - periodic work failing must not kill the service
                 self.record_error("tick failed", exc)
