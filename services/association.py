@@ -160,8 +160,8 @@ class AssociationService(Service):
     def prepare(self):
         """Warm-up before the bus (a warm standby does it before it takes over): an Associator
         on a two-camera stand-in rig, so the compiled kernels' cache (numba, ~0.4 s here) is
-        loaded now and not when the real calibration arrives, and the lens-distortion kernels. A failing warm-up only costs
-        that time later."""
+        loaded now and not when the real calibration arrives, and the lens-distortion kernels.
+        A failing warm-up only costs that time later."""
         if self._config_cls is None:
             return
         try:
