@@ -81,6 +81,7 @@ REPO = Path(__file__).resolve().parents[1]
 class AssociationService(Service):
     """Run 4D association on multi-view BODY25 detections; publish tracked 3D skeletons."""
 
+    WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("associator", "appliance.association", 'module providing Associator and AssociationConfig '
                 '("module:Class" picks another class of the module)'),
@@ -160,8 +161,8 @@ class AssociationService(Service):
     def prepare(self):
         """Warm-up before the bus (a warm standby does it before it takes over): an Associator
         on a two-camera stand-in rig, so the compiled kernels' cache (numba, ~0.4 s here) is
-        loaded now and not when the real calibration arrives, and the lens-distortion kernels.
-        A failing warm-up only costs that time later."""
+        loaded now and not when the real calibration arrives. A failing warm-up only costs
+        that time later."""
         if self._config_cls is None:
             return
         try:
@@ -176,9 +177,6 @@ class AssociationService(Service):
             self._associator_cls(cams, config=self.assoc_config)
         except Exception as exc:  # noqa: BLE001 - an optimisation only
             self.log.debug("association warm-up skipped: %s", exc)
-        from appliance.geometry.camera import warm_up_kernels
-
-        self.warm_up(warm_up_kernels)  # the rig's lens distortion (the stand-in rig has none)
 
     def _load_resume(self) -> None:
         """Read the saved tracker state (if any, and young enough) as the process goes on the

@@ -61,6 +61,7 @@ from appliance.service.config import Setting
 class BootstrapService(Service):
     """Hand (double-check NMS) and face association of the detections of tracked skeletons."""
 
+    WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("iou_threshold", 0.5, "NMS IoU above which a box is the same hand (the paper's 0.5)", min=0.0, max=1.0),
         Setting("min_score", 0.0, "zeta + xi below which a RoI keeps no box", min=0.0),
@@ -86,13 +87,6 @@ class BootstrapService(Service):
         self._ended: set[str] = set()
         self._skeletons_ended = False
         self._finished = False
-
-    def prepare(self):
-        """Before the bus (a warm standby: before it takes over):
-        the lens-distortion kernels its projections use."""
-        from appliance.geometry.camera import warm_up_kernels
-
-        self.warm_up(warm_up_kernels)
 
     def setup(self):
         rig = self.rig

@@ -42,6 +42,7 @@ from appliance.service.config import Setting
 class FeedbackRendererService(Service):
     """Render every fitted person into every view; publish soft masks for the next frame."""
 
+    WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("scale", 0.125, "mask size / image size (128 x 128 masks of 1024 x 1024 views)", min=0.01, max=1.0),
         Setting("falloff_px", 40.0, "full-resolution pixels over which tau falls from 1 to 0", min=0.0),
@@ -59,13 +60,6 @@ class FeedbackRendererService(Service):
         self._faces: dict[int, object] = {}
         self._published = 0
         self.render_seconds = 0.0
-
-    def prepare(self):
-        """Before the bus (a warm standby: before it takes over):
-        the lens-distortion kernels of its projections."""
-        from appliance.geometry.camera import warm_up_kernels
-
-        self.warm_up(warm_up_kernels)
 
     def setup(self):
         from appliance.fitting import FittingConfig

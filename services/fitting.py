@@ -50,6 +50,7 @@ from appliance.service.config import Setting
 class FittingService(Service):
     """Two-stage total fitting of the tracked people; publishes the smplx stream."""
 
+    WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("hands", True, "wait for the frame's hand_associations (false: body and face only; hands are "
                 "then not fitted)"),
@@ -85,17 +86,14 @@ class FittingService(Service):
 
     def prepare(self):
         """The slow part of the start, before the bus (a warm standby does it ahead): the body
-        model, the fitter's camera-independent set-up (regressors, kinematics, shapes), a
-        warm-up fit (the first fit's one-off costs) and the lens-distortion kernels."""
+        model, the fitter's camera-independent set-up (regressors, kinematics, shapes) and a
+        warm-up fit (the first fit's one-off costs)."""
         from appliance.bodymodels.smplx_model import load_body_model
 
         self.model = load_body_model(self.fit_config.body_model_table(), "fitting")
         self.labels = label_names(self.model)
         self.fitter = TotalFitter(None, self.fit_config, self.model)
         self.fitter.warm_up()
-        from appliance.geometry.camera import warm_up_kernels
-
-        self.warm_up(warm_up_kernels)  # the rig's lens distortion (the warm-up rig has none)
 
     def setup(self):
         rig = self.rig

@@ -138,6 +138,7 @@ from appliance.service.config import Setting
 class InferenceService(Service):
     """Real networks per frame set; hand RoIs of the tracked skeletons."""
 
+    WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("calibration", "", "calibration.json of the rig (required: camera names and the projections of "
                 "the skeletons)"),
@@ -248,13 +249,6 @@ class InferenceService(Service):
         self.n_body = self.n_face = self.n_hand = 0
         for role, m in self.models.items():
             self.log.info("role %s: %s on %s", role, m.path.name, m.provider)
-
-    def prepare(self):
-        """Before the bus (a warm standby: before it takes over):
-        the lens-distortion kernels of its crops and triangulations."""
-        from appliance.geometry.camera import warm_up_kernels
-
-        self.warm_up(warm_up_kernels)
 
     def setup(self):
         rig = self.rig

@@ -80,6 +80,7 @@ from appliance.viz.rerun_log import person_label
 class RerunLogger(Service):
     """Log calibration, detections and skeletons to rerun (file or viewer)."""
 
+    WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("rrd", "", 'write this .rrd file ("" = no file)'),
         Setting("spawn", False, "open a local viewer (needs a display) when rrd and connect are empty"),
@@ -152,13 +153,6 @@ class RerunLogger(Service):
         self._recent: dict[int, list] = {}  # frame -> [(camera, ViewDetections)] awaiting skeletons
         self._expect_assignment = False  # set once skeletons carry an assignment
         self.max_pending_frames = s.get("max_pending_frames", 30, int)
-
-    def prepare(self):
-        """Before the bus (a warm standby: before it takes over):
-        the lens-distortion kernels of its reprojected skeletons."""
-        from appliance.geometry.camera import warm_up_kernels
-
-        self.warm_up(warm_up_kernels)
 
     def setup(self):
         from pathlib import Path

@@ -98,6 +98,7 @@ def faces_view_body(camera: str, record: dict) -> dict:
 class SimDetector(Service):
     """Publish simulated body/face detections per frame set and answer hand RoIs of skeletons."""
 
+    WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("dataset", "", "simulated dataset folder (``appliance sim --out``)", required=True),
         Setting("hand_rois", "skeletons", '"skeletons": answer RoIs of tracked skeletons; "ground_truth": '
@@ -147,13 +148,6 @@ class SimDetector(Service):
         self._sync_dropped = 0
         self.n_body = self.n_face = self.n_hand = 0
         self.log.info("%s: %d frames, %d cameras, hands from %s", self.dataset_dir, self.T, len(self.names), self.hand_mode)
-
-    def prepare(self):
-        """Before the bus (a warm standby: before it takes over):
-        the lens-distortion kernels of its hand RoIs' projections."""
-        from appliance.geometry.camera import warm_up_kernels
-
-        self.warm_up(warm_up_kernels)
 
     def setup(self):
         rig = self.rig

@@ -205,23 +205,37 @@ def test_no_service_shadows_a_private_method_of_the_base():
     assert not clashes, clashes
 
 
-def test_warm_up_runs_every_step_and_outlives_a_failing_one(caplog):
-    svc = Service({"services": {"svc": {}}}, "svc")
+def test_kernel_warm_up_runs_every_module_and_outlives_a_failing_one(caplog, monkeypatch):
+    import sys
+    import types
+
     ran = []
+    for name, fn in (("_wu_a", lambda: ran.append("a")), ("_wu_b", None), ("_wu_c", lambda: ran.append("c"))):
+        mod = types.ModuleType(name)
+        if fn is None:
+            def fn():
+                raise RuntimeError("no cache")
+        mod.warm_up_kernels = fn
+        monkeypatch.setitem(sys.modules, name, mod)
 
-    def broken():
-        raise RuntimeError("no cache")
+    class Svc(Service):
+        WARM_UP_KERNELS = ("_wu_a", "_wu_b", "_no_such_module", "_wu_c")
 
+        def prepare(self):
+            ran.append("prepare")
+
+    svc = Svc({"services": {"svc": {}}}, "svc")
     with caplog.at_level("WARNING"):
-        svc.warm_up(lambda: ran.append(1), broken, lambda: ran.append(2))
-    assert ran == [1, 2]
-    assert "broken" in caplog.text and "no cache" in caplog.text
+        svc.ensure_prepared()
+        svc.ensure_prepared()  # once
+    assert ran == ["a", "c", "prepare"]
+    assert "_wu_b" in caplog.text and "no cache" in caplog.text and "_no_such_module" in caplog.text
 
 
 def test_a_prepared_bootstrap_has_the_distortion_kernels_loaded():
     # a promoted warm spare went from 0.1 s to ~2-4 s before its first output on a busy host when
-    # its first projection loaded numba's cache; prepare() (run before the take-over) does it now.
-    # In a fresh interpreter: nothing else has loaded them.
+    # its first projection loaded numba's cache; its preparation (before the take-over) does it
+    # now. In a fresh interpreter: nothing else has loaded them.
     import subprocess
     import sys
     from pathlib import Path
@@ -230,7 +244,7 @@ def test_a_prepared_bootstrap_has_the_distortion_kernels_loaded():
             "from appliance.geometry import camera\n"
             "svc = BootstrapService({'services': {'bootstrap': {}}}, 'bootstrap')\n"
             "before = len(camera._distort.signatures) + len(camera._undistort.signatures)\n"
-            "svc.prepare()\n"
+            "svc.ensure_prepared()\n"
             "print(before, len(camera._distort.signatures), len(camera._undistort.signatures))\n")
     repo = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, timeout=120)

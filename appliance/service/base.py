@@ -263,6 +263,12 @@ class Service:
     #: this service's own settings (appliance.service.config.Setting); None: not declared
     #: (older services: their keys are only checked when the process reads them)
     SETTINGS: tuple[Setting, ...] | None = None
+    #: library modules whose ``warm_up_kernels()`` runs before :meth:`prepare` (a warm standby:
+    #: before it is promoted), so their compiled kernels are loaded from numba's cache -- ~0.3
+    #: s on an idle host, seconds on a busy one -- before the bus and not by the first frame
+    #: after a start or a take-over; e.g. ``("appliance.geometry.camera",)`` for a service that
+    #: projects through the lens model
+    WARM_UP_KERNELS: tuple[str, ...] = ()
 
     @classmethod
     def check_settings(cls, table: dict, where: str) -> None:
@@ -337,17 +343,6 @@ class Service:
         """Slow start-up work that needs no bus (imports, model loads), before the session
         opens. A warm standby (``standby = true``) does it before it is promoted, so a
         take-over skips it. Runs once."""
-
-    def warm_up(self, *steps) -> None:
-        """Run ``steps`` (callables: a library's ``warm_up_kernels``) from :meth:`prepare`, so
-        their one-off cost -- compiled kernels loaded from numba's cache: ~0.3 s on an idle
-        host, seconds on a busy one -- is paid before the bus and not by the first frame after
-        a start or a take-over. A step that fails only costs that time later (logged)."""
-        for step in steps:
-            try:
-                step()
-            except Exception as exc:  # noqa: BLE001 - an optimisation only
-                self.log.warning("warm-up %s skipped: %s", getattr(step, "__qualname__", step), exc)
 
     def setup(self) -> None:
         """Declare subscriptions (:meth:`subscribe`) and publishers (:meth:`publisher`)."""
@@ -724,10 +719,22 @@ class Service:
             self.on_streams_ended()
 
     def ensure_prepared(self) -> None:
-        """Run :meth:`prepare` once."""
+        """Load the :attr:`WARM_UP_KERNELS` and run :meth:`prepare`, once."""
         if not getattr(self, "_prepared", False):
+            self._warm_up_kernels()
             self.prepare()
             self._prepared = True
+
+    def _warm_up_kernels(self) -> None:
+        """Each :attr:`WARM_UP_KERNELS` module's ``warm_up_kernels()``; one that fails only
+        costs its time later, at first use (logged)."""
+        import importlib
+
+        for name in self.WARM_UP_KERNELS:
+            try:
+                importlib.import_module(name).warm_up_kernels()
+            except Exception as exc:  # noqa: BLE001 - an optimisation only
+                self.log.warning("kernel warm-up of %s skipped: %s", name, exc)
 
     def heartbeat_body(self) -> dict:
         now = time.monotonic()
