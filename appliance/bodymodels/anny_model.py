@@ -442,12 +442,7 @@ def rest_heights(model: AnnyBodyModel, phenotypes: torch.Tensor) -> torch.Tensor
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        coeffs = m._get_phenotype_blendshape_coefficients(
-            phen,
-            torch.zeros((phen.shape[0], len(m.local_change_labels)), dtype=DTYPE),
-            torch.zeros((phen.shape[0], len(model.expression_labels)), dtype=DTYPE),
-        )
-        z = m.get_rest_vertices(coeffs)[..., 2]
+        z = m.get_rest_vertices(model.blendshape_coefficients(phen))[..., 2]
         out = (z.amax(dim=1) - z.amin(dim=1)).contiguous()
     finally:
         torch.set_num_threads(before)
