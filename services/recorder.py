@@ -14,6 +14,9 @@ Inputs:
 Outputs: the file only (and the heartbeat).
 Settings ([services.recorder]):
     out = "out/skeletons.jsonl"  output file (folders are created)
+    on_start = "replace"         what a start does with an existing file: "replace" it (a restart of
+                                 this service within the same `appliance up` run continues it), or
+                                 "append" to it always [one of "replace", "append"]
     flush_every = 30             flush the file every N frames [>= 1]
     stats_out = ""               at exit write JSON figures here: frames, fps (first to last frame
                                  received), end-to-end latency (ms, detections timestamp -> written;
@@ -30,9 +33,10 @@ from pathlib import Path
 
 from appliance.bus import keys
 from appliance.bus.convert import skeletons_record
-from appliance.errors import ConfigError
+from appliance.errors import ConfigError, DataFormatError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
+from appliance.service.run_files import ON_START, ON_START_HELP, continues, cut_to, move_aside
 from appliance.skeletons import body25
 
 
@@ -41,6 +45,7 @@ class Recorder(Service):
 
     SETTINGS = (
         Setting("out", "out/skeletons.jsonl", "output file (folders are created)"),
+        Setting("on_start", "replace", ON_START_HELP, choices=ON_START),
         Setting("flush_every", 30, "flush the file every N frames", min=1),
         Setting("stats_out", "", "at exit write JSON figures here: frames, fps (first to last frame received), "
                 "end-to-end latency (ms, detections timestamp -> written; same-host clock)"),
@@ -50,6 +55,7 @@ class Recorder(Service):
         self.out_path = Path(s.get("out", "out/skeletons.jsonl", str))
         self.flush_every = s.get("flush_every", 30, int)
         self.stats_out = s.get("stats_out", "", str)
+        self.on_start = s.get("on_start")
         self.frames_written = 0
         self._file = None
         self._t_first = self._t_last = None
@@ -61,13 +67,29 @@ class Recorder(Service):
     def setup(self):
         try:
             self.out_path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = self.out_path.open("w")
+            self._file = self._open()
         except OSError as exc:
             raise ConfigError(f"[services.{self.section}] out = {str(self.out_path)!r}: cannot write "
                               f"({exc.strerror}{'; it is a folder' if self.out_path.is_dir() else ''})") from None
-        self._file.write(json.dumps({"joint_names": list(body25.JOINT_NAMES)}) + "\n")
-        self._file.flush()
         self.subscribe(keys.skeletons(self.rig), "skeletons", self.on_skeletons)
+
+    def _open(self):
+        """The output file: replaced (header first), or continued after its last whole line."""
+        if continues(self.section, self.out_path, self.on_start):
+            try:
+                end = _whole_lines_end(self.out_path)
+            except DataFormatError as exc:
+                moved = move_aside(self.out_path)
+                self.log.warning("%s (moved to %s, starting a new file)", exc, moved.name)
+            else:
+                cut = cut_to(self.out_path, end)
+                self.log.info("continuing %s%s", self.out_path,
+                              f" (a partial last line of {cut} bytes dropped)" if cut else "")
+                return self.out_path.open("a")
+        fh = self.out_path.open("w")
+        fh.write(json.dumps({"joint_names": list(body25.JOINT_NAMES)}) + "\n")
+        fh.flush()
+        return fh
 
     def on_skeletons(self, body, key):
         self._file.write(json.dumps(skeletons_record(body), separators=(",", ":")) + "\n")
@@ -99,6 +121,30 @@ class Recorder(Service):
             self.log.info("%s: %d frames, %.1f fps, latency %.1f ms mean", self.out_path, st["frames"], st["fps"], st["latency_ms_mean"])
             if self.stats_out:
                 Path(self.stats_out).write_text(json.dumps(st))
+
+
+def _whole_lines_end(path: Path) -> int:
+    """Byte offset after the last newline of a skeleton file (what follows is a line cut by a
+    crash); DataFormatError naming the file when its first line is not the header."""
+    with path.open("rb") as fh:
+        head = fh.readline()
+        try:
+            ok = head.endswith(b"\n") and "joint_names" in json.loads(head)
+        except (ValueError, TypeError):
+            ok = False
+        if not ok:
+            raise DataFormatError(f"{path}: not a skeleton file (its first line is not the joint_names header)")
+        size = fh.seek(0, 2)
+        pos = size
+        while pos > len(head):
+            step = min(65536, pos - len(head))
+            fh.seek(pos - step)
+            chunk = fh.read(step)
+            k = chunk.rfind(b"\n")
+            if k >= 0:
+                return pos - step + k + 1
+            pos -= step
+        return len(head)
 
 
 if __name__ == "__main__":

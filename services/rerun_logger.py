@@ -26,6 +26,13 @@ Inputs:
 Outputs: an .rrd file or a viewer (and the heartbeat).
 Settings ([services.rerun_logger]):
     rrd = ""                            write this .rrd file ("" = no file)
+    on_start = "replace"                what a start does with an existing rrd file: "replace" it
+                                        (and its parts), or "append": add a part to it. An .rrd
+                                        cannot be reopened, so a logger restarted within the same
+                                        `appliance up` run (or any start with "append") writes the
+                                        next part, <stem>.part<N>.rrd, with the run's recording id:
+                                        `rerun <stem>*.rrd` shows the parts as one recording [one of
+                                        "replace", "append"]
     spawn = false                       open a local viewer (needs a display) when rrd and connect
                                         are empty
     connect = ""                        stream to a running viewer, e.g.
@@ -74,6 +81,7 @@ from appliance.bus.convert import cameras_from_body, detections_from_body
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
+from appliance.service.run_files import ON_START, continues, run_marker
 from appliance.viz.rerun_log import person_label
 
 
@@ -83,6 +91,11 @@ class RerunLogger(Service):
     WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("rrd", "", 'write this .rrd file ("" = no file)'),
+        Setting("on_start", "replace", 'what a start does with an existing rrd file: "replace" it (and its '
+                'parts), or "append": add a part to it. An .rrd cannot be reopened, so a logger restarted within '
+                'the same `appliance up` run (or any start with "append") writes the next part, <stem>.part<N>.rrd, '
+                'with the run\'s recording id: `rerun <stem>*.rrd` shows the parts as one recording',
+                choices=ON_START),
         Setting("spawn", False, "open a local viewer (needs a display) when rrd and connect are empty"),
         Setting("connect", "", 'stream to a running viewer, e.g. "rerun+http://127.0.0.1:9876/proxy"'),
         Setting("log_detections", True, "log the 2D detections (once skeletons carry the association's "
@@ -118,6 +131,7 @@ class RerunLogger(Service):
     def configure(self, s):
         self.rrd = s.get("rrd", "", str)
         self.spawn = s.get("spawn", False, bool)
+        self.on_start = s.get("on_start")
         self.connect = s.get("connect", "", str)
         self.log_detections = s.get("log_detections", True, bool)
         self.log_parts = s.get("log_parts", True, bool)
@@ -159,10 +173,13 @@ class RerunLogger(Service):
 
         from appliance.viz.rerun_log import RerunLog
 
+        rrd, recording_id = None, None
         if self.rrd:
             Path(self.rrd).parent.mkdir(parents=True, exist_ok=True)
-        self.viz = RerunLog(self.application_id, rrd_path=self.rrd or None, spawn=self.spawn,
-                            connect_url=self.connect or None, blueprint=self.blueprint, fps=self.fps)
+            rrd, recording_id = self._rrd_part(Path(self.rrd))
+        self.viz = RerunLog(self.application_id, rrd_path=rrd, spawn=self.spawn,
+                            connect_url=self.connect or None, blueprint=self.blueprint, fps=self.fps,
+                            recording_id=recording_id)
         rig = self.rig
         self.subscribe(keys.calibration(rig), "calibration", self.on_calibration, lossless=True)
         if self.log_images:
@@ -186,6 +203,40 @@ class RerunLogger(Service):
             self.subscribe(keys.face_associations(rig), "face_associations", self.on_faces)
         if self.log_meshes:
             self.subscribe(keys.smplx(rig), "smplx", self.on_smplx)
+
+    def _rrd_part(self, path):
+        """``(file, recording id)`` this process writes: ``path`` itself with a new id at a fresh
+        start (the parts of an earlier run's recording removed), or the next free part
+        ``<stem>.part<N>.rrd`` with the recording's id when it continues one (run_files)."""
+        marker = run_marker(self.section, path)
+        id_file = marker.with_name(marker.name + ".recording_id") if marker is not None else None
+        parts = sorted(path.parent.glob(f"{path.stem}.part*{path.suffix}"))
+        if continues(self.section, path, self.on_start):
+            rid = id_file.read_text().strip() if id_file is not None and id_file.exists() else None
+            if rid is None:  # "append" at a fresh start: this run's parts share a new id
+                rid = self._keep_id(id_file)
+            n = 2
+            while path.with_name(f"{path.stem}.part{n}{path.suffix}").exists():
+                n += 1
+            part = path.with_name(f"{path.stem}.part{n}{path.suffix}")
+            self.log.info("continuing %s in %s", path, part.name)
+            return str(part), rid
+        for old in parts:
+            old.unlink(missing_ok=True)
+        return str(path), self._keep_id(id_file)
+
+    @staticmethod
+    def _keep_id(id_file) -> str:
+        """A new recording id, kept in ``id_file`` (the run folder) for a restarted logger."""
+        import uuid
+
+        rid = str(uuid.uuid4())
+        if id_file is not None:
+            try:
+                id_file.write_text(rid)
+            except OSError:
+                pass
+        return rid
 
     def on_calibration(self, body, key):
         names = [c["name"] for c in body["cameras"]]

@@ -3,14 +3,18 @@
 Every message of the configured streams is written as it arrives (validated, re-encoded
 exactly as on the bus), with its key and receive time; the file is flushed every
 ``flush_s`` seconds, so a killed recorder loses at most that much, and the file can be read
-while it grows.
+while it grows. A recorder restarted within the run (a crash, a kill) continues the file
+after its last whole record (appliance.service.run_files).
 
 Inputs:
     the streams named in ``streams`` (mocap/<rig>/...)
     mocap/<rig>/control/eos           with eos_from = [...]: exit 0 once those ended
 Outputs: the file only (and the heartbeat).
 Settings ([services.stream_recorder]):
-    out = "out/recording.msgpack"  output file (folders are created; replaced at start)
+    out = "out/recording.msgpack"  output file (folders are created)
+    on_start = "replace"           what a start does with an existing file: "replace" it (a restart
+                                   of this service within the same `appliance up` run continues it),
+                                   or "append" to it always [one of "replace", "append"]
     streams = ["smplx"]            stream names: skeletons, hand_associations, face_associations,
                                    smplx, body_detections, calibration
     flush_s = 0.5                  flush interval (seconds): the most a crash can lose [0.01..60.0]
@@ -24,17 +28,19 @@ from pathlib import Path
 
 from appliance.bus.codec import encode
 from appliance.bus.recording import STREAMS as STREAM_KEYS
-from appliance.bus.recording import write_record
-from appliance.errors import ConfigError
+from appliance.bus.recording import whole_records, write_record
+from appliance.errors import ConfigError, DataFormatError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
+from appliance.service.run_files import ON_START, ON_START_HELP, continues, cut_to, move_aside
 
 
 class StreamRecorder(Service):
     """Append the configured streams to a recording file."""
 
     SETTINGS = (
-        Setting("out", "out/recording.msgpack", "output file (folders are created; replaced at start)"),
+        Setting("out", "out/recording.msgpack", "output file (folders are created)"),
+        Setting("on_start", "replace", ON_START_HELP, choices=ON_START),
         Setting("streams", ["smplx"], "stream names: skeletons, hand_associations, face_associations, smplx, "
                 "body_detections, calibration", items=str),
         Setting("flush_s", 0.5, "flush interval (seconds): the most a crash can lose", min=0.01, max=60.0),
@@ -47,17 +53,34 @@ class StreamRecorder(Service):
         if bad:
             raise ConfigError(f"[services.{self.section}] streams: unknown {bad} (known: {sorted(STREAM_KEYS)})")
         self.flush_s = s.get("flush_s")
+        self.on_start = s.get("on_start")
         self._file = None
         self._last_flush = time.monotonic()
         self.records = 0
 
     def setup(self):
         self.out_path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.out_path.open("wb")
+        self._file = self._open()
         for name in self.streams:
             key_fn, type_name = STREAM_KEYS[name]
             key = key_fn(self.rig)
             self.subscribe(key, type_name, lambda body, k, _t=type_name: self._write(k, _t, body))
+
+    def _open(self):
+        """The output file: replaced, or continued after its last whole record."""
+        if not continues(self.section, self.out_path, self.on_start):
+            return self.out_path.open("wb")
+        try:
+            n, end = whole_records(self.out_path)
+        except (DataFormatError, OSError) as exc:
+            moved = move_aside(self.out_path)
+            self.log.warning("%s is not a readable recording (%s): moved to %s, starting a new one",
+                             self.out_path, exc, moved.name)
+            return self.out_path.open("wb")
+        cut = cut_to(self.out_path, end)
+        self.log.info("continuing %s after its %d records%s", self.out_path, n,
+                      f" (a partial last record of {cut} bytes dropped)" if cut else "")
+        return self.out_path.open("ab")
 
     def _write(self, key: str, type_name: str, body: dict) -> None:
         write_record(self._file, key, type_name, time.time_ns(), encode(type_name, body))

@@ -90,3 +90,25 @@ def read_recording(path: str | Path, types: set[str] | None = None, status: Read
             except Exception as exc:  # MessageError names the field
                 raise DataFormatError(f"{path}: record {n - 1}: {exc}") from None
             yield Record(rec["key"], rec["type"], int(rec["t_ns"]), body)
+
+
+def whole_records(path: str | Path) -> tuple[int, int]:
+    """``(records, end)`` of a recording file: how many whole records it holds and the byte
+    offset where the last one ends (less than the file's size when a partial record follows:
+    a write cut by a crash). The records' messages are not decoded. Raises DataFormatError
+    naming the file and record when it is not a recording."""
+    path = Path(path)
+    with path.open("rb") as fh:
+        unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=256 * 1024 * 1024)
+        n, end = 0, 0
+        while True:
+            try:
+                rec = unpacker.unpack()
+            except msgpack.OutOfData:
+                return n, end
+            except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
+                raise DataFormatError(f"{path}: record {n}: not a recording record ({exc})") from None
+            if not isinstance(rec, dict) or not {"key", "type", "t_ns", "data"} <= rec.keys():
+                raise DataFormatError(f"{path}: record {n}: not a recording record (keys missing)")
+            n += 1
+            end = unpacker.tell()

@@ -106,11 +106,13 @@ class RerunLog:
         connect_url: str | None = None,
         blueprint: bool = True,
         fps: float = 30.0,
+        recording_id: str | None = None,
     ):
         import rerun as rr
 
         self.rr = rr
-        self.rec = rr.RecordingStream(application_id)
+        # recording_id: files written with the same id open as one recording (None: a new id)
+        self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
         if rrd_path:
             self.rec.save(str(rrd_path))
         elif connect_url:
