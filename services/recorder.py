@@ -14,13 +14,22 @@ Inputs:
 Outputs: the file only (and the heartbeat).
 Settings ([services.recorder]):
     out = "out/skeletons.jsonl"  output file (folders are created)
-    on_start = "replace"         what a start does with an existing file: "replace" it (a restart of
-                                 this service within the same `appliance up` run continues it), or
-                                 "append" to it always [one of "replace", "append"]
     flush_every = 30             flush the file every N frames [>= 1]
     stats_out = ""               at exit write JSON figures here: frames, fps (first to last frame
                                  received), end-to-end latency (ms, detections timestamp -> written;
                                  same-host clock)
+    on_start = "replace"         what a start does with an existing file: "replace" it and its
+                                 segments (a restart of this service within the same `appliance up`
+                                 run continues it), or "append" to it always [one of "replace",
+                                 "append"]
+    segment_mb = 0.0             close the file as a numbered segment <stem>.<NNNNNN><suffix> once
+                                 it passes this size and start a new one under the same name (0: one
+                                 file) [>= 0.0]
+    keep_mb = 0.0                delete the oldest segments while the file and its segments pass
+                                 this size (0: keep all) [>= 0.0]
+    min_free_mb = 500.0          write nothing while the disk holding the file has less free space
+                                 than this (counted as dropped_disk; goes on once there is room) [>=
+                                 0.0]
 """
 
 from __future__ import annotations
@@ -36,7 +45,7 @@ from appliance.bus.convert import skeletons_record
 from appliance.errors import ConfigError, DataFormatError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
-from appliance.service.run_files import ON_START, ON_START_HELP, continues, cut_to, move_aside
+from appliance.service.output_files import OUTPUT_SETTINGS, GrowingFile, cut_to, move_aside
 from appliance.skeletons import body25
 
 
@@ -45,19 +54,20 @@ class Recorder(Service):
 
     SETTINGS = (
         Setting("out", "out/skeletons.jsonl", "output file (folders are created)"),
-        Setting("on_start", "replace", ON_START_HELP, choices=ON_START),
         Setting("flush_every", 30, "flush the file every N frames", min=1),
         Setting("stats_out", "", "at exit write JSON figures here: frames, fps (first to last frame received), "
                 "end-to-end latency (ms, detections timestamp -> written; same-host clock)"),
+        *OUTPUT_SETTINGS,
     )
 
     def configure(self, s):
         self.out_path = Path(s.get("out", "out/skeletons.jsonl", str))
         self.flush_every = s.get("flush_every", 30, int)
         self.stats_out = s.get("stats_out", "", str)
-        self.on_start = s.get("on_start")
+        self.output = GrowingFile(self.section, self.out_path, s, self.log)
         self.frames_written = 0
         self._file = None
+        self._size = 0  # bytes in the file
         self._t_first = self._t_last = None
         # latency (ms) of the frames written: running sum and max (no per-frame list: a
         # recorder runs for days)
@@ -75,7 +85,7 @@ class Recorder(Service):
 
     def _open(self):
         """The output file: replaced (header first), or continued after its last whole line."""
-        if continues(self.section, self.out_path, self.on_start):
+        if self.output.start():
             try:
                 end = _whole_lines_end(self.out_path)
             except DataFormatError as exc:
@@ -85,14 +95,28 @@ class Recorder(Service):
                 cut = cut_to(self.out_path, end)
                 self.log.info("continuing %s%s", self.out_path,
                               f" (a partial last line of {cut} bytes dropped)" if cut else "")
+                self._size = end
                 return self.out_path.open("a")
+        return self._new_file()
+
+    def _new_file(self):
         fh = self.out_path.open("w")
-        fh.write(json.dumps({"joint_names": list(body25.JOINT_NAMES)}) + "\n")
+        head = json.dumps({"joint_names": list(body25.JOINT_NAMES)}) + "\n"
+        fh.write(head)
         fh.flush()
+        self._size = len(head)
         return fh
 
     def on_skeletons(self, body, key):
-        self._file.write(json.dumps(skeletons_record(body), separators=(",", ":")) + "\n")
+        if not self.output.writable():  # the disk is short of min_free_mb (counted)
+            return
+        line = json.dumps(skeletons_record(body), separators=(",", ":")) + "\n"  # ASCII: 1 byte a character
+        self._file.write(line)
+        self._size += len(line)
+        if self.output.due(self._size):
+            self._file.close()
+            self.output.rotate()
+            self._file = self._new_file()
         now = time.time_ns()
         self._t_first = self._t_first or now
         self._t_last = now
@@ -103,6 +127,11 @@ class Recorder(Service):
         self._count_out()
         if self.frames_written % self.flush_every == 0:
             self._file.flush()
+
+    def heartbeat_body(self) -> dict:
+        body = super().heartbeat_body()
+        body["output"] = self.output.status()
+        return body
 
     def stats(self) -> dict:
         n = self.frames_written

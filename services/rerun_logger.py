@@ -26,13 +26,6 @@ Inputs:
 Outputs: an .rrd file or a viewer (and the heartbeat).
 Settings ([services.rerun_logger]):
     rrd = ""                            write this .rrd file ("" = no file)
-    on_start = "replace"                what a start does with an existing rrd file: "replace" it
-                                        (and its parts), or "append": add a part to it. An .rrd
-                                        cannot be reopened, so a logger restarted within the same
-                                        `appliance up` run (or any start with "append") writes the
-                                        next part, <stem>.part<N>.rrd, with the run's recording id:
-                                        `rerun <stem>*.rrd` shows the parts as one recording [one of
-                                        "replace", "append"]
     spawn = false                       open a local viewer (needs a display) when rrd and connect
                                         are empty
     connect = ""                        stream to a running viewer, e.g.
@@ -66,6 +59,18 @@ Settings ([services.rerun_logger]):
                                         with the recording
     fps = 30.0                          playback rate the layout sets for the frame timeline [>=
                                         1.0]
+    on_start = "replace"                what a start does with an existing file: "replace" it and
+                                        its segments (a restart of this service within the same
+                                        `appliance up` run continues it), or "append" to it always
+                                        [one of "replace", "append"]
+    segment_mb = 0.0                    close the file as a numbered segment <stem>.<NNNNNN><suffix>
+                                        once it passes this size and start a new one under the same
+                                        name (0: one file) [>= 0.0]
+    keep_mb = 0.0                       delete the oldest segments while the file and its segments
+                                        pass this size (0: keep all) [>= 0.0]
+    min_free_mb = 500.0                 write nothing while the disk holding the file has less free
+                                        space than this (counted as dropped_disk; goes on once there
+                                        is room) [>= 0.0]
 """
 
 from __future__ import annotations
@@ -74,6 +79,7 @@ import queue
 import sys
 import threading
 import time
+from pathlib import Path
 
 from appliance.bus import frame_ring, keys
 from appliance.bus.codec import MessageError, decode
@@ -81,7 +87,7 @@ from appliance.bus.convert import cameras_from_body, detections_from_body
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
-from appliance.service.run_files import ON_START, continues, run_marker
+from appliance.service.output_files import OUTPUT_SETTINGS, GrowingFile, run_marker
 from appliance.viz.rerun_log import person_label
 
 
@@ -91,11 +97,6 @@ class RerunLogger(Service):
     WARM_UP_KERNELS = ("appliance.geometry.camera",)  # projects through the lens model
     SETTINGS = (
         Setting("rrd", "", 'write this .rrd file ("" = no file)'),
-        Setting("on_start", "replace", 'what a start does with an existing rrd file: "replace" it (and its '
-                'parts), or "append": add a part to it. An .rrd cannot be reopened, so a logger restarted within '
-                'the same `appliance up` run (or any start with "append") writes the next part, <stem>.part<N>.rrd, '
-                'with the run\'s recording id: `rerun <stem>*.rrd` shows the parts as one recording',
-                choices=ON_START),
         Setting("spawn", False, "open a local viewer (needs a display) when rrd and connect are empty"),
         Setting("connect", "", 'stream to a running viewer, e.g. "rerun+http://127.0.0.1:9876/proxy"'),
         Setting("log_detections", True, "log the 2D detections (once skeletons carry the association's "
@@ -121,6 +122,7 @@ class RerunLogger(Service):
                 "are not logged)"),
         Setting("blueprint", True, "send the layout (a 3D view over a strip of camera views) with the recording"),
         Setting("fps", 30.0, "playback rate the layout sets for the frame timeline", min=1.0),
+        *OUTPUT_SETTINGS,
     )
 
     @classmethod
@@ -131,7 +133,8 @@ class RerunLogger(Service):
     def configure(self, s):
         self.rrd = s.get("rrd", "", str)
         self.spawn = s.get("spawn", False, bool)
-        self.on_start = s.get("on_start")
+        # the rrd file's restarts, segments and disk bounds (None: no file)
+        self.output = GrowingFile(self.section, self.rrd, s, self.log) if self.rrd else None
         self.connect = s.get("connect", "", str)
         self.log_detections = s.get("log_detections", True, bool)
         self.log_parts = s.get("log_parts", True, bool)
@@ -169,14 +172,12 @@ class RerunLogger(Service):
         self.max_pending_frames = s.get("max_pending_frames", 30, int)
 
     def setup(self):
-        from pathlib import Path
-
         from appliance.viz.rerun_log import RerunLog
 
         rrd, recording_id = None, None
         if self.rrd:
             Path(self.rrd).parent.mkdir(parents=True, exist_ok=True)
-            rrd, recording_id = self._rrd_part(Path(self.rrd))
+            rrd, recording_id = self._rrd_file(Path(self.rrd))
         self.viz = RerunLog(self.application_id, rrd_path=rrd, spawn=self.spawn,
                             connect_url=self.connect or None, blueprint=self.blueprint, fps=self.fps,
                             recording_id=recording_id)
@@ -204,26 +205,19 @@ class RerunLogger(Service):
         if self.log_meshes:
             self.subscribe(keys.smplx(rig), "smplx", self.on_smplx)
 
-    def _rrd_part(self, path):
-        """``(file, recording id)`` this process writes: ``path`` itself with a new id at a fresh
-        start (the parts of an earlier run's recording removed), or the next free part
-        ``<stem>.part<N>.rrd`` with the recording's id when it continues one (run_files)."""
+    def _rrd_file(self, path):
+        """``(file, recording id)`` this process writes: always ``path``. At a fresh start with a
+        new recording id; when it continues the run's recording (a restart: an .rrd cannot be
+        reopened), the earlier process's file is closed as a segment first and the recording's
+        id is kept, so `rerun <stem>*.rrd` opens the segments as one recording."""
         marker = run_marker(self.section, path)
         id_file = marker.with_name(marker.name + ".recording_id") if marker is not None else None
-        parts = sorted(path.parent.glob(f"{path.stem}.part*{path.suffix}"))
-        if continues(self.section, path, self.on_start):
-            rid = id_file.read_text().strip() if id_file is not None and id_file.exists() else None
-            if rid is None:  # "append" at a fresh start: this run's parts share a new id
-                rid = self._keep_id(id_file)
-            n = 2
-            while path.with_name(f"{path.stem}.part{n}{path.suffix}").exists():
-                n += 1
-            part = path.with_name(f"{path.stem}.part{n}{path.suffix}")
-            self.log.info("continuing %s in %s", path, part.name)
-            return str(part), rid
-        for old in parts:
-            old.unlink(missing_ok=True)
-        return str(path), self._keep_id(id_file)
+        if not self.output.start():
+            return str(path), self._keep_id(id_file)
+        seg = self.output.rotate()
+        rid = id_file.read_text().strip() if id_file is not None and id_file.exists() else None
+        self.log.info("continuing the recording of %s (the earlier file is %s)", path, seg.name if seg else "gone")
+        return str(path), rid or self._keep_id(id_file)
 
     @staticmethod
     def _keep_id(id_file) -> str:
@@ -298,7 +292,7 @@ class RerunLogger(Service):
         from appliance.capture.transport import jpeg_encode
 
         seq = int(body["seq"])
-        if seq % self.image_every:
+        if seq % self.image_every or not self._room():
             return
         image = body["image"]
         if body["encoding"] == "jpeg":
@@ -333,7 +327,30 @@ class RerunLogger(Service):
         return False
 
     # -- detections, skeletons, hands and faces -----------------------------------------------
+    def _room(self) -> bool:
+        """False while the rrd's disk is short of min_free_mb (nothing is logged; counted)."""
+        return self.output is None or self.output.writable()
+
+    def _next_segment(self) -> None:
+        """Close the rrd as a segment once it passes segment_mb; go on in a new file."""
+        try:
+            size = Path(self.rrd).stat().st_size
+        except OSError:
+            return
+        if self.output.due(size):
+            self.viz.flush()
+            self.output.rotate()
+            self.viz.new_file(self.rrd)
+
+    def heartbeat_body(self) -> dict:
+        body = super().heartbeat_body()
+        if self.output is not None:
+            body["output"] = self.output.status()
+        return body
+
     def on_detections(self, body, key):
+        if not self._room():
+            return
         views = [(view["camera"], det) for view, det in zip(body["views"], detections_from_body(body))]
         if not self._expect_assignment:
             self._log_views(body["frame"], views, None)
@@ -353,6 +370,10 @@ class RerunLogger(Service):
             self.viz.log_detections(camera, det, None if assignment is None else assignment[i])
 
     def on_skeletons(self, body, key):
+        if not self._room():
+            return
+        if self.output is not None:
+            self._next_segment()
         frame = body["frame"]
         if "assignment" in body and self.log_detections:
             self._expect_assignment = True
@@ -364,11 +385,15 @@ class RerunLogger(Service):
         self._count_out()
 
     def on_hands(self, body, key):
+        if not self._room():
+            return
         parts = [(h["id"], v["camera"], f"{person_label(h['id'])} {h['side']} hand (zeta+xi {v['zeta'] + v['xi']:.2f})",
                   v["box"], v["keypoints"]) for h in body["hands"] for v in h["views"]]
         self._log_parts("hands", body, parts)
 
     def on_faces(self, body, key):
+        if not self._room():
+            return
         parts = [(f["id"], v["camera"], f"{person_label(f['id'])} face (xi {v['xi']:.2f})", v["box"], v["keypoints"])
                  for f in body["faces"] for v in f["views"]]
         self._log_parts("faces", body, parts)
@@ -377,7 +402,7 @@ class RerunLogger(Service):
         """Every mesh_every-th frame: each person posed with the stream's parameters
         (appliance.fitting.posing.Poser, what a client does), logged as a mesh."""
         frame = int(body["frame"])
-        if frame % self.mesh_every:
+        if frame % self.mesh_every or not self._room():
             return
         poser = self._poser(body["backend"])
         if poser is None:

@@ -12,12 +12,21 @@ Inputs:
 Outputs: the file only (and the heartbeat).
 Settings ([services.stream_recorder]):
     out = "out/recording.msgpack"  output file (folders are created)
-    on_start = "replace"           what a start does with an existing file: "replace" it (a restart
-                                   of this service within the same `appliance up` run continues it),
-                                   or "append" to it always [one of "replace", "append"]
     streams = ["smplx"]            stream names: skeletons, hand_associations, face_associations,
                                    smplx, body_detections, calibration
     flush_s = 0.5                  flush interval (seconds): the most a crash can lose [0.01..60.0]
+    on_start = "replace"           what a start does with an existing file: "replace" it and its
+                                   segments (a restart of this service within the same `appliance
+                                   up` run continues it), or "append" to it always [one of
+                                   "replace", "append"]
+    segment_mb = 0.0               close the file as a numbered segment <stem>.<NNNNNN><suffix> once
+                                   it passes this size and start a new one under the same name (0:
+                                   one file) [>= 0.0]
+    keep_mb = 0.0                  delete the oldest segments while the file and its segments pass
+                                   this size (0: keep all) [>= 0.0]
+    min_free_mb = 500.0            write nothing while the disk holding the file has less free space
+                                   than this (counted as dropped_disk; goes on once there is room)
+                                   [>= 0.0]
 """
 
 from __future__ import annotations
@@ -32,7 +41,7 @@ from appliance.bus.recording import whole_records, write_record
 from appliance.errors import ConfigError, DataFormatError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
-from appliance.service.run_files import ON_START, ON_START_HELP, continues, cut_to, move_aside
+from appliance.service.output_files import OUTPUT_SETTINGS, GrowingFile, cut_to, move_aside
 
 
 class StreamRecorder(Service):
@@ -40,10 +49,10 @@ class StreamRecorder(Service):
 
     SETTINGS = (
         Setting("out", "out/recording.msgpack", "output file (folders are created)"),
-        Setting("on_start", "replace", ON_START_HELP, choices=ON_START),
         Setting("streams", ["smplx"], "stream names: skeletons, hand_associations, face_associations, smplx, "
                 "body_detections, calibration", items=str),
         Setting("flush_s", 0.5, "flush interval (seconds): the most a crash can lose", min=0.01, max=60.0),
+        *OUTPUT_SETTINGS,
     )
 
     def configure(self, s):
@@ -53,7 +62,7 @@ class StreamRecorder(Service):
         if bad:
             raise ConfigError(f"[services.{self.section}] streams: unknown {bad} (known: {sorted(STREAM_KEYS)})")
         self.flush_s = s.get("flush_s")
-        self.on_start = s.get("on_start")
+        self.output = GrowingFile(self.section, self.out_path, s, self.log)
         self._file = None
         self._last_flush = time.monotonic()
         self.records = 0
@@ -68,7 +77,7 @@ class StreamRecorder(Service):
 
     def _open(self):
         """The output file: replaced, or continued after its last whole record."""
-        if not continues(self.section, self.out_path, self.on_start):
+        if not self.output.start():
             return self.out_path.open("wb")
         try:
             n, end = whole_records(self.out_path)
@@ -83,10 +92,21 @@ class StreamRecorder(Service):
         return self.out_path.open("ab")
 
     def _write(self, key: str, type_name: str, body: dict) -> None:
+        if not self.output.writable():  # the disk is short of min_free_mb (counted)
+            return
         write_record(self._file, key, type_name, time.time_ns(), encode(type_name, body))
         self.records += 1
         self._count_out()
+        if self.output.due(self._file.tell()):
+            self._file.close()
+            self.output.rotate()
+            self._file = self.out_path.open("wb")
         self.tick()
+
+    def heartbeat_body(self) -> dict:
+        body = super().heartbeat_body()
+        body["output"] = self.output.status()
+        return body
 
     def tick(self) -> bool:
         if self._file is not None and time.monotonic() - self._last_flush >= self.flush_s:

@@ -1,6 +1,8 @@
-"""Output files across restarts (appliance.service.run_files): a recorder or rerun logger that
-the supervisor restarts within a run continues its file (a partial last record cut off); a
-new run replaces it; a file of the wrong kind is moved aside, never overwritten."""
+"""Output files that grow for as long as the appliance runs (appliance.service.output_files): a
+recorder or rerun logger that the supervisor restarts within a run continues its file (a
+partial last record cut off); a new run replaces it; a file of the wrong kind is moved aside,
+never overwritten; files are cut into numbered segments, the oldest deleted past a disk budget;
+nothing is written while the disk is short of room."""
 
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ from appliance.bus.codec import encode
 from appliance.bus.recording import ReadStatus, read_recording, whole_records, write_record
 from appliance.bus.session import BusSettings, free_local_port
 from appliance.errors import DataFormatError
-from appliance.service.run_files import continues
+from appliance.service.output_files import GrowingFile, continues
 from appliance.service.testing import BusProbe
 from services.recorder import _whole_lines_end
 from services.rerun_logger import RerunLogger
@@ -72,38 +74,39 @@ def _recording_id(rrd: Path) -> str:
     return found.group(1)
 
 
-def test_restarted_writers_continue_their_files_and_a_new_run_replaces_them(tmp_path):
-    rig = "rst"
+def _settings(**kw):
+    values = {"on_start": "replace", "segment_mb": 0.0, "keep_mb": 0.0, "min_free_mb": 0.0, **kw}
+    return SimpleNamespace(get=values.__getitem__)
+
+
+_LOG = SimpleNamespace(info=lambda *a: None, warning=lambda *a: None)
+
+
+WRITERS = ("stream_recorder", "recorder", "rerun_logger")
+
+
+def _writers_config(tmp_path: Path, rig: str, supervisor: str = "", **extra: str):
+    """An `appliance up` config with the three file writers (``extra``: more lines of a
+    writer's table); returns (config, endpoint, recording, skeleton file, rrd)."""
     endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     rec, skel, rrd = tmp_path / "rec.msgpack", tmp_path / "skel.jsonl", tmp_path / "live.rrd"
     cfg = tmp_path / "up.toml"
-    cfg.write_text(f"""
-[bus]
-rig = "{rig}"
-endpoint = "{endpoint}"
+    tables = {"stream_recorder": f'out = "{rec}"\nstreams = ["smplx"]',
+              "recorder": f'out = "{skel}"',
+              "rerun_logger": f'rrd = "{rrd}"\nlog_images = false\nlog_meshes = false'}
+    text = f'[bus]\nrig = "{rig}"\nendpoint = "{endpoint}"\n\n[supervisor]\n{supervisor}\n'
+    for name, lines in tables.items():
+        text += f"\n[services.{name}]\n{lines}\nheartbeat_s = 0.2\n{extra.get(name, '')}\n"
+    cfg.write_text(text)
+    return cfg, endpoint, rec, skel, rrd
 
-[supervisor]
-restart_backoff_s = 0.2
-status_interval_s = 0.5
 
-[services.stream_recorder]
-out = "{rec}"
-streams = ["smplx"]
-flush_s = 0.1
-heartbeat_s = 0.2
-
-[services.recorder]
-out = "{skel}"
-flush_every = 1
-heartbeat_s = 0.2
-
-[services.rerun_logger]
-rrd = "{rrd}"
-log_images = false
-log_meshes = false
-heartbeat_s = 0.2
-""")
-    names = ("stream_recorder", "recorder", "rerun_logger")
+def test_restarted_writers_continue_their_files_and_a_new_run_replaces_them(tmp_path):
+    rig = "rst"
+    cfg, endpoint, rec, skel, rrd = _writers_config(
+        tmp_path, rig, supervisor="restart_backoff_s = 0.2\nstatus_interval_s = 0.5",
+        stream_recorder="flush_s = 0.1", recorder="flush_every = 1")
+    names = WRITERS
     with _appliance_up(cfg, rig, endpoint, names) as probe:
         _publish(probe, rig, range(0, 30))
         time.sleep(1.0)  # past the flush bound
@@ -120,16 +123,16 @@ heartbeat_s = 0.2
     lines = skel.read_text().splitlines()
     assert json.loads(lines[0])["joint_names"][0] == "nose" and not any("joint_names" in ln for ln in lines[1:])
     assert [json.loads(ln)["frame"] for ln in lines[1:]] == list(range(60))
-    part2 = tmp_path / "live.part2.rrd"
-    assert rrd.is_file() and part2.is_file(), sorted(p.name for p in tmp_path.iterdir())
-    assert _recording_id(rrd) == _recording_id(part2)  # the viewer opens both as one recording
+    seg1 = tmp_path / "live.000001.rrd"  # the killed logger's file, closed as a segment
+    assert rrd.is_file() and seg1.is_file(), sorted(p.name for p in tmp_path.iterdir())
+    assert _recording_id(rrd) == _recording_id(seg1)  # the viewer opens both as one recording
 
-    # a new run of the appliance replaces the files (and the old recording's parts)
+    # a new run of the appliance replaces the files (and the old recording's segments)
     with _appliance_up(cfg, rig, endpoint, names) as probe:
         _publish(probe, rig, range(100, 110))
     assert [r.body["frame"] for r in read_recording(rec, {"smplx"})] == list(range(100, 110))
     assert [json.loads(ln)["frame"] for ln in skel.read_text().splitlines()[1:]] == list(range(100, 110))
-    assert not part2.exists()
+    assert not seg1.exists()
 
 
 def test_continues_only_within_a_run_or_when_asked(tmp_path, monkeypatch):
@@ -186,8 +189,7 @@ def test_a_foreign_file_at_the_recorders_path_is_moved_aside_not_appended_to(tmp
 
     f = tmp_path / "rec.msgpack"
     f.write_bytes(b"\xc1not a recording")
-    rec = SimpleNamespace(section="stream_recorder", out_path=f, on_start="append",
-                          log=SimpleNamespace(info=lambda *a: None, warning=lambda *a: None))
+    rec = SimpleNamespace(out_path=f, log=_LOG, output=GrowingFile("stream_recorder", f, _settings(on_start="append"), _LOG))
     fh = StreamRecorder._open(rec)
     fh.close()
     moved = [p for p in tmp_path.iterdir() if p.name.startswith("rec.msgpack.unreadable-")]
@@ -195,19 +197,65 @@ def test_a_foreign_file_at_the_recorders_path_is_moved_aside_not_appended_to(tmp
     assert f.stat().st_size == 0
 
 
-def test_rerun_parts_of_a_run_share_its_recording_id(tmp_path, monkeypatch):
-    run = tmp_path / "run"
-    run.mkdir()
-    monkeypatch.setenv("APPLIANCE_RUN_DIR", str(run))
-    rrd = tmp_path / "live.rrd"
-    (tmp_path / "live.part2.rrd").write_bytes(b"old run")  # a part of an earlier run's recording
-    logger = SimpleNamespace(section="rerun_logger", on_start="replace", _keep_id=RerunLogger._keep_id,
-                             log=SimpleNamespace(info=lambda *a: None))
-    path, rid = RerunLogger._rrd_part(logger, rrd)
-    assert path == str(rrd) and not (tmp_path / "live.part2.rrd").exists()
-    rrd.write_bytes(b"first part")
-    path2, rid2 = RerunLogger._rrd_part(logger, rrd)
-    assert path2 == str(tmp_path / "live.part2.rrd") and rid2 == rid
-    Path(path2).write_bytes(b"second part")
-    path3, rid3 = RerunLogger._rrd_part(logger, rrd)
-    assert path3 == str(tmp_path / "live.part3.rrd") and rid3 == rid
+def test_segments_are_numbered_in_order_and_the_oldest_go_past_the_budget(tmp_path):
+    f = tmp_path / "out.msgpack"
+    out = GrowingFile("s", f, _settings(segment_mb=0.001, keep_mb=0.0035), _LOG)
+    assert out.start() is False
+    for k in range(6):
+        f.write_bytes(bytes([k]) * 1000)
+        assert out.due(f.stat().st_size)
+        out.rotate()
+    names = [p.name for p in out.segments()]
+    assert names == ["out.000004.msgpack", "out.000005.msgpack", "out.000006.msgpack"], names
+    assert [p.read_bytes()[0] for p in out.segments()] == [3, 4, 5]
+    assert out.status()["deleted_segments"] == 3 and out.status()["segments"] == 3
+    (tmp_path / "out.unrelated.msgpack").write_bytes(b"x")  # not a segment: never touched
+    f.write_bytes(b"new")
+    assert GrowingFile("s", f, _settings(), _LOG).start() is False  # a new run: segments deleted
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.msgpack", "out.unrelated.msgpack"]
+
+
+def test_nothing_is_written_while_the_disk_is_short_of_room(tmp_path, monkeypatch):
+    import appliance.service.output_files as of
+
+    free = {"bytes": 10**6}
+    monkeypatch.setattr(of.shutil, "disk_usage", lambda _p: SimpleNamespace(free=free["bytes"]))
+    monkeypatch.setattr(of, "CHECK_EVERY_S", 0.0)
+    warned = []
+    out = GrowingFile("s", tmp_path / "o.bin", _settings(min_free_mb=5.0),
+                      SimpleNamespace(info=lambda *a: None, warning=lambda *a: warned.append(a)))
+    assert [out.writable() for _ in range(3)] == [False] * 3
+    assert out.status()["dropped_disk"] == 3 and out.status()["paused"] and len(warned) == 1
+    free["bytes"] = 6 * 10**6
+    assert out.writable() and not out.status()["paused"] and out.status()["dropped_disk"] == 3
+
+
+def test_writers_cut_segments_that_each_read_on_their_own(tmp_path):
+    rig = "seg"
+    cfg, endpoint, rec, skel, rrd = _writers_config(
+        tmp_path, rig, stream_recorder="segment_mb = 0.002", recorder="segment_mb = 0.003",
+        rerun_logger="segment_mb = 0.004")
+    with _appliance_up(cfg, rig, endpoint, WRITERS) as probe:
+        _publish(probe, rig, range(0, 80))
+        hb = probe.wait_heartbeat("stream_recorder", lambda hb: hb.get("output", {}).get("segments", 0) >= 3, timeout=30)
+        assert hb["output"]["file"] == str(rec) and hb["output"]["dropped_disk"] == 0
+    segs = sorted(tmp_path.glob("rec.0*.msgpack"))
+    assert len(segs) >= 3
+    frames = [r.body["frame"] for p in segs + [rec] for r in read_recording(p, {"smplx"})]
+    assert frames == list(range(80))  # every segment a whole recording, in order, nothing lost
+    assert all(p.stat().st_size < 2000 + 400 for p in segs)
+    skel_segs = sorted(tmp_path.glob("skel.0*.jsonl"))
+    assert len(skel_segs) >= 2
+    frames = []
+    for p in skel_segs + [skel]:
+        lines = p.read_text().splitlines()
+        assert "joint_names" in json.loads(lines[0])  # each segment opens with the header
+        frames += [json.loads(ln)["frame"] for ln in lines[1:]]
+    assert frames == list(range(80))
+    rrd_segs = sorted(tmp_path.glob("live.0*.rrd"))
+    assert len(rrd_segs) >= 1
+    rerun = str(Path(sys.executable).parent / "rerun")
+    for p in rrd_segs + [rrd]:
+        done = subprocess.run([rerun, "rrd", "verify", str(p)], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, f"{p.name}: {done.stderr[-500:]}"
+    assert len({_recording_id(p) for p in rrd_segs + [rrd]}) == 1

@@ -332,6 +332,19 @@ class RerunLog:
     def flush(self) -> None:
         self.rec.flush()
 
+    def new_file(self, rrd_path: str) -> None:
+        """Go on in a new .rrd file (a segment, same recording id): the static data -- axes,
+        joint names, the rig and the layout, the meshes' triangles -- is written again, so that
+        the file opens on its own."""
+        self.rec.flush()
+        self.rec.save(str(rrd_path))
+        self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._log_annotation()
+        if self.cameras:
+            self.log_rig(list(self.cameras.values()))
+        for key in [k for k in self._mesh_topology if isinstance(k, tuple) and k and k[0] == "logged"]:
+            del self._mesh_topology[key]
+
     def close(self) -> None:
         try:
             self.rec.flush()
