@@ -49,3 +49,20 @@ def test_doctor_checks_cameras_bus_and_says_what_to_fix(tmp_path, capsys):
     assert by["zenoh port"]["status"] == "ok" and by["packages"]["status"] == "ok"
     assert by["python"]["status"] == "ok" and by["disk"]["status"] == "ok"
     assert {"providers", "models", "clock", "telemetry"} <= by.keys()
+
+
+def test_doctor_weighs_the_file_writers_budgets_against_the_disk(tmp_path):
+    import shutil
+
+    from appliance.commands.doctor import _disk_budget
+
+    free_mb = shutil.disk_usage(tmp_path).free / 1e6
+    rec = {"module": "stream_recorder", "out": str(tmp_path / "a" / "rec.msgpack")}  # a folder not made yet
+    rrd = {"module": "rerun_logger", "rrd": str(tmp_path / "live.rrd"), "keep_mb": 100.0}
+    unbounded = _disk_budget({"services": {"rec": rec, "viz": rrd, "fit": {"module": "fitting"}}})
+    assert unbounded["status"] == "warn" and unbounded["detail"].startswith("rec: no keep_mb") and unbounded["fix"]
+    fits = _disk_budget({"services": {"rec": dict(rec, keep_mb=40.0), "viz": rrd}})
+    assert fits["status"] == "ok" and "rec, viz: 0.6 GB" in fits["detail"]  # 40 + 100 + min_free 500 MB
+    over = _disk_budget({"services": {"rec": dict(rec, keep_mb=free_mb + 1000.0), "viz": rrd}})
+    assert over["status"] == "warn" and "over the free space" in over["detail"]
+    assert _disk_budget({"services": {"fit": {}}})["detail"] == "no file writers in the config"

@@ -12,6 +12,9 @@ Checks (each ``ok``, ``warn`` or ``FAIL`` with the fix):
   no discovery broadcast) -- only the configured addresses are contacted.
 - zenoh port: the ``[bus] endpoint`` port is free, or the appliance's router is already there.
 - disk: free space where the stream recorder writes (warn under ``--min-disk-gb``, default 20).
+- disk budget: each file writer of the config (stream recorder, skeleton recorder, rerun
+  logger: appliance.service.output_files) has a ``keep_mb`` budget (warn: it grows until
+  ``min_free_mb``), and the budgets on each disk, with its ``min_free_mb``, fit its free space.
 - clock: NTP / PTP synchronized (``timedatectl``; warn when unknown).
 - telemetry: the rerun viewer's analytics off (RERUN_ANALYTICS=0 where the appliance starts it).
 
@@ -50,6 +53,48 @@ def argparse_hidden():
 
 def _check(name, status, detail, fix=""):
     return {"name": name, "status": status, "detail": detail, "fix": fix}
+
+
+#: modules that write growing files, and the setting naming each one's file
+FILE_WRITERS = {"stream_recorder": ("out", "out/recording.msgpack"), "recorder": ("out", "out/skeletons.jsonl"),
+                "rerun_logger": ("rrd", "")}
+
+
+def _disk_budget(cfg: dict) -> dict:
+    """The ``disk budget`` check (module doc) over the config's ``[services.*]`` tables."""
+    unbounded, disks = [], {}  # disk (st_dev) -> {"bytes": budgets + the largest min_free, folder, names}
+    for name, sec in (cfg.get("services", {}) or {}).items():
+        sec = sec or {}
+        key, default = FILE_WRITERS.get(sec.get("module", name), (None, ""))
+        path = sec.get(key, default) if key else ""
+        if not path:
+            continue
+        folder = Path(path).parent
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        keep = float(sec.get("keep_mb", 0.0)) * 1e6
+        if not keep:
+            unbounded.append(name)
+        d = disks.setdefault(os.stat(folder).st_dev, {"keep": 0.0, "min_free": 0.0, "folder": folder, "names": []})
+        d["keep"] += keep
+        d["min_free"] = max(d["min_free"], float(sec.get("min_free_mb", 500.0)) * 1e6)
+        d["names"].append(name)
+    if not disks:
+        return _check("disk budget", "ok", "no file writers in the config")
+    lines, short = [], None
+    for d in disks.values():
+        need, free = d["keep"] + d["min_free"], shutil.disk_usage(d["folder"]).free
+        lines.append(f"{', '.join(d['names'])}: {need / 1e9:.1f} GB of {free / 1e9:.1f} GB free at {d['folder'].resolve()}")
+        if free < need and short is None:
+            short = lines[-1]
+    if short:
+        return _check("disk budget", "warn", f"keep_mb + min_free_mb over the free space ({short})",
+                      "lower keep_mb, or point their files at a larger disk")
+    if unbounded:
+        return _check("disk budget", "warn", f"{', '.join(unbounded)}: no keep_mb, the files grow until the disk is "
+                      "down to min_free_mb", "set segment_mb and keep_mb in their [services.*] tables "
+                      "(configs/studio.toml has an example)")
+    return _check("disk budget", "ok", "; ".join(lines))
 
 
 def gvcp_read_version(host: str, port: int = 3956, timeout_s: float = 0.5) -> int | None:
@@ -136,6 +181,7 @@ def checks(config: dict | None, min_disk_gb: float = 20.0, gvcp_port: int = 3956
     free_gb = shutil.disk_usage(where).free / 1e9
     out.append(_check("disk", "ok" if free_gb >= min_disk_gb else "warn", f"{free_gb:.1f} GB free at {where.resolve()}",
                       "" if free_gb >= min_disk_gb else "free space or point [services.stream_recorder] out elsewhere"))
+    out.append(_disk_budget(cfg))
     sync = None
     if shutil.which("timedatectl"):
         try:
