@@ -41,6 +41,8 @@ def test_short_soak_recovers_every_kill(tmp_path):
     assert fig["stuck"] == 0
     assert fig["rejected"] > 0 and fig["frames"] > 0
     assert set(fig) >= {"kills", "recovered", "max_recovery_s", "frames_lost_pct", "rejected", "rss_growth_pct", "stuck"}
+    # the recorder's file holds the run's frames, its kills' downtime apart (a restart continues it)
+    assert fig["recorded_pct"]["recorder"] >= 50.0, (fig["recorded_pct"], fig["kills_by_service"])
 
 
 def test_rss_growth_counts_a_leak_not_a_restart():

@@ -111,6 +111,19 @@ def cut_to(path: Path, size: int) -> int:
     return total - size
 
 
+def segments_of(path: str | Path) -> list[Path]:
+    """The closed segments ``<stem>.<NNNNNN><suffix>`` of ``path``, oldest first (without
+    ``path`` itself, the newest part)."""
+    path = Path(path)
+    pattern = re.compile(re.escape(path.stem) + r"\.(\d{6})" + re.escape(path.suffix) + "$")
+    found = []
+    for p in path.parent.glob(f"{path.stem}.*{path.suffix}"):
+        m = pattern.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return [p for _, p in sorted(found)]
+
+
 class GrowingFile:
     """One writer's output file ``path``, its numbered segments and its disk bounds.
 
@@ -133,16 +146,10 @@ class GrowingFile:
         self._paused = False
         self._next_check = 0.0
         self._next_keep = 0.0
-        self._pattern = re.compile(re.escape(self.path.stem) + r"\.(\d{6})" + re.escape(self.path.suffix) + "$")
 
     def segments(self) -> list[Path]:
         """The closed segments, oldest first."""
-        found = []
-        for p in self.path.parent.glob(f"{self.path.stem}.*{self.path.suffix}"):
-            m = self._pattern.match(p.name)
-            if m:
-                found.append((int(m.group(1)), p))
-        return [p for _, p in sorted(found)]
+        return segments_of(self.path)
 
     def start(self) -> bool:
         """Decide at a process's start: True to continue the existing file; False to write a new
@@ -162,7 +169,7 @@ class GrowingFile:
         if not self.path.exists():
             return None
         segs = self.segments()
-        n = int(self._pattern.match(segs[-1].name).group(1)) + 1 if segs else 1
+        n = int(segs[-1].name[len(self.path.stem) + 1:][:6]) + 1 if segs else 1
         dest = self.path.with_name(f"{self.path.stem}.{n:06d}{self.path.suffix}")
         self.path.rename(dest)
         self.log.info("%s: segment %s closed (%.1f MB)", self.path, dest.name, dest.stat().st_size / 1e6)

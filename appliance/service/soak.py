@@ -31,7 +31,11 @@ rig name, outputs in a temporary folder, no rerun logger) and, while the stream 
   without ground truth, an id that was gone for more than a second and comes back more than
   a metre away is counted (``ids_reused_source``: "ground_truth" or "jumps");
 - samples the resident memory (RSS, /proc) of every service process (warm spares apart, as
-  ``NAME~standby``) every 2 s.
+  ``NAME~standby``) every 2 s;
+- at the end reads what the skeleton recorder and a stream recorder of skeletons wrote (the
+  file and its segments): ``recorded_pct``, per recorder, the skeleton frames its files hold
+  in % of those the soak received (the kills' downtime is the only loss: a restart continues
+  the file, appliance.service.output_files).
 
 It returns ``{"kills", "recovered", "max_recovery_s", "frames_lost_pct", "rejected",
 "rss_growth_pct", "stuck", ...}``: kills done and recovered (within ``recover_timeout_s``), the
@@ -582,6 +586,9 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
             except ProcessLookupError:
                 pass
         figures["stuck"] += len(left)
+        with mon.lock:
+            seen = mon.frames
+        figures["recorded_pct"] = recorded_pct(run_cfg, seen, log)
         import shutil
 
         shutil.rmtree(workdir, ignore_errors=True)
@@ -610,6 +617,35 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     "burst_detail": bursts[:20], "max_recovery_s_by_service": recovery_by})
     figures.update({"minutes": minutes, "kills_by_service": kills_by, "kill_log": kill_log, "sent": sent})
     return figures
+
+
+def recorded_pct(cfg: dict, seen: int, log=print) -> dict[str, float]:
+    """Per skeleton recorder (and stream recorder of ``skeletons``) of ``cfg``: how many skeleton
+    frames its file and segments hold, in % of the ``seen`` frames the soak received (counts,
+    not frame numbers: a looping source repeats those)."""
+    from appliance.bus.recording import read_recording
+    from appliance.service.output_files import segments_of
+
+    out = {}
+    for name, sec in cfg.get("services", {}).items():
+        module = sec.get("module", name)
+        path = Path(sec.get("out", ""))
+        files = segments_of(path) + ([path] if path.is_file() else [])
+        n = 0
+        try:
+            if module == "recorder":
+                for f in files:
+                    with f.open() as fh:
+                        n += sum(1 for k, line in enumerate(fh) if k and line.endswith("\n"))
+            elif module == "stream_recorder" and "skeletons" in sec.get("streams", ["smplx"]):
+                n = sum(1 for f in files for _ in read_recording(f, {"skeletons"}))
+            else:
+                continue
+        except Exception as exc:  # noqa: BLE001 - a figure, not a failure of the soak
+            log(f"soak: cannot read {name}'s files: {exc}")
+            continue
+        out[name] = round(100.0 * n / seen, 2) if seen else 0.0
+    return out
 
 
 def _recovered(mon: _Monitor, pending: dict) -> float | None:
