@@ -88,7 +88,7 @@ from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
 from appliance.service.output_files import OUTPUT_SETTINGS, GrowingFile, run_marker
-from appliance.viz.rerun_log import person_label
+from appliance.viz.rerun_log import face_parts, hand_parts
 
 
 class RerunLogger(Service):
@@ -387,16 +387,12 @@ class RerunLogger(Service):
     def on_hands(self, body, key):
         if not self._room():
             return
-        parts = [(h["id"], v["camera"], f"{person_label(h['id'])} {h['side']} hand (zeta+xi {v['zeta'] + v['xi']:.2f})",
-                  v["box"], v["keypoints"]) for h in body["hands"] for v in h["views"]]
-        self._log_parts("hands", body, parts)
+        self._log_parts("hands", body, hand_parts(body))
 
     def on_faces(self, body, key):
         if not self._room():
             return
-        parts = [(f["id"], v["camera"], f"{person_label(f['id'])} face (xi {v['xi']:.2f})", v["box"], v["keypoints"])
-                 for f in body["faces"] for v in f["views"]]
-        self._log_parts("faces", body, parts)
+        self._log_parts("faces", body, face_parts(body))
 
     def on_smplx(self, body, key):
         """Every mesh_every-th frame: each person posed with the stream's parameters
@@ -407,15 +403,8 @@ class RerunLogger(Service):
         poser = self._poser(body["backend"])
         if poser is None:
             return
-        meshes, faces = [], None
-        for person in body["people"]:
-            verts, faces = poser.mesh(person)
-            meshes.append((person["id"], verts))
-        if faces is None:
-            faces = poser.model.faces.numpy()
         self.viz.set_frame(frame)
-        self.viz.log_meshes(meshes, faces, self.mesh_decimate_m)
-        self.meshes_logged += len(meshes)
+        self.meshes_logged += self.viz.log_posed_people(poser, body["people"], self.mesh_decimate_m)
 
     def _poser(self, backend: str):
         """The Poser of a stream backend (built once); None (warned once) when it cannot be."""

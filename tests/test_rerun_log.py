@@ -184,6 +184,12 @@ def test_meshes_are_decimated_static_triangles_and_cleared_when_gone():
     np.testing.assert_allclose(np.abs(normals[:, 2]), 1.0, atol=1e-5)  # a flat sheet in z = 0
     cleared = [p for p, a, s in cap.logged if type(a).__name__ == "Clear"]
     assert cleared == ["world/fitted/person_6"]
+    # the kept vertices posed alone (the rerun logger poses only those) log the same mesh
+    keep, tri2 = log.mesh_topology(faces, 0.12)
+    log.log_meshes([(5, (verts + 2)[keep])], faces, decimate_m=0.12, kept=True)
+    last = [a for p, a, s in cap.logged if not s and p == "world/fitted/person_5"][-1]
+    np.testing.assert_array_equal(_values(last.vertex_positions), _values(frames[2].vertex_positions))
+    assert tri2 is not None and len(keep) == n
     log.close()
 
 
@@ -191,3 +197,31 @@ def test_track_colours_are_stable_and_distinct():
     assert track_color(3) == track_color(3)
     assert len({track_color(i) for i in range(10)}) == 10
     assert len(BONES) == 24 and all(0 <= a < 25 and 0 <= b < 25 for a, b in BONES)
+
+
+def test_bench_rerun_times_each_message_type_of_a_recording(tmp_path, capsys):
+    import json
+    import sys
+    import time as _time
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _stream_people import smplx_message, stream_people
+
+    from appliance.bus.codec import encode
+    from appliance.bus.recording import write_record
+    from appliance.cli import main
+    from appliance.fitting.posing import Poser
+
+    layout = Poser().layout
+    people = stream_people(layout, frames=4)
+    rec = tmp_path / "rec.msgpack"
+    with rec.open("wb") as fh:
+        for k, p in enumerate(people):
+            write_record(fh, "k", "smplx", _time.time_ns(), encode("smplx", smplx_message([p], frame=k)))
+            joints = np.hstack([np.random.default_rng(k).normal(0, 1, (25, 3)), np.ones((25, 1))])
+            write_record(fh, "k", "skeletons", _time.time_ns(),
+                         encode("skeletons", {"frame": k, "timestamp_ns": 1, "people": [{"id": 1, "joints": joints}]}))
+    assert main(["bench", "rerun", "--recording", str(rec), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {k: v["count"] for k, v in out["messages"].items()} == {"skeletons": 4, "smplx": 4}
+    assert all(v["cpu_ms_mean"] > 0 for v in out["messages"].values()) and out["cpu_s"] > 0

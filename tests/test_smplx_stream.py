@@ -93,6 +93,10 @@ def test_posing_a_received_message_reproduces_the_fitted_joints_through_the_bus(
         assert err < 0.002, f"person {person['id']}: {err * 1000:.2f} mm"
     v, f = poser.mesh(got[0]["people"][0])
     assert v.shape == (model.num_vertices, 3) and np.isfinite(v).all() and f.shape[1] == 3
+    some = np.random.default_rng(1).choice(model.num_vertices, 500, replace=False)  # e.g. a decimated mesh's
+    part, f2 = poser.mesh(got[0]["people"][0], vertices=some)
+    np.testing.assert_allclose(part, v[some], atol=2e-6)  # posing a subset poses exactly those vertices
+    assert f2 is f
 
 
 @pytest.mark.parametrize("breakage, field", [

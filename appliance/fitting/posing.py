@@ -61,8 +61,10 @@ class Poser:
         _, shape = self._shape(person["shape"])
         return self.kin.points(ShapeBatch.stack([shape]), self.vector(person)[None])[0]
 
-    def mesh(self, person: dict) -> tuple[np.ndarray, np.ndarray]:
-        """(V, 3) posed vertices (metres, world, float32) and (F, 3) triangles of one person."""
+    def mesh(self, person: dict, vertices: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(V, 3) posed vertices (metres, world, float32) and (F, 3) triangles of one person.
+        ``vertices``: only these vertex indices are posed, (len(vertices), 3) in their order (a
+        decimated mesh's kept vertices: skinning and expressions cost what they keep)."""
         rest, shape = self._shape(person["shape"])
         x = self.vector(person)[None]
         posed = self.kin.forward(ShapeBatch.stack([shape]), x)
@@ -70,11 +72,21 @@ class Poser:
         T[..., :3, :3] = posed.skin_rot
         T[..., :3, 3] = posed.skin_t
         T[..., 3, 3] = 1.0
-        verts = rest.vertices
-        E = len(self.model.expression_labels)
-        if E:
+        T = torch.tensor(T, dtype=torch.float32)
+        ids = torch.arange(self.model.num_vertices) if vertices is None else torch.as_tensor(vertices, dtype=torch.long)
+        verts = rest.vertices if vertices is None else rest.vertices[:, ids]
+        if len(self.model.expression_labels):
             w = torch.tensor(x[:, self.layout.slice("expression")], dtype=torch.float32)
-            ids = torch.arange(self.model.num_vertices)
             verts = verts + self.model.expression_offsets(w, ids)
-        v = self.model.skin_all_vertices(verts, torch.tensor(T, dtype=torch.float32))[0].numpy()
-        return v, self.model.faces.numpy()
+        if vertices is None:
+            v = self.model.skin_all_vertices(verts, T)[0].numpy()
+        else:
+            v = self.model.skin(verts, ids, T)[0].numpy()
+        return v, self.faces
+
+    @property
+    def faces(self) -> np.ndarray:
+        """(F, 3) triangles of the full mesh (one array, the same object at every call)."""
+        if getattr(self, "_faces", None) is None:
+            self._faces = self.model.faces.numpy()
+        return self._faces

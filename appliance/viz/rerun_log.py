@@ -88,11 +88,22 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) float32 unit area-weighted vertex normals of a triangle mesh."""
     v = np.asarray(vertices, dtype=np.float32)
     f = np.asarray(faces, dtype=np.int64)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    out = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(out, f[:, k], n)
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]).astype(np.float64)
+    corner = f.T.reshape(-1)  # each face's normal goes to its three corners
+    out = np.stack([np.bincount(corner, np.tile(n[:, d], 3), minlength=len(v)) for d in range(3)], 1)
+    return (out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def hand_parts(body: dict) -> list[tuple]:
+    """The :meth:`RerunLog.log_parts` tuples of a ``hand_associations`` message."""
+    return [(h["id"], v["camera"], f"{person_label(h['id'])} {h['side']} hand (zeta+xi {v['zeta'] + v['xi']:.2f})",
+             v["box"], v["keypoints"]) for h in body["hands"] for v in h["views"]]
+
+
+def face_parts(body: dict) -> list[tuple]:
+    """The :meth:`RerunLog.log_parts` tuples of a ``face_associations`` message."""
+    return [(f["id"], v["camera"], f"{person_label(f['id'])} face (xi {v['xi']:.2f})", v["box"], v["keypoints"])
+            for f in body["faces"] for v in f["views"]]
 
 
 class RerunLog:
@@ -124,6 +135,7 @@ class RerunLog:
         self.cameras: dict = {}
         self._mesh_ids: set[int] = set()
         self._mesh_topology: dict = {}
+        self._last_faces, self._last_faces_key = None, None
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._log_annotation()
 
@@ -217,15 +229,17 @@ class RerunLog:
         for cam in cameras:
             mine = [p for p in parts if p[1] == cam]
             boxes = np.array([p[3] for p in mine], dtype=np.float32).reshape(-1, 4)
-            cols = [track_color(p[0]) for p in mine]
+            cols = np.array([track_color(p[0]) for p in mine], dtype=np.uint8).reshape(-1, 3)
             self.rec.log(f"world/cams/{cam}/{kind}", rr.Boxes2D(array=boxes, array_format=rr.Box2DFormat.XYXY,
-                                                               colors=cols or None, labels=[p[2] for p in mine] or None))
+                                                               colors=cols if len(mine) else None,
+                                                               labels=[p[2] for p in mine] or None))
             kps = [np.asarray(p[4], dtype=np.float32)[:, :2] for p in mine]
             pts = np.concatenate(kps) if kps else np.zeros((0, 2), np.float32)
-            kcols = [c for c, k in zip(cols, kps) for _ in range(len(k))]
-            kid = np.concatenate([np.arange(len(k)) for k in kps]) if kps else np.zeros(0, np.int64)
+            counts = [len(k) for k in kps]
+            kcols = np.repeat(cols, counts, axis=0)  # (N, 3) uint8: converted in one numpy call
+            kid = np.concatenate([np.arange(n) for n in counts]) if kps else np.zeros(0, np.int64)
             self.rec.log(f"world/cams/{cam}/{points}", rr.Points2D(
-                pts, colors=kcols or None, radii=1.5, class_ids=np.full(len(pts), cid, dtype=np.int64), keypoint_ids=kid))
+                pts, colors=kcols if len(pts) else None, radii=1.5, class_ids=cid, keypoint_ids=kid))
 
     def log_skeletons(self, people) -> None:
         """People as (id, joints (25, 4) metres + confidence) pairs, coloured per track id; in
@@ -292,19 +306,19 @@ class RerunLog:
                      rr.Points2D(np.array(anchors, dtype=np.float32).reshape(-1, 2), labels=labels or None,
                                  colors=acols or None, radii=1.0))
 
-    def log_meshes(self, people, faces: np.ndarray, decimate_m: float = 0.0) -> None:
+    def log_meshes(self, people, faces: np.ndarray, decimate_m: float = 0.0, kept: bool = False) -> None:
         """Fitted bodies of one frame: (track id, vertices (V, 3) metres world) pairs sharing
         the triangles ``faces`` (F, 3). ``decimate_m`` > 0 keeps one vertex per cube of that
-        size (vertex clustering, computed once per topology) to keep the recording small.
-        Tracks logged before and missing now are cleared."""
+        size (vertex clustering, computed once per topology: :meth:`mesh_topology`) to keep the
+        recording small; ``kept``: the vertices given are already only the kept ones, in
+        order. Tracks logged before and missing now are cleared."""
         rr = self.rr
-        faces = np.asarray(faces)
         seen = set()
         for pid, verts in people:
             pid = int(pid)
             verts = np.asarray(verts, dtype=np.float32)
-            keep, tri = self._topology(verts, faces, decimate_m)
-            v = verts if keep is None else verts[keep]
+            keep, tri = self.mesh_topology(faces, decimate_m, None if kept else verts)
+            v = verts if keep is None or kept else verts[keep]
             path = f"world/fitted/person_{pid}"
             if self._mesh_topology.get(("logged", pid)) is not tri:
                 col = track_color(pid)
@@ -316,11 +330,36 @@ class RerunLog:
             self.rec.log(f"world/fitted/person_{pid}", rr.Clear(recursive=False))
         self._mesh_ids = seen
 
-    def _topology(self, verts: np.ndarray, faces: np.ndarray, decimate_m: float):
-        key = (faces.shape, zlib.crc32(np.ascontiguousarray(faces).tobytes()), float(decimate_m))
+    def log_posed_people(self, poser, people: list[dict], decimate_m: float = 0.0) -> int:
+        """Meshes of ``smplx`` stream people posed by ``poser`` (appliance.fitting.posing.Poser),
+        logged as :meth:`log_meshes`; only the vertices the decimated mesh keeps are posed once
+        they are known (the first mesh of a topology is posed whole to find them). Returns the
+        number of meshes logged."""
+        faces, meshes = poser.faces, []
+        for person in people:
+            topology = self.mesh_topology(faces, decimate_m)
+            if topology is None:
+                verts, _ = poser.mesh(person)
+                keep, _ = self.mesh_topology(faces, decimate_m, verts)
+                verts = verts if keep is None else verts[keep]
+            else:
+                verts, _ = poser.mesh(person, topology[0])
+            meshes.append((person["id"], verts))
+        self.log_meshes(meshes, faces, decimate_m, kept=True)
+        return len(meshes)
+
+    def mesh_topology(self, faces: np.ndarray, decimate_m: float, verts: np.ndarray | None = None):
+        """``(keep, triangles)`` of the logged meshes of ``faces``: the kept vertex indices
+        (None: all) and the triangles over them. Computed once per topology from ``verts``
+        (one posed mesh, for the clustering); None before that when no ``verts`` are given."""
+        if faces is not self._last_faces:  # one checksum per faces array, not per mesh
+            self._last_faces, self._last_faces_key = faces, (faces.shape, zlib.crc32(np.ascontiguousarray(faces).tobytes()))
+        key = (*self._last_faces_key, float(decimate_m))
         hit = self._mesh_topology.get(key)
         if hit is None:
             if decimate_m > 0:
+                if verts is None:
+                    return None
                 from appliance.sim.detections import cluster_decimation
 
                 keep, tri = cluster_decimation(verts, faces, decimate_m)
@@ -342,7 +381,7 @@ class RerunLog:
         self._log_annotation()
         if self.cameras:
             self.log_rig(list(self.cameras.values()))
-        for key in [k for k in self._mesh_topology if isinstance(k, tuple) and k and k[0] == "logged"]:
+        for key in [k for k in self._mesh_topology if k[0] == "logged"]:
             del self._mesh_topology[key]
 
     def close(self) -> None:
