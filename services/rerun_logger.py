@@ -21,7 +21,8 @@ Inputs:
                                       and keypoints per view, coloured per track
     mocap/<rig>/smplx                 smplx (if log_meshes): every mesh_every-th frame, each
                                       person posed with its parameters (appliance.fitting.posing)
-                                      and logged as a mesh, decimated (mesh_decimate_m)
+                                      and logged as a mesh, decimated (mesh_decimate_m); anny is
+                                      built at start-up when the config runs a fitting service
     mocap/<rig>/control/eos           with eos_from = [...]: flush and exit 0 at the end
 Outputs: an .rrd file or a viewer (and the heartbeat).
 Settings ([services.rerun_logger]):
@@ -170,6 +171,18 @@ class RerunLogger(Service):
         self._recent: dict[int, list] = {}  # frame -> [(camera, ViewDetections)] awaiting skeletons
         self._expect_assignment = False  # set once skeletons carry an assignment
         self.max_pending_frames = s.get("max_pending_frames", 30, int)
+
+    def prepare(self):
+        """With meshes on and a fitting service in the config that fits anny (the default body
+        model), build the body model now: on the first smplx message it stalls the logger's
+        stream for seconds (torch, anny)."""
+        if not self.log_meshes:
+            return
+        services = self.config.get("services", {}) or {}
+        fitting = [sec or {} for name, sec in services.items() if (sec or {}).get("module", name) == "fitting"]
+        backend = (self.config.get("fitting", {}) or {}).get("body_model", "anny")
+        if fitting and backend == "anny":
+            self._poser("anny")
 
     def setup(self):
         from appliance.viz.rerun_log import RerunLog

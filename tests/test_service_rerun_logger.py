@@ -99,3 +99,19 @@ def test_rerun_logger_logs_frames_reprojected_skeletons_and_labels(tmp_path):
                              timeout=120).stdout
     assert "person 7 left hand (zeta+xi 1.50)" in verbose
     assert "[person 7]" in verbose
+
+
+def test_the_body_model_is_built_before_the_stream_when_a_fitting_service_runs(tmp_path):
+    from services.rerun_logger import RerunLogger
+
+    rrd = str(tmp_path / "x.rrd")
+    alone = RerunLogger({"services": {"rerun_logger": {"rrd": rrd}}}, "rerun_logger")
+    alone.ensure_prepared()
+    assert alone._posers == {}  # no fitting in the config: no smplx stream to pose
+    with_fit = RerunLogger({"services": {"fit": {"module": "fitting"}, "rerun_logger": {"rrd": rrd}}}, "rerun_logger")
+    with_fit.ensure_prepared()
+    assert with_fit._posers["anny"] is not None  # not at the first smplx message, mid-stream
+    no_meshes = RerunLogger({"services": {"fitting": {}, "rerun_logger": {"rrd": rrd, "log_meshes": False}}},
+                            "rerun_logger")
+    no_meshes.ensure_prepared()
+    assert no_meshes._posers == {}
