@@ -179,9 +179,8 @@ class RerunLogger(Service):
         if not self.log_meshes:
             return
         services = self.config.get("services", {}) or {}
-        fitting = [sec or {} for name, sec in services.items() if (sec or {}).get("module", name) == "fitting"]
-        backend = (self.config.get("fitting", {}) or {}).get("body_model", "anny")
-        if fitting and backend == "anny":
+        fits = any((sec or {}).get("module", name) == "fitting" for name, sec in services.items())
+        if fits and (self.config.get("fitting", {}) or {}).get("body_model", "anny") == "anny":
             self._poser("anny")
 
     def setup(self):

@@ -4,7 +4,7 @@ Every message of the configured streams is written as it arrives (validated, re-
 exactly as on the bus), with its key and receive time; the file is flushed every
 ``flush_s`` seconds, so a killed recorder loses at most that much, and the file can be read
 while it grows. A recorder restarted within the run (a crash, a kill) continues the file
-after its last whole record (appliance.service.run_files).
+after its last whole record; segments and disk bounds: appliance.service.output_files.
 
 Inputs:
     the streams named in ``streams`` (mocap/<rig>/...)
