@@ -138,3 +138,13 @@ def test_soak_kill_names_a_service_of_the_config(tmp_path):
     assert res.returncode != 0
     assert "asociation" in res.stderr and "not a service of this config" in res.stderr
     assert "replay_source" in res.stderr and "router" in res.stderr
+
+
+def test_recorded_pct_matches_frames_and_counts_when_they_repeat(tmp_path):
+    from appliance.service.soak import recorded_pct
+
+    rec = tmp_path / "s.jsonl"
+    rec.write_text('{"joint_names": []}\n' + "".join(f'{{"frame":{f}}}\n' for f in [5, 6, 7, 99]) + '{"fra')
+    cfg = {"services": {"recorder": {"out": str(rec)}, "other": {"module": "association"}}}
+    assert recorded_pct(cfg, [4, 5, 6, 7]) == {"recorder": 75.0}       # 99 was never seen: not counted
+    assert recorded_pct(cfg, [5, 6, 5, 6, 7, 8, 5, 6]) == {"recorder": 50.0}  # a looping source: counts

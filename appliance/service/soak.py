@@ -33,9 +33,9 @@ rig name, outputs in a temporary folder, no rerun logger) and, while the stream 
 - samples the resident memory (RSS, /proc) of every service process (warm spares apart, as
   ``NAME~standby``) every 2 s;
 - at the end reads what the skeleton recorder and a stream recorder of skeletons wrote (the
-  file and its segments): ``recorded_pct``, per recorder, the skeleton frames its files hold
-  in % of those the soak received (the kills' downtime is the only loss: a restart continues
-  the file, appliance.service.output_files).
+  file and its segments): ``recorded_pct``, per recorder, the share of the skeleton frames
+  the soak received that its files hold (the kills' downtime is the only loss: a restart
+  continues the file, appliance.service.output_files; see :func:`recorded_pct`).
 
 It returns ``{"kills", "recovered", "max_recovery_s", "frames_lost_pct", "rejected",
 "rss_growth_pct", "stuck", ...}``: kills done and recovered (within ``recover_timeout_s``), the
@@ -161,6 +161,7 @@ class _Monitor:
         #: (arrival time, frame) of the valid body detections and of the skeletons (burst probes)
         self.det_times: deque = deque(maxlen=4000)
         self.skel_seen: deque = deque(maxlen=4000)
+        self.skel_frames: list[int] = []  # every skeletons frame number received (recorded_pct)
         self._det_prefix = message_prefix("body_detections")
 
     def on_heartbeat(self, sample):
@@ -207,6 +208,7 @@ class _Monitor:
             self.last_frame_t = now
             self.frame_times.append(now)
             self.skel_seen.append((now, f))
+            self.skel_frames.append(f)
             epoch = body.get("epoch")
             self.epochs.add(epoch)
             for person in body["people"]:
@@ -587,7 +589,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                 pass
         figures["stuck"] += len(left)
         with mon.lock:
-            seen = mon.frames
+            seen = list(mon.skel_frames)
         figures["recorded_pct"] = recorded_pct(run_cfg, seen, log)
         import shutil
 
@@ -619,32 +621,41 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     return figures
 
 
-def recorded_pct(cfg: dict, seen: int, log=print) -> dict[str, float]:
-    """Per skeleton recorder (and stream recorder of ``skeletons``) of ``cfg``: how many skeleton
-    frames its file and segments hold, in % of the ``seen`` frames the soak received (counts,
-    not frame numbers: a looping source repeats those)."""
+def recorded_pct(cfg: dict, seen: list[int], log=print) -> dict[str, float]:
+    """Per skeleton recorder (and stream recorder of ``skeletons``) of ``cfg``: the share (%) of
+    the skeleton frames the soak received (frame numbers ``seen``) that its file and segments
+    hold. Frame numbers that repeat (a looping source without a trigger) cannot be matched:
+    then the recorded frames are counted against the received ones instead (a recorder may
+    hold a few the soak missed, so that ratio can pass 100)."""
     from appliance.bus.recording import read_recording
     from appliance.service.output_files import segments_of
 
     out = {}
+    unique = len(set(seen)) == len(seen)
     for name, sec in cfg.get("services", {}).items():
         module = sec.get("module", name)
         path = Path(sec.get("out", ""))
         files = segments_of(path) + ([path] if path.is_file() else [])
-        n = 0
+        frames: list[int] = []
         try:
             if module == "recorder":
                 for f in files:
                     with f.open() as fh:
-                        n += sum(1 for k, line in enumerate(fh) if k and line.endswith("\n"))
+                        frames += [int(json.loads(line)["frame"]) for k, line in enumerate(fh)
+                                   if k and line.endswith("\n")]
             elif module == "stream_recorder" and "skeletons" in sec.get("streams", ["smplx"]):
-                n = sum(1 for f in files for _ in read_recording(f, {"skeletons"}))
+                frames = [int(r.body["frame"]) for f in files for r in read_recording(f, {"skeletons"})]
             else:
                 continue
         except Exception as exc:  # noqa: BLE001 - a figure, not a failure of the soak
             log(f"soak: cannot read {name}'s files: {exc}")
             continue
-        out[name] = round(100.0 * n / seen, 2) if seen else 0.0
+        if not seen:
+            out[name] = 0.0
+        elif unique:
+            out[name] = round(100.0 * len(set(frames) & set(seen)) / len(seen), 2)
+        else:
+            out[name] = round(100.0 * len(frames) / len(seen), 2)
     return out
 
 
