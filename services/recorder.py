@@ -45,7 +45,7 @@ from appliance.bus.convert import skeletons_record
 from appliance.errors import ConfigError, DataFormatError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
-from appliance.service.output_files import OUTPUT_SETTINGS, GrowingFile, cut_to, move_aside
+from appliance.service.output_files import OUTPUT_SETTINGS, GrowingFile
 from appliance.skeletons import body25
 
 
@@ -85,19 +85,11 @@ class Recorder(Service):
 
     def _open(self):
         """The output file: replaced (header first), or continued after its last whole line."""
-        if self.output.start():
-            try:
-                end = _whole_lines_end(self.out_path)
-            except DataFormatError as exc:
-                moved = move_aside(self.out_path)
-                self.log.warning("%s (moved to %s, starting a new file)", exc, moved.name)
-            else:
-                cut = cut_to(self.out_path, end)
-                self.log.info("continuing %s%s", self.out_path,
-                              f" (a partial last line of {cut} bytes dropped)" if cut else "")
-                self._size = end
-                return self.out_path.open("a")
-        return self._new_file()
+        resumed = self.output.resume(_whole_lines_end)
+        if resumed is None:
+            return self._new_file()
+        self._size = resumed
+        return self.out_path.open("a")
 
     def _new_file(self):
         fh = self.out_path.open("w")

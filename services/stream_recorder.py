@@ -38,10 +38,10 @@ from pathlib import Path
 from appliance.bus.codec import encode
 from appliance.bus.recording import STREAMS as STREAM_KEYS
 from appliance.bus.recording import whole_records, write_record
-from appliance.errors import ConfigError, DataFormatError
+from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
-from appliance.service.output_files import OUTPUT_SETTINGS, GrowingFile, cut_to, move_aside
+from appliance.service.output_files import OUTPUT_SETTINGS, GrowingFile
 
 
 class StreamRecorder(Service):
@@ -77,19 +77,8 @@ class StreamRecorder(Service):
 
     def _open(self):
         """The output file: replaced, or continued after its last whole record."""
-        if not self.output.start():
-            return self.out_path.open("wb")
-        try:
-            n, end = whole_records(self.out_path)
-        except (DataFormatError, OSError) as exc:
-            moved = move_aside(self.out_path)
-            self.log.warning("%s is not a readable recording (%s): moved to %s, starting a new one",
-                             self.out_path, exc, moved.name)
-            return self.out_path.open("wb")
-        cut = cut_to(self.out_path, end)
-        self.log.info("continuing %s after its %d records%s", self.out_path, n,
-                      f" (a partial last record of {cut} bytes dropped)" if cut else "")
-        return self.out_path.open("ab")
+        resumed = self.output.resume(lambda path: whole_records(path)[1])
+        return self.out_path.open("wb" if resumed is None else "ab")
 
     def _write(self, key: str, type_name: str, body: dict) -> None:
         if not self.output.writable():  # the disk is short of min_free_mb (counted)

@@ -55,6 +55,25 @@ def write_record(fh, key: str, type_name: str, t_ns: int, data: bytes) -> None:
     fh.write(msgpack.packb({"key": key, "type": type_name, "t_ns": int(t_ns), "data": bytes(data)}))
 
 
+def _raw_records(path: Path, fh):
+    """``(index, record map, end offset)`` of each whole record of an open recording file,
+    validated as a record (keys) but not decoded; stops at a partial last record. Raises
+    DataFormatError naming the file and record."""
+    unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=256 * 1024 * 1024)
+    n = 0
+    while True:
+        try:
+            rec = unpacker.unpack()
+        except msgpack.OutOfData:
+            return
+        except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
+            raise DataFormatError(f"{path}: record {n}: not a recording record ({exc})") from None
+        if not isinstance(rec, dict) or not {"key", "type", "t_ns", "data"} <= rec.keys():
+            raise DataFormatError(f"{path}: record {n}: not a recording record (keys missing)")
+        yield n, rec, unpacker.tell()
+        n += 1
+
+
 def read_recording(path: str | Path, types: set[str] | None = None, status: ReadStatus | None = None) -> Iterator[Record]:
     """Decoded records of a recording, in file order (``types``: only these message types).
 
@@ -67,29 +86,19 @@ def read_recording(path: str | Path, types: set[str] | None = None, status: Read
     except OSError as exc:
         raise DataFormatError(f"{path}: cannot read recording ({exc.strerror})") from None
     with fh:
-        unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=256 * 1024 * 1024)
-        n = 0
-        while True:
-            try:
-                rec = unpacker.unpack()
-            except msgpack.OutOfData:
-                if status is not None:
-                    status.partial_bytes = max(0, os.fstat(fh.fileno()).st_size - unpacker.tell())
-                return
-            except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
-                raise DataFormatError(f"{path}: record {n}: not a recording record ({exc})") from None
-            n += 1
+        end = 0
+        for n, rec, end in _raw_records(path, fh):
             if status is not None:
-                status.records = n
-            if not isinstance(rec, dict) or not {"key", "type", "t_ns", "data"} <= rec.keys():
-                raise DataFormatError(f"{path}: record {n - 1}: not a recording record (keys missing)")
+                status.records = n + 1
             if types is not None and rec["type"] not in types:
                 continue
             try:
                 body = decode(rec["data"], rec["type"])
             except Exception as exc:  # MessageError names the field
-                raise DataFormatError(f"{path}: record {n - 1}: {exc}") from None
+                raise DataFormatError(f"{path}: record {n}: {exc}") from None
             yield Record(rec["key"], rec["type"], int(rec["t_ns"]), body)
+        if status is not None:
+            status.partial_bytes = max(0, os.fstat(fh.fileno()).st_size - end)
 
 
 def whole_records(path: str | Path) -> tuple[int, int]:
@@ -98,17 +107,8 @@ def whole_records(path: str | Path) -> tuple[int, int]:
     a write cut by a crash). The records' messages are not decoded. Raises DataFormatError
     naming the file and record when it is not a recording."""
     path = Path(path)
+    n, end = 0, 0
     with path.open("rb") as fh:
-        unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=256 * 1024 * 1024)
-        n, end = 0, 0
-        while True:
-            try:
-                rec = unpacker.unpack()
-            except msgpack.OutOfData:
-                return n, end
-            except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
-                raise DataFormatError(f"{path}: record {n}: not a recording record ({exc})") from None
-            if not isinstance(rec, dict) or not {"key", "type", "t_ns", "data"} <= rec.keys():
-                raise DataFormatError(f"{path}: record {n}: not a recording record (keys missing)")
-            n += 1
-            end = unpacker.tell()
+        for k, _, end in _raw_records(path, fh):
+            n = k + 1
+    return n, end

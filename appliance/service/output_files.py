@@ -162,6 +162,27 @@ class GrowingFile:
                 p.unlink(missing_ok=True)
         return False
 
+    def resume(self, whole_end) -> int | None:
+        """At a process's start (:meth:`start`): the byte size to continue the file from, or
+        None to write a new one. ``whole_end(path)`` gives the offset after the file's last
+        whole record (raising DataFormatError or OSError when it is not of the writer's kind:
+        the file is then moved aside, logged, and None returned); a partial record after it is
+        cut off."""
+        from appliance.errors import DataFormatError
+
+        if not self.start():
+            return None
+        try:
+            end = whole_end(self.path)
+        except (DataFormatError, OSError) as exc:
+            moved = move_aside(self.path)
+            self.log.warning("%s: not readable as this writer's file (%s): moved to %s, starting a new one",
+                             self.path, exc, moved.name)
+            return None
+        cut = cut_to(self.path, end)
+        self.log.info("continuing %s%s", self.path, f" (a partial last record of {cut} bytes dropped)" if cut else "")
+        return end
+
     def rotate(self) -> Path | None:
         """Close-time step of :meth:`due`: the file becomes the next segment (the caller has
         closed it, or its writer keeps writing to the renamed file until it reopens); the
