@@ -58,11 +58,15 @@ OUTPUT_SETTINGS = (
 CHECK_EVERY_S = 1.0
 
 
-def _marker(section: str, path: Path) -> Path | None:
+def run_marker(section: str, path: str | Path) -> Path | None:
+    """The marker of ``path`` in this supervised run's folder (None outside one): its existence
+    says an earlier process of ``section`` opened the file in this run; writers may keep a
+    little state beside it for the processes that continue the file (the rerun logger's
+    recording id)."""
     folder = os.environ.get("APPLIANCE_RUN_DIR")
     if not folder:
         return None
-    tag = hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:12]
+    tag = hashlib.sha1(str(Path(path).resolve()).encode()).hexdigest()[:12]
     return Path(folder) / f"{section}.{tag}.started"
 
 
@@ -73,7 +77,7 @@ def continues(section: str, path: str | Path, on_start: str) -> bool:
     if on_start not in ON_START:
         raise ValueError(f"on_start = {on_start!r}: expected one of {ON_START}")
     path = Path(path)
-    marker = _marker(section, path)
+    marker = run_marker(section, path)
     seen = marker is not None and marker.exists()
     if marker is not None and not seen:
         try:
@@ -81,13 +85,6 @@ def continues(section: str, path: str | Path, on_start: str) -> bool:
         except OSError:
             pass  # the run folder is gone (the supervisor is stopping): nothing to continue
     return path.exists() and (on_start == "append" or seen)
-
-
-def run_marker(section: str, path: str | Path) -> Path | None:
-    """The marker file of ``path`` in this run (None outside a supervised run): writers may keep
-    a little state beside it for the processes that continue the file (the rerun logger's
-    recording id)."""
-    return _marker(section, Path(path))
 
 
 def move_aside(path: Path) -> Path:
