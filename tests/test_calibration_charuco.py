@@ -221,7 +221,8 @@ def test_live_calibration_from_grabber_frames_on_the_bus(last_json, tmp_path):
             for name, img in images.items():
                 body = {"camera": name, "seq": seq, "t_trigger_ns": seq, "t_host_ns": time.time_ns(),
                         "encoding": "mono8", "image": img}
-                probe.put(keys.camera_frame("cal", name), encode("camera_frame", body))
+                # blocking: Zenoh drops a put on a full queue (seen once in CI: a frame set lost)
+                probe.put(keys.camera_frame("cal", name), encode("camera_frame", body), block=True)
             time.sleep(0.02)
         t.join(timeout=150)
     assert codes == [0]

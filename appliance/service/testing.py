@@ -68,8 +68,15 @@ class BusProbe:
 
         self._subs.append(self.session.declare_subscriber(key, cb))
 
-    def put(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload)
+    def put(self, key: str, payload: bytes, block: bool = False) -> None:
+        """Publish ``payload`` on ``key``; ``block``: wait for room instead of letting Zenoh drop
+        it on a full queue (its default for puts), for tests that count every message."""
+        import zenoh
+
+        if block:
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        else:
+            self.session.put(key, payload)
 
     def wait(self, predicate: Callable[[], bool], timeout: float, what: str):
         deadline = time.monotonic() + timeout
