@@ -53,11 +53,14 @@ def run(args) -> int:
             if int(body["frame"]) % args.mesh_every == 0:
                 viz.log_posed_people(poser, body["people"], args.mesh_decimate_m)
 
+        def parts(kind, of):
+            def log(body):
+                found = of(body)
+                viz.log_parts(kind, sorted({p[1] for p in found}), found)
+            return log
+
         handlers = {"skeletons": lambda b: viz.log_skeletons([(p["id"], p["joints"]) for p in b["people"]]),
-                    "hand_associations": lambda b: viz.log_parts("hands", sorted({p[1] for p in hand_parts(b)}),
-                                                                 hand_parts(b)),
-                    "face_associations": lambda b: viz.log_parts("faces", sorted({p[1] for p in face_parts(b)}),
-                                                                 face_parts(b)),
+                    "hand_associations": parts("hands", hand_parts), "face_associations": parts("faces", face_parts),
                     "smplx": smplx}
         cpu: dict[str, float] = defaultdict(float)
         count: Counter = Counter()

@@ -634,6 +634,8 @@ def recorded_pct(cfg: dict, seen: list[int], log=print) -> dict[str, float]:
     unique = len(set(seen)) == len(seen)
     for name, sec in cfg.get("services", {}).items():
         module = sec.get("module", name)
+        if not (module == "recorder" or (module == "stream_recorder" and "skeletons" in sec.get("streams", ["smplx"]))):
+            continue
         path = Path(sec.get("out", ""))
         files = segments_of(path) + ([path] if path.is_file() else [])
         frames: list[int] = []
@@ -643,10 +645,8 @@ def recorded_pct(cfg: dict, seen: list[int], log=print) -> dict[str, float]:
                     with f.open() as fh:
                         frames += [int(json.loads(line)["frame"]) for k, line in enumerate(fh)
                                    if k and line.endswith("\n")]
-            elif module == "stream_recorder" and "skeletons" in sec.get("streams", ["smplx"]):
-                frames = [int(r.body["frame"]) for f in files for r in read_recording(f, {"skeletons"})]
             else:
-                continue
+                frames = [int(r.body["frame"]) for f in files for r in read_recording(f, {"skeletons"})]
         except Exception as exc:  # noqa: BLE001 - a figure, not a failure of the soak
             log(f"soak: cannot read {name}'s files: {exc}")
             continue

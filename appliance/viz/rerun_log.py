@@ -136,7 +136,11 @@ class RerunLog:
         self._mesh_ids: set[int] = set()
         self._mesh_topology: dict = {}
         self._last_faces, self._last_faces_key = None, None
-        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._log_statics()
+
+    def _log_statics(self) -> None:
+        """What every file of the recording starts with: the world's axes and the joint names."""
+        self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._log_annotation()
 
     def _log_annotation(self) -> None:
@@ -352,6 +356,7 @@ class RerunLog:
         """``(keep, triangles)`` of the logged meshes of ``faces``: the kept vertex indices
         (None: all) and the triangles over them. Computed once per topology from ``verts``
         (one posed mesh, for the clustering); None before that when no ``verts`` are given."""
+        faces = np.asarray(faces)  # the same object for an array
         if faces is not self._last_faces:  # one checksum per faces array, not per mesh
             self._last_faces, self._last_faces_key = faces, (faces.shape, zlib.crc32(np.ascontiguousarray(faces).tobytes()))
         key = (*self._last_faces_key, float(decimate_m))
@@ -377,8 +382,7 @@ class RerunLog:
         the file opens on its own."""
         self.rec.flush()
         self.rec.save(str(rrd_path))
-        self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        self._log_annotation()
+        self._log_statics()
         if self.cameras:
             self.log_rig(list(self.cameras.values()))
         for key in [k for k in self._mesh_topology if k[0] == "logged"]:
