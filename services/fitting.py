@@ -14,7 +14,8 @@ Inputs:
     mocap/<rig>/control/eos           end_of_stream of the inputs -> forwarded for smplx
 Outputs:
     mocap/<rig>/smplx                 smplx: per person transl, global_orient, body_pose,
-                                      jaw/eye poses, hand poses, shape, expression, confidence
+                                      jaw/eye poses, hand poses, shape, expression, confidence;
+                                      the skeletons' tracking ``epoch``
     mocap/<rig>/control/eos           end_of_stream (stream = smplx key)
 Settings ([services.fitting]):
     hands = true            wait for the frame's hand_associations (false: body and face only; hands
@@ -30,6 +31,11 @@ Settings ([services.fitting]):
   and the top-level ``[fitting]`` table (appliance.fitting.FittingConfig, configs/fitting.toml).
 Live mode fits only the newest complete frame: frames overtaken by a newer complete one are
 dropped and counted, so latency stays bounded. Replay mode fits every frame, in order.
+When the skeletons' ``epoch`` changes (the association started its ids again) the fitter
+forgets every track, so a reused id is fitted as the new person it is; when the frame numbering
+starts over (a trigger box restarted: a lower frame triggered later, or one more than 300
+frames back, appliance.capture.trigger.TriggerOrder) the tracks go on in the new numbering.
+The heartbeat adds ``epochs`` and ``frame_restarts`` (how often each happened).
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from collections import OrderedDict
 from appliance.bus import keys
 from appliance.bus.convert import cameras_from_body, fitting_observations, smplx_body
 from appliance.bus.schemas import MessageError
+from appliance.capture.trigger import TriggerOrder
 from appliance.fitting import FittingConfig, TotalFitter
 from appliance.fitting.stream import label_names, person_record
 from appliance.service.base import Service, main
@@ -78,7 +85,9 @@ class FittingService(Service):
         self.fitter = None
         self.cameras = None
         self._pending: OrderedDict[int, dict] = OrderedDict()
-        self._last_frame = -1
+        self._order = TriggerOrder()   # frames in order; a trigger numbering that starts over
+        self._epoch = None              # the skeletons' tracking epoch of the last fit
+        self.epochs = 0                 # epoch changes seen (the fitter forgot its tracks)
         self._published = 0
         self._ended: set[str] = set()
         self.fit_seconds = 0.0
@@ -111,17 +120,31 @@ class FittingService(Service):
         self.fitter.set_cameras(self.cameras)
         self._fit_ready()
 
+    def heartbeat_body(self) -> dict:
+        body = super().heartbeat_body()
+        body["epochs"] = self.epochs
+        body["frame_restarts"] = self._order.restarts
+        return body
+
     # -- gathering ----------------------------------------------------------------------
     def _needed(self) -> set[str]:
         return {"skeletons"} | {k for k, on in self.want.items() if on and k not in self._ended}
 
     def _on_part(self, body, kind: str):
         frame = int(body["frame"])
-        if frame <= self._last_frame:
+        verdict = self._order.classify(frame, int(body["timestamp_ns"]))
+        if verdict == "late":
             if self.mode == "live":
                 self.dropped += 1
                 return
-            raise MessageError(kind, "frame", f"frame {frame} came after frame {self._last_frame} was fitted")
+            raise MessageError(kind, "frame", f"frame {frame} came after frame {self._order.last_seq} was fitted")
+        if verdict == "restart":
+            self.log.warning("frame numbering started over (frame %d after %d): the tracks go on, %d waiting "
+                             "frames of the old numbering dropped", frame, self._order.last_seq, len(self._pending))
+            self.dropped += len(self._pending)
+            self._pending.clear()
+            self._order.reset()
+            self.fitter.renumber(frame)
         entry = self._pending.setdefault(frame, {"t": time.monotonic()})
         entry[kind] = body
         while self.mode == "live" and len(self._pending) > self.max_pending:
@@ -168,14 +191,21 @@ class FittingService(Service):
 
     def _fit(self, frame: int, entry: dict) -> None:
         skel = entry["skeletons"]
+        epoch = skel.get("epoch")
+        if epoch is not None and self._epoch is not None and epoch != self._epoch:
+            self.log.info("tracking epoch %d after %d: the track ids started again, every track forgotten",
+                          epoch, self._epoch)
+            self.fitter.reset()
+            self.epochs += 1
+        self._epoch = epoch if epoch is not None else self._epoch
         people = fitting_observations(skel, entry.get("hands"), entry.get("faces"), self.cameras.names)
         t0 = time.perf_counter()
         results = self.fitter.fit(frame, people)
         self.fit_seconds += time.perf_counter() - t0
         self.person_frames += len(people)
         records = [person_record(r, self.model.expression_labels, self.publish_joints) for r in results]
-        self.pub.put(smplx_body(frame, skel["timestamp_ns"], self.rig, self.model.name, self.labels, records))
-        self._last_frame = frame
+        self.pub.put(smplx_body(frame, skel["timestamp_ns"], self.rig, self.model.name, self.labels, records, epoch))
+        self._order.handled(frame, int(skel["timestamp_ns"]))
         self._published += 1
 
     # -- end of stream --------------------------------------------------------------------

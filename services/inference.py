@@ -10,8 +10,10 @@ hand RoIs of the tracked skeletons on that frame's images (kept for ``keep_frame
 ``hand_detections`` (box, 21 keypoints, chirality, pose regression, the RoI), as the paper's
 bootstrapping asks. The models, their checks and the execution providers: appliance.inference
 (engine, models, frameset); the heartbeat adds ``providers`` {role: provider really used},
-``batches`` {role: {batch size: median ms}}, ``frame_sets`` (run so far) and
-``crops_per_frame_set`` {role: mean crops}. Live, a system that fell behind does not crop
+``batches`` {role: {batch size: median ms}}, ``frame_sets`` (run so far),
+``crops_per_frame_set`` {role: mean crops} and ``trigger_restarts`` (times the trigger
+numbering started over -- a trigger box restarted -- and the service went on with the new
+one instead of taking its frames as late: appliance.capture.trigger.TriggerOrder). Live, a system that fell behind does not crop
 where people were: skeletons older than ``max_skeleton_age_ms`` than the frame set place no
 body crops, the person detector finds the people instead.
 
@@ -124,6 +126,7 @@ import numpy as np
 from appliance.bootstrap.rois import hand_rois_for_view
 from appliance.bus import keys
 from appliance.bus.codec import encode
+from appliance.capture.trigger import TriggerOrder
 from appliance.bus.convert import calibration_body
 from appliance.errors import ConfigError
 from appliance.geometry import CameraGroup
@@ -243,7 +246,7 @@ class InferenceService(Service):
         self._first_seen: dict[int, float] = {}
         # seq -> (images, t_trigger, body results): the hand crops of a frame come from its own body landmarks
         self._images: OrderedDict[int, tuple[list, int, list]] = OrderedDict()
-        self._done_seq = -1
+        self._order = TriggerOrder()                  # late frames, and a trigger numbering that starts over
         self._ended: set[str] = set()
         self._eos_sent = False
         self.n_body = self.n_face = self.n_hand = 0
@@ -273,6 +276,7 @@ class InferenceService(Service):
         body["batches"] = self.infer.timings()
         n = max(1, self.n_body)
         body["frame_sets"] = self.n_body
+        body["trigger_restarts"] = self._order.restarts
         body["crops_per_frame_set"] = {role: round(m.spent["crops"] / n, 2) for role, m in self.models.items()}
         return body
 
@@ -281,9 +285,12 @@ class InferenceService(Service):
         cam, seq = body["camera"], int(body["seq"])
         if cam not in self.names:
             raise ConfigError(f"camera_frame from unknown camera {cam!r} (rig has {self.names})")
-        if seq <= self._done_seq:
+        verdict = self._order.classify(seq, int(body["t_trigger_ns"]))
+        if verdict == "late":
             self.dropped += 1            # late frame of a set already run
             return
+        if verdict == "restart":
+            self._numbering_restarted(seq)
         entry = self._pending.setdefault(seq, {})
         self._first_seen.setdefault(seq, time.monotonic())
         entry[cam] = (rgb_of(body["image"], body["encoding"]), int(body["t_trigger_ns"]))
@@ -292,6 +299,20 @@ class InferenceService(Service):
                 self._run_frame_set(seq)
             else:
                 self._queue(seq)
+
+    def _numbering_restarted(self, seq: int) -> None:
+        """The trigger numbering started over (a trigger box restarted, appliance.capture.trigger.
+        TriggerOrder): the old numbering's waiting sets and kept images are dropped, and frames
+        are taken in the new one's order from ``seq`` on."""
+        self.log.warning("trigger numbering started over (seq %d after %s): %d waiting frame sets of the "
+                         "old numbering dropped", seq, self._order.last_seq, len(self._pending))
+        self.dropped += len(self._pending)
+        self._pending.clear()
+        self._first_seen.clear()
+        self._images.clear()
+        self._ready.clear()
+        self._awaiting = None
+        self._order.reset()
 
     # -- replay: one frame set at a time, each after the skeletons of the one before ------------
     def _queue(self, seq: int) -> None:
@@ -316,7 +337,7 @@ class InferenceService(Service):
             self.dropped += 1
             self._pending.pop(old)
             self._first_seen.pop(old, None)
-        self._done_seq = seq
+        self._order.handled(seq, min(t for _, t in entry.values()))
         self._ready = [r for r in self._ready if r > seq]
         if self.mode != "live":
             self._awaiting = (seq, time.monotonic())

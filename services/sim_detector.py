@@ -200,8 +200,8 @@ class SimDetector(Service):
         t_trigger = min(entry.values())
         k = self._scene_of_seq.pop(seq, seq % self.T)
         self._frames_of_seq[seq] = (k, t_trigger)
-        if len(self._frames_of_seq) > 256:
-            self._frames_of_seq.pop(min(self._frames_of_seq))
+        if len(self._frames_of_seq) > 256:        # the oldest entry (not the lowest seq: numberings start over)
+            self._frames_of_seq.pop(next(iter(self._frames_of_seq)))
         self.pub_body.put(body_detections_body(seq, self.data.body[k], self.names, t_trigger, seq=seq))
         self.n_body += 1
         self.pub_face.put({"frame": seq, "seq": seq, "timestamp_ns": t_trigger,

@@ -1,7 +1,8 @@
 """VMC bridge: drives one avatar from the ``smplx`` stream over the VMC protocol (OSC over UDP).
 
 Follows one person (a track id, or the one closest to ``centre``, switching to the closest
-remaining person when they leave) and sends each fitted frame as one OSC bundle to a VMC
+remaining person when they leave, and picking anew when the stream's tracking ``epoch``
+changes: the ids started again) and sends each fitted frame as one OSC bundle to a VMC
 receiver (VSeeFace, Warudo, EVMC4U, VMC4B): ``/VMC/Ext/OK``, ``/VMC/Ext/T``,
 ``/VMC/Ext/Root/Pos``, ``/VMC/Ext/Bone/Pos`` per Unity HumanBodyBones bone (fingers
 included), ``/VMC/Ext/Blend/Val`` per ARKit expression weight and ``/VMC/Ext/Blend/Apply``
@@ -74,7 +75,7 @@ class VmcBridge(Service):
         from appliance.fitting.stream import LABELS
 
         t0 = time.perf_counter()
-        person = self.selector.pick(body["people"])
+        person = self.selector.pick(body["people"], body.get("epoch"))
         pose, blend = None, []
         if person is not None:
             if body["backend"] != self.converter.poser.model.name:

@@ -133,6 +133,18 @@ def test_selector_follows_one_person_and_switches_when_they_leave():
     assert PersonSelector(5).pick([p(1, 0.0)]) is None
 
 
+def test_selector_picks_anew_when_the_tracking_epoch_changes():
+    def p(i, x):
+        return {"id": i, "transl": np.array([x, 0.0, 1.0])}
+
+    sel = PersonSelector(-1, (0.0, 0.0))
+    assert sel.pick([p(0, 0.2), p(1, 1.0)], epoch=7)["id"] == 0
+    assert sel.pick([p(0, 1.5), p(1, 0.1)], epoch=7)["id"] == 0      # same epoch: keeps track 0
+    # the ids started again: track 0 is now someone else; the closest person is taken
+    assert sel.pick([p(0, 1.5), p(1, 0.1)], epoch=8)["id"] == 1 and sel.switched == 1
+    assert sel.pick([p(0, 0.0), p(1, 0.1)], epoch=8)["id"] == 1
+
+
 def test_sender_refuses_a_non_loopback_receiver():
     with pytest.raises(ValueError, match="loopback"):
         VmcSender("192.0.2.1", 39539)

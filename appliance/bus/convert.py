@@ -206,9 +206,14 @@ def fitting_observations(skeletons: dict, hands: dict | None, faces: dict | None
     return list(people.values())
 
 
-def smplx_body(frame: int, timestamp_ns: int, rig: str, backend: str, labels: tuple[str, str], people: list[dict]) -> dict:
-    """``smplx`` body from person records (:func:`appliance.fitting.stream.person_record`)."""
+def smplx_body(frame: int, timestamp_ns: int, rig: str, backend: str, labels: tuple[str, str], people: list[dict],
+               epoch: int | None = None) -> dict:
+    """``smplx`` body from person records (:func:`appliance.fitting.stream.person_record`);
+    ``epoch``: the skeletons' tracking session the ids belong to (left out when None)."""
     import time
 
-    return {"frame": int(frame), "timestamp_ns": int(timestamp_ns), "publish_ns": time.time_ns(), "rig": rig,
+    body = {"frame": int(frame), "timestamp_ns": int(timestamp_ns), "publish_ns": time.time_ns(), "rig": rig,
             "backend": backend, "shape_labels": labels[0], "expression_labels": labels[1], "people": people}
+    if epoch is not None:
+        body["epoch"] = int(epoch)
+    return body

@@ -61,7 +61,8 @@ Message types:
   axis-angle rad, ``body_pose`` (21,3), ``jaw_pose``/``leye_pose``/``reye_pose`` (3,),
   ``left_hand_pose``/``right_hand_pose`` (15,3), ``shape`` (S,), ``expression`` (E,),
   ``confidence`` (4,) body/left hand/right hand/face in [0, 1], ``joints``? (55,3) SMPL-X-layout
-  joints, metres}; float32 (or float16 where allowed), all finite. Conventions:
+  joints, metres}; ``epoch``? int: the tracking session the ids belong to (the skeletons'
+  ``epoch``: a change means the ids started again); float32 (or float16 where allowed), all finite. Conventions:
   docs/smplx_stream.md (axes, units, rest pose, joint order).
 - ``feedback_masks``: ``frame`` (the frame of the fitted models rendered), ``timestamp_ns``
   (its capture time), ``scale`` (mask size / image size), ``falloff_px`` (full-resolution
@@ -560,7 +561,8 @@ register(
                         optional={"joints": Array(F16, (55, 3))},
                     )
                 ),
-            }
+            },
+            optional={"epoch": Int()},
         ),
         "compact SMPL-X-layout parameters per person (axis-angle radians, metres); docs/smplx_stream.md",
         extra_check=_check_smplx,

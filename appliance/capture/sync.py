@@ -27,10 +27,11 @@ the pipeline runs on fewer views) or dropped (``incomplete = "drop"``); ``min_vi
 1) drops partial sets with fewer frames. Sets are emitted in trigger order: a set is held back
 while an older one is still open (so consumers see increasing ``seq``), and a frame of a trigger
 older than the last emitted set arrives *late* and is counted, not emitted -- unless it is more
-than ``restart_gap`` triggers older: then the trigger numbering itself started over (a trigger
-box took over from the host-clock grid, or was restarted), and the synchronizer starts over
-with it (``restarts``; the open sets of the old numbering are dropped) instead of taking every
-frame from then on as late.
+than ``restart_gap`` triggers older, or was triggered more than 0.5 s after that set (its
+``t_ns``): then the trigger numbering itself started over (a trigger box took over from the
+host-clock grid, or was restarted), and the synchronizer starts over with it (``restarts``; the
+open sets of the old numbering are dropped) instead of taking every frame from then on as late
+(appliance.capture.trigger.TriggerOrder).
 
 Counters (:attr:`stats`): ``complete``, ``partial``, ``dropped`` sets, ``late`` and
 ``duplicate`` frames, ``gaps`` (trigger numbers skipped between consecutive emitted or dropped
@@ -43,6 +44,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from typing import Any
+
+from appliance.capture.trigger import RESTART_GAP, TriggerOrder
 
 INCOMPLETE = ("partial", "drop")
 KEYS = ("seq", "timestamp")
@@ -108,7 +111,8 @@ class FrameSetSynchronizer:
     """
 
     def __init__(self, cameras, deadline_s: float = 0.1, incomplete: str = "partial", min_views: int = 1,
-                 key: str = "seq", tolerance_ns: int = 5_000_000, max_open: int = 64, restart_gap: int = 300):
+                 key: str = "seq", tolerance_ns: int = 5_000_000, max_open: int = 64,
+                 restart_gap: int = RESTART_GAP):
         self.cameras = [str(c) for c in cameras]
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras must be distinct names, got {self.cameras}")
@@ -125,6 +129,7 @@ class FrameSetSynchronizer:
         self.tolerance_ns = int(tolerance_ns)
         self.max_open = int(max_open)
         self.restart_gap = max(int(restart_gap), self.max_open)
+        self._order = TriggerOrder(self.restart_gap)   # late frame or a new numbering?
         self.stats = SyncStats(missing={c: 0 for c in self.cameras}, camera_gaps={c: 0 for c in self.cameras})
         self._open: dict[int, _Open] = {}
         self._latest: dict[str, int] = {}          # camera -> its latest seq
@@ -153,11 +158,12 @@ class FrameSetSynchronizer:
             self.stats.camera_gaps[camera] += seq - prev - 1
         if prev is None or seq > prev:
             self._latest[camera] = seq
-        if self._last_resolved is not None and seq < self._last_resolved - self.restart_gap:
+        if self._last_resolved is not None and self._order.classify(seq, t_ns) == "restart":
             self.stats.restarts += 1          # the trigger numbering started over: so do we
             self._open.clear()
             self._latest = {camera: seq}
             self._last_resolved = None
+            self._order.reset()
         if self._last_resolved is not None and seq <= self._last_resolved:
             self.stats.late += 1
             return self._settle(now)
@@ -234,6 +240,7 @@ class FrameSetSynchronizer:
         if self._last_resolved is not None and entry.seq > self._last_resolved + 1:
             self.stats.gaps += entry.seq - self._last_resolved - 1
         self._last_resolved = entry.seq if self._last_resolved is None else max(self._last_resolved, entry.seq)
+        self._order.handled(entry.seq, entry.t_ns)
         missing = [c for c in self.cameras if c not in entry.frames]
         for c in missing:
             self.stats.missing[c] += 1

@@ -49,3 +49,56 @@ class TriggerClock:
             phase = self.phase_ns
         seq = int(np.floor((t - phase) / self.period_ns + 0.5))
         return seq, seq * self.period_ns + phase
+
+
+#: a frame this many trigger numbers older than the newest one handled means the numbering
+#: started over (see :class:`TriggerOrder`), not a late frame
+RESTART_GAP = 300
+
+
+class TriggerOrder:
+    """Where a frame's trigger number lies against the newest one a consumer has handled.
+
+    Downstream of the grabbers every stream is numbered by trigger (``seq``, the messages'
+    ``frame``). A consumer that runs frames in order drops one that is not newer than the last
+    it handled -- a late frame. But the numbering itself can start over while the appliance
+    runs: a trigger box that is power-cycled counts from 0 again, a camera's frame counter
+    resets, a trigger box takes over from the host-clock grid. Taken as late, every frame after
+    that would be dropped until the new numbers passed the old ones (hours, for a box that ran
+    for hours). :meth:`classify` tells them apart:
+
+    - ``"new"``: ``seq`` is newer than the newest handled (or nothing was handled yet);
+    - ``"late"``: not newer, and not a restart: an old frame arriving late (or another camera's
+      frame of a trigger already handled);
+    - ``"restart"``: not newer, but either more than ``gap`` numbers older, or triggered more
+      than ``margin_ns`` *after* the newest handled frame (trigger times ``t_ns``, ns, host
+      clock; 0 = unknown: then only the gap rule). A lower number with a later time can only be
+      a new numbering; the margin (default 0.5 s) keeps the jitter between cameras' times of one
+      trigger from looking like one, and a box that restarts within it loses at most that long.
+
+    :meth:`handled` records a frame the consumer handled; :meth:`reset` forgets (on a
+    restart, before handling the frame). ``restarts`` counts the restarts classified.
+    """
+
+    def __init__(self, gap: int = RESTART_GAP, margin_ns: int = 500_000_000):
+        self.gap = int(gap)
+        self.margin_ns = int(margin_ns)
+        self.last_seq: int | None = None
+        self.last_t_ns = 0
+        self.restarts = 0
+
+    def classify(self, seq: int, t_ns: int = 0) -> str:
+        if self.last_seq is None or seq > self.last_seq:
+            return "new"
+        if seq < self.last_seq - self.gap or (t_ns > 0 and self.last_t_ns > 0
+                                               and t_ns > self.last_t_ns + self.margin_ns):
+            self.restarts += 1
+            return "restart"
+        return "late"
+
+    def handled(self, seq: int, t_ns: int = 0) -> None:
+        if self.last_seq is None or seq >= self.last_seq:
+            self.last_seq, self.last_t_ns = int(seq), max(int(t_ns), 0)
+
+    def reset(self) -> None:
+        self.last_seq, self.last_t_ns = None, 0

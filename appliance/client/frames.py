@@ -61,6 +61,7 @@ class Frame:
     shape_labels: tuple[str, ...]
     expression_labels: tuple[str, ...]
     people: list[Person] = field(default_factory=list)
+    epoch: int | None = None  # the tracking session the ids belong to; a change: ids started again
 
     @property
     def latency_ms(self) -> float:
@@ -82,6 +83,7 @@ def frame_from_body(body: dict, receive_ns: int) -> Frame:
         receive_ns=int(receive_ns), rig=body["rig"], backend=body["backend"],
         shape_labels=LABELS.get(body["shape_labels"], ()), expression_labels=LABELS.get(body["expression_labels"], ()),
         people=[Person.from_record(p) for p in body["people"]],
+        epoch=int(body["epoch"]) if "epoch" in body else None,
     )
 
 

@@ -232,17 +232,26 @@ class PersonSelector:
     ``track_id`` >= 0: that track, nobody while it is absent. ``track_id`` < 0: the person
     closest to ``centre`` (x, y metres, world floor plane) is taken and kept while tracked;
     when they leave, the closest remaining person is taken (``switched`` counts the changes).
+    ``epoch``: the message's tracking epoch (the smplx stream's ``epoch``); when it changes the
+    ids started again, so the followed id no longer means the followed person: the closest
+    person is taken anew.
     """
 
     def __init__(self, track_id: int = -1, centre=(0.0, 0.0)):
         self.track_id = int(track_id)
         self.centre = np.asarray(centre, dtype=np.float64)
         self.current: int | None = None
+        self.epoch: int | None = None
         self.switched = 0
 
-    def pick(self, people: list[dict]) -> dict | None:
+    def pick(self, people: list[dict], epoch: int | None = None) -> dict | None:
         if self.track_id >= 0:
             return next((p for p in people if int(p["id"]) == self.track_id), None)
+        if epoch is not None:
+            if self.epoch is not None and epoch != self.epoch and self.current is not None:
+                self.current = None      # the ids started again: pick the person anew
+                self.switched += 1
+            self.epoch = epoch
         if self.current is not None:
             for p in people:
                 if int(p["id"]) == self.current:

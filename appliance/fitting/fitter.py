@@ -229,6 +229,22 @@ class TotalFitter:
             self._fit(0, [PersonObservation(0, joints)])
         self.tracks.clear()
 
+    def reset(self) -> None:
+        """Forget every track: the track ids started again (a new tracking epoch), so an id
+        seen from now on is a new person, with a new shape and no motion history."""
+        self.tracks.clear()
+
+    def renumber(self, frame: int) -> None:
+        """The frame numbering started over (a trigger box restarted) and ``frame`` comes next:
+        every track is kept (the ids did not change) with its age in frames, so it is still
+        forgotten ``forget_after_frames`` after it was last seen."""
+        newest = max((st.last_frame for st in self.tracks.values()), default=None)
+        if newest is None:
+            return
+        shift = int(frame) - 1 - newest
+        for st in self.tracks.values():
+            st.last_frame += shift
+
     def _prior_weights(self) -> np.ndarray:
         """Per-parameter weight of the zero-mean pose prior and expression prior."""
         c, lay = self.config, self.layout
