@@ -89,3 +89,90 @@ def test_export_of_a_file_without_smplx_messages_says_so(tmp_path):
     empty = tmp_path / "empty.msgpack"
     empty.write_bytes(b"")
     assert main(["export", str(empty), "--format", "bvh", "--out", str(tmp_path / "o")]) == 2
+
+
+T0_NS = 1_798_000_000_000_000_000   # 2026-12-24, about 16:26 UTC
+
+
+@pytest.fixture(scope="module")
+def segmented(tmp_path_factory, poser):
+    """A 2-s recording at 30 fps cut into three segments as the stream recorder cuts them
+    (``rec.000001``, ``rec.000002``, then ``rec`` the newest): track 3 and track 8 in epoch 11
+    (frames 0-29), then the association started its ids again: epoch 12's track 3 (frames
+    30-59) is another person."""
+    a = stream_people(poser.layout, frames=30, track_id=3)
+    b = stream_people(poser.layout, frames=30, seed=9, track_id=8, offset=(1.5, 0.5))
+    c = stream_people(poser.layout, frames=30, seed=4, track_id=3, offset=(-1.0, 0.0))
+    folder = tmp_path_factory.mktemp("seg")
+    files = [folder / "rec.000001.msgpack", folder / "rec.000002.msgpack", folder / "rec.msgpack"]
+    handles = [f.open("wb") for f in files]
+    for k in range(60):
+        people, epoch = ([a[k], b[k]], 11) if k < 30 else ([c[k - 30]], 12)
+        body = smplx_message(people, frame=k, rig="studio")
+        body["timestamp_ns"] = T0_NS + k * 33_333_333
+        body["epoch"] = epoch
+        write_record(handles[k // 20], "mocap/studio/smplx", "smplx", body["timestamp_ns"] + 20_000_000,
+                     encode("smplx", body))
+    for fh in handles:
+        fh.close()
+    return files
+
+
+def test_segments_in_any_order_export_one_window_per_person_and_epoch(segmented, tmp_path):
+    from appliance.cli import main
+
+    files = [str(f) for f in (segmented[2], segmented[0], segmented[1])]   # as a glob may list them
+    out = tmp_path / "take"
+    assert main(["export", *files, "--format", "amass", "--out", str(out), "--since", "+0.49", "--until", "+1.5",
+                 "--person", "3"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["epoch1_person_3.npz", "epoch2_person_3.npz"]
+    first, second = np.load(out / "epoch1_person_3.npz"), np.load(out / "epoch2_person_3.npz")
+    assert first["frame"].tolist() == list(range(15, 30))      # 0.5 s in .. the end of epoch 11
+    assert second["frame"].tolist() == list(range(30, 46))     # epoch 12 up to 1.5 s in
+    assert first["present"].all() and second["present"].all()
+    # the two "track 3"s are different people: epoch 12's starts where person c stands
+    assert second["trans"][0][0] < first["trans"][-1][0] - 0.5
+
+
+def test_list_says_who_each_epoch_holds_and_the_files_in_recording_order(segmented, capsys):
+    import json
+
+    from appliance.cli import main
+
+    assert main(["export", *map(str, reversed(segmented)), "--list", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [f["path"] for f in got["files"]] == [str(f) for f in segmented]
+    people = {p["name"]: p for p in got["people"]}
+    assert sorted(people) == ["epoch1_person_3", "epoch1_person_8", "epoch2_person_3"]
+    assert people["epoch1_person_8"]["frames"] == 30 and people["epoch1_person_8"]["epoch"] == 11
+    assert people["epoch2_person_3"]["frames"] == 30 and people["epoch2_person_3"]["epoch"] == 12
+
+
+def test_a_window_outside_the_recording_or_a_bad_time_is_a_clear_error(segmented, tmp_path, capsys):
+    from appliance.cli import main
+
+    files = list(map(str, segmented))
+    assert main(["export", *files, "--format", "bvh", "--out", str(tmp_path), "--since", "+10"]) == 2
+    assert "no smplx messages in the time window" in capsys.readouterr().err
+    assert main(["export", *files, "--format", "bvh", "--out", str(tmp_path), "--until", "noon"]) == 2
+    assert "--until 'noon'" in capsys.readouterr().err
+    assert main(["export", *files, "--format", "bvh", "--out", str(tmp_path), "--person", "5"]) == 2
+    assert "none of the track ids [5]" in capsys.readouterr().err
+
+
+def test_window_times_read_clock_times_iso_and_offsets():
+    import datetime as dt
+
+    from appliance.commands._common import window_time_ns
+    from appliance.errors import ConfigError
+
+    day = dt.datetime.fromtimestamp(T0_NS / 1e9)
+    at = dt.datetime.combine(day.date(), dt.time(14, 2, 30))
+    assert window_time_ns("14:02:30", T0_NS, "--since") == int(at.astimezone().timestamp() * 1e9)
+    assert window_time_ns(at.isoformat(), T0_NS, "--since") == int(at.astimezone().timestamp() * 1e9)
+    assert window_time_ns("2026-12-24T14:02:30+00:00", T0_NS, "--since") == int(
+        dt.datetime(2026, 12, 24, 14, 2, 30, tzinfo=dt.timezone.utc).timestamp() * 1e9)
+    assert window_time_ns("+1.5", T0_NS, "--since") == T0_NS + 1_500_000_000
+    assert window_time_ns(None, T0_NS, "--since") is None
+    with pytest.raises(ConfigError, match="--since"):
+        window_time_ns("yesterday", T0_NS, "--since")

@@ -144,6 +144,29 @@ def test_original_timestamps_are_kept_untouched(tmp_path, people_frames):
     assert items[-1].at_s == pytest.approx((stamps[-1] - stamps[0]) / 1e9)
 
 
+def test_segments_replay_as_one_recording_and_a_window_cuts_it(tmp_path, people_frames):
+    """A writer's segments given in any order replay in the order they were written; since /
+    until keep the frames captured in the window, spaced from the window's first frame."""
+    whole = tmp_path / "whole.msgpack"
+    stamps = _write(whole, people_frames)
+    from appliance.bus.recording import _raw_records
+
+    with whole.open("rb") as fh:
+        raw = [(rec, end) for _, rec, end in _raw_records(whole, fh)]
+    data, cuts = whole.read_bytes(), [0, raw[4][1], raw[9][1], len(whole.read_bytes())]
+    parts = [tmp_path / "rec.000001.msgpack", tmp_path / "rec.000002.msgpack", tmp_path / "rec.msgpack"]
+    for part, a, b in zip(parts, cuts, cuts[1:]):
+        part.write_bytes(data[a:b])
+    items = list(RecordingReplay([parts[2], parts[0], parts[1]], retime=False).items())
+    assert [i.body["frame"] for i in items] == list(range(100, 100 + len(stamps)))
+    window = RecordingReplay(parts[::-1], retime=False, since_ns=stamps[3], until_ns=stamps[8])
+    items = list(window.items())
+    assert [i.body["frame"] for i in items] == list(range(103, 109))
+    assert items[0].at_s == 0.0 and items[-1].at_s == pytest.approx((stamps[8] - stamps[3]) / 1e9)
+    with pytest.raises(DataFormatError, match="time window"):
+        RecordingReplay(parts, since_ns=stamps[-1] + 1).first()
+
+
 def test_a_growing_files_partial_tail_is_fine(tmp_path, people_frames):
     rec = tmp_path / "rec.msgpack"
     _write(rec, people_frames)

@@ -5,7 +5,9 @@ File layout: a sequence of msgpack maps, one per message, ``{"key": str, "type":
 appliance.bus.codec)}``. Nothing else: a file cut short by a crash loses only its last,
 partial record (:func:`read_recording` stops there and says so with ``truncated``).
 Written by ``services/stream_recorder.py``; read by ``appliance eval sim``, ``appliance export``,
-``appliance replay --recording`` (appliance.bus.replay) and clients.
+``appliance replay --recording`` (appliance.bus.replay) and clients. A recording cut into
+segments (``segment_mb``: ``<stem>.000001.msgpack`` ..., the newest under the configured name)
+reads as one through :func:`read_recordings`, which also cuts a capture-time window.
 """
 
 from __future__ import annotations
@@ -112,3 +114,63 @@ def whole_records(path: str | Path) -> tuple[int, int]:
         for k, _, end in _raw_records(path, fh):
             n = k + 1
     return n, end
+
+
+#: receive time (``t_ns``) can trail a record's capture time by this much (ns): a file is
+#: skipped only when it lies wholly this far outside a time window
+WINDOW_SLACK_NS = 10_000_000_000
+
+
+def _first_t_ns(path: Path) -> int | None:
+    """Receive time of a recording file's first whole record (None: it holds none)."""
+    try:
+        fh = path.open("rb")
+    except OSError as exc:
+        raise DataFormatError(f"{path}: cannot read recording ({exc.strerror})") from None
+    with fh:
+        for _, rec, _ in _raw_records(path, fh):
+            return int(rec["t_ns"])
+    return None
+
+
+def recording_files(paths) -> list[Path]:
+    """The recording files ``paths`` (one path or several: a writer's segments, e.g. a shell
+    glob ``out/studio_live*.msgpack``) in the order they were written: by the receive time of
+    each one's first record, whatever order they were given in. A file holding no whole record
+    yet comes last. Raises DataFormatError naming a file that is missing or not a recording."""
+    paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+    if not paths:
+        raise DataFormatError("no recording files given")
+    firsts = []
+    for p in dict.fromkeys(paths):
+        if not p.is_file():
+            raise DataFormatError(f"{p}: no such recording file" if not p.exists() else f"{p}: not a file")
+        firsts.append((_first_t_ns(p), p))
+    big = 1 << 62
+    return [p for t, p in sorted(firsts, key=lambda tp: (big if tp[0] is None else tp[0], str(tp[1])))]
+
+
+def read_recordings(paths, types: set[str] | None = None, since_ns: int | None = None,
+                    until_ns: int | None = None, status: ReadStatus | None = None) -> Iterator[Record]:
+    """:func:`read_recording` over several files in the order they were written
+    (:func:`recording_files`), only records whose capture time (the message's
+    ``timestamp_ns``; a calibration: its receive time) lies in ``[since_ns, until_ns]`` (ns,
+    host clock; None: open). Files wholly outside the window are not read, and reading stops
+    after it. ``status``: of the last file read (its partial last record)."""
+    files = recording_files(paths)
+    firsts = [_first_t_ns(p) for p in files]
+    for i, path in enumerate(files):
+        nxt = firsts[i + 1] if i + 1 < len(firsts) else None
+        if since_ns is not None and nxt is not None and nxt < since_ns - WINDOW_SLACK_NS:
+            continue                       # the next file started before the window: all of this one is older
+        if until_ns is not None and firsts[i] is not None and firsts[i] > until_ns + WINDOW_SLACK_NS:
+            return
+        st = ReadStatus()
+        for rec in read_recording(path, types, st):
+            if until_ns is not None and rec.t_ns > until_ns + WINDOW_SLACK_NS:
+                break
+            t = int(rec.body.get("timestamp_ns", rec.t_ns))
+            if (since_ns is None or t >= since_ns) and (until_ns is None or t <= until_ns):
+                yield rec
+        if status is not None:
+            status.records, status.partial_bytes = st.records, st.partial_bytes

@@ -15,6 +15,8 @@ now, so that nothing looks old:
   (last minus first, plus one median frame interval) and ``k`` times its frame span
   (last minus first frame, plus one) to ``frame``, so frames and times keep increasing.
 
+Several files (a writer's segments, in any order) replay as one recording, in the order they
+were written; ``since_ns`` / ``until_ns`` (capture times, ns) replay only that window.
 ``retime=False`` republishes the recorded bodies untouched (recorded ``timestamp_ns``,
 ``publish_ns`` and ``frame``), still at the recorded spacing. ``rig``: publish under another
 rig's keys (and ``rig`` field) than the recorded one.
@@ -33,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
-from appliance.bus.recording import STREAMS, ReadStatus, read_recording
+from appliance.bus.recording import STREAMS, ReadStatus, read_recordings, recording_files
 from appliance.errors import ConfigError, DataFormatError
 
 #: message types that can be replayed: the recordable streams that carry a capture time
@@ -63,9 +65,13 @@ def _rig_of(key: str, path: Path, n: int) -> str:
 class RecordingReplay:
     """The retimed messages of a recording (see the module docstring); :meth:`items` yields them."""
 
-    def __init__(self, path: str | Path, types=("smplx",), speed: float = 1.0, loop: bool = False,
-                 retime: bool = True, rig: str | None = None):
-        self.path = Path(path)
+    def __init__(self, path, types=("smplx",), speed: float = 1.0, loop: bool = False,
+                 retime: bool = True, rig: str | None = None, since_ns: int | None = None,
+                 until_ns: int | None = None):
+        #: the files (one, or a writer's segments: read in the order they were written)
+        self.paths = [Path(path)] if isinstance(path, (str, Path)) else [Path(p) for p in path]
+        self.path = self.paths[0] if len(self.paths) == 1 else Path(", ".join(map(str, self.paths)))
+        self.since_ns, self.until_ns = since_ns, until_ns
         self.types = set(types)
         bad = sorted(self.types - REPLAYABLE.keys())
         if bad or not self.types:
@@ -77,9 +83,9 @@ class RecordingReplay:
 
             check_name(rig, "rig")
         self.speed, self.loop, self.retime, self.rig = float(speed), bool(loop), bool(retime), rig
-        if not self.path.is_file():
-            raise DataFormatError(f"{self.path}: no such recording file" if not self.path.exists()
-                                  else f"{self.path}: not a file")
+        for p in self.paths:
+            if not p.is_file():
+                raise DataFormatError(f"{p}: no such recording file" if not p.exists() else f"{p}: not a file")
         self.partial_bytes = 0
         self.passes = 0
 
@@ -103,7 +109,8 @@ class RecordingReplay:
         while True:
             status = ReadStatus()
             n_pass = 0
-            for n, rec in enumerate(read_recording(self.path, self.types, status)):
+            records = read_recordings(recording_files(self.paths), self.types, self.since_ns, self.until_ns, status)
+            for n, rec in enumerate(records):
                 body = dict(rec.body)
                 ts, frame = int(body["timestamp_ns"]), int(body["frame"])
                 if t0 is None:
@@ -130,6 +137,8 @@ class RecordingReplay:
                 if k:
                     raise DataFormatError(f"{self.path}: no {what} record on pass {k + 1} (the file was replaced?)")
                 tail = f"; {status.partial_bytes} bytes of an incomplete record" if status.partial_bytes else ""
+                if self.since_ns is not None or self.until_ns is not None:
+                    raise DataFormatError(f"{self.path}: no complete {what} record in the time window")
                 raise DataFormatError(f"{self.path}: no complete {what} record in this recording "
                                       f"({status.records} records of other types{tail})")
             self.passes = k + 1

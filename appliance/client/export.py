@@ -1,8 +1,11 @@
 """Recordings of the ``smplx`` stream -> per-person AMASS-style ``.npz`` and BVH files.
 
-Input: a recording (appliance.bus.recording, written by services/stream_recorder.py).
-People are grouped by track id; a person's file spans their first to last frame, and a frame
-where they were not tracked repeats their previous pose (``present`` in the .npz says which).
+Input: a recording (appliance.bus.recording, written by services/stream_recorder.py): one file
+or a writer's segments, optionally only the frames captured in a time window and only some
+track ids. People are grouped by track id within a tracking epoch (``person_<id>``; when the
+frames span epochs, ``epoch<k>_person_<id>``: the ids started again, so the same id is another
+person); a person's file spans their first to last frame, and a frame where they were not
+tracked repeats their previous pose (``present`` in the .npz says which).
 
 AMASS-style .npz (``person_<id>.npz``, numpy, readable without the appliance):
 
@@ -37,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from appliance.bus.recording import read_recording
+from appliance.bus.recording import read_recordings
 from appliance.errors import DataFormatError
 from appliance.fitting.stream import LABELS
 from appliance.skeletons.smplx_layout import JOINT_NAMES, PARENTS
@@ -49,9 +52,12 @@ BVH_UNITS_PER_METRE = 100.0  # centimetres
 
 @dataclass
 class PersonTrack:
-    """One person's frames of a recording (see module doc)."""
+    """One person's frames of a recording (see module doc): track ``id`` of tracking ``epoch``
+    (None: the recording has none); ``name``: the stem of their files."""
 
     id: int
+    epoch: int | None = None
+    name: str = ""
     frames: list[int] = field(default_factory=list)
     timestamps: list[int] = field(default_factory=list)
     records: list[dict | None] = field(default_factory=list)
@@ -59,39 +65,58 @@ class PersonTrack:
 
 @dataclass
 class RecordingPeople:
-    tracks: dict[int, PersonTrack]
+    tracks: dict[tuple, PersonTrack]     # (epoch, track id) -> the person
     frame_rate: float
     backend: str
     expression_labels: tuple[str, ...]
 
 
-def people_of_recording(path: str | Path) -> RecordingPeople:
-    """Every person's frames of a recording's ``smplx`` messages."""
+def people_of_recording(paths, since_ns: int | None = None, until_ns: int | None = None,
+                        ids=None) -> RecordingPeople:
+    """Every person's frames of a recording's ``smplx`` messages: one file or several (a
+    writer's segments, in any order: appliance.bus.recording.read_recordings), only the
+    frames captured in ``[since_ns, until_ns]`` (ns, host clock; None: open), only the track
+    ``ids`` given (None: all). A person is a track id within one tracking ``epoch``: when the
+    ids started again (a new epoch), the same id is another person. Files are named
+    ``person_<id>``, or ``epoch<k>_person_<id>`` (k = 1, 2, ... in recording order) when the
+    frames span several epochs."""
     frames, stamps, bodies = [], [], []
     backend, labels = None, ()
-    for rec in read_recording(path, {"smplx"}):
+    want = None if ids is None else {int(i) for i in ids}
+    for rec in read_recordings(paths, {"smplx"}, since_ns, until_ns):
         b = rec.body
         frames.append(int(b["frame"]))
         stamps.append(int(b["timestamp_ns"]))
         bodies.append(b)
         backend = backend or b["backend"]
         labels = labels or LABELS.get(b["expression_labels"], ())
+    where = paths if isinstance(paths, (str, Path)) else ", ".join(map(str, paths))
     if not bodies:
-        raise DataFormatError(f"{path}: no smplx messages in this recording")
+        window = "" if since_ns is None and until_ns is None else " in the time window"
+        raise DataFormatError(f"{where}: no smplx messages{window} in this recording")
     dt = np.diff(np.asarray(stamps, np.int64)) / 1e9
     dt = dt[dt > 0]
     rate = float(1.0 / np.median(dt)) if len(dt) else 30.0
-    tracks: dict[int, PersonTrack] = {}
+    epochs = list(dict.fromkeys(b.get("epoch") for b in bodies))
+    # (epoch, id) -> indices of the messages holding that person
+    seen: dict[tuple, list[int]] = {}
     for i, b in enumerate(bodies):
         for p in b["people"]:
-            tracks.setdefault(int(p["id"]), PersonTrack(int(p["id"])))
-    for t in tracks.values():
-        first = next(i for i, b in enumerate(bodies) if any(int(p["id"]) == t.id for p in b["people"]))
-        last = max(i for i, b in enumerate(bodies) if any(int(p["id"]) == t.id for p in b["people"]))
-        for i in range(first, last + 1):
+            if want is None or int(p["id"]) in want:
+                seen.setdefault((b.get("epoch"), int(p["id"])), []).append(i)
+    if not seen:
+        raise DataFormatError(f"{where}: none of the track ids {sorted(want)} in this recording"
+                              + ("" if since_ns is None and until_ns is None else " (in the time window)"))
+    tracks: dict[tuple, PersonTrack] = {}
+    for (epoch, tid), idx in seen.items():
+        name = f"person_{tid}" if len(epochs) == 1 else f"epoch{epochs.index(epoch) + 1}_person_{tid}"
+        t = PersonTrack(tid, epoch, name)
+        for i in range(idx[0], idx[-1] + 1):
             t.frames.append(frames[i])
             t.timestamps.append(stamps[i])
-            t.records.append(next((p for p in bodies[i]["people"] if int(p["id"]) == t.id), None))
+            same = bodies[i].get("epoch") == epoch
+            t.records.append(next((p for p in bodies[i]["people"] if same and int(p["id"]) == tid), None))
+        tracks[(epoch, tid)] = t
     return RecordingPeople(tracks, rate, backend, labels)
 
 
@@ -211,23 +236,25 @@ def write_bvh(track: PersonTrack, people: RecordingPeople, poser, path: Path, ri
     return path
 
 
-def export_recording(path: str | Path, fmt: str, out_dir: str | Path, poser=None, rigid: bool = False) -> list[Path]:
-    """Write one file per person of a recording (``fmt`` "amass" or "bvh") into ``out_dir``."""
+def export_recording(paths, fmt: str, out_dir: str | Path, poser=None, rigid: bool = False,
+                     since_ns: int | None = None, until_ns: int | None = None, ids=None) -> list[Path]:
+    """Write one file per person of a recording (``fmt`` "amass" or "bvh") into ``out_dir``;
+    ``paths``, the window and ``ids``: :func:`people_of_recording`."""
     if fmt not in ("amass", "bvh"):
         raise ValueError(f"format {fmt!r}: expected amass or bvh")
-    people = people_of_recording(path)
+    people = people_of_recording(paths, since_ns, until_ns, ids)
     if poser is None:
         from appliance.fitting.posing import Poser
 
         poser = Poser()
     if people.backend != poser.model.name:
-        raise DataFormatError(f"{path}: backend {people.backend!r}, the poser is {poser.model.name!r}")
+        raise DataFormatError(f"{paths}: backend {people.backend!r}, the poser is {poser.model.name!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for tid, track in sorted(people.tracks.items()):
+    for track in sorted(people.tracks.values(), key=lambda t: t.name):
         if fmt == "amass":
-            written.append(write_amass(track, people, poser, out / f"person_{tid}.npz"))
+            written.append(write_amass(track, people, poser, out / f"{track.name}.npz"))
         else:
-            written.append(write_bvh(track, people, poser, out / f"person_{tid}.bvh", rigid))
+            written.append(write_bvh(track, people, poser, out / f"{track.name}.bvh", rigid))
     return written

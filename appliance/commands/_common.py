@@ -78,3 +78,37 @@ def inference_settings(pairs: list[str] | None):
     except ValueError as e:
         raise ApplianceError(f"--set: {e}") from None
     return settings
+
+
+def window_time_ns(text: str | None, first_ns: int, option: str) -> int | None:
+    """A ``--since`` / ``--until`` time (ns, host clock) of a recording whose first record
+    was captured at ``first_ns``: an ISO 8601 date and time (``2026-12-24T14:02:00``, local
+    time unless it names an offset), a time of day ``HH:MM[:SS[.fff]]`` (local, on the day of
+    the recording's first record) or ``+SECONDS`` after that first record. None stays None;
+    anything else raises ConfigError naming ``option``."""
+    import datetime as dt
+
+    from appliance.errors import ConfigError
+
+    if text is None:
+        return None
+    text = text.strip()
+    try:
+        if text.startswith("+"):
+            return int(first_ns + float(text[1:]) * 1e9)
+        if "T" in text or " " in text or text.count("-") >= 2:
+            when = dt.datetime.fromisoformat(text)
+        else:
+            day = dt.datetime.fromtimestamp(first_ns / 1e9).date()
+            when = dt.datetime.combine(day, dt.time.fromisoformat(text))
+    except ValueError:
+        raise ConfigError(f"{option} {text!r}: expected an ISO date and time (2026-12-24T14:02:00), a time of "
+                          "day (14:02 or 14:02:30) or +SECONDS after the recording's start") from None
+    return int(when.timestamp() * 1e9) if when.tzinfo else int(when.astimezone().timestamp() * 1e9)
+
+
+def local_time(t_ns: int) -> str:
+    """``2026-12-24T14:02:03.125`` (local time) of a host-clock time in ns."""
+    import datetime as dt
+
+    return dt.datetime.fromtimestamp(t_ns / 1e9).isoformat(timespec="milliseconds")

@@ -40,7 +40,8 @@ def register(sub, groups) -> None:
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--dataset", help="dataset folder (calibration.json + detection/*.txt)")
-    src.add_argument("--recording", help="a stream recording (.msgpack) to republish as if live")
+    src.add_argument("--recording", nargs="+", metavar="FILE",
+                     help="a stream recording (.msgpack; or a writer's segments) to republish as if live")
     p.add_argument("--out", default=None, help="--dataset: output JSON lines file (required)")
     p.add_argument("--rrd", default=None, help="--dataset: also write a rerun recording here")
     p.add_argument("--max-frames", type=int, default=0, help="--dataset: replay at most N frames (0: all)")
