@@ -1,5 +1,6 @@
 """Rerun logger: the rig, camera frames, each view's 2D detections and the 3D skeletons, on a
-``frame`` timeline, in a recording that opens with a readable layout.
+``frame`` timeline (the trigger numbers) and a ``capture_time`` timeline (the messages' capture
+times: wall clock, for scrubbing a long recording), in a recording that opens with a readable layout.
 
 Uses appliance.viz.rerun_log (entity layout and layout documented there): a large 3D view
 above a strip of camera views; cameras as posed pinholes showing their frames; BODY25
@@ -168,7 +169,7 @@ class RerunLogger(Service):
             raise ConfigError(f"[services.{self.section}]: set rrd, connect or spawn = true")
         self.viz = None
         self._rig_logged = None
-        self._recent: dict[int, list] = {}  # frame -> [(camera, ViewDetections)] awaiting skeletons
+        self._recent: dict[int, tuple] = {}  # frame -> ([(camera, ViewDetections)], t_ns) awaiting skeletons
         self._expect_assignment = False  # set once skeletons carry an assignment
         self.max_pending_frames = s.get("max_pending_frames", 30, int)
 
@@ -314,7 +315,7 @@ class RerunLogger(Service):
             return
         else:
             data = jpeg_encode(image, body["encoding"], self.image_quality)
-        self.viz.set_frame(seq)
+        self.viz.set_frame(seq, body["t_trigger_ns"])
         self.viz.log_image(body["camera"], data)
         self.images_logged += 1
 
@@ -365,16 +366,18 @@ class RerunLogger(Service):
             return
         views = [(view["camera"], det) for view, det in zip(body["views"], detections_from_body(body))]
         if not self._expect_assignment:
-            self._log_views(body["frame"], views, None)
+            self._log_views(body["frame"], (views, body["timestamp_ns"]), None)
             return
         # wait for the frame's skeletons (their assignment colours the candidates per person)
-        self._recent[body["frame"]] = views
+        self._recent[body["frame"]] = (views, body["timestamp_ns"])
         while len(self._recent) > self.max_pending_frames:
             old = next(iter(self._recent))
             self._log_views(old, self._recent.pop(old), None)
 
-    def _log_views(self, frame, views, assignment) -> None:
-        self.viz.set_frame(frame)
+    def _log_views(self, frame, views_at, assignment) -> None:
+        """Log a frame's detections (``views_at``: (views, capture time ns))."""
+        views, t_ns = views_at
+        self.viz.set_frame(frame, t_ns)
         if assignment is not None and len(assignment) != len(views):
             self.log.warning("frame %s: assignment for %d views, detections have %d", frame, len(assignment), len(views))
             assignment = None
@@ -392,7 +395,7 @@ class RerunLogger(Service):
         views = self._recent.pop(frame, None)
         if views is not None:
             self._log_views(frame, views, body.get("assignment"))
-        self.viz.set_frame(frame)
+        self.viz.set_frame(frame, body["timestamp_ns"])
         self.viz.log_skeletons([(p["id"], p["joints"]) for p in body["people"]])
         self._count_out()
 
@@ -415,7 +418,7 @@ class RerunLogger(Service):
         poser = self._poser(body["backend"])
         if poser is None:
             return
-        self.viz.set_frame(frame)
+        self.viz.set_frame(frame, body["timestamp_ns"])
         self.meshes_logged += self.viz.log_posed_people(poser, body["people"], self.mesh_decimate_m)
 
     def _poser(self, backend: str):
@@ -440,7 +443,7 @@ class RerunLogger(Service):
 
     def _log_parts(self, kind: str, body: dict, parts: list) -> None:
         cameras = self._rig_logged or sorted({p[1] for p in parts})
-        self.viz.set_frame(body["frame"])
+        self.viz.set_frame(body["frame"], body["timestamp_ns"])
         self.viz.log_parts(kind, cameras, parts)
 
     def teardown(self):

@@ -99,6 +99,7 @@ def test_rerun_logger_logs_frames_reprojected_skeletons_and_labels(tmp_path):
                              timeout=120).stdout
     assert "person 7 left hand (zeta+xi 1.50)" in verbose
     assert "[person 7]" in verbose
+    assert "index_name: capture_time" in verbose and "index_name: frame" in verbose   # both timelines
 
 
 def test_the_body_model_is_built_before_the_stream_when_a_fitting_service_runs(tmp_path):

@@ -67,7 +67,7 @@ def run(args) -> int:
         c0, w0 = time.process_time(), time.perf_counter()
         for rec in records:
             t = time.process_time()
-            viz.set_frame(int(rec.body["frame"]))
+            viz.set_frame(int(rec.body["frame"]), rec.body.get("timestamp_ns"))
             handlers[rec.type](rec.body)
             cpu[rec.type] += time.process_time() - t
             count[rec.type] += 1

@@ -158,8 +158,14 @@ class RerunLog:
             cls(CLASS_FACE68, "face", face68.JOINT_NAMES),
         ]), static=True)
 
-    def set_frame(self, frame: int) -> None:
+    def set_frame(self, frame: int, t_ns: int | None = None) -> None:
+        """Log what follows at trigger ``frame`` (timeline ``frame``) and, given its capture
+        time ``t_ns`` (ns, host clock), at that time (timeline ``capture_time``: wall-clock
+        time to scrub a long recording by, and one that keeps increasing when the trigger
+        numbering starts over)."""
         self.rec.set_time("frame", sequence=int(frame))
+        if t_ns is not None:
+            self.rec.set_time("capture_time", timestamp=np.datetime64(int(t_ns), "ns"))
 
     def log_rig(self, cameras) -> None:
         """Cameras (appliance.geometry.CameraGroup) as posed pinholes (static), and the
