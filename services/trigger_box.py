@@ -2,7 +2,10 @@
 
 Sets the box's rate, starts it, then polls its last pulse (GET_LAST_PULSE) ``poll_hz`` times a
 second and publishes ``trigger`` with the pulse number and its host-clock time (the box clock
-mapped to the host's from the fastest recent round trips, appliance.capture.trigger_box.BoxClock).
+mapped to the host's from the fastest recent round trips, appliance.capture.trigger_box.BoxClock),
+from the box's first pulse on (before it, a count of 0 has no pulse time). A restarted box (this
+service restarted, the box power-cycled) counts from 0 again: downstream services go on in the
+new numbering (appliance.capture.trigger.TriggerOrder).
 Grabbers with ``trigger_box = true`` tag each frame with the box's count of its pulse. A box
 that fails or is unplugged is reported (errors, last_error) and reopened every ``reopen_s``;
 it is stopped on exit.
@@ -122,6 +125,10 @@ class TriggerBoxService(Service):
         if pulse.count < self.count:
             self.log.warning("trigger box count went back from %d to %d (box restarted?)", self.count, pulse.count)
         self.count = pulse.count
+        if pulse.count == 0:
+            # no pulse since START yet: its "last pulse" time is no pulse's (the box's clock
+            # origin), and a grabber would tag frames with a number from it (~1e10)
+            return False
         self.pub.put({"count": int(pulse.count), "t_pulse_ns": self.clock.to_host_ns(pulse.t_pulse_us),
                       "period_ns": self.period_ns, "running": True})
         return True

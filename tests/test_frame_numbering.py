@@ -167,3 +167,58 @@ def test_the_inference_service_answers_the_frame_sets_of_a_restarted_numbering(t
         frames = [decode(m, "body_detections")["frame"] for m in probe.received[body_key]]
     assert frames == seqs
     assert hb["trigger_restarts"] == 1 and hb["dropped"] == 0
+
+
+def test_a_killed_trigger_box_counts_from_0_again_and_the_frame_sets_go_on(tmp_path):
+    """Under ``appliance up``: two synthetic cameras on an emulated trigger box, the inference
+    service on their frames. The box service is killed -9; the supervisor restarts it, and the
+    new box counts from 0. Before: its first message (count 0: no pulse yet) made the grabbers
+    tag frames ~1.8e10, and the inference service took every later frame as late -- nothing
+    more came out."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from appliance.geometry import Camera, CameraGroup
+
+    K = np.array([[150.0, 0, 64], [0, 150, 64], [0, 0, 1]])
+    rig = CameraGroup([Camera(f"cam{i}", K, np.eye(3), np.array([0.3 * i, 0.0, 3.0]), 128, 128) for i in range(2)])
+    rig.save(tmp_path / "calibration.json")
+    settings = BusSettings(rig="box", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    cfg = tmp_path / "up.toml"
+    cfg.write_text(f'mode = "live"\n[bus]\nrig = "box"\nendpoint = "{settings.endpoint}"\n'
+                   '[supervisor]\nrestart_backoff_s = 0.1\n'
+                   '[services.trigger_box]\nfake = true\nrate_hz = 10.0\nheartbeat_s = 0.2\n'
+                   f'[services.inference]\ncalibration = "{tmp_path / "calibration.json"}"\nheartbeat_s = 0.2\n'
+                   '[rig]\ngrabber = { source = "fake", width = 128, height = 128, pixel_format = "rgb8", '
+                   'fps = 10.0, trigger_box = true, heartbeat_s = 0.2 }\n[[rig.cameras]]\nid = "cam0"\n'
+                   '[[rig.cameras]]\nid = "cam1"\n')
+    body_key = keys.body_detections("box")
+    proc = subprocess.Popen([sys.executable, "-m", "appliance.cli", "up", "--config", str(cfg)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.0)
+        with BusProbe(settings, mode="client") as probe:
+            box = probe.wait_heartbeat("trigger_box", lambda hb: hb["state"] in ("ready", "running"), timeout=120)
+            probe.wait_heartbeat("inference", lambda hb: hb["state"] in ("ready", "running"), timeout=120)
+            probe.collect(body_key)
+            probe.wait_messages(body_key, 20, timeout=60)
+            before = len(probe.received[body_key])
+            os.kill(box["pid"], signal.SIGKILL)
+
+            def frames():
+                return [decode(m, "body_detections")["frame"] for m in list(probe.received[body_key])]
+
+            last_old = max(frames()[:before])
+            probe.wait(lambda: sum(f < last_old for f in frames()[before:]) >= 20, 60,
+                       "20 frame sets of the restarted box's numbering")
+            hb = probe.wait_heartbeat("inference", lambda hb: hb["trigger_restarts"] >= 1, timeout=30)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=60)
+    got = frames()
+    assert max(got) < 10_000, f"a frame tagged from no pulse: {max(got)}"
+    restarted = got[next(i for i in range(before, len(got)) if got[i] < last_old):]
+    assert all(b > a for a, b in zip(restarted, restarted[1:]))          # in order in the new numbering
+    assert hb["trigger_restarts"] == 1
