@@ -176,3 +176,15 @@ def test_window_times_read_clock_times_iso_and_offsets():
     assert window_time_ns(None, T0_NS, "--since") is None
     with pytest.raises(ConfigError, match="--since"):
         window_time_ns("yesterday", T0_NS, "--since")
+
+
+def test_a_recording_of_an_empty_studio_says_nobody_was_tracked(tmp_path, capsys):
+    from appliance.cli import main
+
+    path = tmp_path / "empty_room.msgpack"
+    with path.open("wb") as fh:
+        for k in range(3):
+            body = smplx_message([], frame=k, rig="studio")
+            write_record(fh, "mocap/studio/smplx", "smplx", body["timestamp_ns"], encode("smplx", body))
+    assert main(["export", str(path), "--format", "bvh", "--out", str(tmp_path / "o")]) == 2
+    assert "nobody tracked in this recording" in capsys.readouterr().err

@@ -133,11 +133,9 @@ def _first_t_ns(path: Path) -> int | None:
     return None
 
 
-def recording_files(paths) -> list[Path]:
-    """The recording files ``paths`` (one path or several: a writer's segments, e.g. a shell
-    glob ``out/studio_live*.msgpack``) in the order they were written: by the receive time of
-    each one's first record, whatever order they were given in. A file holding no whole record
-    yet comes last. Raises DataFormatError naming a file that is missing or not a recording."""
+def _ordered(paths) -> list[tuple[int | None, Path]]:
+    """``(first record's receive time, path)`` of each file, in recording order (see
+    :func:`recording_files`)."""
     paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
     if not paths:
         raise DataFormatError("no recording files given")
@@ -147,7 +145,15 @@ def recording_files(paths) -> list[Path]:
             raise DataFormatError(f"{p}: no such recording file" if not p.exists() else f"{p}: not a file")
         firsts.append((_first_t_ns(p), p))
     big = 1 << 62
-    return [p for t, p in sorted(firsts, key=lambda tp: (big if tp[0] is None else tp[0], str(tp[1])))]
+    return sorted(firsts, key=lambda tp: (big if tp[0] is None else tp[0], str(tp[1])))
+
+
+def recording_files(paths) -> list[Path]:
+    """The recording files ``paths`` (one path or several: a writer's segments, e.g. a shell
+    glob ``out/studio_live*.msgpack``) in the order they were written: by the receive time of
+    each one's first record, whatever order they were given in. A file holding no whole record
+    yet comes last. Raises DataFormatError naming a file that is missing or not a recording."""
+    return [p for _, p in _ordered(paths)]
 
 
 def read_recordings(paths, types: set[str] | None = None, since_ns: int | None = None,
@@ -157,9 +163,9 @@ def read_recordings(paths, types: set[str] | None = None, since_ns: int | None =
     ``timestamp_ns``; a calibration: its receive time) lies in ``[since_ns, until_ns]`` (ns,
     host clock; None: open). Files wholly outside the window are not read, and reading stops
     after it. ``status``: of the last file read (its partial last record)."""
-    files = recording_files(paths)
-    firsts = [_first_t_ns(p) for p in files]
-    for i, path in enumerate(files):
+    ordered = _ordered(paths)
+    firsts = [t for t, _ in ordered]
+    for i, (_, path) in enumerate(ordered):
         nxt = firsts[i + 1] if i + 1 < len(firsts) else None
         if since_ns is not None and nxt is not None and nxt < since_ns - WINDOW_SLACK_NS:
             continue                       # the next file started before the window: all of this one is older

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
-from appliance.bus.recording import STREAMS, ReadStatus, read_recordings, recording_files
+from appliance.bus.recording import STREAMS, ReadStatus, read_recordings
 from appliance.errors import ConfigError, DataFormatError
 
 #: message types that can be replayed: the recordable streams that carry a capture time
@@ -109,7 +109,7 @@ class RecordingReplay:
         while True:
             status = ReadStatus()
             n_pass = 0
-            records = read_recordings(recording_files(self.paths), self.types, self.since_ns, self.until_ns, status)
+            records = read_recordings(self.paths, self.types, self.since_ns, self.until_ns, status)
             for n, rec in enumerate(records):
                 body = dict(rec.body)
                 ts, frame = int(body["timestamp_ns"]), int(body["frame"])

@@ -105,7 +105,8 @@ def people_of_recording(paths, since_ns: int | None = None, until_ns: int | None
             if want is None or int(p["id"]) in want:
                 seen.setdefault((b.get("epoch"), int(p["id"])), []).append(i)
     if not seen:
-        raise DataFormatError(f"{where}: none of the track ids {sorted(want)} in this recording"
+        who = "nobody tracked" if want is None else f"none of the track ids {sorted(want)}"
+        raise DataFormatError(f"{where}: {who} in this recording"
                               + ("" if since_ns is None and until_ns is None else " (in the time window)"))
     tracks: dict[tuple, PersonTrack] = {}
     for (epoch, tid), idx in seen.items():
