@@ -42,7 +42,7 @@ def _publish_until(pub_s, key, payloads, done, timeout=15.0):
 def test_client_receives_frames_rejects_other_versions_and_poses(layout):
     endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     people = stream_people(layout, frames=1, track_id=4) + stream_people(layout, frames=1, seed=2, track_id=9)
-    good = encode("smplx", smplx_message(people, 12, rig="studio"))
+    good = encode("smplx", dict(smplx_message(people, 12, rig="studio"), epoch=1798))
     env = msgpack.unpackb(good, raw=False)
     env["v"] = 99
     future = msgpack.packb(env, use_bin_type=True)
@@ -52,7 +52,7 @@ def test_client_receives_frames_rejects_other_versions_and_poses(layout):
             _publish_until(pub_s, keys.smplx("studio"), [future, good],
                            lambda: studio.received >= 2 and studio.rejected >= 1)
             frame = studio.next_frame(5)
-            assert isinstance(frame, Frame) and frame.frame == 12 and frame.rig == "studio"
+            assert isinstance(frame, Frame) and frame.frame == 12 and frame.rig == "studio" and frame.epoch == 1798
             assert [p.id for p in frame.people] == [4, 9] and isinstance(frame.people[0], Person)
             assert frame.people[0].body_pose.shape == (21, 3) and frame.expression_labels[24] == "jawOpen"
             assert frame.expressions(frame.people[0])["jawOpen"] == pytest.approx(float(people[0]["expression"][24]))
