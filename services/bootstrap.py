@@ -35,7 +35,10 @@ Settings ([services.bootstrap]):
                           it is done [1..100000]
 A hand or face message whose frame has no skeletons (yet) waits for them; one whose cameras do
 not match the calibration is rejected (counted). A frame's skeletons and body detections are
-released once its hands and faces have been associated.
+released once its hands and faces have been associated. When the trigger numbering starts over
+(a trigger box restarted: body detections with a lower frame number triggered later,
+appliance.capture.trigger.TriggerOrder) what the old numbering left waiting is dropped, so a
+reused frame number pairs nothing across the two.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ from appliance.bus.convert import (
     cameras_from_body, face_associations_body, hand_associations_body, hand_candidates_from_view,
 )
 from appliance.bus.schemas import MessageError
+from appliance.capture.trigger import TriggerOrder
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
 
@@ -84,6 +88,7 @@ class BootstrapService(Service):
         self._waiting = {"hands": OrderedDict(), "faces": OrderedDict()}
         self._published = {"hands": 0, "faces": 0}
         self._frames_done: dict[int, set[str]] = {}
+        self._order = TriggerOrder()      # a trigger numbering that starts over (body detections)
         self._ended: set[str] = set()
         self._skeletons_ended = False
         self._finished = False
@@ -120,7 +125,30 @@ class BootstrapService(Service):
             self._frames_done.pop(next(iter(self._frames_done)))
 
     def on_body(self, body, key):
+        frame, t_ns = int(body["frame"]), int(body["timestamp_ns"])
+        if self._order.classify(frame, t_ns) == "restart":
+            self._numbering_restarted(frame, t_ns)
+        self._order.handled(frame, t_ns)
         self._keep(self._body, body["frame"], body)
+
+    def _numbering_restarted(self, frame: int, t_ns: int) -> None:
+        """The trigger numbering started over (appliance.capture.trigger.TriggerOrder): what the
+        old numbering left waiting -- messages captured before this frame by more than the
+        order's margin -- goes, so that a frame number used again never pairs one frame's
+        skeletons with another frame's hands or faces."""
+        cut = t_ns - self._order.margin_ns
+        gone = 0
+        for store in (self._skeletons, self._body, *self._waiting.values()):
+            for f in [f for f, b in store.items() if int(b["timestamp_ns"]) < cut]:
+                del store[f]
+                gone += 1
+        kept = set(self._skeletons) | set(self._body)
+        for f in [f for f in self._frames_done if f not in kept]:
+            del self._frames_done[f]
+        self.dropped += gone
+        self.log.warning("trigger numbering started over (frame %d after %s): %d waiting messages of the old "
+                         "numbering dropped", frame, self._order.last_seq, gone)
+        self._order.reset()
 
     def on_skeletons(self, body, key):
         self._keep(self._skeletons, body["frame"], body)

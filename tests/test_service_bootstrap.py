@@ -173,3 +173,33 @@ def test_replay_keeps_every_frame_however_late_its_hands_come(pipeline):
             assert svc._skeletons == {} and svc._body == {} and svc.dropped == 0
         else:
             assert svc.dropped > 0
+
+
+def test_a_restarted_trigger_numbering_pairs_nothing_across_the_two(pipeline):
+    """Frames 0-9, the association skipping frame 5 (its faces are left waiting), then the
+    trigger box restarts: scene frames 10-19 come as frames 0-9 again, 10 s later. Each new
+    frame's faces are its own -- before, new frame 5's skeletons took the old frame 5's faces."""
+    data, calib, bodies, skeletons, hands, faces = pipeline
+    svc = _service("live")
+    svc.on_calibration(calib, "k")
+
+    def again(msg, k):
+        return dict(msg, frame=k - 10, timestamp_ns=msg["timestamp_ns"] + 10_000_000_000,
+                    **({"seq": k - 10} if "seq" in msg else {}))
+
+    for k in range(10):
+        svc.on_body(bodies[k], "k")
+        svc.on_faces(faces[k], "k")
+        if k != 5:
+            svc.on_skeletons(skeletons[k], "k")
+            svc.on_hands(hands[k], "k")
+    assert len(svc.pub_faces.bodies) == 9 and 5 in svc._waiting["faces"]
+    for k in range(10, 20):                    # the faces come after the skeletons this time
+        svc.on_body(again(bodies[k], k), "k")
+        svc.on_skeletons(again(skeletons[k], k), "k")
+        svc.on_faces(again(faces[k], k), "k")
+        svc.on_hands(again(hands[k], k), "k")
+    new = svc.pub_faces.bodies[9:]
+    assert [b["frame"] for b in new] == list(range(10))
+    assert all(b["timestamp_ns"] >= 10_000_000_000 for b in new), "a new frame took the old numbering's faces"
+    assert svc._waiting["faces"] == {} and svc._order.restarts == 1
