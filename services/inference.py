@@ -13,9 +13,10 @@ bootstrapping asks. The models, their checks and the execution providers: applia
 ``batches`` {role: {batch size: median ms}}, ``frame_sets`` (run so far),
 ``crops_per_frame_set`` {role: mean crops} and ``trigger_restarts`` (times the trigger
 numbering started over -- a trigger box restarted -- and the service went on with the new
-one instead of taking its frames as late: appliance.capture.trigger.TriggerOrder). Live, a system that fell behind does not crop
-where people were: skeletons older than ``max_skeleton_age_ms`` than the frame set place no
-body crops, the person detector finds the people instead.
+one instead of taking its frames as late: appliance.capture.trigger.TriggerOrder). Live, a
+system that fell behind does not crop where people were: skeletons older than
+``max_skeleton_age_ms`` than the frame set place no body crops, the person detector finds the
+people instead.
 
 Inputs:
     mocap/<rig>/cam/<camera>/frame    camera_frame, every camera of the calibration (one queue each)
@@ -126,8 +127,8 @@ import numpy as np
 from appliance.bootstrap.rois import hand_rois_for_view
 from appliance.bus import keys
 from appliance.bus.codec import encode
-from appliance.capture.trigger import TriggerOrder
 from appliance.bus.convert import calibration_body
+from appliance.capture.trigger import TriggerOrder
 from appliance.errors import ConfigError
 from appliance.geometry import CameraGroup
 from appliance.inference.crops import rgb_of

@@ -1,9 +1,10 @@
 """The trigger numbering can start over while the appliance runs (a trigger box power-cycled, a
 camera's frame counter reset), and the association can start its track ids again (a new
 tracking epoch). Neither may stop the stream or carry one person's fit over to another:
-appliance.capture.trigger.TriggerOrder tells a late frame from a new numbering, the fitting
-service goes on in the new numbering and forgets its tracks at a new epoch, and the smplx
-stream carries the epoch for clients."""
+appliance.capture.trigger.TriggerOrder tells a late frame from a new numbering; the frame-set
+synchronizer, the inference service and the fitting service go on in the new numbering (under
+`appliance up`, a trigger box killed -9 and restarted too); the fitting service forgets its
+tracks at a new epoch, and the smplx stream carries the epoch for clients."""
 
 from __future__ import annotations
 
