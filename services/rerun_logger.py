@@ -394,7 +394,10 @@ class RerunLogger(Service):
             self._expect_assignment = True
         views = self._recent.pop(frame, None)
         if views is not None:
-            self._log_views(frame, views, body.get("assignment"))
+            # the same capture time: the same frame (a number reused after the trigger
+            # numbering started over is another frame, whose assignment is not these candidates')
+            same = views[1] == body["timestamp_ns"]
+            self._log_views(frame, views, body.get("assignment") if same else None)
         self.viz.set_frame(frame, body["timestamp_ns"])
         self.viz.log_skeletons([(p["id"], p["joints"]) for p in body["people"]])
         self._count_out()
