@@ -52,7 +52,7 @@ from appliance.errors import ConfigError, DataFormatError
 from appliance.geometry import CameraGroup
 from appliance.service.base import Service, main, wait_for_settings
 from appliance.service.config import Setting
-from appliance.sim.playback import scene_frame
+from appliance.sim.playback import rendered_images, scene_frame
 
 IMAGE_EXT = "jpg"  # appliance.sim.export.IMAGE_EXT (not imported: keeps this process light)
 
@@ -108,10 +108,11 @@ class SimGrabber(Service):
             raise DataFormatError(f"{info_path}: cannot read the frame count ({exc})") from exc
         if max_frames:
             self.num_frames = min(self.num_frames, max_frames)
-        self.image_dir = self.dataset_dir / "images" / self.camera
-        if not self.image_dir.is_dir() and not self.blank:
-            raise ConfigError(f"{self.image_dir}: no images (write them with `appliance sim --images`, "
-                              f"or set blank_images = true)")
+        images = rendered_images(self.dataset_dir)      # this dataset's own frames (scene.json)
+        self.image_dir = None if images is None else images / self.camera
+        if (self.image_dir is None or not self.image_dir.is_dir()) and not self.blank:
+            raise ConfigError(f"{self.dataset_dir / 'images' / self.camera}: no images of this dataset (write "
+                              "them with `appliance sim --images`, or set blank_images = true)")
         self._phase = "waiting"
         self._published = 0
         self._next_seq = 0
@@ -136,8 +137,8 @@ class SimGrabber(Service):
         return img
 
     def _read_image(self, frame: int) -> np.ndarray:
-        path = self.image_dir / f"{frame:06d}.{IMAGE_EXT}"
-        if not path.exists():
+        path = None if self.image_dir is None else self.image_dir / f"{frame:06d}.{IMAGE_EXT}"
+        if path is None or not path.exists():
             if self.blank:  # one grey image, made once (read-only: it is only published)
                 if self._blank_image is None:
                     self._blank_image = np.full(self.size + (3,), 128, np.uint8)

@@ -152,3 +152,26 @@ def test_sim_rrd_has_the_recording_layout(exported, tmp_path):
     for entity in ("/viewport", "/world/skeletons/people", f"/world/cams/{rig.names[0]}/skeletons",
                    f"/world/cams/{rig.names[0]}/detections"):
         assert f"- {entity} -" in printed, entity
+
+
+def test_a_dataset_written_over_another_keeps_none_of_its_images(tmp_path, capsys):
+    """`appliance sim --images` and then, into the same folder, another scene without images
+    (what `make demo` does to out/studio): before, the first scene's frames stayed and every
+    consumer of images took them for the new scene's -- the networks scored against another
+    scene's ground truth."""
+    from appliance.cli import main
+    from appliance.sim.playback import rendered_images
+
+    out = tmp_path / "studio"
+    common = ["--cameras", "2", "--width", "128", "--height", "128", "--out", str(out)]
+    assert main(["sim", "--scene", "duo_close", "--frames", "2", "--seed", "1", "--images", *common]) == 0
+    assert rendered_images(out) == out / "images" and len(list((out / "images").rglob("*.jpg"))) == 4
+    assert main(["sim", "--scene", "duo_close", "--frames", "3", "--seed", "2", *common]) == 0
+    assert not (out / "images").exists() and rendered_images(out) is None
+    # a folder written before the fix: its scene.json says no images, the stale folder is not read
+    (out / "images" / "0").mkdir(parents=True)
+    (out / "images" / "0" / "000000.jpg").write_bytes(b"stale")
+    assert rendered_images(out) is None
+    capsys.readouterr()
+    assert main(["eval", "inference", "--data", str(out), "--frames", "1"]) == 2
+    assert "no rendered images of this dataset" in capsys.readouterr().err

@@ -84,12 +84,23 @@ def run(args) -> int:
         data_dir = Path(args.data)
     import cv2
 
+    from appliance.errors import ApplianceError
+    from appliance.sim.playback import rendered_images
+
     data = load_sim_dataset(data_dir)
+    images_dir = rendered_images(data_dir)
+    if images_dir is None:
+        raise ApplianceError(f"{data_dir / 'images'}: no rendered images of this dataset (make it with "
+                             "`appliance sim ... --images`)")
     cams = list(data.cameras)
     gt = data.groundtruth
     t = 1
-    images = [np.ascontiguousarray(cv2.imread(str(data_dir / "images" / c.name / f"{t:06d}.jpg"))[..., ::-1])
-              for c in cams]
+    images = []
+    for c in cams:
+        img = cv2.imread(str(images_dir / c.name / f"{t:06d}.jpg"))
+        if img is None:
+            raise ApplianceError(f"{images_dir / c.name / f'{t:06d}.jpg'}: missing or unreadable frame image")
+        images.append(np.ascontiguousarray(img[..., ::-1]))
     present = np.asarray(gt["present"][t], bool)
     ids = np.asarray(gt["person_ids"])[present]
     j_prev = np.asarray(gt["joints_body25"][t - 1], float)[present]

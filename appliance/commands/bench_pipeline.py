@@ -122,6 +122,7 @@ class LiveStudio:
         from appliance.errors import ApplianceError
         from appliance.geometry import CameraGroup
         from appliance.service.config import load_config
+        from appliance.sim.playback import rendered_images
 
         root = Path(__file__).resolve().parents[2]
         base_path = Path(self.config) if self.config else root / "configs" / (
@@ -136,7 +137,7 @@ class LiveStudio:
                 data = str(Path(self._tmp.name) / "studio")
                 generate("studio", data, frames=60, seed=0, images=self.detector == "onnx", cameras=self.cameras_wanted)
             self.cams = CameraGroup.load(Path(data) / "calibration.json").names
-            if self.detector == "onnx" and not (Path(data) / "images").is_dir():
+            if self.detector == "onnx" and rendered_images(data) is None:
                 raise ApplianceError(f"{data}: no rendered images (the onnx detector needs `appliance sim --images`)")
             cfg = bench_config(base, data, self.cams, _free_port(), self.detector, self.fps)
             fitting = any(s.get("module", n) == "fitting" for n, s in cfg["services"].items())

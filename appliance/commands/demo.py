@@ -100,11 +100,12 @@ def studio_config(dataset: Path, jsonl: Path, rrd: Path | None, base: str | Path
     from appliance.bus.session import free_local_port
     from appliance.service.config import load_config
     from appliance.service.supervisor import until_done_config
+    from appliance.sim.playback import rendered_images
 
     cfg = load_config(base)
     services = cfg.get("services", {})
     pixels = any(s.get("module", n) == "inference" for n, s in services.items())
-    if pixels and not (dataset / "images").is_dir():
+    if pixels and rendered_images(dataset) is None:
         raise ApplianceError(f"{dataset}: no rendered images (the inference service needs `appliance sim --images`; "
                              "run the demo with --images)")
     for name, sec in services.items():

@@ -50,13 +50,15 @@ def run(args) -> int:
     from appliance.inference.engine import EngineConfig
     from appliance.inference.frameset import FrameSetInference, InferenceSettings, load_role_models
     from appliance.sim.export import load_sim_dataset
+    from appliance.sim.playback import rendered_images
 
     sets = []
     for folder in args.data:
         data = load_sim_dataset(folder)
-        images = Path(folder) / "images"
-        if not images.is_dir():
-            raise ApplianceError(f"{images}: no rendered images (make the dataset with `appliance sim ... --images`)")
+        images = rendered_images(folder)
+        if images is None:
+            raise ApplianceError(f"{Path(folder) / 'images'}: no rendered images of this dataset (make it with "
+                                 "`appliance sim ... --images`)")
         sets.append((data, images))
     cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads)
     models = load_role_models(cfg)

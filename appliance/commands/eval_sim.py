@@ -103,13 +103,14 @@ def pipeline_config(dataset: Path, recording: Path, jsonl: Path, base: Path = ST
     from appliance.geometry import CameraGroup
     from appliance.service.config import load_config
     from appliance.service.supervisor import until_done_config
+    from appliance.sim.playback import rendered_images
 
     cfg = load_config(base)
     cams = CameraGroup.load(dataset / "calibration.json").names
     old = cfg.get("services", {})
     grab = next((s for s in old.values() if s.get("module") == "sim_grabber"), {})
     pixels = any(s.get("module", n) == "inference" for n, s in old.items())
-    if pixels and not (dataset / "images").is_dir():
+    if pixels and rendered_images(dataset) is None:
         raise ApplianceError(f"{dataset}: no rendered images (the inference service needs `appliance sim --images`)")
     services: dict = {}
     for i, cam in enumerate(cams):

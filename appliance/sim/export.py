@@ -30,7 +30,10 @@ Layout of ``DIR`` (readable by :func:`appliance.datasets.fourda.load_dataset`, s
                               of the ground-truth skeletons (see appliance.sim.hand_detections)
     faces/<cam>.jsonl         one line per frame: face boxes + 68 landmarks
     images/<cam>/<frame>.jpg  rendered RGB frames (with --images), 6-digit frame numbers, JPEG
-                              quality 95 (PNG takes 8x longer to encode at 1024 x 1024)
+                              quality 95 (PNG takes 8x longer to encode at 1024 x 1024); a
+                              dataset written into the folder of an earlier one removes the old
+                              images first (another scene's frames; a dataset's own:
+                              appliance.sim.playback.rendered_images, from scene.json)
     scene.json                what made it: scene, seed, counts, sim settings
 
 Pixels are OpenCV pixels of the full-resolution camera. Every file is written with fixed
@@ -42,6 +45,7 @@ detections do not depend on ``--images``.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,6 +142,8 @@ def export_sequence(seq, cameras, out_dir: str | Path, cfg: SimConfig | None = N
         out.mkdir(parents=True, exist_ok=True)
         for sub in ("detection", "hands", "faces"):
             (out / sub).mkdir(exist_ok=True)
+        if (out / "images").is_dir():      # an earlier dataset's frames: not this one's
+            shutil.rmtree(out / "images")
     except OSError as exc:
         raise ApplianceError(f"{out}: cannot create the dataset folder ({exc.strerror})") from exc
     T = int(np.asarray(seq.present).shape[0])
@@ -344,6 +350,7 @@ def write_rrd(seq, cameras, path: str | Path, dataset_dir: str | Path | None = N
 
 
 # -- reading a simulated dataset back (for the sim services) ---------------------------------
+
 
 @dataclass
 class SimDataset:
