@@ -82,10 +82,8 @@ def run(args) -> int:
         data_dir = Path(tmp.name)
     else:
         data_dir = Path(args.data)
-    import cv2
-
     from appliance.errors import ApplianceError
-    from appliance.sim.playback import rendered_images
+    from appliance.sim.playback import frame_images, rendered_images
 
     data = load_sim_dataset(data_dir)
     images_dir = rendered_images(data_dir)
@@ -95,12 +93,7 @@ def run(args) -> int:
     cams = list(data.cameras)
     gt = data.groundtruth
     t = 1
-    images = []
-    for c in cams:
-        img = cv2.imread(str(images_dir / c.name / f"{t:06d}.jpg"))
-        if img is None:
-            raise ApplianceError(f"{images_dir / c.name / f'{t:06d}.jpg'}: missing or unreadable frame image")
-        images.append(np.ascontiguousarray(img[..., ::-1]))
+    images = frame_images(images_dir, cams, t)
     present = np.asarray(gt["present"][t], bool)
     ids = np.asarray(gt["person_ids"])[present]
     j_prev = np.asarray(gt["joints_body25"][t - 1], float)[present]

@@ -89,21 +89,15 @@ def evaluate(data, images_dir: Path, frames: list[int], infer, pictures: Path | 
     then counts that pass instead of the service's hands."""
     if hand_crops not in ("inference", "ground-truth"):
         raise ValueError(f"hand_crops: 'inference' or 'ground-truth', got {hand_crops!r}")
-    import cv2
-
     from appliance.bootstrap.rois import hand_rois_for_view
+    from appliance.sim.playback import frame_images
 
     gt, vis = data.groundtruth, data.visibility
     ids = np.asarray(gt["person_ids"])
     rep = AccuracyReport() if rep is None else rep
     cams = list(data.cameras)
     for n, t in enumerate(frames):
-        images = []
-        for cam in cams:
-            img = cv2.imread(str(images_dir / cam.name / f"{t:06d}.jpg"))
-            if img is None:
-                raise FileNotFoundError(f"{images_dir / cam.name / f'{t:06d}.jpg'}: missing frame image")
-            images.append(np.ascontiguousarray(img[..., ::-1]))
+        images = frame_images(images_dir, cams, t)
         present = np.asarray(gt["present"][t], bool)
         j3 = np.asarray(gt["joints_body25"][t], float)
         prev = frames[n - 1] if n else None

@@ -44,3 +44,22 @@ def rendered_images(root: str | Path) -> Path | None:
     except (OSError, ValueError):
         return images
     return images if info.get("images", True) else None
+
+
+def frame_images(images_dir: Path, cameras, t: int) -> list:
+    """The (H, W, 3) RGB uint8 rendered frames of scene frame ``t``, one per camera (rig order),
+    from a dataset's :func:`rendered_images` folder; raises DataFormatError naming a missing or
+    unreadable file."""
+    import cv2
+    import numpy as np
+
+    from appliance.errors import DataFormatError
+
+    out = []
+    for cam in cameras:
+        path = Path(images_dir) / cam.name / f"{t:06d}.jpg"
+        img = cv2.imread(str(path))
+        if img is None:
+            raise DataFormatError(f"{path}: missing or unreadable frame image")
+        out.append(np.ascontiguousarray(img[..., ::-1]))
+    return out
