@@ -351,7 +351,6 @@ def write_rrd(seq, cameras, path: str | Path, dataset_dir: str | Path | None = N
 
 # -- reading a simulated dataset back (for the sim services) ---------------------------------
 
-
 @dataclass
 class SimDataset:
     """A dataset written by :func:`export_sequence`, loaded for the sim services.
