@@ -52,9 +52,7 @@ from appliance.errors import ConfigError, DataFormatError
 from appliance.geometry import CameraGroup
 from appliance.service.base import Service, main, wait_for_settings
 from appliance.service.config import Setting
-from appliance.sim.playback import rendered_images, scene_frame
-
-IMAGE_EXT = "jpg"  # appliance.sim.export.IMAGE_EXT (not imported: keeps this process light)
+from appliance.sim.playback import IMAGE_EXT, rendered_images, scene_frame
 
 
 class SimGrabber(Service):

@@ -57,13 +57,12 @@ from appliance.datasets.groundtruth import write_skeleton_file
 from appliance.errors import ApplianceError
 from appliance.sim.config import SimConfig
 from appliance.sim.detections import FrameDetections, FrameSimulator
+from appliance.sim.playback import IMAGE_EXT
 from appliance.skeletons import body25 as B
 
 #: Bumped when what a dataset holds changes (2: faces that move, face ground truth), so
 #: `appliance demo` regenerates an older studio dataset instead of reusing it.
 FORMAT_VERSION = 2
-#: File extension of written frames.
-IMAGE_EXT = "jpg"
 
 
 @dataclass

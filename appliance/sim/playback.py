@@ -15,6 +15,8 @@ import json
 from pathlib import Path
 
 LOOPS = ("wrap", "bounce")
+#: the file type of a dataset's rendered frames, ``images/<camera>/<frame:06d>.jpg``
+IMAGE_EXT = "jpg"
 
 
 def scene_frame(seq: int, frames: int, loop: str = "wrap") -> int:
@@ -57,7 +59,7 @@ def frame_images(images_dir: Path, cameras, t: int) -> list:
 
     out = []
     for cam in cameras:
-        path = Path(images_dir) / cam.name / f"{t:06d}.jpg"
+        path = Path(images_dir) / cam.name / f"{t:06d}.{IMAGE_EXT}"
         img = cv2.imread(str(path))
         if img is None:
             raise DataFormatError(f"{path}: missing or unreadable frame image")
