@@ -72,7 +72,7 @@ from appliance.bus.schemas import MessageError
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting, load_config
-from appliance.service.state_file import default_path, load_state, save_state
+from appliance.service.state_file import resume_state, save_state, state_path
 
 
 REPO = Path(__file__).resolve().parents[1]
@@ -137,9 +137,7 @@ class AssociationService(Service):
         self.publish_assignment = s.get("publish_assignment", True, bool)
         self.step_seconds = 0.0  # total time in Associator.step
         self._early: list[dict] = []  # replay: detections that overtook the calibration
-        state = s.get("state_file")
-        self.state_path = (None if state == "none" else Path(state) if state
-                           else default_path(self.section) if self.mode == "live" else None)
+        self.state_path = state_path(s.get("state_file"), self.section, self.mode)
         self.state_every_s = s.get("state_every_s")
         self._saved_at = 0.0
         self._saved_next_id = None
@@ -182,7 +180,7 @@ class AssociationService(Service):
         """Read the saved tracker state (if any, and young enough) as the process goes on the
         bus -- not at start-up: a warm standby starts long before it takes over, and must
         resume the state its predecessor saved last."""
-        self._resume = load_state(self.state_path, self.state_max_age_s) if self.state_path else None
+        self._resume = resume_state(self.state_path, self.state_max_age_s, self.log)
         if self._resume is not None:
             self.epoch = int(self._resume[1]["epoch"])
             self.log.info("resuming tracking epoch %d from %s", self.epoch, self.state_path)

@@ -28,6 +28,11 @@ Settings ([services.fitting]):
     publish_joints = false  add the 55 fitted joints to each person (+660 bytes)
     stats_out = ""          at exit write JSON figures here: frames, person_frames,
                             ms_per_person_frame
+    state_file = ""         the tracks (shape, offsets, last pose) for restarts ("": the
+                            supervisor's run folder in live mode, none otherwise; "none": never)
+    state_every_s = 1.0     save the tracks at least this often while fitting, and whenever a track
+                            is new or its shape is held (s) [>= 0.0]
+    state_max_age_s = 30.0  saved tracks older than this are not resumed [>= 0.0]
   and the top-level ``[fitting]`` table (appliance.fitting.FittingConfig, configs/fitting.toml).
 Live mode fits only the newest complete frame: frames overtaken by a newer complete one are
 dropped and counted, so latency stays bounded. Replay mode fits every frame, in order.
@@ -36,6 +41,10 @@ forgets every track, so a reused id is fitted as the new person it is; when the 
 starts over (a trigger box restarted: a lower frame triggered later, or one more than 300
 frames back, appliance.capture.trigger.TriggerOrder) the tracks go on in the new numbering.
 The heartbeat adds ``epochs`` and ``frame_restarts`` (how often each happened).
+A restarted process (the supervisor's restart after a crash, a warm standby taking over) goes
+on with the tracks its predecessor saved (``state_file``; appliance.fitting.persistence): each
+person keeps the shape estimated over its first frames, its detector offsets and its last pose,
+instead of new proportions estimated from other frames (heartbeat ``resumed_tracks``).
 """
 
 from __future__ import annotations
@@ -43,15 +52,19 @@ from __future__ import annotations
 import sys
 import time
 from collections import OrderedDict
+from pathlib import Path
 
 from appliance.bus import keys
 from appliance.bus.convert import cameras_from_body, fitting_observations, smplx_body
 from appliance.bus.schemas import MessageError
 from appliance.capture.trigger import TriggerOrder
+from appliance.errors import DataFormatError
 from appliance.fitting import FittingConfig, TotalFitter
+from appliance.fitting.persistence import restore_tracks, tracks_state
 from appliance.fitting.stream import label_names, person_record
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
+from appliance.service.state_file import resume_state, save_state, state_path
 
 
 class FittingService(Service):
@@ -68,6 +81,11 @@ class FittingService(Service):
                 min=1),
         Setting("publish_joints", False, "add the 55 fitted joints to each person (+660 bytes)"),
         Setting("stats_out", "", "at exit write JSON figures here: frames, person_frames, ms_per_person_frame"),
+        Setting("state_file", "", 'the tracks (shape, offsets, last pose) for restarts ("": the supervisor\'s run '
+                'folder in live mode, none otherwise; "none": never)'),
+        Setting("state_every_s", 1.0, "save the tracks at least this often while fitting, and whenever a "
+                "track is new or its shape is held (s)", min=0.0),
+        Setting("state_max_age_s", 30.0, "saved tracks older than this are not resumed", min=0.0),
     )
 
     def configure(self, s):
@@ -76,6 +94,11 @@ class FittingService(Service):
         self.max_pending = s.get("max_pending")
         self.publish_joints = s.get("publish_joints")
         self.stats_out = s.get("stats_out")
+        self.state_path = state_path(s.get("state_file"), self.section, self.mode)
+        self.state_every_s = s.get("state_every_s")
+        self.state_max_age_s = s.get("state_max_age_s")
+        self._saved_at, self._saved_sig = 0.0, None
+        self.resumed = 0                # tracks resumed from the state file at the start
         table = dict(self.config.get("fitting", {}))
         if not self.want["hands"]:
             table.setdefault("hands", False)
@@ -104,7 +127,44 @@ class FittingService(Service):
         self.fitter = TotalFitter(None, self.fit_config, self.model)
         self.fitter.warm_up()
 
+    def resume(self) -> None:
+        """Take the tracks a killed predecessor saved (if young enough, and for this body model)
+        as the process goes on the bus -- not at start-up: a warm standby prepares long before
+        it takes over. Their tracking epoch and last frame come back too, so a new epoch or a
+        trigger numbering that started over meanwhile is told as before."""
+        saved = resume_state(self.state_path, self.state_max_age_s, self.log)
+        if saved is None:
+            return
+        arrays, meta = saved
+        try:
+            self.resumed = restore_tracks(self.fitter, arrays)
+        except DataFormatError as exc:
+            self.log.warning("%s: %s; the tracks start afresh", self.state_path, exc)
+            return
+        self._epoch = meta.get("epoch")
+        if meta.get("frame") is not None:
+            self._order.handled(int(meta["frame"]), int(meta["timestamp_ns"]))
+        self.log.info("resumed %d track(s) (shape, offsets, last pose) from %s", self.resumed, self.state_path)
+
+    def _save_state(self, frame: int, timestamp_ns: int) -> None:
+        """The tracks to the state file: whenever one is new, gone or has its shape or offsets held,
+        else at most every ``state_every_s``."""
+        if self.state_path is None:
+            return
+        sig = tuple((k, st.shape_final, st.offsets_final) for k, st in sorted(self.fitter.tracks.items()))
+        now = time.monotonic()
+        if sig == self._saved_sig and now - self._saved_at < self.state_every_s:
+            return
+        try:
+            save_state(self.state_path, tracks_state(self.fitter),
+                       {"epoch": self._epoch, "frame": int(frame), "timestamp_ns": int(timestamp_ns)})
+        except OSError as exc:
+            self.record_error(f"cannot write the fitting state {self.state_path}", exc)
+            return
+        self._saved_at, self._saved_sig = now, sig
+
     def setup(self):
+        self.resume()
         rig = self.rig
         self.subscribe_calibration(self.on_calibration)
         self.subscribe(keys.skeletons(rig), "skeletons", lambda b, k: self._on_part(b, "skeletons"))
@@ -124,6 +184,7 @@ class FittingService(Service):
         body = super().heartbeat_body()
         body["epochs"] = self.epochs
         body["frame_restarts"] = self._order.restarts
+        body["resumed_tracks"] = self.resumed
         return body
 
     # -- gathering ----------------------------------------------------------------------
@@ -206,6 +267,7 @@ class FittingService(Service):
         records = [person_record(r, self.model.expression_labels, self.publish_joints) for r in results]
         self.pub.put(smplx_body(frame, skel["timestamp_ns"], self.rig, self.model.name, self.labels, records, epoch))
         self._order.handled(frame, int(skel["timestamp_ns"]))
+        self._save_state(frame, skel["timestamp_ns"])
         self._published += 1
 
     # -- end of stream --------------------------------------------------------------------
@@ -231,7 +293,6 @@ class FittingService(Service):
             self.log.info("%d frames, %.1f ms per person-frame", self._published, ms)
         if self.stats_out:
             import json
-            from pathlib import Path
 
             Path(self.stats_out).write_text(json.dumps({"frames": self._published, "person_frames": self.person_frames,
                                                         "ms_per_person_frame": ms}))

@@ -223,3 +223,45 @@ def test_detector_offsets_are_learned_per_track(fitter_parts):
         errors[frames] = np.linalg.norm(res.body25 - pts[BLOCK["body25"]], axis=1).mean()
     assert errors[30] < 0.005, errors
     assert errors[0] > 2 * errors[30], errors
+
+
+def test_a_fitter_restored_from_saved_tracks_goes_on_as_if_never_stopped(fitter_parts, tmp_path):
+    """Noisy skeletons: a fitter stopped after 5 frames (shape and offsets still being
+    estimated) and rebuilt from its saved tracks (through the state file) fits the next
+    frames exactly as one that never stopped; a fresh fitter estimates another shape."""
+    from appliance.errors import DataFormatError
+    from appliance.fitting.persistence import restore_tracks, tracks_state
+    from appliance.service.state_file import load_state, save_state
+
+    model, rig = fitter_parts
+    config = FittingConfig(hands=False, face=False)
+    probe = TotalFitter(rig, config, model)
+    true_shape = probe.kin.body_shape(model.rest(torch.tensor(PHENOTYPE[None], dtype=torch.float32)))
+    rng = np.random.default_rng(3)
+    xs = _true_motion(probe.layout, 16, rng)
+    obs = []
+    for x in xs:
+        o, _ = _observe(probe, true_shape, x, rig, track_id=7, hands=False, face=False)
+        o.joints[:, :3] += rng.normal(0, 0.01, (25, 3))
+        obs.append(o)
+
+    def fit(fitter, frames):
+        return [fitter.fit(t, [obs[t]])[0] for t in frames]
+
+    steady = fit(TotalFitter(rig, config, model), range(16))
+    first = TotalFitter(rig, config, model)
+    fit(first, range(5))
+    save_state(tmp_path / "fitting.npz", tracks_state(first), {"epoch": 1})
+    arrays, meta = load_state(tmp_path / "fitting.npz", 60.0)
+    resumed = TotalFitter(rig, config, model)
+    assert restore_tracks(resumed, arrays) == 1 and meta["epoch"] == 1
+    after = fit(resumed, range(5, 16))
+    fresh = fit(TotalFitter(rig, config, model), range(5, 16))
+    for a, b in zip(steady[5:], after):
+        assert np.array_equal(a.shape, b.shape) and a.shape_final == b.shape_final
+        np.testing.assert_allclose(a.joints55, b.joints55, atol=1e-9)
+    assert steady[-1].shape_final and np.abs(fresh[-1].shape - steady[-1].shape).max() > 1e-3
+    # tracks of another layout are refused, saying what does not fit
+    bad = dict(arrays, x=arrays["x"][:, :10])
+    with pytest.raises(DataFormatError, match="x is"):
+        restore_tracks(TotalFitter(rig, config, model), bad)

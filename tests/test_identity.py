@@ -98,3 +98,28 @@ def test_a_recalibration_keeps_the_tracks(tmp_path):
     for body in frames(cams, 10, 3):
         svc.on_detections(body, "det")
     assert ids(svc.pub_skel.bodies)[-1] == ids(before)[-1]
+
+
+def test_an_unreadable_state_file_does_not_stop_the_association(tmp_path):
+    """A state file that cannot be read (a disk fault, another program's file): the service
+    logs it, keeps it aside and starts a new epoch. Before, it exited with a data error, which
+    `appliance up` does not restart: the whole appliance stopped."""
+    from appliance.bus.session import BusSettings, free_local_port
+    from appliance.service.testing import BusProbe, start_service
+
+    state = tmp_path / "assoc.npz"
+    state.write_bytes(b"\x00" * 64)
+    settings = BusSettings(rig="id", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    cfg = tmp_path / "assoc.toml"
+    cfg.write_text(f'mode = "live"\n[bus]\nrig = "id"\nendpoint = "{settings.endpoint}"\n'
+                   f'[services.association]\nstate_file = "{state}"\nheartbeat_s = 0.2\n')
+    with BusProbe(settings) as probe:
+        proc = start_service("association", cfg)
+        try:
+            probe.wait_heartbeat("association", lambda hb: hb["state"] in ("ready", "running"), timeout=60)
+            assert proc.poll() is None
+        finally:
+            proc.terminate()
+            _, err = proc.communicate(timeout=30)
+    assert f"{state}: unreadable state file" in err and "starting afresh" in err
+    assert [p.read_bytes() for p in tmp_path.glob("assoc.npz.unreadable-*")] == [b"\x00" * 64]

@@ -1,7 +1,7 @@
 """A service's small persistent state: one ``.npz`` file written atomically.
 
 Used by the association service so that a restarted process resumes its tracks (and never
-hands a track id out twice). Under the supervisor the file lives in the run's folder
+hands a track id out twice), and by the fitting service so that it resumes its tracks' shapes. Under the supervisor the file lives in the run's folder
 (``APPLIANCE_RUN_DIR``, removed when ``appliance up`` ends), so it survives service restarts
 but not a new start of the appliance; a service may name its own file instead.
 """
@@ -22,6 +22,16 @@ def default_path(section: str, name: str = "state") -> Path | None:
     """``<run dir>/<section>.<name>.npz`` under the supervisor, else None (no persistence)."""
     folder = os.environ.get("APPLIANCE_RUN_DIR")
     return Path(folder) / f"{section}.{name}.npz" if folder else None
+
+
+def state_path(setting: str, section: str, mode: str) -> Path | None:
+    """Where a service's ``state_file`` setting puts its state: ``"none"`` -> None (never
+    saved), a path -> that file, ``""`` -> :func:`default_path` in live mode, else None."""
+    if setting == "none":
+        return None
+    if setting:
+        return Path(setting)
+    return default_path(section) if mode == "live" else None
 
 
 def save_state(path: str | Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
@@ -50,3 +60,22 @@ def load_state(path: str | Path, max_age_s: float) -> tuple[dict[str, np.ndarray
     if not isinstance(meta, dict) or time.time() - float(meta.get("saved_at", 0)) > max_age_s:
         return None
     return arrays, meta
+
+
+def resume_state(path: str | Path | None, max_age_s: float, log) -> tuple[dict[str, np.ndarray], dict] | None:
+    """:func:`load_state` for a service going on the bus: None without a path; a file that
+    cannot be read is logged (naming it and why), moved aside as ``<name>.unreadable-<unix
+    time>`` and the service starts afresh -- it never fails to start (and restart) on it."""
+    if path is None:
+        return None
+    try:
+        return load_state(path, max_age_s)
+    except DataFormatError as exc:
+        from appliance.service.output_files import move_aside
+
+        try:
+            kept = move_aside(Path(path))
+        except OSError:
+            kept = None
+        log.error("%s; starting afresh%s", exc, f" (the file is kept as {kept})" if kept else "")
+        return None
