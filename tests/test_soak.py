@@ -148,3 +148,34 @@ def test_recorded_pct_matches_frames_and_counts_when_they_repeat(tmp_path):
     cfg = {"services": {"recorder": {"out": str(rec)}, "other": {"module": "association"}}}
     assert recorded_pct(cfg, [4, 5, 6, 7]) == {"recorder": 75.0}       # 99 was never seen: not counted
     assert recorded_pct(cfg, [5, 6, 5, 6, 7, 8, 5, 6]) == {"recorder": 50.0}  # a looping source: counts
+
+
+def test_a_held_shape_that_changes_is_counted_once_per_change():
+    """The shape of (epoch, id) may change over its first fits; once held, each change counts
+    (a fitting service that estimated it again after a restart); another epoch is another person."""
+    from appliance.bus.codec import encode
+    from appliance.bus.session import BusSettings
+    from _stream_people import smplx_message, stream_people
+    from appliance.fitting.layout import make_layout
+    from appliance.service.soak import _Monitor
+
+    LAYOUT = make_layout(52, False)
+    mon = _Monitor(BusSettings.from_dict({}))
+    mon.shape_held_after = 3
+
+    def publish(frame, shape, epoch=1):
+        person = stream_people(LAYOUT, frames=1, track_id=4)[0]
+        person["shape"] = np.full(6, shape, np.float32)
+        body = dict(smplx_message([person], frame), epoch=epoch)
+        mon.on_smplx(_Sample(encode("smplx", body)))
+
+    for f, shape in enumerate([0.1, 0.2, 0.5, 0.5, 0.5]):    # estimated over the first fits, then held
+        publish(f, shape)
+    assert mon.shape_changes == 0
+    publish(5, 0.6)                                          # estimated again: a change
+    publish(6, 0.6)
+    assert mon.shape_changes == 1
+    for f, shape in enumerate([0.9, 0.3, 0.3, 0.3], 7):     # a new epoch's person 4 is someone else
+        publish(f, shape, epoch=2)
+    assert mon.shape_changes == 1
+    assert sum(held is not None for _, held in mon.shapes.values()) == 2

@@ -30,6 +30,10 @@ rig name, outputs in a temporary folder, no rerun logger) and, while the stream 
   ``ids_reused_detail``, the share of published persons matched in ``gt_matched_pct``);
   without ground truth, an id that was gone for more than a second and comes back more than
   a metre away is counted (``ids_reused_source``: "ground_truth" or "jumps");
+- watches the fitted shapes: a tracked person's ``shape`` in the smplx stream is held after its
+  first ``shape_frames`` fits (the config's ``[fitting]``); ``shape_changes`` counts the times a held
+  shape changed under the same (epoch, id) -- a restarted fitting service that estimated the
+  shape again (``shapes_held``: the persons whose shape was held);
 - samples the resident memory (RSS, /proc) of every service process (warm spares apart, as
   ``NAME~standby``) every 2 s;
 - at the end reads what the skeleton recorder and a stream recorder of skeletons wrote (the
@@ -163,6 +167,10 @@ class _Monitor:
         self.skel_seen: deque = deque(maxlen=4000)
         self.skel_frames: list[int] = []  # every skeletons frame number received (recorded_pct)
         self._det_prefix = message_prefix("body_detections")
+        #: (epoch, id) -> [fits seen, the held shape or None]; shape changes of held shapes
+        self.shapes: dict[tuple, list] = {}
+        self.shape_changes = 0
+        self.shape_held_after = 11   # fits after which a shape is held (shape_frames + 1; see soak())
 
     def on_heartbeat(self, sample):
         try:
@@ -226,6 +234,23 @@ class _Monitor:
                 if seen is not None and now - seen[0] > 1.0 and np.linalg.norm(pos - seen[1]) > 1.0:
                     self.ids_reused += 1
                 self.tracks[key] = (now, pos)
+
+    def on_smplx(self, sample):
+        """A person's shape, once held (after ``shape_held_after`` fits), must stay."""
+        try:
+            body = decode(sample.payload.to_bytes(), "smplx")
+        except Exception:  # noqa: BLE001
+            return
+        with self.lock:
+            for person in body["people"]:
+                entry = self.shapes.setdefault((body.get("epoch"), int(person["id"])), [0, None])
+                entry[0] += 1
+                shape = np.asarray(person["shape"], np.float64)
+                if entry[0] < self.shape_held_after:
+                    continue
+                if entry[1] is not None and not np.array_equal(shape, entry[1]):
+                    self.shape_changes += 1
+                entry[1] = shape
 
     def _check_identity(self, key: tuple, frame: int, xyz: np.ndarray, ok: np.ndarray) -> None:
         """Match one published person (joints ``xyz`` (J, 3), ``ok`` finite) of ``frame`` to the
@@ -356,6 +381,9 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
     err_lines: list[str] = []
     threading.Thread(target=lambda: err_lines.extend(up.stderr), daemon=True).start()
     mon = _Monitor(bus, load_ground_truth(run_cfg), sim_loop(run_cfg))
+    from appliance.fitting.config import FittingConfig
+
+    mon.shape_held_after = FittingConfig.from_table(run_cfg.get("fitting")).shape_frames + 1
     figures = {"kills": 0, "recovered": 0, "max_recovery_s": 0.0, "frames_lost_pct": 0.0, "rejected": 0,
                "rss_growth_pct": 0.0, "stuck": 0}
     recoveries: list[float] = []
@@ -378,6 +406,7 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
         with session:
             session.declare_subscriber(keys.heartbeats(bus.rig), mon.on_heartbeat)
             session.declare_subscriber(keys.skeletons(bus.rig), mon.on_skeletons)
+            session.declare_subscriber(keys.smplx(bus.rig), mon.on_smplx)
             session.declare_subscriber(keys.body_detections(bus.rig), mon.on_detections)
             calib_key = keys.calibration(bus.rig)
             targets = [keys.body_detections(bus.rig), keys.skeletons(bus.rig), calib_key]
@@ -608,6 +637,8 @@ def soak(cfg: dict, minutes: float, seed: int = 0, kill_every_s: float = 20.0, g
                     "ids_reused_detail": mon.ids_reused_detail[:20],
                     "gt_matched_pct": round(100.0 * mon.gt_matched / mon.gt_checked, 2) if mon.gt_checked else None,
                     "epochs": len(mon.epochs - {None}),
+                    "shape_changes": mon.shape_changes,
+                    "shapes_held": sum(1 for _, held in mon.shapes.values() if held is not None),
                     "bursts": len(bursts),
                     "burst_rejected_pct_min": min((b["rejected_pct"] for b in bursts), default=None),
                     "burst_frames_pct_min": min((b["frames_pct"] for b in bursts if b["frames_pct"] is not None),
