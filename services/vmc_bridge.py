@@ -7,7 +7,8 @@ receiver (VSeeFace, Warudo, EVMC4U, VMC4B): ``/VMC/Ext/OK``, ``/VMC/Ext/T``,
 ``/VMC/Ext/Root/Pos``, ``/VMC/Ext/Bone/Pos`` per Unity HumanBodyBones bone (fingers
 included), ``/VMC/Ext/Blend/Val`` per ARKit expression weight and ``/VMC/Ext/Blend/Apply``
 (conversion and packets: appliance.client.vmc). Frames without the followed person send
-``/VMC/Ext/OK 0`` and the time only.
+``/VMC/Ext/OK 0`` and the time only. A restarted bridge (a crash under the supervisor) follows
+the person it followed before (``state_file``), not the one closest to ``centre``.
 
 Inputs:
     mocap/<rig>/smplx                 smplx (the fitting service)
@@ -20,6 +21,11 @@ Settings ([services.vmc_bridge]):
     centre = [0.0, 0.0]             x, y (metres, world floor plane) for track_id = -1
     capitalize_blendshapes = false  send EyeBlinkLeft instead of ARKit's eyeBlinkLeft
     allow_non_loopback = false      allow a receiver on another host (sends over the network)
+    state_file = ""                 whom it follows, for restarts ("": the supervisor's run folder
+                                    in live mode, none otherwise; "none": never)
+    state_every_s = 1.0             save it at least this often while sending, and at every switch
+                                    (s) [>= 0.0]
+    state_max_age_s = 30.0          a saved state older than this is not resumed [>= 0.0]
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from appliance.bus import keys
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main
 from appliance.service.config import Setting
+from appliance.service.state_file import resume_state, save_state, state_path
 
 
 class VmcBridge(Service):
@@ -45,6 +52,10 @@ class VmcBridge(Service):
         Setting("centre", [0.0, 0.0], "x, y (metres, world floor plane) for track_id = -1", items=float),
         Setting("capitalize_blendshapes", False, "send EyeBlinkLeft instead of ARKit's eyeBlinkLeft"),
         Setting("allow_non_loopback", False, "allow a receiver on another host (sends over the network)"),
+        Setting("state_file", "", 'whom it follows, for restarts ("": the supervisor\'s run folder in live mode, '
+                'none otherwise; "none": never)'),
+        Setting("state_every_s", 1.0, "save it at least this often while sending, and at every switch (s)", min=0.0),
+        Setting("state_max_age_s", 30.0, "a saved state older than this is not resumed", min=0.0),
     )
 
     def configure(self, s):
@@ -59,6 +70,11 @@ class VmcBridge(Service):
             raise ConfigError(f"[services.{self.section}] host: {exc}") from None
         self.selector = PersonSelector(s.get("track_id"), centre)
         self.capitalize = s.get("capitalize_blendshapes")
+        # (a bridge told its track id has nothing to remember)
+        self.state_path = state_path(s.get("state_file"), self.section, self.mode) if s.get("track_id") < 0 else None
+        self.state_every_s = s.get("state_every_s")
+        self.state_max_age_s = s.get("state_max_age_s")
+        self._saved, self._saved_at = None, 0.0
         self.converter = None
         self.frames_sent = 0
         self.bridge_ms = 0.0
@@ -68,7 +84,25 @@ class VmcBridge(Service):
         from appliance.fitting.posing import Poser
 
         self.converter = PersonToVmc(Poser())
+        saved = resume_state(self.state_path, self.state_max_age_s, self.log)
+        if saved is not None:
+            self.selector.restore(saved[1])
+            self.log.info("following track %s (epoch %s) again, from %s", self.selector.current,
+                          self.selector.epoch, self.state_path)
         self.subscribe(keys.smplx(self.rig), "smplx", self._on_smplx)
+
+    def _save_state(self) -> None:
+        """Whom it follows, to the state file: at every switch, else at most every ``state_every_s``."""
+        state = self.selector.state()
+        now = time.monotonic()
+        if self.state_path is None or (state == self._saved and now - self._saved_at < self.state_every_s):
+            return
+        try:
+            save_state(self.state_path, {}, state)
+        except OSError as exc:
+            self.record_error(f"cannot write the bridge state {self.state_path}", exc)
+            return
+        self._saved, self._saved_at = state, now
 
     def _on_smplx(self, body: dict, key: str) -> None:
         from appliance.client.vmc import blend_names
@@ -76,6 +110,7 @@ class VmcBridge(Service):
 
         t0 = time.perf_counter()
         person = self.selector.pick(body["people"], body.get("epoch"))
+        self._save_state()
         pose, blend = None, []
         if person is not None:
             if body["backend"] != self.converter.poser.model.name:

@@ -201,3 +201,55 @@ def test_bench_vmc_prints_one_json_object(capsys):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["frames"] == 20 and 0 < out["cpu_ms_per_frame_median"] <= out["ms_per_frame_p95"] * 10
     assert out["bundle_bytes"] > 55 * 40  # 55 bones of 7 floats each at least
+
+
+def test_a_restarted_bridge_follows_the_person_it_followed(tmp_path, poser):
+    """The bridge follows track 8 (alone at first, 2 m off the centre); track 3 then comes to the
+    centre. Killed -9 and started again, it goes on with track 8, not the one closest to the
+    centre (with ``state_file = "none"`` it takes track 3)."""
+    import os
+
+    from appliance.bus import keys
+    from appliance.bus.codec import encode
+    from appliance.bus.session import BusSettings, free_local_port
+    from appliance.service.testing import BusProbe, start_service
+
+    settings = BusSettings(rig="t", endpoint=f"tcp/127.0.0.1:{free_local_port()}")
+    near = stream_people(poser.layout, frames=1, track_id=3)[0]
+    far = stream_people(poser.layout, frames=1, seed=9, track_id=8, offset=(2.0, 1.0))[0]
+
+    def followed(rx, probe, people, k) -> int:
+        """Send frames of ``people`` until one arrives; which of near / far it drove."""
+        with rx.lock:
+            rx.frames.clear()
+        deadline = time.monotonic() + 30
+        while not rx.frames and time.monotonic() < deadline:
+            probe.put(keys.smplx("t"), encode("smplx", dict(smplx_message(people, k), epoch=5)))
+            k += 1
+            time.sleep(0.2)
+        got = received_joints(rx.wait(1)[-1])
+        return min((3, 8), key=lambda i: np.abs(got - poser.joints(near if i == 3 else far)).max())
+
+    results = {}
+    for state in (str(tmp_path / "bridge.npz"), "none"):
+        with OscReceiver() as rx:
+            cfg = {"mode": "live", "bus": {"rig": "t", "endpoint": settings.endpoint, "shm": False},
+                   "services": {"vmc_bridge": {"port": rx.port, "centre": [0.0, 0.0], "heartbeat_s": 0.2,
+                                                  "state_file": state, "state_every_s": 0.0}}}
+            cfg_path = tmp_path / "cfg.json"
+            cfg_path.write_text(json.dumps(cfg))
+            with BusProbe(settings) as probe:
+                proc = start_service("vmc_bridge", cfg_path)
+                try:
+                    hb = probe.wait_heartbeat("vmc_bridge", lambda hb: hb["state"] in ("ready", "running"), timeout=60)
+                    assert followed(rx, probe, [far], 0) == 8
+                    assert followed(rx, probe, [far, near], 100) == 8      # keeps its person
+                    os.kill(hb["pid"], signal.SIGKILL)
+                    proc.communicate(timeout=30)
+                    proc = start_service("vmc_bridge", cfg_path)
+                    probe.wait_heartbeat("vmc_bridge", lambda h: h["pid"] != hb["pid"], timeout=60)
+                    results[state] = followed(rx, probe, [far, near], 200)
+                finally:
+                    proc.send_signal(signal.SIGINT)
+                    proc.communicate(timeout=30)
+    assert results == {str(tmp_path / "bridge.npz"): 8, "none": 3}

@@ -244,6 +244,17 @@ class PersonSelector:
         self.epoch: int | None = None
         self.switched = 0
 
+    def state(self) -> dict:
+        """Whom it follows: ``{"current", "epoch"}`` (JSON-able; :meth:`restore` takes it back)."""
+        return {"current": self.current, "epoch": self.epoch}
+
+    def restore(self, state: dict) -> None:
+        """Follow the person of a saved :meth:`state` (a restarted bridge keeps its person
+        instead of taking the one closest to ``centre``)."""
+        cur, epoch = state.get("current"), state.get("epoch")
+        self.current = None if cur is None else int(cur)
+        self.epoch = None if epoch is None else int(epoch)
+
     def pick(self, people: list[dict], epoch: int | None = None) -> dict | None:
         if self.track_id >= 0:
             return next((p for p in people if int(p["id"]) == self.track_id), None)
