@@ -34,8 +34,9 @@ Settings ([services.inference]):
     publish_calibration = false     publish it (true when no other service does, e.g. rendered
                                     frames)
     grabbers = []                   grabber sections: their end_of_stream ends the input
-    providers = "auto"              "auto" (what this onnxruntime has: tensorrt, cuda, cpu) or a
-                                    list, demanded in order: start-up fails if one is missing
+    providers = "auto"              "auto" (the first of tensorrt, cuda, torch_cuda this machine
+                                    has, else cpu) or a list of tensorrt, cuda, torch_cuda, cpu,
+                                    torch_cpu, demanded in order: start-up fails if one is missing
     threads = 0                     intra-op threads per model (0: one per core) [>= 0]
     max_batch = 32                  largest batch per run (TensorRT profile maximum) [>= 1]
     trt_cache = ".cache/trt"        TensorRT engine cache folder
@@ -148,8 +149,9 @@ class InferenceService(Service):
                 "the skeletons)"),
         Setting("publish_calibration", False, "publish it (true when no other service does, e.g. rendered frames)"),
         Setting("grabbers", [], "grabber sections: their end_of_stream ends the input", items=str),
-        Setting("providers", "auto", '"auto" (what this onnxruntime has: tensorrt, cuda, cpu) or a list, demanded '
-                "in order: start-up fails if one is missing", type=object),
+        Setting("providers", "auto", '"auto" (the first of tensorrt, cuda, torch_cuda this machine has, else cpu) '
+                "or a list of tensorrt, cuda, torch_cuda, cpu, torch_cpu, demanded in order: start-up fails if one "
+                "is missing", type=object),
         Setting("threads", 0, "intra-op threads per model (0: one per core)", min=0),
         Setting("max_batch", 32, "largest batch per run (TensorRT profile maximum)", min=1),
         Setting("trt_cache", ".cache/trt", "TensorRT engine cache folder"),

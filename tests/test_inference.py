@@ -733,3 +733,39 @@ def test_inference_service_settings_have_the_frame_set_defaults():
         assert d.default == getattr(base, d.name), d.name
     assert dict((d.name, d.default) for d in InferenceService.SETTINGS)["max_skeleton_age_ms"] == \
         1e3 * base.max_skeleton_age_s
+
+
+def test_the_torch_providers_run_every_installed_model_as_onnx_runtime_does():
+    """``torch_cpu`` (the ``torch_cuda`` code on the CPU): each installed model's outputs on the
+    same batch of 2 (the astronaut photo and its mirror image, at the model's input size) equal
+    ONNX Runtime's within float rounding. (On random noise the activations grow and
+    pose_landmark_full's points differ by up to 0.15 px; on the photo by 1e-3 px.)"""
+    import cv2
+    from skimage.data import astronaut
+
+    m = _installed()
+    cfg_torch, cfg_ort = EngineConfig(providers=["torch_cpu"]), EngineConfig(providers=["cpu"])
+    for name, e in m.items():
+        path = models_dir() / e["file"]
+        a, b = Model(name, path, cfg=cfg_ort), Model(name, path, cfg=cfg_torch)
+        assert b.provider == "torch_cpu"
+        photo = cv2.resize(astronaut(), a.input_chw[:0:-1]).astype(np.float32).transpose(2, 0, 1) / 255.0
+        x = np.stack([photo, photo[:, :, ::-1]])
+        ra, rb = a.run(x), b.run(x)
+        assert ra.keys() == rb.keys(), name
+        for k in ra:
+            scale = max(1.0, float(np.abs(ra[k]).max()))
+            assert np.abs(ra[k] - rb[k]).max() < 1e-4 * scale, (name, k)
+
+
+def test_the_torch_providers_refuse_an_operator_they_do_not_run(tmp_path):
+    x = helper.make_tensor_value_info("image", TensorProto.FLOAT, ["batch", 3, 8, 8])
+    y = helper.make_tensor_value_info("out", TensorProto.FLOAT, ["batch", 3, 8, 8])
+    g = helper.make_graph([helper.make_node("Tanh", ["image"], ["out"])], "tanh", [x], [y])
+    path = _save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)]), tmp_path / "tanh.onnx")
+    with pytest.raises(ModelError, match=r"tanh\.onnx.*\['Tanh'\]"):
+        Model("x", path, cfg=EngineConfig(providers=["torch_cpu"]))
+    assert Model("x", path, cfg=EngineConfig(providers=["cpu"])).run(np.zeros((1, 3, 8, 8), np.float32))
+    if "torch_cuda" not in available_providers():
+        with pytest.raises(ProviderError, match="torch_cuda.*demanded.*PyTorch with CUDA"):
+            Model("x", path, cfg=EngineConfig(providers=["torch_cuda"]))

@@ -32,7 +32,7 @@ def register(sub, groups) -> None:
     p.add_argument("--data", default=None, help="dataset with images (default: render 2 studio frames)")
     p.add_argument("--repeat", type=int, default=5, help="frame sets timed (default 5)")
     p.add_argument("--batches", default="1,2,4,8,12,24", help="batch sizes per role (default 1,2,4,8,12,24)")
-    p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,cpu")
+    p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,torch_cuda,cpu,torch_cpu")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="an inference setting for this run (repeatable; names and defaults: the inference "

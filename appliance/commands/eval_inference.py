@@ -25,7 +25,7 @@ def register(sub, groups) -> None:
                    help="dataset folder(s) written by appliance sim --images (several: one report over all)")
     p.add_argument("--frames", type=int, default=30, help="consecutive frames from the first (default 30)")
     p.add_argument("--start", type=int, default=0, help="first frame (default 0)")
-    p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,cpu")
+    p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,torch_cuda,cpu,torch_cpu")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
     p.add_argument("--pictures", default=None, help="write annotated first/last frames of camera 0 here")
     p.add_argument("--hand-crops", choices=("inference", "ground-truth"), default="inference",

@@ -9,7 +9,10 @@ CPU silently when, e.g., the CUDA libraries are missing). :attr:`Model.provider`
 model really runs on (``session.get_providers()[0]``), logged and put in the heartbeat.
 
 The GPU PC needs the ``onnxruntime-gpu`` build (``pip install -e ".[gpu]"`` after removing
-``onnxruntime``) plus CUDA / TensorRT libraries.
+``onnxruntime``) plus CUDA / TensorRT libraries. Where PyTorch with CUDA is there but not
+``onnxruntime-gpu``, ``torch_cuda`` runs the same ONNX files with PyTorch on the GPU (fp16 with
+``fp16``; appliance.inference.torch_graph): "auto" takes it after ``tensorrt`` and ``cuda``
+and before ``cpu``; ``torch_cpu`` (PyTorch on the CPU, slower than ``cpu``) only when demanded.
 
 A model file is checked before its session is made: it must exist, match its SHA-256 (from
 the models manifest, or given) and take a ``(batch, C, H, W)`` input of the expected size;
@@ -33,6 +36,8 @@ log = logging.getLogger("appliance.inference")
 PROVIDER_NAMES = {"tensorrt": "TensorrtExecutionProvider", "cuda": "CUDAExecutionProvider",
                   "cpu": "CPUExecutionProvider"}
 SHORT = {v: k for k, v in PROVIDER_NAMES.items()}
+#: the providers that run a model with PyTorch instead of ONNX Runtime
+TORCH_PROVIDERS = ("torch_cuda", "torch_cpu")
 
 
 class ModelError(ApplianceError):
@@ -47,7 +52,8 @@ class ProviderError(ApplianceError):
 class EngineConfig:
     """Settings shared by every session.
 
-    providers: "auto" or a list of "tensorrt" / "cuda" / "cpu" (a demand, in order).
+    providers: "auto" or a list of "tensorrt" / "cuda" / "torch_cuda" / "cpu" / "torch_cpu"
+    (a demand, in order).
     threads: intra-op threads per session (0: ONNX Runtime's default, one per core).
     max_batch: largest batch (TensorRT profile max); trt_cache: engine cache folder.
     fp16: TensorRT fp16 kernels.
@@ -64,23 +70,31 @@ class EngineConfig:
 
 
 def available_providers() -> list[str]:
+    """ONNX Runtime's providers, then the PyTorch ones (appliance.inference.torch_graph)."""
     import onnxruntime as ort
 
-    return [SHORT.get(p, p) for p in ort.get_available_providers()]
+    from appliance.inference.torch_graph import torch_providers
+
+    return [SHORT.get(p, p) for p in ort.get_available_providers()] + torch_providers()
 
 
 def resolve_providers(cfg: EngineConfig) -> list[str]:
     """The short provider names to ask for, in order (raises ProviderError on a missing demand)."""
     have = available_providers()
     if cfg.providers == "auto":
-        return [p for p in ("tensorrt", "cuda", "cpu") if p in have] or ["cpu"]
+        gpu = [p for p in ("tensorrt", "cuda") if p in have]
+        if gpu:
+            return gpu + ["cpu"]
+        return ["torch_cuda"] if "torch_cuda" in have else ["cpu"]
     asked = [cfg.providers] if isinstance(cfg.providers, str) else list(cfg.providers)
     for p in asked:
-        if p not in PROVIDER_NAMES:
-            raise ProviderError(f"unknown execution provider {p!r} (known: {sorted(PROVIDER_NAMES)}, or \"auto\")")
+        if p not in PROVIDER_NAMES and p not in TORCH_PROVIDERS:
+            raise ProviderError(f"unknown execution provider {p!r} (known: "
+                                f"{sorted([*PROVIDER_NAMES, *TORCH_PROVIDERS])}, or \"auto\")")
         if p not in have:
-            raise ProviderError(f"execution provider {p!r} is demanded by the config but this onnxruntime has only "
-                                f"{have} (on the GPU PC install the gpu extra: onnxruntime-gpu)")
+            raise ProviderError(f"execution provider {p!r} is demanded by the config but this machine has only "
+                                f"{have} (tensorrt, cuda: install the gpu extra, onnxruntime-gpu, on the GPU PC; "
+                                "torch_cuda: PyTorch with CUDA and an NVIDIA driver)")
     return asked
 
 
@@ -171,15 +185,19 @@ class Model:
         self.fixed_batch = inp[0].shape[0] if isinstance(inp[0].shape[0], int) else None
         if asked == ["cpu"]:
             self.session = probe
+        elif asked[0] in TORCH_PROVIDERS:
+            from appliance.inference.torch_graph import TorchSession
+
+            self.session = TorchSession(self.path, asked[0], self.cfg.fp16)
         else:
-            provs = [_provider_options(p, self.cfg, self.input_name, chw) for p in asked]
+            provs = [_provider_options(p, self.cfg, self.input_name, chw) for p in asked if p not in TORCH_PROVIDERS]
             self.session = ort.InferenceSession(str(self.path), sess_options=so, providers=provs)
         got = self.session.get_providers()
         self.provider = SHORT.get(got[0], got[0])
         if self.provider != asked[0]:
             raise ProviderError(f"{self.path}: asked for {asked[0]} but ONNX Runtime runs it on {self.provider} "
                                 f"(session providers {got}); check the CUDA / TensorRT installation")
-        self.output_names = [o.name for o in self.session.get_outputs()]
+        self.output_names = [o.name for o in probe.get_outputs()]
         self.times = BatchTimes()
         #: running totals of :meth:`run`: wall seconds, process CPU seconds (all threads), crops
         self.spent = {"wall_s": 0.0, "cpu_s": 0.0, "crops": 0}
