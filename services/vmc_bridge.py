@@ -21,6 +21,13 @@ Settings ([services.vmc_bridge]):
     centre = [0.0, 0.0]             x, y (metres, world floor plane) for track_id = -1
     capitalize_blendshapes = false  send EyeBlinkLeft instead of ARKit's eyeBlinkLeft
     allow_non_loopback = false      allow a receiver on another host (sends over the network)
+    smoothing = false               One Euro smoothing of the followed person
+                                    (appliance.client.smoothing: less jitter, some lag;
+                                    docs/clients.md)
+    min_cutoff_hz = 10.0            smoothing: the cutoff of a still joint (lower: smoother, more
+                                    lag) [>= 0.01]
+    beta = 1.0                      smoothing: how fast the cutoff rises with a joint's speed [>=
+                                    0.0]
     state_file = ""                 whom it follows, for restarts ("": the supervisor's run folder
                                     in live mode, none otherwise; "none": never)
     state_every_s = 1.0             save it at least this often while sending, and at every switch
@@ -52,6 +59,10 @@ class VmcBridge(Service):
         Setting("centre", [0.0, 0.0], "x, y (metres, world floor plane) for track_id = -1", items=float),
         Setting("capitalize_blendshapes", False, "send EyeBlinkLeft instead of ARKit's eyeBlinkLeft"),
         Setting("allow_non_loopback", False, "allow a receiver on another host (sends over the network)"),
+        Setting("smoothing", False, "One Euro smoothing of the followed person (appliance.client.smoothing: less "
+                "jitter, some lag; docs/clients.md)"),
+        Setting("min_cutoff_hz", 10.0, "smoothing: the cutoff of a still joint (lower: smoother, more lag)", min=0.01),
+        Setting("beta", 1.0, "smoothing: how fast the cutoff rises with a joint's speed", min=0.0),
         Setting("state_file", "", 'whom it follows, for restarts ("": the supervisor\'s run folder in live mode, '
                 'none otherwise; "none": never)'),
         Setting("state_every_s", 1.0, "save it at least this often while sending, and at every switch (s)", min=0.0),
@@ -70,6 +81,11 @@ class VmcBridge(Service):
             raise ConfigError(f"[services.{self.section}] host: {exc}") from None
         self.selector = PersonSelector(s.get("track_id"), centre)
         self.capitalize = s.get("capitalize_blendshapes")
+        self.smoother = None
+        if s.get("smoothing"):
+            from appliance.client.smoothing import OneEuroSettings, StreamSmoother
+
+            self.smoother = StreamSmoother(OneEuroSettings(min_cutoff_hz=s.get("min_cutoff_hz"), beta=s.get("beta")))
         # (a bridge told its track id has nothing to remember)
         self.state_path = state_path(s.get("state_file"), self.section, self.mode) if s.get("track_id") < 0 else None
         self.state_every_s = s.get("state_every_s")
@@ -112,6 +128,8 @@ class VmcBridge(Service):
         person = self.selector.pick(body["people"], body.get("epoch"))
         self._save_state()
         pose, blend = None, []
+        if person is not None and self.smoother is not None:
+            person = self.smoother.smooth(dict(body, people=[person]))["people"][0]
         if person is not None:
             if body["backend"] != self.converter.poser.model.name:
                 raise ConfigError(f"{key}: backend {body['backend']!r}, this bridge poses "

@@ -253,3 +253,31 @@ def test_a_restarted_bridge_follows_the_person_it_followed(tmp_path, poser):
                     proc.send_signal(signal.SIGINT)
                     proc.communicate(timeout=30)
     assert results == {str(tmp_path / "bridge.npz"): 8, "none": 3}
+
+
+def test_bridge_smoothing_steadies_the_followed_person(poser):
+    """``smoothing = true``: the person sent is the One Euro-filtered one (a jump of the root
+    lags), off by default (sent as fitted)."""
+    from appliance.client.vmc import PersonToVmc
+    from services.vmc_bridge import VmcBridge
+
+    class Sent:
+        def __init__(self):
+            self.poses = []
+
+        def send(self, pose, blend, t_s):
+            self.poses.append(pose)
+
+    person = stream_people(poser.layout, frames=1, track_id=1)[0]
+    jumped = dict(person, transl=(person["transl"] + np.float32(0.5)).astype(np.float32))
+    roots = {}
+    for smoothing in (False, True):
+        svc = VmcBridge({"bus": {"rig": "t"}, "services": {"vmc_bridge": {"smoothing": smoothing}}}, "vmc_bridge")
+        svc.sender, svc.converter = Sent(), PersonToVmc(poser)
+        for k, p in enumerate((person, jumped)):
+            svc._on_smplx(dict(smplx_message([p], k), timestamp_ns=k * 33_333_333), "smplx")
+        roots[smoothing] = [np.asarray(pose.bone_pos[UNITY_BONES.index("Hips")]) for pose in svc.sender.poses]
+    jump = np.linalg.norm(roots[False][1] - roots[False][0])
+    assert 0.4 < jump < 1.0                                                  # as fitted
+    assert np.linalg.norm(roots[True][1] - roots[True][0]) < 0.9 * jump        # smoothed: it lags
+    assert np.allclose(roots[True][0], roots[False][0])                        # the first frame as is

@@ -3,6 +3,7 @@
 - :class:`StudioClient` (appliance.client.studio): connect to a studio, frames as dataclasses.
 - :mod:`appliance.client.vmc`: poses -> VMC protocol (Unity humanoid bones) for avatar apps.
 - :mod:`appliance.client.export`: recordings -> AMASS-style .npz and BVH.
+- :mod:`appliance.client.smoothing`: One Euro smoothing of the stream (less jitter, some lag).
 Guide: docs/clients.md.
 """
 

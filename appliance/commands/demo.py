@@ -265,7 +265,7 @@ def _fitting_figures(cfg: dict, dataset: Path, recording: Path) -> dict:
         from appliance.commands.eval_sim import evaluate
 
         try:
-            scores, _, _ = evaluate(dataset, recording, ablation=False)
+            scores, _, _ = evaluate(dataset, recording, ablation=False, smoothed=False)
         except ApplianceError as exc:
             return {**out, "error": str(exc)}
         out.update({k: scores[k] for k in ("mpjpe_mm", "hand_reprojection_px_median", "hand_assignment_pct")})

@@ -17,7 +17,11 @@ instead: the grabbers publish the rendered pixels and the inference service (the
   regression), ``two_stage`` (the same as the service; its time is the fitting time);
 - MPJPE (mm) of body (BODY25), head (68 face landmarks), left and right hand (21 joints);
   median 2D reprojection error of visible hand keypoints; hand-to-(person, side) assignment
-  accuracy over all views; fitting ms per person-frame (appliance.evaluation.fitting).
+  accuracy over all views; fitting ms per person-frame (appliance.evaluation.fitting);
+- jitter: ``accel_error_mm`` per part, the mean |a_fit - a_true| of the joints' accelerations
+  (mm per frame^2; ``accel_true_mm``: the true motion's own), and ``smoothed``: MPJPE and
+  acceleration error of the stream after a client's One Euro smoothing
+  (appliance.client.smoothing, its default settings).
 
 ``--json`` prints ``{"mpjpe_mm": {"body", "head", "left_hand", "right_hand"},
 "hand_reprojection_px_median", "hand_assignment_pct", "fit_ms_per_person_frame", "ablation":
@@ -273,9 +277,11 @@ def write_joints(path: Path, fits: dict, gt: dict) -> None:
             fh.write(json.dumps({"frame": t, "people": people}, separators=(",", ":")) + "\n")
 
 
-def evaluate(dataset: Path, recording: Path, ablation: bool = True, fitting: dict | None = None) -> dict:
+def evaluate(dataset: Path, recording: Path, ablation: bool = True, fitting: dict | None = None,
+             smoothed: bool = True) -> dict:
     from appliance.bodymodels.anny_model import load_anny_model
-    from appliance.evaluation.fitting import hand_assignment_pct, hand_reprojection_px, mpjpe
+    from appliance.client.smoothing import StreamSmoother
+    from appliance.evaluation.fitting import accel_error, hand_assignment_pct, hand_reprojection_px, mpjpe
     from appliance.sim.export import load_sim_dataset
 
     ds = load_sim_dataset(dataset)
@@ -293,8 +299,14 @@ def evaluate(dataset: Path, recording: Path, ablation: bool = True, fitting: dic
         "cameras": len(ds.cameras), "people": int(len(gt["person_ids"])),
         "mpjpe_mm": scores["mpjpe_mm"], "person_frames": scores["person_frames"],
         "hand_reprojection_px_median": hand_reprojection_px(fits, gt, vis, ds.cameras),
-        "hand_assignment_pct": pct, "hand_views_kept": kept,
+        "hand_assignment_pct": pct, "hand_views_kept": kept, **accel_error(fits, gt),
     }
+    if smoothed:  # what a client's One Euro smoothing (appliance.client.smoothing, its defaults) makes of it
+        smoother = StreamSmoother()
+        steady = streamed_fits({t: dict(fr, smplx=smoother.smooth(fr["smplx"])) if "smplx" in fr else fr
+                                for t, fr in sorted(frames.items())}, model)
+        figures["smoothed"] = {"settings": vars(smoother.s), **mpjpe(steady, gt), **accel_error(steady, gt)}
+        figures["smoothed"].pop("accel_true_mm")
     if ablation:
         figures["ablation"] = {}
         for mode in MODES:

@@ -69,6 +69,44 @@ def mpjpe(fits: dict[int, list[FittedPerson]], gt: dict, skip_frames: int = 0) -
     return {"mpjpe_mm": out, "person_frames": n}
 
 
+def accel_error(fits: dict[int, list[FittedPerson]], gt: dict) -> dict:
+    """{part: mm per frame^2}: the mean over joints of |a_fit - a_true|, a = x[t+1] - 2 x[t] +
+    x[t-1] (a jitter measure: noise shows as acceleration the true motion does not have), over
+    every three consecutive frames in which one track stays matched to one true person; and
+    ``accel_true_mm``, the true motion's own mean |a|, for scale."""
+    parts = {"body": lambda p: p.body25, "head": lambda p: p.face68, "left_hand": lambda p: p.hands[0],
+             "right_hand": lambda p: p.hands[1]}
+    truth = {"body": lambda t, k: gt["joints_body25"][t, k], "head": lambda t, k: gt["face68"][t, k],
+             "left_hand": lambda t, k: gt["hands"][t, k, 0], "right_hand": lambda t, k: gt["hands"][t, k, 1]}
+    tracks: dict[tuple[int, int], dict[int, FittedPerson]] = {}
+    for t, people in fits.items():
+        match = match_people(t, people, gt)
+        for p in people:
+            if p.track_id in match:
+                tracks.setdefault((p.track_id, match[p.track_id]), {})[t] = p
+    errs = {part: [] for part in parts}
+    true = {part: [] for part in parts}
+    n = 0
+    for (_, k), frames in tracks.items():
+        for t in frames:
+            if t - 1 not in frames or t + 1 not in frames:
+                continue
+            n += 1
+            for part, get in parts.items():
+                a = get(frames[t + 1]) - 2 * get(frames[t]) + get(frames[t - 1])
+                g = truth[part](t + 1, k) - 2 * truth[part](t, k) + truth[part](t - 1, k)
+                e = np.linalg.norm(a - g, axis=1)
+                if np.isfinite(e).all():
+                    errs[part].append(e.mean())
+                    true[part].append(np.linalg.norm(g, axis=1).mean())
+
+    def mm(v):
+        return 1000.0 * float(np.mean(v)) if v else float("nan")
+
+    return {"accel_error_mm": {part: mm(v) for part, v in errs.items()},
+            "accel_true_mm": {part: mm(v) for part, v in true.items()}, "frame_triples": n}
+
+
 def hand_reprojection_px(fits: dict[int, list[FittedPerson]], gt: dict, visibility: dict, cameras) -> float:
     """Median 2D error (px) of the fitted hand joints at the visible ground-truth hand keypoints."""
     errs = []

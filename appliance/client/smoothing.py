@@ -1,0 +1,143 @@
+"""Client-side smoothing of the smplx stream for avatars: the One Euro filter.
+
+The fitted stream follows the detections frame by frame, and so carries their noise: on the
+synthetic studio the body's joints accelerate 4-5x as much as the true motion
+(``accel_error_mm`` of ``appliance eval sim``), which an avatar seen close up shows as jitter.
+A One Euro filter (Casiez, Roussel and Vogel, CHI 2012) is a low-pass filter whose cutoff
+rises with the speed of the signal: strong smoothing when a joint is nearly still, little lag
+when it moves fast. :class:`StreamSmoother` filters every person of an ``smplx`` body:
+
+- ``transl`` (metres) and ``expression`` as vectors;
+- ``global_orient``, ``body_pose``, ``jaw_pose``, eye and hand poses (axis-angle, radians) as
+  unit quaternions per joint (kept in the hemisphere of the last output, filtered, normalized,
+  back to axis-angle), so a rotation through pi never flips;
+- ``shape`` and ``confidence`` pass through.
+
+Each (epoch, id) has its own state; a person unseen for more than ``max_gap_s`` starts afresh,
+and the time step is the messages' ``timestamp_ns`` (trigger time), so a dropped frame is a
+longer step, not a jump. Settings: ``min_cutoff_hz`` (the cutoff of a still signal: lower is
+smoother and lags more), ``beta`` (how fast the cutoff rises with speed, per metre / radian per
+second), ``d_cutoff_hz`` (the cutoff of the speed estimate). Arrays in, arrays out: used by the
+VMC bridge (``smoothing = true``) and by any client (``StreamSmoother().smooth(body)``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: the rotation fields of a person record (axis-angle, (..., 3))
+ROTATIONS = ("global_orient", "body_pose", "jaw_pose", "leye_pose", "reye_pose", "left_hand_pose",
+             "right_hand_pose")
+#: the fields filtered as plain vectors
+VECTORS = ("transl", "expression")
+
+
+def _alpha(cutoff_hz, dt: float):
+    tau = 1.0 / (2.0 * math.pi * np.asarray(cutoff_hz, dtype=np.float64))
+    return 1.0 / (1.0 + tau / dt)
+
+
+@dataclass
+class OneEuroSettings:
+    """See the module docstring. Defaults: a mild filter, chosen on the synthetic studio's
+    recordings (docs/clients.md "Smoothing": what each setting costs and gains)."""
+
+    min_cutoff_hz: float = 10.0
+    beta: float = 1.0
+    d_cutoff_hz: float = 1.0
+    max_gap_s: float = 0.5
+
+
+class OneEuro:
+    """A One Euro filter of an (N, D) array: N signals of D components, one cutoff each (from
+    the norm of its D-component speed)."""
+
+    def __init__(self, settings: OneEuroSettings):
+        self.s = settings
+        self.x: np.ndarray | None = None
+        self.dx: np.ndarray | None = None
+
+    def __call__(self, x: np.ndarray, dt: float) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if self.x is None or dt <= 0:
+            self.x, self.dx = x.copy(), np.zeros_like(x)
+            return self.x.copy()
+        dx = (x - self.x) / dt
+        self.dx = self.dx + _alpha(self.s.d_cutoff_hz, dt) * (dx - self.dx)
+        speed = np.linalg.norm(self.dx, axis=-1, keepdims=True)
+        a = _alpha(self.s.min_cutoff_hz + self.s.beta * speed, dt)
+        self.x = self.x + a * (x - self.x)
+        return self.x.copy()
+
+
+def _quats(rotvecs: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(rotvecs.reshape(-1, 3)).as_quat()
+
+
+def _rotvecs(quats: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(quats).as_rotvec()
+
+
+class PersonSmoother:
+    """The filters of one tracked person (every field of :data:`ROTATIONS` and :data:`VECTORS`)."""
+
+    def __init__(self, settings: OneEuroSettings):
+        self.s = settings
+        self.filters: dict[str, OneEuro] = {}
+        self.last_q: dict[str, np.ndarray] = {}
+        self.t_ns: int | None = None
+
+    def smooth(self, person: dict, t_ns: int) -> dict:
+        dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
+        if dt > self.s.max_gap_s or dt < 0:
+            self.filters.clear()
+            self.last_q.clear()
+            dt = 0.0
+        self.t_ns = t_ns
+        out = dict(person)
+        for name in VECTORS + ROTATIONS:
+            if name not in person:
+                continue
+            value = np.asarray(person[name])
+            f = self.filters.setdefault(name, OneEuro(self.s))
+            if name in VECTORS:
+                out[name] = f(value.reshape(1, -1), dt).reshape(value.shape).astype(value.dtype)
+                continue
+            q = _quats(value.astype(np.float64))
+            last = self.last_q.get(name)
+            if last is not None:                       # the hemisphere of the last output
+                q[np.sum(q * last, axis=1) < 0] *= -1.0
+            fq = f(q, dt)
+            fq /= np.maximum(np.linalg.norm(fq, axis=1, keepdims=True), 1e-12)
+            self.last_q[name] = fq
+            out[name] = _rotvecs(fq).reshape(value.shape).astype(value.dtype)
+        return out
+
+
+class StreamSmoother:
+    """One Euro smoothing of an ``smplx`` stream, person by person (module docstring)."""
+
+    def __init__(self, settings: OneEuroSettings | None = None):
+        self.s = settings or OneEuroSettings()
+        self.people: dict[tuple, PersonSmoother] = {}
+
+    def smooth(self, body: dict) -> dict:
+        """A copy of ``body`` (an ``smplx`` message body) with every person smoothed."""
+        t = int(body["timestamp_ns"])
+        epoch = body.get("epoch")
+        people = []
+        for p in body["people"]:
+            key = (epoch, int(p["id"]))
+            people.append(self.people.setdefault(key, PersonSmoother(self.s)).smooth(p, t))
+        # forget people gone for longer than the gap (their next frame starts afresh anyway)
+        gone = [k for k, ps in self.people.items() if ps.t_ns is not None and (t - ps.t_ns) * 1e-9 > self.s.max_gap_s]
+        for k in gone:
+            del self.people[k]
+        return dict(body, people=people)
