@@ -48,7 +48,7 @@ def tracks_state(fitter) -> dict[str, np.ndarray]:
     S, N = fitter.shapes.dim, fitter.layout.size
     lengths, n_lengths = _padded([list(st.lengths) for st in sts], (len(BONE_PAIRS),))
     samples, n_samples = _padded([list(st.offset_samples) for st in sts], (25, 3))
-    out = {
+    return {
         "ids": np.array([k for k, _ in items], dtype=np.int64),
         "shape": np.array([st.shape_base.shape for st in sts], dtype=np.float64).reshape(len(sts), S),
         "shape_final": np.array([st.shape_final for st in sts], dtype=bool),
@@ -60,7 +60,6 @@ def tracks_state(fitter) -> dict[str, np.ndarray]:
         "lengths": lengths, "n_lengths": n_lengths,
         "offset_samples": samples, "n_offset_samples": n_samples,
     }
-    return out
 
 
 def restore_tracks(fitter, arrays: dict[str, np.ndarray]) -> int:

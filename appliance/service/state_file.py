@@ -1,9 +1,10 @@
 """A service's small persistent state: one ``.npz`` file written atomically.
 
 Used by the association service so that a restarted process resumes its tracks (and never
-hands a track id out twice), and by the fitting service so that it resumes its tracks' shapes. Under the supervisor the file lives in the run's folder
-(``APPLIANCE_RUN_DIR``, removed when ``appliance up`` ends), so it survives service restarts
-but not a new start of the appliance; a service may name its own file instead.
+hands a track id out twice), by the fitting service (its tracks' shapes, offsets and last
+poses) and by the VMC bridge (whom it follows). Under the supervisor the file lives in the
+run's folder (``APPLIANCE_RUN_DIR``, removed when ``appliance up`` ends), so it survives
+service restarts but not a new start of the appliance; a service may name its own file.
 """
 
 from __future__ import annotations
