@@ -62,9 +62,8 @@ class VmcBridge(Service):
         Setting("smoothing", False, "One Euro smoothing of the followed person (appliance.client.smoothing: less "
                 "jitter, some lag; docs/clients.md)"),
         Setting("min_cutoff_hz", 10.0, "smoothing: the cutoff of a still joint (lower: smoother, more lag)", min=0.01),
-        Setting("beta", 1.0, "smoothing: how fast the cutoff rises with speed (Hz per m/s of the translation, per unit/s of a "
-                "joint quaternion)",
-                min=0.0),
+        Setting("beta", 1.0, "smoothing: how fast the cutoff rises with speed (Hz per m/s of the translation, "
+                "per unit/s of a joint quaternion)", min=0.0),
         Setting("state_file", "", 'whom it follows, for restarts ("": the supervisor\'s run folder in live mode, '
                 'none otherwise; "none": never)'),
         Setting("state_every_s", 1.0, "save it at least this often while sending, and at every switch (s)", min=0.0),
