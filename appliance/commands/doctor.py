@@ -5,7 +5,8 @@ Checks (each ``ok``, ``warn`` or ``FAIL`` with the fix):
 - python: version >= 3.10.
 - packages: the appliance's dependencies import (numpy, scipy, zenoh, msgpack, onnxruntime,
   torch, anny, cv2, rerun, pythonosc).
-- providers: ONNX Runtime's execution providers (warn without CUDA / TensorRT: CPU inference).
+- providers: the inference engine's execution providers (ONNX Runtime's, then PyTorch's; warn
+  without CUDA / TensorRT / torch_cuda: CPU inference).
 - models: installed networks (``appliance models install``; APPLIANCE_MODELS_DIR).
 - cameras: each ``[[rig.cameras]]`` of the config: a V4L2 ``device`` path exists; an
   ``address`` (GigE Vision) answers a unicast GVCP register read (UDP 3956, one packet, 0.5 s;
@@ -129,12 +130,13 @@ def checks(config: dict | None, min_disk_gb: float = 20.0, gvcp_port: int = 3956
     out.append(_check("packages", "FAIL" if missing else "ok", ", ".join(missing) or f"{len(PACKAGES)} import",
                       "run `make install`" if missing else ""))
     try:
-        import onnxruntime
+        from appliance.inference.engine import available_providers
 
-        prov = onnxruntime.get_available_providers()
-        gpu = any(p in prov for p in ("CUDAExecutionProvider", "TensorrtExecutionProvider"))
+        prov = available_providers()
+        gpu = any(p in prov for p in ("cuda", "tensorrt", "torch_cuda"))
         out.append(_check("providers", "ok" if gpu else "warn", ", ".join(prov),
-                          "" if gpu else 'CPU inference only: pip install -e ".[gpu]" on the GPU PC'))
+                          "" if gpu else 'CPU inference only: pip install -e ".[gpu]" on the GPU PC (or PyTorch '
+                          "with CUDA: the torch_cuda provider)"))
     except Exception as exc:  # noqa: BLE001
         out.append(_check("providers", "FAIL", str(exc), "run `make install`"))
     from appliance.inference.models import load_manifest, models_dir
