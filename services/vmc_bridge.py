@@ -7,7 +7,9 @@ receiver (VSeeFace, Warudo, EVMC4U, VMC4B): ``/VMC/Ext/OK``, ``/VMC/Ext/T``,
 ``/VMC/Ext/Root/Pos``, ``/VMC/Ext/Bone/Pos`` per Unity HumanBodyBones bone (fingers
 included), ``/VMC/Ext/Blend/Val`` per ARKit expression weight and ``/VMC/Ext/Blend/Apply``
 (conversion and packets: appliance.client.vmc). Frames without the followed person send
-``/VMC/Ext/OK 0`` and the time only. A restarted bridge (a crash under the supervisor) follows
+``/VMC/Ext/OK 0`` and the time only. With ``send_hz`` it sends at that rate instead, the
+poses between two stream frames interpolated (``send_delay_s`` behind the newest), so an avatar
+drawn at 60-120 Hz does not step at each stream frame. A restarted bridge (a crash under the supervisor) follows
 the person it followed before (``state_file``), not the one closest to ``centre``.
 
 Inputs:
@@ -28,6 +30,11 @@ Settings ([services.vmc_bridge]):
                                     lag) [>= 0.01]
     beta = 1.0                      smoothing: how fast the cutoff rises with speed (Hz per m/s of
                                     the translation, per unit/s of a joint quaternion) [>= 0.0]
+    send_hz = 0.0                   send this many frames a second, the poses between the stream's
+                                    frames interpolated (appliance.client.interpolation; 0: each
+                                    stream frame as it comes) [0.0..240.0]
+    send_delay_s = 0.07             with send_hz: how far the sent poses run behind the newest frame
+                                    (s; about one stream frame period interpolates) [0.0..2.0]
     state_file = ""                 whom it follows, for restarts ("": the supervisor's run folder
                                     in live mode, none otherwise; "none": never)
     state_every_s = 1.0             save it at least this often while sending, and at every switch
@@ -49,8 +56,14 @@ from appliance.service.config import Setting
 from appliance.service.state_file import resume_state, save_state, state_path
 
 
+#: with send_hz: nothing is sent once the newest stream frame is older than this (s)
+MAX_HOLD_S = 1.0
+
+
 class VmcBridge(Service):
     """The ``smplx`` stream -> VMC packets for one person."""
+
+    WARM_UP_KERNELS = ("appliance.fitting.kinematics",)  # posing: else the first frame waits ~0.3 s
 
     SETTINGS = (
         Setting("host", "127.0.0.1", "the VMC receiver's address (loopback unless allow_non_loopback)"),
@@ -64,6 +77,10 @@ class VmcBridge(Service):
         Setting("min_cutoff_hz", 10.0, "smoothing: the cutoff of a still joint (lower: smoother, more lag)", min=0.01),
         Setting("beta", 1.0, "smoothing: how fast the cutoff rises with speed (Hz per m/s of the translation, "
                 "per unit/s of a joint quaternion)", min=0.0),
+        Setting("send_hz", 0.0, "send this many frames a second, the poses between the stream's frames "
+                "interpolated (appliance.client.interpolation; 0: each stream frame as it comes)", min=0.0, max=240.0),
+        Setting("send_delay_s", 0.07, "with send_hz: how far the sent poses run behind the newest frame (s; about "
+                "one stream frame period interpolates)", min=0.0, max=2.0),
         Setting("state_file", "", 'whom it follows, for restarts ("": the supervisor\'s run folder in live mode, '
                 'none otherwise; "none": never)'),
         Setting("state_every_s", 1.0, "save it at least this often while sending, and at every switch (s)", min=0.0),
@@ -87,6 +104,14 @@ class VmcBridge(Service):
             from appliance.client.smoothing import OneEuroSettings, StreamSmoother
 
             self.smoother = StreamSmoother(OneEuroSettings(min_cutoff_hz=s.get("min_cutoff_hz"), beta=s.get("beta")))
+        self.send_hz = s.get("send_hz")
+        self.timeline = None
+        if self.send_hz > 0:
+            from appliance.client.interpolation import PoseTimeline
+
+            self.timeline = PoseTimeline(s.get("send_delay_s"))
+            self.idle_wait_s = min(self.idle_wait_s, 0.5 / self.send_hz)   # wake for every send
+        self._next_send = 0.0
         # (a bridge told its track id has nothing to remember)
         self.state_path = state_path(s.get("state_file"), self.section, self.mode) if s.get("track_id") < 0 else None
         self.state_every_s = s.get("state_every_s")
@@ -122,27 +147,54 @@ class VmcBridge(Service):
         self._saved, self._saved_at = state, now
 
     def _on_smplx(self, body: dict, key: str) -> None:
+        if body["backend"] != self.converter.poser.model.name:
+            raise ConfigError(f"{key}: backend {body['backend']!r}, this bridge poses "
+                              f"{self.converter.poser.model.name!r}")
+        if self.timeline is not None:      # sent by tick(), send_hz times a second
+            self.timeline.add(self.smoother.smooth(body) if self.smoother is not None else body)
+            return
+        t0 = time.perf_counter()
+        person = self.selector.pick(body["people"], body.get("epoch"))
+        if person is not None and self.smoother is not None:
+            person = self.smoother.smooth(dict(body, people=[person]))["people"][0]
+        self._send(person, body, body["timestamp_ns"])
+        self.bridge_ms += (time.perf_counter() - t0) * 1000.0
+
+    def tick(self) -> bool:
+        """With ``send_hz``: the followed person at the playback time, when a send is due (none
+        once the newest frame is older than ``MAX_HOLD_S``: the stream stopped)."""
+        if self.timeline is None or not self.timeline.frames:
+            return False
+        now = time.monotonic()
+        if now < self._next_send:
+            return False
+        self._next_send += 1.0 / self.send_hz
+        if self._next_send < now:             # late (or the first): the next one a period from now
+            self._next_send = now + 1.0 / self.send_hz
+        if now - self.timeline.frames[-1][1] > MAX_HOLD_S:
+            return False
+        t0 = time.perf_counter()
+        people, newest = self.timeline.people(now)
+        person = self.selector.pick(people, newest.get("epoch"))
+        self._send(person, newest, self.timeline.playback_ns(now))
+        self.bridge_ms += (time.perf_counter() - t0) * 1000.0
+        return False
+
+    def _send(self, person: dict | None, body: dict, t_ns: int) -> None:
+        """One VMC bundle: ``person`` (None: /VMC/Ext/OK 0) with ``body``'s expression labels."""
         from appliance.client.vmc import blend_names
         from appliance.fitting.stream import LABELS
 
-        t0 = time.perf_counter()
-        person = self.selector.pick(body["people"], body.get("epoch"))
         self._save_state()
         pose, blend = None, []
-        if person is not None and self.smoother is not None:
-            person = self.smoother.smooth(dict(body, people=[person]))["people"][0]
         if person is not None:
-            if body["backend"] != self.converter.poser.model.name:
-                raise ConfigError(f"{key}: backend {body['backend']!r}, this bridge poses "
-                                  f"{self.converter.poser.model.name!r}")
             pose = self.converter.pose(person)
             labels = LABELS.get(body["expression_labels"], ())
             values = np.asarray(person["expression"], np.float64).tolist()
             blend = list(zip(blend_names(labels, self.capitalize), values))
-        self.sender.send(pose, blend, body["timestamp_ns"] * 1e-9)
+        self.sender.send(pose, blend, t_ns * 1e-9)
         self.frames_sent += 1
         self._count_out()
-        self.bridge_ms += (time.perf_counter() - t0) * 1000.0
 
     def teardown(self):
         if self.frames_sent:

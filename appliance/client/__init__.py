@@ -4,6 +4,7 @@
 - :mod:`appliance.client.vmc`: poses -> VMC protocol (Unity humanoid bones) for avatar apps.
 - :mod:`appliance.client.export`: recordings -> AMASS-style .npz and BVH.
 - :mod:`appliance.client.smoothing`: One Euro smoothing of the stream (less jitter, some lag).
+- :mod:`appliance.client.interpolation`: poses between the stream's frames (avatars drawn faster).
 Guide: docs/clients.md.
 """
 
