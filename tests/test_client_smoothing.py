@@ -89,3 +89,29 @@ def test_accel_error_is_zero_for_an_exact_motion_and_grows_with_noise():
     assert exact["frame_triples"] == T - 2
     assert exact["accel_error_mm"]["body"] < 1e-9 and abs(exact["accel_true_mm"]["body"] - 20.0 * 3 ** 0.5) < 1e-6
     assert 5.0 < noisy["accel_error_mm"]["body"] < 20.0
+
+
+def test_a_smoothed_take_has_no_lag_and_less_noise():
+    """A person walking at 1 m/s with 5 mm of noise, 30 Hz: the live filter lags the walk, the
+    take smoothing (forward and backward) does not, and both take most of the noise away."""
+    from appliance.client.smoothing import PersonSmoother, smooth_take
+
+    rng = np.random.default_rng(2)
+    base = stream_people(make_layout(52), frames=1, track_id=1)[0]
+    T = 90
+    true = np.array([[t / 30.0, 0.0, 1.0] for t in range(T)])
+    records = [dict(base, transl=(true[t] + rng.normal(0, 0.005, 3)).astype(np.float32), joints=np.zeros((55, 3)))
+               for t in range(T)]
+    records[40] = None                                               # a frame without the person
+    stamps = [t * PERIOD_NS for t in range(T)]
+    take = smooth_take(records, stamps, 10.0)
+    live = PersonSmoother(OneEuroSettings(min_cutoff_hz=10.0, beta=0.0))
+    live_x = np.array([live.smooth(r, s)["transl"] if r is not None else true[i]
+                       for i, (r, s) in enumerate(zip(records, stamps))], np.float64)
+    mid = [t for t in range(10, T - 10) if t != 40]
+    take_x = np.array([take[t]["transl"] for t in mid], np.float64)
+    raw_x = np.array([records[t]["transl"] for t in mid], np.float64)
+    lag = lambda x: float(np.mean(true[mid, 0] - x[:, 0]))           # noqa: E731 - metres behind the walk
+    assert take[40] is None and "joints" not in take[0]              # stale posed joints dropped
+    assert abs(lag(take_x)) < 0.002 and lag(live_x[mid]) > 0.01      # no lag / a live filter's lag
+    assert _accel(take_x) < _accel(raw_x) / 2.5

@@ -188,3 +188,23 @@ def test_a_recording_of_an_empty_studio_says_nobody_was_tracked(tmp_path, capsys
             write_record(fh, "mocap/studio/smplx", "smplx", body["timestamp_ns"], encode("smplx", body))
     assert main(["export", str(path), "--format", "bvh", "--out", str(tmp_path / "o")]) == 2
     assert "nobody tracked in this recording" in capsys.readouterr().err
+
+
+def test_export_smooth_writes_the_smoothed_take(recording, tmp_path, poser):
+    """--smooth: each person smoothed with no lag before writing (their joints posed from the
+    smoothed parameters); the files differ from the plain export's, within the motion."""
+    from appliance.cli import main
+
+    path, expected = recording
+    assert main(["export", str(path), "--format", "amass", "--out", str(tmp_path / "plain")]) == 0
+    assert main(["export", str(path), "--format", "amass", "--out", str(tmp_path / "smooth"), "--smooth", "5"]) == 0
+    plain, smooth = (np.load(tmp_path / k / "person_3.npz") for k in ("plain", "smooth"))
+    assert plain["poses"].shape == smooth["poses"].shape
+    moved = np.abs(smooth["joints"] - plain["joints"]).max()
+    assert 1e-5 < moved < 0.05
+    rest = dict(zip(("global_orient", "body_pose", "jaw_pose", "leye_pose", "reye_pose", "left_hand_pose",
+                     "right_hand_pose"), np.split(smooth["poses"][1], [3, 66, 69, 72, 75, 120])))
+    person = {**{k: v.reshape(-1, 3) if v.size > 3 else v for k, v in rest.items()},
+              "transl": smooth["trans"][1], "shape": smooth["betas"], "expression": smooth["expression"][1]}
+    assert np.abs(poser.joints(person) - smooth["joints"][1]).max() < 0.001   # joints of the smoothed pose
+    assert main(["export", str(path), "--format", "bvh", "--out", str(tmp_path / "x"), "--smooth", "0"]) != 0

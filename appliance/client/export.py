@@ -238,12 +238,19 @@ def write_bvh(track: PersonTrack, people: RecordingPeople, poser, path: Path, ri
 
 
 def export_recording(paths, fmt: str, out_dir: str | Path, poser=None, rigid: bool = False,
-                     since_ns: int | None = None, until_ns: int | None = None, ids=None) -> list[Path]:
+                     since_ns: int | None = None, until_ns: int | None = None, ids=None,
+                     smooth_hz: float | None = None) -> list[Path]:
     """Write one file per person of a recording (``fmt`` "amass" or "bvh") into ``out_dir``;
-    ``paths``, the window and ``ids``: :func:`people_of_recording`."""
+    ``paths``, the window and ``ids``: :func:`people_of_recording`; ``smooth_hz``: each person
+    smoothed with no lag first (appliance.client.smoothing.smooth_take, that cutoff)."""
     if fmt not in ("amass", "bvh"):
         raise ValueError(f"format {fmt!r}: expected amass or bvh")
     people = people_of_recording(paths, since_ns, until_ns, ids)
+    if smooth_hz is not None:
+        from appliance.client.smoothing import smooth_take
+
+        for track in people.tracks.values():
+            track.records = smooth_take(track.records, track.timestamps, smooth_hz)
     if poser is None:
         from appliance.fitting.posing import Poser
 

@@ -19,6 +19,9 @@ longer step, not a jump. Settings: ``min_cutoff_hz`` (the cutoff of a still sign
 smoother and lags more), ``beta`` (how fast the cutoff rises with speed, per metre / radian per
 second), ``d_cutoff_hz`` (the cutoff of the speed estimate). Arrays in, arrays out: used by the
 VMC bridge (``smoothing = true``) and by any client (``StreamSmoother().smooth(body)``).
+
+A live filter lags; a recorded take can be smoothed without lag (:func:`smooth_take`: forward,
+then backward over the output), which ``appliance export --smooth`` does.
 """
 
 from __future__ import annotations
@@ -141,3 +144,45 @@ class StreamSmoother:
         for k in gone:
             del self.people[k]
         return dict(body, people=people)
+
+
+#: the offline (zero-phase) smoothing's default cutoff (Hz): on the synthetic studio it takes the
+#: jitter down by ~40 % at an unchanged MPJPE (docs/clients.md "Smoothing")
+TAKE_CUTOFF_HZ = 20.0
+
+
+def smooth_take(records: list, timestamps_ns: list[int], min_cutoff_hz: float = TAKE_CUTOFF_HZ) -> list:
+    """One person's records of a recorded take (None where they were not tracked), smoothed with
+    no lag: the One Euro filter (``beta`` 0) run forward, then backward over its output on a
+    reversed clock, so the two lags cancel. Posed joints a record carries (``joints``) are
+    dropped: they belong to the unsmoothed pose."""
+    settings = OneEuroSettings(min_cutoff_hz=min_cutoff_hz, beta=0.0)
+    out = list(records)
+    forward = PersonSmoother(settings)
+    for i, (r, t) in enumerate(zip(records, timestamps_ns)):
+        if r is not None:
+            out[i] = forward.smooth(r, int(t))
+    backward = PersonSmoother(settings)
+    end = max((int(t) for t in timestamps_ns), default=0)
+    for i in reversed(range(len(out))):
+        if out[i] is not None:
+            rec = backward.smooth(out[i], end - int(timestamps_ns[i]))
+            rec.pop("joints", None)
+            out[i] = rec
+    return out
+
+
+def smooth_bodies(bodies: list[dict], min_cutoff_hz: float = TAKE_CUTOFF_HZ) -> list[dict]:
+    """:func:`smooth_take` for every person of a recorded stream (``smplx`` bodies in capture
+    order): each (epoch, id) smoothed over its own frames; the bodies come back in order."""
+    tracks: dict[tuple, list[tuple[int, int]]] = {}     # person -> [(body index, person index)]
+    for b, body in enumerate(bodies):
+        for k, p in enumerate(body["people"]):
+            tracks.setdefault((body.get("epoch"), int(p["id"])), []).append((b, k))
+    people = [list(body["people"]) for body in bodies]
+    for where in tracks.values():
+        recs = smooth_take([bodies[b]["people"][k] for b, k in where],
+                           [int(bodies[b]["timestamp_ns"]) for b, _ in where], min_cutoff_hz)
+        for (b, k), rec in zip(where, recs):
+            people[b][k] = rec
+    return [dict(body, people=p) for body, p in zip(bodies, people)]

@@ -21,7 +21,8 @@ instead: the grabbers publish the rendered pixels and the inference service (the
 - jitter: ``accel_error_mm`` per part, the mean |a_fit - a_true| of the joints' accelerations
   (mm per frame^2; ``accel_true_mm``: the true motion's own), and ``smoothed``: MPJPE and
   acceleration error of the stream after a client's One Euro smoothing
-  (appliance.client.smoothing, its default settings).
+  (appliance.client.smoothing, its default settings), and ``smoothed_take``: the same after the
+  no-lag smoothing of a recorded take (``appliance export --smooth``).
 
 ``--json`` prints ``{"mpjpe_mm": {"body", "head", "left_hand", "right_hand"},
 "hand_reprojection_px_median", "hand_assignment_pct", "fit_ms_per_person_frame", "ablation":
@@ -280,7 +281,7 @@ def write_joints(path: Path, fits: dict, gt: dict) -> None:
 def evaluate(dataset: Path, recording: Path, ablation: bool = True, fitting: dict | None = None,
              smoothed: bool = True) -> dict:
     from appliance.bodymodels.anny_model import load_anny_model
-    from appliance.client.smoothing import StreamSmoother
+    from appliance.client.smoothing import TAKE_CUTOFF_HZ, StreamSmoother, smooth_bodies
     from appliance.evaluation.fitting import accel_error, hand_assignment_pct, hand_reprojection_px, mpjpe
     from appliance.sim.export import load_sim_dataset
 
@@ -307,6 +308,12 @@ def evaluate(dataset: Path, recording: Path, ablation: bool = True, fitting: dic
                                 for t, fr in sorted(frames.items())}, model)
         figures["smoothed"] = {"settings": vars(smoother.s), **mpjpe(steady, gt), **accel_error(steady, gt)}
         figures["smoothed"].pop("accel_true_mm")
+        # and what `appliance export --smooth` makes of the recorded take (no lag)
+        order = sorted(t for t, fr in frames.items() if "smplx" in fr)
+        take = dict(zip(order, smooth_bodies([frames[t]["smplx"] for t in order])))
+        steady = streamed_fits({t: dict(fr, smplx=take[t]) if t in take else fr for t, fr in frames.items()}, model)
+        figures["smoothed_take"] = {"min_cutoff_hz": TAKE_CUTOFF_HZ, **mpjpe(steady, gt), **accel_error(steady, gt)}
+        figures["smoothed_take"].pop("accel_true_mm")
     if ablation:
         figures["ablation"] = {}
         for mode in MODES:

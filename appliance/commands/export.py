@@ -33,6 +33,9 @@ def register(sub, groups) -> None:
     p.add_argument("--until", default=None, help="last capture time: HH:MM[:SS], ISO date-time or +SECONDS")
     p.add_argument("--person", type=int, action="append", default=None, metavar="ID",
                    help="only this track id (repeatable; default: everyone)")
+    p.add_argument("--smooth", type=float, nargs="?", const=20.0, default=None, metavar="HZ",
+                   help="smooth each person with no lag (One Euro forward and backward, cutoff HZ, default 20: "
+                        "appliance.client.smoothing.smooth_take)")
     p.add_argument("--list", action="store_true", help="print who the recording holds instead of writing files")
     p.add_argument("--json", action="store_true", help="--list: print one JSON object on the last line")
     p.set_defaults(func=run)
@@ -71,8 +74,10 @@ def run(args) -> int:
                 print(f"{p['name']}: {p['present']} of {p['frames']} frames, {p['first']} - {p['last']}"
                       + (f" (epoch {p['epoch']})" if p["epoch"] is not None else ""))
         return 0
+    if args.smooth is not None and args.smooth <= 0:
+        raise ConfigError(f"--smooth {args.smooth}: the cutoff must be above 0 Hz")
     for path in export_recording(files, args.format, args.out, rigid=args.rigid, since_ns=since, until_ns=until,
-                                 ids=args.person):
+                                 ids=args.person, smooth_hz=args.smooth):
         print(path)
     return 0
 
