@@ -9,8 +9,9 @@ included), ``/VMC/Ext/Blend/Val`` per ARKit expression weight and ``/VMC/Ext/Ble
 (conversion and packets: appliance.client.vmc). Frames without the followed person send
 ``/VMC/Ext/OK 0`` and the time only. With ``send_hz`` it sends at that rate instead, the
 poses between two stream frames interpolated (``send_delay_s`` behind the newest), so an avatar
-drawn at 60-120 Hz does not step at each stream frame. A restarted bridge (a crash under the supervisor) follows
-the person it followed before (``state_file``), not the one closest to ``centre``.
+drawn at 60-120 Hz does not step at each stream frame; ``smoothing`` filters the jitter (One
+Euro, some lag: docs/clients.md). A restarted bridge (a crash under the supervisor) follows the
+person it followed before (``state_file``), not the one closest to ``centre``.
 
 Inputs:
     mocap/<rig>/smplx                 smplx (the fitting service)
