@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from appliance.client.smoothing import ROTATIONS, VECTORS, _quats, _rotvecs
+from appliance.client.smoothing import ROTATIONS, VECTORS, quats_of, rotvecs_of
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, w: float) -> np.ndarray:
@@ -47,8 +47,8 @@ def blend(a: dict, b: dict, w: float) -> dict:
     for name in ROTATIONS:
         if name in a and name in b:
             vb = np.asarray(b[name])
-            q = _slerp(_quats(np.asarray(a[name], np.float64)), _quats(vb.astype(np.float64)), w)
-            out[name] = _rotvecs(q).reshape(vb.shape).astype(vb.dtype)
+            q = _slerp(quats_of(np.asarray(a[name], np.float64)), quats_of(vb.astype(np.float64)), w)
+            out[name] = rotvecs_of(q).reshape(vb.shape).astype(vb.dtype)
     return out
 
 

@@ -76,13 +76,15 @@ class OneEuro:
         return self.x.copy()
 
 
-def _quats(rotvecs: np.ndarray) -> np.ndarray:
+def quats_of(rotvecs: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle (radians) -> (N, 4) unit quaternions (x, y, z, w)."""
     from scipy.spatial.transform import Rotation
 
     return Rotation.from_rotvec(rotvecs.reshape(-1, 3)).as_quat()
 
 
-def _rotvecs(quats: np.ndarray) -> np.ndarray:
+def rotvecs_of(quats: np.ndarray) -> np.ndarray:
+    """(N, 4) quaternions (x, y, z, w) -> (N, 3) axis-angle (radians)."""
     from scipy.spatial.transform import Rotation
 
     return Rotation.from_quat(quats).as_rotvec()
@@ -113,14 +115,14 @@ class PersonSmoother:
             if name in VECTORS:
                 out[name] = f(value.reshape(1, -1), dt).reshape(value.shape).astype(value.dtype)
                 continue
-            q = _quats(value.astype(np.float64))
+            q = quats_of(value.astype(np.float64))
             last = self.last_q.get(name)
             if last is not None:                       # the hemisphere of the last output
                 q[np.sum(q * last, axis=1) < 0] *= -1.0
             fq = f(q, dt)
             fq /= np.maximum(np.linalg.norm(fq, axis=1, keepdims=True), 1e-12)
             self.last_q[name] = fq
-            out[name] = _rotvecs(fq).reshape(value.shape).astype(value.dtype)
+            out[name] = rotvecs_of(fq).reshape(value.shape).astype(value.dtype)
         return out
 
 

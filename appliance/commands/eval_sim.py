@@ -278,6 +278,17 @@ def write_joints(path: Path, fits: dict, gt: dict) -> None:
             fh.write(json.dumps({"frame": t, "people": people}, separators=(",", ":")) + "\n")
 
 
+def _scored(frames: dict[int, dict], bodies: dict[int, dict], model, gt: dict) -> dict:
+    """MPJPE and acceleration error of the recording's frames with their ``smplx`` bodies
+    replaced by ``bodies`` (frame -> body)."""
+    from appliance.evaluation.fitting import accel_error, mpjpe
+
+    fits = streamed_fits({t: dict(fr, smplx=bodies[t]) if t in bodies else fr for t, fr in frames.items()}, model)
+    accel = accel_error(fits, gt)
+    accel.pop("accel_true_mm")
+    return {**mpjpe(fits, gt), **accel}
+
+
 def evaluate(dataset: Path, recording: Path, ablation: bool = True, fitting: dict | None = None,
              smoothed: bool = True) -> dict:
     from appliance.bodymodels.anny_model import load_anny_model
@@ -302,18 +313,15 @@ def evaluate(dataset: Path, recording: Path, ablation: bool = True, fitting: dic
         "hand_reprojection_px_median": hand_reprojection_px(fits, gt, vis, ds.cameras),
         "hand_assignment_pct": pct, "hand_views_kept": kept, **accel_error(fits, gt),
     }
-    if smoothed:  # what a client's One Euro smoothing (appliance.client.smoothing, its defaults) makes of it
-        smoother = StreamSmoother()
-        steady = streamed_fits({t: dict(fr, smplx=smoother.smooth(fr["smplx"])) if "smplx" in fr else fr
-                                for t, fr in sorted(frames.items())}, model)
-        figures["smoothed"] = {"settings": vars(smoother.s), **mpjpe(steady, gt), **accel_error(steady, gt)}
-        figures["smoothed"].pop("accel_true_mm")
-        # and what `appliance export --smooth` makes of the recorded take (no lag)
+    if smoothed:
+        # what a client's One Euro smoothing (its defaults) and `appliance export --smooth` (no lag)
+        # make of the stream (appliance.client.smoothing)
         order = sorted(t for t, fr in frames.items() if "smplx" in fr)
+        smoother = StreamSmoother()
+        live = {t: smoother.smooth(frames[t]["smplx"]) for t in order}
         take = dict(zip(order, smooth_bodies([frames[t]["smplx"] for t in order])))
-        steady = streamed_fits({t: dict(fr, smplx=take[t]) if t in take else fr for t, fr in frames.items()}, model)
-        figures["smoothed_take"] = {"min_cutoff_hz": TAKE_CUTOFF_HZ, **mpjpe(steady, gt), **accel_error(steady, gt)}
-        figures["smoothed_take"].pop("accel_true_mm")
+        figures["smoothed"] = {"settings": vars(smoother.s), **_scored(frames, live, model, gt)}
+        figures["smoothed_take"] = {"min_cutoff_hz": TAKE_CUTOFF_HZ, **_scored(frames, take, model, gt)}
     if ablation:
         figures["ablation"] = {}
         for mode in MODES:
