@@ -11,7 +11,8 @@
 # `make install`) and a rendered 2-frame studio, made here first:
 #   appliance sim --scene studio --frames 2 --seed 0 --images --out out/gpu-bench
 # Prints the device, then the benchmark's JSON (also written to $OUT/gpu-bench.json when $OUT
-# is set). Exit code: the benchmark's.
+# is set); with torch_cuda a second run node by node (--cuda-graphs off, gpu-bench-nodes.json)
+# shows what the CUDA graphs gain. Exit code: the first failing run's, else 0.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
@@ -22,5 +23,13 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>
 "$PY" -c "import sys, torch, onnxruntime as o; print('python', sys.version.split()[0], 'torch', torch.__version__,
 'cuda', torch.cuda.is_available(), torch.cuda.get_device_name(0) if torch.cuda.is_available() else '-',
 'onnxruntime', o.__version__, o.get_available_providers())"
-"$PY" -m appliance.cli bench inference --data "$DATA" --providers "$PROVIDERS" --repeat "${REPEAT:-20}" \
-    --json | tee "${OUT:-/tmp}/gpu-bench.json"
+bench() {
+    "$PY" -m appliance.cli bench inference --data "$DATA" --providers "$PROVIDERS" --repeat "${REPEAT:-20}" \
+        --json "$@"
+}
+rc=0
+bench | tee "${OUT:-/tmp}/gpu-bench.json" || rc=$?
+if [ "$PROVIDERS" = torch_cuda ]; then
+    bench --cuda-graphs off | tee "${OUT:-/tmp}/gpu-bench-nodes.json" || { r=$?; [ "$rc" -ne 0 ] || rc=$r; }
+fi
+exit "$rc"

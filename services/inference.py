@@ -11,7 +11,8 @@ hand RoIs of the tracked skeletons on that frame's images (kept for ``keep_frame
 bootstrapping asks. The models, their checks and the execution providers: appliance.inference
 (engine, models, frameset); the heartbeat adds ``providers`` {role: provider really used},
 ``batches`` {role: {batch size: median ms}}, ``frame_sets`` (run so far),
-``crops_per_frame_set`` {role: mean crops} and ``trigger_restarts`` (times the trigger
+``crops_per_frame_set`` {role: mean crops}, under ``torch_cuda`` ``cuda_graphs`` {role: {on,
+captured batch sizes, failures}}, and ``trigger_restarts`` (times the trigger
 numbering started over -- a trigger box restarted -- and the service went on with the new
 one instead of taking its frames as late: appliance.capture.trigger.TriggerOrder). Live, a
 system that fell behind does not crop where people were: skeletons older than
@@ -40,7 +41,9 @@ Settings ([services.inference]):
     threads = 0                     intra-op threads per model (0: one per core) [>= 0]
     max_batch = 32                  largest batch per run (TensorRT profile maximum) [>= 1]
     trt_cache = ".cache/trt"        TensorRT engine cache folder
-    fp16 = true                     TensorRT fp16
+    fp16 = true                     TensorRT fp16 (and torch_cuda's)
+    cuda_graphs = true              torch_cuda: each batch size runs as a captured CUDA graph (a
+                                    failed capture falls back to node by node, with a warning)
     models_dir = ""                 installed models (default .cache/models, `appliance models
                                     install`)
     user_models = {}                per role {path = "x.onnx", sha256 = "..."} replacing a default
@@ -155,7 +158,9 @@ class InferenceService(Service):
         Setting("threads", 0, "intra-op threads per model (0: one per core)", min=0),
         Setting("max_batch", 32, "largest batch per run (TensorRT profile maximum)", min=1),
         Setting("trt_cache", ".cache/trt", "TensorRT engine cache folder"),
-        Setting("fp16", True, "TensorRT fp16"),
+        Setting("fp16", True, "TensorRT fp16 (and torch_cuda's)"),
+        Setting("cuda_graphs", True, "torch_cuda: each batch size runs as a captured CUDA graph (a failed capture "
+                "falls back to node by node, with a warning)"),
         Setting("models_dir", "", "installed models (default .cache/models, `appliance models install`)"),
         Setting("user_models", {}, 'per role {path = "x.onnx", sha256 = "..."} replacing a default (roles: '
                 "person_detector, body, hand_locate, hand_keypoints, face_landmarks)"),
@@ -229,7 +234,8 @@ class InferenceService(Service):
             self.eos_from = self.grabbers + ["association"]
         providers = s.get("providers", "auto", object)
         cfg = EngineConfig(providers=providers, threads=s.get("threads", 0, int), max_batch=s.get("max_batch", 32, int),
-                           trt_cache=s.get("trt_cache", ".cache/trt", str), fp16=s.get("fp16", True, bool))
+                           trt_cache=s.get("trt_cache", ".cache/trt", str), fp16=s.get("fp16", True, bool),
+                           cuda_graphs=s.get("cuda_graphs", True, bool))
         models_dir = s.get("models_dir", "", str)
         # the frame set settings: every InferenceSettings field declared here, by the same name
         declared = {d.name for d in self.SETTINGS}
@@ -281,6 +287,9 @@ class InferenceService(Service):
         body["frame_sets"] = self.n_body
         body["trigger_restarts"] = self._order.restarts
         body["crops_per_frame_set"] = {role: round(m.spent["crops"] / n, 2) for role, m in self.models.items()}
+        graphs = {role: g for role, m in self.models.items() if (g := m.cuda_graphs()) is not None}
+        if graphs:
+            body["cuda_graphs"] = graphs
         return body
 
     # -- frames -> body + faces -----------------------------------------------------------------

@@ -769,3 +769,62 @@ def test_the_torch_providers_refuse_an_operator_they_do_not_run(tmp_path):
     if "torch_cuda" not in available_providers():
         with pytest.raises(ProviderError, match="torch_cuda.*demanded.*PyTorch with CUDA"):
             Model("x", path, cfg=EngineConfig(providers=["torch_cuda"]))
+
+
+def test_a_batch_padded_for_a_cuda_graph_answers_as_the_batch_alone():
+    """What a CUDA graph captured for 4 answers for 3 crops (zero rows padded, then dropped) is
+    what the 3 crops give alone, for every installed model: the graphs rely on the rows of a
+    batch not mixing. Batches go up to the next captured size; larger ones run node by node."""
+    from appliance.inference.torch_graph import GRAPH_BATCHES, TorchGraph, graph_batch
+
+    assert [graph_batch(n) for n in (1, 2, 3, 5, 12, 24, 32, 33)] == [1, 2, 4, 8, 16, 32, 32, None]
+    assert graph_batch(GRAPH_BATCHES[-1] + 1) is None
+    rng = np.random.default_rng(3)
+    for name, e in _installed().items():
+        g = TorchGraph(models_dir() / e["file"], "cpu")
+        x = rng.uniform(0.0, 1.0, (3, *g.input_chw)).astype(np.float32)
+        alone, padded = g(x), g.padded(x, graph_batch(3))
+        assert [a.shape for a in alone] == [p.shape for p in padded], name
+        for a, p in zip(alone, padded):
+            assert np.abs(a - p).max() <= 1e-4 * max(1.0, float(np.abs(a).max())), name
+
+
+def test_a_failed_cuda_graph_capture_runs_the_model_node_by_node(monkeypatch, caplog):
+    """A capture that raises (or a graph that disagrees) turns the graphs off for the model,
+    names the failure, and the batch is answered node by node; on the CPU graphs never start."""
+    from appliance.inference import torch_graph as T
+
+    e = _installed()["face_landmark"]
+    path = models_dir() / e["file"]
+    assert not T.TorchGraph(path, "cpu", cuda_graphs=True).cuda_graphs
+    model = Model("face", path, cfg=EngineConfig(providers=["torch_cpu"]))
+    assert model.cuda_graphs() is None
+    g = model.session.graph
+    g.cuda_graphs = True                           # as on CUDA
+
+    class Broken:
+        def __init__(self, graph, batch):
+            raise RuntimeError("operation not permitted when stream is capturing")
+
+    monkeypatch.setattr(T, "_CapturedGraph", Broken)
+    x = np.random.default_rng(0).uniform(0.0, 1.0, (2, *g.input_chw)).astype(np.float32)
+    with caplog.at_level("WARNING", logger="appliance.inference"):
+        out = model.run(x)
+    assert "CUDA graph for batch 2 failed" in caplog.text and "not permitted" in caplog.text
+    assert model.cuda_graphs() == {"on": False, "captured": [],
+                                   "failures": ["batch 2: RuntimeError: operation not permitted when stream is capturing"]}
+    g.cuda_graphs = False
+    for k, v in model.run(x).items():
+        assert np.array_equal(out[k], v), k
+
+    class Wrong:                                   # captures, but answers something else
+        def __init__(self, graph, batch):
+            self.graph = graph
+
+        def run(self, x):
+            return [o + 1.0 for o in self.graph.padded(x, len(x))]
+
+    g.cuda_graphs, g.graph_failures = True, []
+    monkeypatch.setattr(T, "_CapturedGraph", Wrong)
+    model.run(x[:1])
+    assert not g.cuda_graphs and "differs from the node-by-node run" in g.graph_failures[0]

@@ -10,9 +10,11 @@ and process CPU time are both reported (the CPU time says what an unloaded machi
 take when the machine is shared). ``--json`` keys: ``providers``, ``frame_set_ms_median``,
 ``frame_set_cpu_ms_median``, ``crops`` (per role, per frame set), ``frame_set_where`` (per
 role: crops, wall and CPU ms of its network runs per frame set; ``pre_post_processing``: the
-rest, i.e. cropping, decoding and grouping in Python), ``roles`` {role: {batch: ms}},
+rest, i.e. cropping, decoding and grouping in Python), ``frame_sets_per_s`` (1000 / the
+median: the issue's GPU figure, one frame set after the other), ``roles`` {role: {batch: ms}},
 ``device``, ``threads``, ``load_average`` (1, 5, 15 min: figures taken on a loaded machine
-are not the machine's own).
+are not the machine's own); under ``torch_cuda`` also ``cuda_graphs`` {role: {on, captured
+batch sizes, failures}} (``--cuda-graphs off``: node by node).
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ def register(sub, groups) -> None:
     p.add_argument("--batches", default="1,2,4,8,12,24", help="batch sizes per role (default 1,2,4,8,12,24)")
     p.add_argument("--providers", default="auto", help="auto or a comma list of tensorrt,cuda,torch_cuda,cpu,torch_cpu")
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
+    p.add_argument("--cuda-graphs", choices=("on", "off"), default="on",
+                   help="torch_cuda: run each batch size as a captured CUDA graph (default on)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="an inference setting for this run (repeatable; names and defaults: the inference "
                         "service's settings, e.g. hand_keypoint_views=2)")
@@ -58,7 +62,8 @@ def run(args) -> int:
     from appliance.inference.frameset import FrameSetInference, load_role_models
     from appliance.sim.export import load_sim_dataset
 
-    cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads)
+    cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads,
+                       cuda_graphs=args.cuda_graphs == "on")
     models = load_role_models(cfg)
     roles = {}
     for role, m in models.items():
@@ -131,9 +136,13 @@ def run(args) -> int:
     res = {"providers": sorted({m.provider for m in models.values()}),
            "frame_set_ms_median": round(float(np.median(wall)), 1),
            "frame_set_cpu_ms_median": round(float(np.median(cpu)), 1),
+           "frame_sets_per_s": round(1e3 / float(np.median(wall)), 2),
            "frame_set": {"people": int(present.sum()), "views": len(cams),
                          "image": f"{cams[0].width}x{cams[0].height}"},
            "crops": crops, "frame_set_where": where, "roles": roles, "device": _device(),
            "threads": args.threads, "load_average": [round(x, 2) for x in os.getloadavg()]}
+    graphs = {role: g for role, m in models.items() if (g := m.cuda_graphs()) is not None}
+    if graphs:
+        res["cuda_graphs"] = graphs
     print_figures(res, args.json, title=None if args.json else "bench inference")
     return 0

@@ -59,6 +59,8 @@ class EngineConfig:
     fp16: TensorRT fp16 kernels.
     spin: let ONNX Runtime's worker threads busy-wait between ops (faster on an idle machine,
     CPU burnt for nothing on a shared one; off by default).
+    cuda_graphs: ``torch_cuda`` runs each batch size as a captured CUDA graph (on by default;
+    appliance.inference.torch_graph); no effect on the other providers.
     """
 
     providers: str | list[str] = "auto"
@@ -67,6 +69,7 @@ class EngineConfig:
     trt_cache: str = ".cache/trt"
     fp16: bool = True
     spin: bool = False
+    cuda_graphs: bool = True
 
 
 def available_providers() -> list[str]:
@@ -188,7 +191,7 @@ class Model:
         elif asked[0] in TORCH_PROVIDERS:
             from appliance.inference.torch_graph import TorchSession
 
-            self.session = TorchSession(self.path, asked[0], self.cfg.fp16)
+            self.session = TorchSession(self.path, asked[0], self.cfg.fp16, self.cfg.cuda_graphs)
         else:
             provs = [_provider_options(p, self.cfg, self.input_name, chw) for p in asked if p not in TORCH_PROVIDERS]
             self.session = ort.InferenceSession(str(self.path), sess_options=so, providers=provs)
@@ -202,6 +205,14 @@ class Model:
         #: running totals of :meth:`run`: wall seconds, process CPU seconds (all threads), crops
         self.spent = {"wall_s": 0.0, "cpu_s": 0.0, "crops": 0}
         log.info("model %s: %s on %s, input %s", name, self.path.name, self.provider, chw)
+
+    def cuda_graphs(self) -> dict | None:
+        """Under ``torch_cuda`` with graphs asked for: ``{"on": bool, "captured": [batch sizes],
+        "failures": [why they were turned off]}``; None elsewhere."""
+        graph = getattr(self.session, "graph", None)
+        if graph is None or not (graph.cuda_graphs or graph.graph_failures):
+            return None
+        return {"on": graph.cuda_graphs, "captured": sorted(graph.graphs), "failures": list(graph.graph_failures)}
 
     def run(self, x: np.ndarray) -> dict[str, np.ndarray]:
         """Outputs for a (B, C, H, W) float32 batch (split when the model has a fixed batch)."""

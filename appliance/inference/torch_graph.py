@@ -8,13 +8,27 @@ Pad, MaxPool, Resize, DepthToSpace, Transpose, Reshape, Concat, Gemm, ReduceMean
 NCHW, opset 11-13 forms); a graph with another operator is refused at load time, naming it.
 :class:`TorchSession` answers like an ``onnxruntime.InferenceSession`` (``run``,
 ``get_providers``), so :class:`appliance.inference.engine.Model` uses it in the session's place.
+
+**CUDA graphs** (``cuda_graphs``, on CUDA only): evaluated node by node, a model is ~250 Python
+calls and kernel launches per run, which on a GPU can cost more than the kernels themselves.
+So a batch is padded up to the next of :data:`GRAPH_BATCHES` and run as a CUDA graph captured
+once for that size (the first run of a size captures it, after warm-up runs on a side stream;
+larger batches run node by node). Every operator here treats the batch's rows independently,
+so the padding rows change nothing in the others (:meth:`TorchGraph.padded` computes what a
+graph does, on any device: the tests check it on the CPU). A captured graph is checked once
+against the node-by-node run on random input; a capture that fails or disagrees turns the
+graphs off for that model, with a warning naming it and why, and the model goes on node by
+node (:attr:`TorchGraph.graph_failures`).
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger("appliance.inference")
 
 SUPPORTED = ("Conv", "Relu", "Clip", "Sigmoid", "Add", "Pad", "MaxPool", "Resize", "DepthToSpace",
              "Transpose", "Reshape", "Concat", "Gemm", "ReduceMean", "Identity")
@@ -39,10 +53,19 @@ def _pad_for(pads: list[int]) -> tuple[list[int] | None, int | tuple]:
     return [left, r, t, b], 0
 
 
+#: batch sizes a CUDA graph is captured for; a batch is padded up to the next one
+GRAPH_BATCHES = (1, 2, 4, 8, 16, 32)
+
+
+def graph_batch(n: int, sizes=GRAPH_BATCHES) -> int | None:
+    """The captured batch size a batch of ``n`` runs in (None: larger than every one)."""
+    return next((b for b in sizes if b >= n), None)
+
+
 class TorchGraph:
     """The graph of an ONNX file on a torch device (see module docstring)."""
 
-    def __init__(self, path: str | Path, device: str = "cpu", half: bool = False):
+    def __init__(self, path: str | Path, device: str = "cpu", half: bool = False, cuda_graphs: bool = False):
         import onnx
         import torch
         from onnx import numpy_helper
@@ -69,23 +92,79 @@ class TorchGraph:
                 t = torch.from_numpy(arr.copy()).to(self.device, self.dtype)
                 self.tensors[init.name] = t.contiguous(memory_format=self.layout) if t.ndim == 4 else t
         names = {i.name for i in g.initializer}
-        self.input_name = next(i.name for i in g.input if i.name not in names)
+        inp = next(i for i in g.input if i.name not in names)
+        self.input_name = inp.name
+        self.input_chw = tuple(int(d.dim_value) for d in inp.type.tensor_type.shape.dim[1:])
         self.output_names = [o.name for o in g.output]
         self.nodes = [(n.op_type, list(n.input), list(n.output), _attrs(n)) for n in g.node]
+        #: CUDA graphs in use (asked for, on CUDA, none failed yet); captured ones by batch size
+        self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
+        self.graphs: dict[int, _CapturedGraph] = {}
+        #: why graphs were turned off ("batch B: error"), empty while they work
+        self.graph_failures: list[str] = []
 
     def _const(self, name: str) -> np.ndarray:
         return self.consts[name]
 
-    def __call__(self, x: np.ndarray) -> list[np.ndarray]:
+    def forward(self, x):
+        """Output tensors of a device tensor ``x`` (the graph's dtype and layout), node by node."""
+        env = dict(self.tensors)
+        env[self.input_name] = x
+        for op, ins, outs, a in self.nodes:
+            env[outs[0]] = self._run(op, ins, a, env)
+        return [env[n] for n in self.output_names]
+
+    def _on_device(self, x: np.ndarray):
         import torch
 
+        return torch.from_numpy(np.ascontiguousarray(x, np.float32)).to(self.device, self.dtype).contiguous(
+            memory_format=self.layout)
+
+    def __call__(self, x: np.ndarray) -> list[np.ndarray]:
+        """Float32 outputs of a (B, C, H, W) float32 batch: through a CUDA graph where they are
+        on, else node by node."""
+        import torch
+
+        if self.cuda_graphs:
+            captured = self._graph_for(graph_batch(len(x)))
+            if captured is not None:
+                return captured.run(x)
         with torch.inference_mode():
-            env = dict(self.tensors)
-            env[self.input_name] = torch.from_numpy(np.ascontiguousarray(x)).to(self.device, self.dtype).contiguous(
-                memory_format=self.layout)
-            for op, ins, outs, a in self.nodes:
-                env[outs[0]] = self._run(op, ins, a, env)
-            return [env[n].float().cpu().numpy() for n in self.output_names]
+            return [t.float().cpu().numpy() for t in self.forward(self._on_device(x))]
+
+    def padded(self, x: np.ndarray, batch: int) -> list[np.ndarray]:
+        """What a graph captured for ``batch`` answers for ``x`` (zero rows added up to
+        ``batch``, then left out of the outputs), node by node on this graph's device."""
+        import torch
+
+        n = len(x)
+        full = np.zeros((batch, *x.shape[1:]), np.float32)
+        full[:n] = x
+        with torch.inference_mode():
+            return [t[:n].float().cpu().numpy() for t in self.forward(self._on_device(full))]
+
+    def _graph_for(self, batch: int | None):
+        """The graph captured for ``batch`` (capturing and checking it the first time), or None
+        (no such size, or graphs turned off by a failure)."""
+        if batch is None:
+            return None
+        if batch not in self.graphs:
+            try:
+                captured = _CapturedGraph(self, batch)
+                x = np.random.default_rng(batch).uniform(0.0, 1.0, (batch, *self.input_chw)).astype(np.float32)
+                for name, a, b in zip(self.output_names, self.padded(x, batch), captured.run(x)):
+                    err = float(np.abs(a - b).max() / max(1.0, float(np.abs(a).max())))
+                    if not err < 1e-2:
+                        raise ValueError(f"output {name} differs from the node-by-node run by {err:.3g} (relative)")
+            except Exception as exc:  # noqa: BLE001 - any failure: run node by node instead
+                self.cuda_graphs = False
+                self.graph_failures.append(f"batch {batch}: {type(exc).__name__}: {exc}")
+                log.warning("%s: CUDA graph for batch %d failed (%s: %s); running node by node", self.path.name,
+                            batch, type(exc).__name__, exc)
+                return None
+            self.graphs[batch] = captured
+            log.info("%s: CUDA graph captured for batch %d", self.path.name, batch)
+        return self.graphs[batch]
 
     def _run(self, op: str, ins: list[str], a: dict, env: dict):
         import torch
@@ -172,17 +251,52 @@ class TorchGraph:
         raise ValueError(op)
 
 
+class _CapturedGraph:
+    """A :class:`TorchGraph`'s nodes for one batch size, captured as one CUDA graph: a static
+    input tensor, written before each replay, and the static outputs it leaves."""
+
+    # captured and replayed under no_grad, not inference_mode: the static input is written in
+    # place at every replay, and capturing under inference_mode fails on some PyTorch versions
+    def __init__(self, graph: TorchGraph, batch: int):
+        import torch
+
+        self.batch = batch
+        with torch.no_grad():
+            self.input = torch.zeros((batch, *graph.input_chw), device=graph.device, dtype=graph.dtype).contiguous(
+                memory_format=graph.layout)
+            side = torch.cuda.Stream()               # warm-up (cuDNN's algorithm search) off the capture
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                for _ in range(3):
+                    graph.forward(self.input)
+            torch.cuda.current_stream().wait_stream(side)
+            self.cuda_graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(self.cuda_graph):
+                self.outputs = graph.forward(self.input)
+
+    def run(self, x: np.ndarray) -> list[np.ndarray]:
+        import torch
+
+        n = len(x)
+        with torch.no_grad():
+            self.input[:n].copy_(torch.from_numpy(np.ascontiguousarray(x, np.float32)))
+            if n < self.batch:
+                self.input[n:].zero_()
+            self.cuda_graph.replay()
+            return [t[:n].float().cpu().numpy() for t in self.outputs]
+
+
 class TorchSession:
     """A :class:`TorchGraph` with the part of onnxruntime.InferenceSession the engine uses."""
 
-    def __init__(self, path: str | Path, provider: str, half: bool = False):
+    def __init__(self, path: str | Path, provider: str, half: bool = False, cuda_graphs: bool = True):
         import torch
 
         device = "cuda" if provider == "torch_cuda" else "cpu"
         if device == "cuda":
             torch.backends.cudnn.benchmark = True
         self.provider = provider
-        self.graph = TorchGraph(path, device, half and device == "cuda")
+        self.graph = TorchGraph(path, device, half and device == "cuda", cuda_graphs)
 
     def run(self, names, feed: dict) -> list[np.ndarray]:
         (x,) = feed.values()
