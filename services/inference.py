@@ -130,8 +130,6 @@ import numpy as np
 
 from appliance.bootstrap.rois import hand_rois_for_view
 from appliance.bus import keys
-from appliance.bus.codec import encode
-from appliance.bus.convert import calibration_body
 from appliance.capture.trigger import TriggerOrder
 from appliance.errors import ConfigError
 from appliance.geometry import CameraGroup
@@ -226,7 +224,6 @@ class InferenceService(Service):
             raise ConfigError(f"[services.{self.section}] calibration: required (the rig's calibration.json)")
         self.cameras = CameraGroup.load(calib)
         #: the calibration message, stamped with this service's name
-        self._calib_body = dict(calibration_body(self.cameras), source=self.section)
         self.names = self.cameras.names
         self.publish_calibration = s.get("publish_calibration", False, bool)
         self.grabbers = list(s.get("grabbers", [], list))
@@ -268,13 +265,7 @@ class InferenceService(Service):
         self.pub_face = self.publisher(keys.face_detections(rig), "face_detections")
         self.pub_hand = self.publisher(keys.hand_detections(rig), "hand_detections")
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
-        if self.publish_calibration:
-            ck = keys.calibration(rig)
-            self._calib_bytes = encode("calibration", self._calib_body)
-            self._calib_q = self.session.declare_queryable(ck, lambda q: q.reply(ck, self._calib_bytes))
-            self.pub_calib = self.publisher(ck, "calibration", control=True)
-            self.pub_calib.put(self._calib_body)
-        self._calib_t = time.monotonic()
+        self.calib_source = self.serve_calibration(self.cameras) if self.publish_calibration else None
         for name in self.names:
             self.subscribe(keys.camera_frame(rig, name), "camera_frame", self._on_frame)
         self.subscribe(keys.skeletons(rig), "skeletons", self._on_skeletons)
@@ -353,10 +344,8 @@ class InferenceService(Service):
         self._ready = [r for r in self._ready if r > seq]
         if self.mode != "live":
             self._awaiting = (seq, time.monotonic())
-        if self.publish_calibration and not self.n_body:
-            # again right before the first detections: services that subscribed after start-up
-            # (and, in replay mode, do not query) get the rig before they get detections
-            self.pub_calib.put(self._calib_body)
+        if self.calib_source is not None:
+            self.calib_source.put_before_first()
         t_trigger = min(t for _, t in entry.values())
         blank = None
         images = []
@@ -409,9 +398,8 @@ class InferenceService(Service):
     def tick(self) -> bool:
         now = time.monotonic()
         if self.mode == "live":
-            if self.publish_calibration and now - self._calib_t > 2.0:
-                self._calib_t = now
-                self.pub_calib.put(self._calib_body)
+            if self.calib_source is not None:
+                self.calib_source.put_due()
             for seq in sorted(s for s, t0 in self._first_seen.items() if now - t0 > self.window_s):
                 if seq in self._pending:
                     self._run_frame_set(seq)

@@ -28,8 +28,7 @@ import sys
 import time
 
 from appliance.bus import keys
-from appliance.bus.codec import encode
-from appliance.bus.convert import body_detections_body, calibration_body
+from appliance.bus.convert import body_detections_body
 from appliance.datasets.fourda import load_dataset
 from appliance.errors import ConfigError
 from appliance.service.base import Service, main, wait_for_settings
@@ -71,12 +70,7 @@ class ReplaySource(Service):
 
     def setup(self):
         rig = self.rig
-        self._calib_bytes = encode("calibration", dict(calibration_body(self.dataset.cameras), source=self.section))
-        self._calib_key = keys.calibration(rig)
-        self._calib_queryable = self.session.declare_queryable(
-            self._calib_key, lambda q: q.reply(self._calib_key, self._calib_bytes)
-        )
-        self.pub_calib = self.publisher(self._calib_key, "calibration", control=True)
+        self.calib_source = self.serve_calibration(self.dataset.cameras, publish_now=False)
         self.pub_det = self.publisher(keys.body_detections(rig), "body_detections")
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
         self.subscribe_wait_for()
@@ -86,7 +80,7 @@ class ReplaySource(Service):
             # ready heartbeats seen, and (belt and braces) the detections publisher matched
             if self.waiting_for_services(self.pub_det.matching, "(no detection subscriber)"):
                 return False
-            self.pub_calib.put(self.calibration_message())
+            self.calib_source.put()
             self._phase = "publishing"
             self._next_t = time.monotonic()
             return True
@@ -116,9 +110,6 @@ class ReplaySource(Service):
                 self.log.info("end of stream after %d frames", self._published)
                 self._phase = "done"
         return True
-
-    def calibration_message(self) -> dict:
-        return dict(calibration_body(self.dataset.cameras), source=self.section)
 
     def _record_latency(self, seconds: float) -> None:
         self._lat_sum += seconds

@@ -49,8 +49,7 @@ import time
 import numpy as np
 
 from appliance.bus import keys
-from appliance.bus.codec import encode
-from appliance.bus.convert import body_detections_body, calibration_body
+from appliance.bus.convert import body_detections_body
 from appliance.capture.sync import FrameSetSynchronizer
 from appliance.errors import ConfigError, DataFormatError
 from appliance.service.base import Service, main
@@ -132,7 +131,6 @@ class SimDetector(Service):
         self.seed = int(self.data.info.get("seed", 0)) if seed < 0 else int(seed)
         self.names = self.data.cameras.names
         #: the calibration message, stamped with this service's name
-        self._calib_body = dict(calibration_body(self.data.cameras), source=self.section)
         self.T = self.data.num_frames
         # complete frame sets only (the simulated detections cover every view); replay: never
         # expire a set (lossless) and hold as many open as the grabbers need -- one that starts
@@ -155,14 +153,7 @@ class SimDetector(Service):
         self.pub_face = self.publisher(keys.face_detections(rig), "face_detections")
         self.pub_hand = self.publisher(keys.hand_detections(rig), "hand_detections")
         self.pub_eos = self.publisher(keys.end_of_stream(rig), "end_of_stream", control=True)
-        if self.publish_calibration:
-            calib_key = keys.calibration(rig)
-            self._calib_bytes = encode("calibration", self._calib_body)
-            self._calib_q = self.session.declare_queryable(calib_key, lambda q: q.reply(calib_key, self._calib_bytes))
-            self.pub_calib = self.publisher(calib_key, "calibration", control=True)
-            self.pub_calib.put(self._calib_body)
-        self._calib_sent_at = time.monotonic()
-        self._calib_before_first = self.publish_calibration
+        self.calib_source = self.serve_calibration(self.data.cameras) if self.publish_calibration else None
         for name in self.names:
             # the simulated detections need no pixels: a frame in a ring is not copied out
             self.subscribe(keys.camera_frame(rig, name), "camera_frame", self._on_frame, header_only=True)
@@ -192,11 +183,8 @@ class SimDetector(Service):
         self._sync_dropped = dropped
 
     def _publish_frame(self, seq: int, entry: dict) -> None:
-        if self._calib_before_first:
-            # again right before the first detections: services that subscribed after start-up
-            # (and missed the queryable) get the rig before they get detections
-            self._calib_before_first = False
-            self.pub_calib.put(self._calib_body)
+        if self.calib_source is not None:
+            self.calib_source.put_before_first()
         t_trigger = min(entry.values())
         k = self._scene_of_seq.pop(seq, seq % self.T)
         self._frames_of_seq[seq] = (k, t_trigger)
@@ -244,9 +232,8 @@ class SimDetector(Service):
 
     def tick(self) -> bool:
         now = time.monotonic()
-        if self.mode == "live" and self.publish_calibration and now - self._calib_sent_at > 2.0:
-            self._calib_sent_at = now
-            self.pub_calib.put(self._calib_body)
+        if self.mode == "live" and self.calib_source is not None:
+            self.calib_source.put_due()
         if self.mode == "live":
             self._emit(self.sync.poll(now))
         # on_end_of_stream comes once a grabber's announced frames were handled, or after the

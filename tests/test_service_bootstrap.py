@@ -38,8 +38,7 @@ def pipeline(sim_dataset):
                       "sim_detector")
     det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
         _Capture("hand_detections")
-    det.pub_calib = _Capture("calibration")
-    det._calib_before_first = True
+    det.calib_source = None
     for t in range(T):
         for cam in data.cameras:
             det._on_frame({"camera": cam.name, "seq": t, "t_trigger_ns": 1000 * t}, "k")

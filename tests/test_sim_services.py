@@ -4,6 +4,7 @@ simulated studio pipeline run losslessly (grabbers -> sim detector -> associatio
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -34,6 +35,16 @@ class _Capture:
 
     def put(self, body):
         self.bodies.append(decode(encode(self.type_name, body), self.type_name))
+
+
+def _serve_calibration(service, cameras) -> _Capture:
+    """The service's calibration source as its setup makes it (no bus: the queryable is not
+    declared, the publisher is a _Capture, returned), nothing published yet."""
+    cap = _Capture("calibration")
+    service.session = SimpleNamespace(declare_queryable=lambda key, handler: None)
+    service.publisher = lambda key, type_name, control=False: cap
+    service.calib_source = service.serve_calibration(cameras, publish_now=False)
+    return cap
 
 
 def _config(root, **detector):
@@ -103,7 +114,7 @@ def test_bounce_playback_moves_on_without_a_jump_and_the_detector_follows_frame_
     det = SimDetector(_config(root), "sim_detector")
     det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
         _Capture("hand_detections")
-    det.pub_calib, det._calib_before_first = _Capture("calibration"), False
+    det.calib_source = None
     data = load_sim_dataset(root)
     for cam in rig:   # trigger 4 played dataset frame 2 (bounce; "wrap" would have played 0)
         det._on_frame({"camera": cam.name, "seq": 4, "t_trigger_ns": 4000, "frame_id": 2}, "k")
@@ -123,7 +134,7 @@ def test_replay_detector_waits_for_a_grabber_that_starts_hundreds_of_frames_late
     det = SimDetector(_config(root), "sim_detector")
     det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
         _Capture("hand_detections")
-    det.pub_calib, det._calib_before_first = _Capture("calibration"), False
+    det.calib_source = None
     n = 200
     for cam in rig:
         for seq_no in range(n):
@@ -139,14 +150,13 @@ def test_detector_answers_like_the_dataset(dataset):
     det = SimDetector(_config(root), "sim_detector")
     det.pub_body, det.pub_face, det.pub_hand = _Capture("body_detections"), _Capture("face_detections"), \
         _Capture("hand_detections")
-    det.pub_calib = _Capture("calibration")
-    det._calib_before_first = True
     data = load_sim_dataset(root)
+    calib = _serve_calibration(det, data.cameras)
     for seq_no in range(T):
         for cam in rig:
             det._on_frame({"camera": cam.name, "seq": seq_no, "t_trigger_ns": 1000 * seq_no}, "k")
     assert [b["seq"] for b in det.pub_body.bodies] == list(range(T))
-    assert len(det.pub_calib.bodies) == 1 and len(det.pub_calib.bodies[0]["cameras"]) == len(rig)
+    assert len(calib.bodies) == 1 and len(calib.bodies[0]["cameras"]) == len(rig)    # before the first detections
     for t, b in enumerate(det.pub_body.bodies):
         for v in range(len(rig)):
             for j in range(25):

@@ -249,6 +249,46 @@ class Publisher:
             self._on_put()
 
 
+class CalibrationSource:
+    """The rig's calibration as served by the service that is its source (a detector on a
+    dataset or on rendered frames, a replayed dataset): the ``calibration`` message, its
+    ``source`` the service's section; a queryable on the same key that answers it (services
+    started later ask it, :meth:`Service.subscribe_calibration`), and a control (never
+    dropped) publisher. Published at once unless ``publish_now`` is false.
+
+    :meth:`put` publishes it again; :meth:`put_before_first` once, right before the service's
+    first outputs (services that subscribed after start-up and do not query -- replay mode --
+    get the rig before what depends on it); :meth:`put_due` when ``every_s`` (2 s) have passed
+    since the last one (live: a subscriber whose query went unanswered)."""
+
+    def __init__(self, service: "Service", cameras, publish_now: bool = True, every_s: float = 2.0):
+        from appliance.bus.convert import calibration_body
+
+        key = keys.calibration(service.rig)
+        self.body = dict(calibration_body(cameras), source=service.section)
+        data = encode("calibration", self.body)
+        self.every_s = float(every_s)
+        self._queryable = service.session.declare_queryable(key, lambda q: q.reply(key, data))
+        self._pub = service.publisher(key, "calibration", control=True)
+        self._first_sent = False
+        self._sent_at = time.monotonic()
+        if publish_now:
+            self.put()
+
+    def put(self) -> None:
+        self._pub.put(self.body)
+        self._sent_at = time.monotonic()
+
+    def put_before_first(self) -> None:
+        if not self._first_sent:
+            self._first_sent = True
+            self.put()
+
+    def put_due(self) -> None:
+        if time.monotonic() - self._sent_at > self.every_s:
+            self.put()
+
+
 class Service:
     """Base class of every appliance service (see module docstring)."""
 
@@ -456,6 +496,11 @@ class Service:
         if self._rig_cameras is not None and cams != self._rig_cameras:
             raise MessageError("calibration", "cameras", f"cameras {cams} do not fit the running rig "
                                f"{self._rig_cameras} (restart the services to change the rig)")
+
+    def serve_calibration(self, cameras, publish_now: bool = True) -> CalibrationSource:
+        """Be the rig's calibration source for ``cameras`` (a CameraGroup): see
+        :class:`CalibrationSource`; call in :meth:`setup`."""
+        return CalibrationSource(self, cameras, publish_now)
 
     def _request_calibration(self) -> None:
         if getattr(self, "_calib_sub", None) is None or self._calib_seen or self.mode != "live":
