@@ -828,3 +828,67 @@ def test_a_failed_cuda_graph_capture_runs_the_model_node_by_node(monkeypatch, ca
     monkeypatch.setattr(T, "_CapturedGraph", Wrong)
     model.run(x[:1])
     assert not g.cuda_graphs and "differs from the node-by-node run" in g.graph_failures[0]
+
+
+def test_crops_cut_on_the_torch_device_are_the_cpu_crops():
+    """The torch providers cut crops where they run (each image sent there once): rotated,
+    mirrored and partly outside the image, they equal ``extract_many``'s (OpenCV) to within its
+    rounding to uint8 (half a level), and one image array is sent once for every crop of it."""
+    from skimage.data import astronaut
+
+    from appliance.inference.crops import extract_many
+    from appliance.inference.torch_graph import DeviceImages, sample_crops
+
+    img = np.ascontiguousarray(np.pad(astronaut(), ((0, 200), (0, 300), (0, 0))))    # 712 x 812, not square
+    rng = np.random.default_rng(0)
+    crops = [Crop(np.array([rng.uniform(0, 812), rng.uniform(0, 712)]), rng.uniform(40, 500), rng.uniform(-3, 3),
+                  mirror=bool(k % 3 == 0)) for k in range(12)]
+    want = extract_many([(img, c) for c in crops], 224, (0.0, 1.0)) * 255.0
+    images = DeviceImages(keep=2)
+    got = sample_crops(images.get(img, "cpu"), [c.matrix(224) for c in crops], 224).numpy()
+    assert got.shape == want.shape
+    assert np.abs(got - want).max() < 0.55 and np.abs(got - want).mean() < 0.1
+    assert want[:, :, 0, 0].min() == 0.0 or want[:, :, -1, -1].min() == 0.0       # some crops leave the image
+    assert images.get(img, "cpu") is images.get(img, "cpu")                       # sent once
+    other = img.copy()
+    assert images.get(other, "cpu") is not images.get(img, "cpu")
+    images.get(img[::2], "cpu")                                                  # keep = 2: the first one goes
+    assert len(images._items) == 2
+
+
+def test_the_torch_providers_run_the_crops_they_cut_as_onnx_runtime_runs_them():
+    """``Model.run_crops`` on ``torch_cpu`` (crops cut on the torch device) answers for every
+    installed model what ONNX Runtime answers for the same input (the crops it cut); a frame
+    set through it finds the astronaut's body and face where ONNX Runtime's frame set does
+    (OpenCV's crops are rounded to uint8, which alone moves BlazePose's points by up to ~3 px
+    on this photo and its face mesh by up to ~0.7 px)."""
+    from skimage.data import astronaut
+
+    from appliance.inference.crops import extract_many
+    from appliance.inference.frameset import FrameSetInference, load_role_models
+    from appliance.inference.torch_graph import DeviceImages
+
+    img = astronaut()
+    crops = [Crop(np.array([224.0, 130.0]), 150.0, 0.0), Crop(np.array([230.0, 250.0]), 480.0, 0.2),
+             Crop(np.array([200.0, 200.0]), 300.0, -0.4, mirror=True)]
+    for name, e in _installed().items():
+        path = models_dir() / e["file"]
+        a, b = Model(name, path, cfg=EngineConfig(providers=["cpu"])), Model(name, path, cfg=EngineConfig(providers=["torch_cpu"]))
+        requests = [(img, c) for c in crops]
+        got = b.run_crops(requests, (-1.0, 1.0))
+        assert b.spent["crops"] == 3
+        cut = b.session.graph.crops(requests, (-1.0, 1.0), DeviceImages()).numpy()
+        assert np.abs(cut - extract_many(requests, a.input_chw[1], (-1.0, 1.0))).max() < 2 * 0.55 / 255, name
+        want = a.run(cut)
+        for k in want:
+            assert np.abs(want[k] - got[k]).max() < 1e-4 * max(1.0, float(np.abs(want[k]).max())), (name, k)
+    found = []
+    for providers in (["cpu"], ["torch_cpu"]):
+        infer = FrameSetInference(load_role_models(EngineConfig(providers=providers)))
+        bodies = infer.body([img], [None])
+        found.append((bodies[0].landmarks, infer.faces([img], bodies)[0]))
+    (b0, f0), (b1, f1) = found
+    assert len(b0) == len(b1) == 1 and len(f0) == len(f1) == 1
+    seen = [body25.JOINT_INDEX[n] for n in ("nose", "neck", "r_shoulder", "l_shoulder", "r_eye", "l_eye")]
+    assert np.abs(b0[0].body25[seen, :2] - b1[0].body25[seen, :2]).max() < 5.0
+    assert np.abs(f0[0].landmarks[:, :2] - f1[0].landmarks[:, :2]).max() < 1.5

@@ -44,10 +44,13 @@ class RoleBatch:
         if not reqs:
             return []
         S = self.model.input_chw[1]
-        x = extract_many([(img, c) for img, c, _ in reqs], S, self.value_range)
         out = []
         for i in range(0, len(reqs), self.max_batch):
             part = reqs[i:i + self.max_batch]
-            outputs = self.model.run(x[i:i + len(part)])
+            pairs = [(img, c) for img, c, _ in part]
+            if hasattr(self.model, "run_crops"):      # an engine Model: it cuts the crops where it runs
+                outputs = self.model.run_crops(pairs, self.value_range)
+            else:
+                outputs = self.model.run(extract_many(pairs, S, self.value_range))
             out.extend(self.decode(outputs, [c for _, c, _ in part], [m for _, _, m in part]))
         return out

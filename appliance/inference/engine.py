@@ -227,9 +227,25 @@ class Model:
             outs = [np.concatenate([p[k] for p in parts]) for k in range(len(self.output_names))]
         else:
             outs = self.session.run(None, {self.input_name: x})
+        return self._spent(len(x), t0, c0, outs)
+
+    def run_crops(self, requests: list, value_range=(0.0, 1.0)) -> dict[str, np.ndarray]:
+        """Outputs for ``(image, crop)`` requests (RGB uint8 images, appliance.inference.crops.
+        Crop), cut out to the model's input: on the model's device where the session can (the
+        torch providers: appliance.inference.torch_graph, each image sent there once), else on
+        the CPU (appliance.inference.crops.extract_many) and run as :meth:`run`. Cutting on
+        the device counts as the run's time (:attr:`spent`), on the CPU it does not."""
+        from appliance.inference.crops import extract_many
+
+        if not requests or not hasattr(self.session, "run_crops") or self.fixed_batch:
+            return self.run(extract_many(requests, self.input_chw[1], value_range))
+        t0, c0 = time.perf_counter(), time.process_time()
+        return self._spent(len(requests), t0, c0, self.session.run_crops(requests, value_range))
+
+    def _spent(self, n: int, t0: float, c0: float, outs: list) -> dict[str, np.ndarray]:
         wall = time.perf_counter() - t0
-        self.times.add(len(x), 1e3 * wall)
+        self.times.add(n, 1e3 * wall)
         self.spent["wall_s"] += wall
         self.spent["cpu_s"] += time.process_time() - c0
-        self.spent["crops"] += len(x)
+        self.spent["crops"] += n
         return dict(zip(self.output_names, outs))

@@ -114,15 +114,17 @@ class TorchGraph:
             env[outs[0]] = self._run(op, ins, a, env)
         return [env[n] for n in self.output_names]
 
-    def _on_device(self, x: np.ndarray):
+    def _on_device(self, x):
+        """``x`` (a float32 array, or a tensor) as the graph's input: its device, dtype, layout."""
         import torch
 
-        return torch.from_numpy(np.ascontiguousarray(x, np.float32)).to(self.device, self.dtype).contiguous(
-            memory_format=self.layout)
+        if isinstance(x, np.ndarray):
+            x = torch.from_numpy(np.ascontiguousarray(x, np.float32))
+        return x.to(self.device, self.dtype).contiguous(memory_format=self.layout)
 
-    def __call__(self, x: np.ndarray) -> list[np.ndarray]:
-        """Float32 outputs of a (B, C, H, W) float32 batch: through a CUDA graph where they are
-        on, else node by node."""
+    def __call__(self, x) -> list[np.ndarray]:
+        """Float32 outputs of a (B, C, H, W) batch (a float32 array, or a tensor such as
+        :meth:`crops` makes): through a CUDA graph where they are on, else node by node."""
         import torch
 
         if self.cuda_graphs:
@@ -131,6 +133,31 @@ class TorchGraph:
                 return captured.run(x)
         with torch.inference_mode():
             return [t.float().cpu().numpy() for t in self.forward(self._on_device(x))]
+
+    def crops(self, requests: list, value_range=(0.0, 1.0), images: DeviceImages | None = None):
+        """The network input of ``(image, crop)`` requests (RGB uint8 images, appliance.inference.
+        crops.Crop), cut out on this graph's device: each image goes there once (``images``
+        keeps them for the other crops and models of the frame set), every crop is sampled
+        bilinearly from it (zero outside the image, as ``cv2.warpAffine`` in
+        :func:`appliance.inference.crops.extract_many`, without its rounding to uint8) and
+        scaled to ``value_range``. A (N, C, S, S) tensor in the graph's dtype and layout."""
+        import torch
+
+        images = images if images is not None else DeviceImages()
+        S = self.input_chw[1]
+        lo, hi = value_range
+        out = torch.empty((len(requests), self.input_chw[0], S, S), device=self.device, dtype=torch.float32)
+        by_image: dict[int, list[int]] = {}
+        for k, (image, _) in enumerate(requests):
+            by_image.setdefault(id(image), []).append(k)
+        with torch.no_grad():
+            for ks in by_image.values():
+                image = requests[ks[0]][0]
+                out[ks] = sample_crops(images.get(image, self.device), [requests[k][1].matrix(S) for k in ks], S)
+            out.mul_((hi - lo) / 255.0)
+            if lo:
+                out.add_(lo)
+            return out.to(self.dtype).contiguous(memory_format=self.layout)
 
     def padded(self, x: np.ndarray, batch: int) -> list[np.ndarray]:
         """What a graph captured for ``batch`` answers for ``x`` (zero rows added up to
@@ -274,20 +301,76 @@ class _CapturedGraph:
             with torch.cuda.graph(self.cuda_graph):
                 self.outputs = graph.forward(self.input)
 
-    def run(self, x: np.ndarray) -> list[np.ndarray]:
+    def run(self, x) -> list[np.ndarray]:
+        """Outputs for ``x`` (a float32 array, or a tensor on any device), at most ``batch`` rows."""
         import torch
 
         n = len(x)
         with torch.no_grad():
-            self.input[:n].copy_(torch.from_numpy(np.ascontiguousarray(x, np.float32)))
+            if isinstance(x, np.ndarray):
+                x = torch.from_numpy(np.ascontiguousarray(x, np.float32))
+            self.input[:n].copy_(x)
             if n < self.batch:
                 self.input[n:].zero_()
             self.cuda_graph.replay()
             return [t[:n].float().cpu().numpy() for t in self.outputs]
 
 
+class DeviceImages:
+    """Frame images on a torch device as float32 (1, C, H, W) tensors, each uploaded once for
+    however many crops and models read it: kept by array object (the array is held, so its id
+    is not reused) for the last ``keep`` images (a frame set's views, and the one before)."""
+
+    def __init__(self, keep: int = 16):
+        from collections import OrderedDict
+
+        self.keep = int(keep)
+        self._items: OrderedDict = OrderedDict()
+
+    def get(self, image: np.ndarray, device):
+        import torch
+
+        key = (id(image), str(device))
+        hit = self._items.get(key)
+        if hit is not None and hit[0] is image:
+            self._items.move_to_end(key)
+            return hit[1]
+        t = torch.from_numpy(np.ascontiguousarray(image)).to(device)          # uint8 over the bus
+        t = t.permute(2, 0, 1).unsqueeze(0).float() if t.ndim == 3 else t[None, None].float()
+        self._items[key] = (image, t)
+        while len(self._items) > self.keep:
+            self._items.popitem(last=False)
+        return t
+
+
+def sample_crops(image, matrices: list[np.ndarray], S: int):
+    """(N, C, S, S) float32 crops of a (1, C, H, W) float32 image tensor: crop pixel (u, v)
+    takes the image at ``M^-1 (u, v, 1)`` (each M a (2, 3) image px -> crop px map, OpenCV
+    pixel centres), bilinear, zero outside the image."""
+    import torch
+    import torch.nn.functional as F
+
+    _, C, H, W = image.shape
+    n = len(matrices)
+    inv = np.empty((n, 2, 3))
+    for k, M in enumerate(matrices):
+        A = np.linalg.inv(M[:, :2])
+        inv[k] = np.hstack([A, -A @ M[:, 2:]])
+    inv_t = torch.as_tensor(inv, dtype=torch.float32, device=image.device)
+    u = torch.arange(S, dtype=torch.float32, device=image.device)
+    uv1 = torch.stack([u[None, :].expand(S, S), u[:, None].expand(S, S), torch.ones(S, S, device=image.device)], -1)
+    xy = torch.einsum("nij,hwj->nhwi", inv_t, uv1)                  # image px of every crop px
+    grid = torch.stack([2.0 * xy[..., 0] / (W - 1) - 1.0, 2.0 * xy[..., 1] / (H - 1) - 1.0], -1)
+    # the crops stacked as one tall grid: one sampling call per image
+    out = F.grid_sample(image, grid.reshape(1, n * S, S, 2), mode="bilinear", padding_mode="zeros",
+                        align_corners=True)
+    return out.reshape(C, n, S, S).permute(1, 0, 2, 3)
+
+
 class TorchSession:
-    """A :class:`TorchGraph` with the part of onnxruntime.InferenceSession the engine uses."""
+    """A :class:`TorchGraph` with the part of onnxruntime.InferenceSession the engine uses,
+    and :meth:`run_crops` (crops cut out on the device, from images uploaded once for every
+    torch session of the process: :data:`DEVICE_IMAGES`)."""
 
     def __init__(self, path: str | Path, provider: str, half: bool = False, cuda_graphs: bool = True):
         import torch
@@ -302,8 +385,16 @@ class TorchSession:
         (x,) = feed.values()
         return self.graph(x)
 
+    def run_crops(self, requests: list, value_range=(0.0, 1.0)) -> list[np.ndarray]:
+        """Outputs for ``(image, crop)`` requests (:meth:`TorchGraph.crops`)."""
+        return self.graph(self.graph.crops(requests, value_range, DEVICE_IMAGES))
+
     def get_providers(self) -> list[str]:
         return [self.provider]
+
+
+#: the frame images the torch sessions of this process cut their crops from
+DEVICE_IMAGES = DeviceImages()
 
 
 def torch_providers() -> list[str]:
