@@ -19,6 +19,14 @@ graph does, on any device: the tests check it on the CPU). A captured graph is c
 against the node-by-node run on random input; a capture that fails or disagrees turns the
 graphs off for that model, with a warning naming it and why, and the model goes on node by
 node (:attr:`TorchGraph.graph_failures`).
+
+**Crops on the device** (:meth:`TorchSession.run_crops`, what the engine's
+``Model.run_crops`` uses): instead of cutting every crop on the CPU with OpenCV, converting it
+to float32 and sending it over, each frame image goes to the device once, as uint8
+(:class:`DeviceImages`, shared by the sessions of the process: body, face and hand crops of a
+frame set come from the same images), and the crops are sampled there
+(:func:`sample_crops`: bilinear, zero outside, the same pixel convention as
+``cv2.warpAffine``; equal to OpenCV's crops but for their rounding to uint8).
 """
 
 from __future__ import annotations
