@@ -336,6 +336,7 @@ class DeviceImages:
         self._items: OrderedDict = OrderedDict()
 
     def get(self, image: np.ndarray, device):
+        """The (1, C, H, W) float32 tensor on ``device`` of an (H, W, C) uint8 image."""
         import torch
 
         key = (id(image), str(device))
@@ -344,7 +345,7 @@ class DeviceImages:
             self._items.move_to_end(key)
             return hit[1]
         t = torch.from_numpy(np.ascontiguousarray(image)).to(device)          # uint8 over the bus
-        t = t.permute(2, 0, 1).unsqueeze(0).float() if t.ndim == 3 else t[None, None].float()
+        t = t.permute(2, 0, 1).unsqueeze(0).float()
         self._items[key] = (image, t)
         while len(self._items) > self.keep:
             self._items.popitem(last=False)
