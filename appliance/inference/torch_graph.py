@@ -32,6 +32,7 @@ frame set come from the same images), and the crops are sampled there
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -344,7 +345,9 @@ class DeviceImages:
         if hit is not None and hit[0] is image:
             self._items.move_to_end(key)
             return hit[1]
-        t = torch.from_numpy(np.ascontiguousarray(image)).to(device)          # uint8 over the bus
+        with warnings.catch_warnings():      # a read-only frame off the bus: only read, copied over
+            warnings.simplefilter("ignore", UserWarning)
+            t = torch.from_numpy(np.ascontiguousarray(image)).to(device)      # uint8 over the bus
         t = t.permute(2, 0, 1).unsqueeze(0).float()
         self._items[key] = (image, t)
         while len(self._items) > self.keep:
