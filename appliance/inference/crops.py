@@ -10,6 +10,7 @@ the image.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -27,22 +28,29 @@ class Crop:
     tag: object = None
     mirror: bool = False
 
+    def _rotation(self, S: int) -> tuple[float, float, float, float, float, float]:
+        """(a, b, c, d, tx, ty): the affine map image px -> crop px is ``[[a, b], [c, d]] p + t``
+        (plain floats: this runs ~100 times a frame set)."""
+        s = S / max(float(self.size), 1e-6)
+        co, si = math.cos(self.angle) * s, math.sin(self.angle) * s
+        # rotate image points about the centre by +angle (y down: this turns the crop's up to the image's up)
+        a, b, c, d = co, -si, si, co
+        if self.mirror:
+            a, b = -a, -b
+        cx, cy = float(self.center[0]), float(self.center[1])
+        return a, b, c, d, S / 2.0 - (a * cx + b * cy), S / 2.0 - (c * cx + d * cy)
+
     def matrix(self, S: int) -> np.ndarray:
         """(2, 3) affine map image px -> crop input px (``S x S``)."""
-        s = S / max(self.size, 1e-6)
-        c, si = np.cos(self.angle), np.sin(self.angle)
-        # rotate image points about the centre by +angle (y down: this turns the crop's up to the image's up)
-        R = np.array([[c, -si], [si, c]]) * s
-        if self.mirror:
-            R = np.array([[-1.0, 0.0], [0.0, 1.0]]) @ R
-        t = np.array([S / 2.0, S / 2.0]) - R @ np.asarray(self.center, float)
-        return np.hstack([R, t[:, None]])
+        a, b, c, d, tx, ty = self._rotation(S)
+        return np.array([[a, b, tx], [c, d, ty]])
 
     def to_image(self, pts: np.ndarray, S: int) -> np.ndarray:
         """(N, 2) crop input px -> image px."""
-        M = self.matrix(S)
-        A, t = M[:, :2], M[:, 2]
-        return (np.asarray(pts, float)[:, :2] - t) @ np.linalg.inv(A).T
+        a, b, c, d, tx, ty = self._rotation(S)
+        det = a * d - b * c
+        inv_t = np.array([[d, -c], [-b, a]]) / det                  # (A^-1)^T of A = [[a, b], [c, d]]
+        return (np.asarray(pts, float)[:, :2] - (tx, ty)) @ inv_t
 
     @property
     def box(self) -> np.ndarray:
