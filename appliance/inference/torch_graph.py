@@ -287,6 +287,20 @@ class TorchGraph:
         raise ValueError(op)
 
 
+_POOL = []
+
+
+def _graph_pool():
+    """One memory pool for every captured graph of the process: a graph's outputs are read
+    (copied to the host) right after its replay and no two graphs run at once, so they can
+    share the memory of their intermediates (the largest graph's, not the sum of ~30)."""
+    import torch
+
+    if not _POOL:
+        _POOL.append(torch.cuda.graph_pool_handle())
+    return _POOL[0]
+
+
 class _CapturedGraph:
     """A :class:`TorchGraph`'s nodes for one batch size, captured as one CUDA graph: a static
     input tensor, written before each replay, and the static outputs it leaves."""
@@ -307,7 +321,7 @@ class _CapturedGraph:
                     graph.forward(self.input)
             torch.cuda.current_stream().wait_stream(side)
             self.cuda_graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(self.cuda_graph):
+            with torch.cuda.graph(self.cuda_graph, pool=_graph_pool()):
                 self.outputs = graph.forward(self.input)
 
     def run(self, x) -> list[np.ndarray]:
