@@ -11,8 +11,9 @@
 # `make install`) and a rendered 2-frame studio, made here first:
 #   appliance sim --scene studio --frames 2 --seed 0 --images --out out/gpu-bench
 # Prints the device, then the benchmark's JSON (also written to $OUT/gpu-bench.json when $OUT
-# is set); with torch_cuda a second run node by node (--cuda-graphs off, gpu-bench-nodes.json)
-# shows what the CUDA graphs gain. Exit code: the first failing run's, else 0.
+# is set); a second run shows what the GPU path's own parts gain: with torch_cuda node by node
+# (--cuda-graphs off, gpu-bench-nodes.json), with tensorrt / cuda the crops cut on the CPU
+# (--gpu-crops off, gpu-bench-cpu-crops.json). Exit code: the first failing run's, else 0.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
@@ -29,7 +30,12 @@ bench() {
 }
 rc=0
 bench | tee "${OUT:-/tmp}/gpu-bench.json" || rc=$?
-if [ "$PROVIDERS" = torch_cuda ]; then
-    bench --cuda-graphs off | tee "${OUT:-/tmp}/gpu-bench-nodes.json" || { r=$?; [ "$rc" -ne 0 ] || rc=$r; }
+case "$PROVIDERS" in
+    torch_cuda) second=(--cuda-graphs off); name=nodes ;;
+    tensorrt*|cuda*) second=(--gpu-crops off); name=cpu-crops ;;
+    *) second=() ;;
+esac
+if [ ${#second[@]} -gt 0 ]; then
+    bench "${second[@]}" | tee "${OUT:-/tmp}/gpu-bench-$name.json" || { r=$?; [ "$rc" -ne 0 ] || rc=$r; }
 fi
 exit "$rc"

@@ -12,7 +12,8 @@ bootstrapping asks. The models, their checks and the execution providers: applia
 (engine, models, frameset); the heartbeat adds ``providers`` {role: provider really used},
 ``batches`` {role: {batch size: median ms}}, ``frame_sets`` (run so far),
 ``crops_per_frame_set`` {role: mean crops}, under ``torch_cuda`` ``cuda_graphs`` {role: {on,
-captured batch sizes, failures}}, and ``trigger_restarts`` (times the trigger
+captured batch sizes, failures}}, ``crops_cut_on`` {role: "opencv" or "torch:<device>"}, and
+``trigger_restarts`` (times the trigger
 numbering started over -- a trigger box restarted -- and the service went on with the new
 one instead of taking its frames as late: appliance.capture.trigger.TriggerOrder). Live, a
 system that fell behind does not crop where people were: skeletons older than
@@ -44,6 +45,9 @@ Settings ([services.inference]):
     fp16 = true                     TensorRT fp16 (and torch_cuda's)
     cuda_graphs = true              torch_cuda: each batch size runs as a captured CUDA graph (a
                                     failed capture falls back to node by node, with a warning)
+    gpu_crops = true                tensorrt / cuda with PyTorch seeing the GPU: crops cut on the
+                                    GPU and bound to ONNX Runtime in GPU memory (a failure falls
+                                    back to OpenCV on the CPU, with a warning)
     models_dir = ""                 installed models (default .cache/models, `appliance models
                                     install`)
     user_models = {}                per role {path = "x.onnx", sha256 = "..."} replacing a default
@@ -159,6 +163,8 @@ class InferenceService(Service):
         Setting("fp16", True, "TensorRT fp16 (and torch_cuda's)"),
         Setting("cuda_graphs", True, "torch_cuda: each batch size runs as a captured CUDA graph (a failed capture "
                 "falls back to node by node, with a warning)"),
+        Setting("gpu_crops", True, "tensorrt / cuda with PyTorch seeing the GPU: crops cut on the GPU and bound to "
+                "ONNX Runtime in GPU memory (a failure falls back to OpenCV on the CPU, with a warning)"),
         Setting("models_dir", "", "installed models (default .cache/models, `appliance models install`)"),
         Setting("user_models", {}, 'per role {path = "x.onnx", sha256 = "..."} replacing a default (roles: '
                 "person_detector, body, hand_locate, hand_keypoints, face_landmarks)"),
@@ -232,7 +238,7 @@ class InferenceService(Service):
         providers = s.get("providers", "auto", object)
         cfg = EngineConfig(providers=providers, threads=s.get("threads", 0, int), max_batch=s.get("max_batch", 32, int),
                            trt_cache=s.get("trt_cache", ".cache/trt", str), fp16=s.get("fp16", True, bool),
-                           cuda_graphs=s.get("cuda_graphs", True, bool))
+                           cuda_graphs=s.get("cuda_graphs", True, bool), gpu_crops=s.get("gpu_crops", True, bool))
         models_dir = s.get("models_dir", "", str)
         # the frame set settings: every InferenceSettings field declared here, by the same name
         declared = {d.name for d in self.SETTINGS}
@@ -281,6 +287,7 @@ class InferenceService(Service):
         graphs = {role: g for role, m in self.models.items() if (g := m.cuda_graphs()) is not None}
         if graphs:
             body["cuda_graphs"] = graphs
+        body["crops_cut_on"] = {role: m.crops_cut_on for role, m in self.models.items()}
         return body
 
     # -- frames -> body + faces -----------------------------------------------------------------

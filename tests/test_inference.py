@@ -892,3 +892,40 @@ def test_the_torch_providers_run_the_crops_they_cut_as_onnx_runtime_runs_them():
     seen = [body25.JOINT_INDEX[n] for n in ("nose", "neck", "r_shoulder", "l_shoulder", "r_eye", "l_eye")]
     assert np.abs(b0[0].body25[seen, :2] - b1[0].body25[seen, :2]).max() < 5.0
     assert np.abs(f0[0].landmarks[:, :2] - f1[0].landmarks[:, :2]).max() < 1.5
+
+
+def test_crops_cut_by_torch_are_bound_to_onnx_runtime_by_pointer(monkeypatch, caplog):
+    """Under tensorrt / cuda the crops are cut on the GPU with PyTorch and bound to the ONNX
+    Runtime session in GPU memory (``gpu_crops``). The same code path on the CPU (a CPU torch
+    device, ONNX Runtime's CPU binding): every installed model answers as it does for the same
+    crops passed as an array; a binding that fails sends the model back to OpenCV's crops, with
+    a warning naming it, and it goes on answering."""
+    from skimage.data import astronaut
+
+    from appliance.inference.crops import extract_many
+    from appliance.inference.torch_graph import DeviceImages, cut_crops
+
+    img = astronaut()
+    requests = [(img, Crop(np.array([224.0, 130.0]), 150.0, 0.0)), (img, Crop(np.array([230.0, 250.0]), 480.0, 0.2)),
+                (img, Crop(np.array([200.0, 200.0]), 300.0, -0.4, mirror=True))]
+    for name, e in _installed().items():
+        m = Model(name, models_dir() / e["file"], cfg=EngineConfig(providers=["cpu"]))
+        assert m.crop_device is None and m.crops_cut_on == "opencv"     # no GPU here
+        m.crop_device = "cpu"                                            # the GPU path, on the CPU
+        assert m.crops_cut_on == "torch:cpu"
+        got = m.run_crops(requests, (-1.0, 1.0))
+        want = m.run(cut_crops(requests, m.input_chw, (-1.0, 1.0), "cpu", DeviceImages()).numpy())
+        for k in want:
+            assert np.array_equal(want[k], got[k]), (name, k)
+    opencv = m.run(extract_many(requests, m.input_chw[1], (-1.0, 1.0)))
+
+    def broken():
+        raise RuntimeError("no CUDA binding in this build")
+
+    monkeypatch.setattr(m.session, "io_binding", broken)
+    with caplog.at_level("WARNING", logger="appliance.inference"):
+        out = m.run_crops(requests, (-1.0, 1.0))
+    assert "crops on cpu failed" in caplog.text and "no CUDA binding" in caplog.text
+    assert m.crop_device is None and m.crops_cut_on == "opencv" and len(m.crop_failures) == 1
+    for k in out:
+        assert np.array_equal(out[k], opencv[k]), k

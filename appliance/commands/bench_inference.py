@@ -14,7 +14,8 @@ rest, i.e. cropping, decoding and grouping in Python), ``frame_sets_per_s`` (100
 median: the issue's GPU figure, one frame set after the other), ``roles`` {role: {batch: ms}},
 ``device``, ``threads``, ``load_average`` (1, 5, 15 min: figures taken on a loaded machine
 are not the machine's own); under ``torch_cuda`` also ``cuda_graphs`` {role: {on, captured
-batch sizes, failures}} (``--cuda-graphs off``: node by node).
+batch sizes, failures}} (``--cuda-graphs off``: node by node); ``crops_cut_on`` {role: "opencv"
+or "torch:<device>"} (``--gpu-crops off``: OpenCV under tensorrt / cuda too).
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ def register(sub, groups) -> None:
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (0: ONNX Runtime default)")
     p.add_argument("--cuda-graphs", choices=("on", "off"), default="on",
                    help="torch_cuda: run each batch size as a captured CUDA graph (default on)")
+    p.add_argument("--gpu-crops", choices=("on", "off"), default="on",
+                   help="tensorrt / cuda: cut the crops on the GPU with PyTorch (default on)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="an inference setting for this run (repeatable; names and defaults: the inference "
                         "service's settings, e.g. hand_keypoint_views=2)")
@@ -63,7 +66,7 @@ def run(args) -> int:
     from appliance.sim.export import load_sim_dataset
 
     cfg = EngineConfig(providers="auto" if args.providers == "auto" else args.providers.split(","), threads=args.threads,
-                       cuda_graphs=args.cuda_graphs == "on")
+                       cuda_graphs=args.cuda_graphs == "on", gpu_crops=args.gpu_crops == "on")
     models = load_role_models(cfg)
     roles = {}
     for role, m in models.items():
@@ -144,5 +147,6 @@ def run(args) -> int:
     graphs = {role: g for role, m in models.items() if (g := m.cuda_graphs()) is not None}
     if graphs:
         res["cuda_graphs"] = graphs
+    res["crops_cut_on"] = {role: m.crops_cut_on for role, m in models.items()}
     print_figures(res, args.json, title=None if args.json else "bench inference")
     return 0

@@ -61,6 +61,10 @@ class EngineConfig:
     CPU burnt for nothing on a shared one; off by default).
     cuda_graphs: ``torch_cuda`` runs each batch size as a captured CUDA graph (on by default;
     appliance.inference.torch_graph); no effect on the other providers.
+    gpu_crops: under ``tensorrt`` / ``cuda``, where PyTorch sees the GPU, the crops are cut on it
+    (appliance.inference.torch_graph.cut_crops) and handed to ONNX Runtime in GPU memory (I/O
+    binding) instead of being cut on the CPU and copied over (on by default; a failure goes
+    back to the CPU crops for that model, with a warning).
     """
 
     providers: str | list[str] = "auto"
@@ -70,6 +74,7 @@ class EngineConfig:
     fp16: bool = True
     spin: bool = False
     cuda_graphs: bool = True
+    gpu_crops: bool = True
 
 
 def available_providers() -> list[str]:
@@ -112,6 +117,13 @@ def _provider_options(p: str, cfg: EngineConfig, input_name: str, chw: tuple[int
             "trt_profile_opt_shapes": f"{input_name}:{max(1, cfg.max_batch // 2)}x{c}x{h}x{w}",
             "trt_profile_max_shapes": f"{input_name}:{cfg.max_batch}x{c}x{h}x{w}"})
     return PROVIDER_NAMES[p]
+
+
+def _torch_sees_cuda() -> bool:
+    """PyTorch is installed and sees a CUDA device (torch imported only where a driver is)."""
+    from appliance.inference.torch_graph import torch_providers
+
+    return "torch_cuda" in torch_providers()
 
 
 def check_model_file(path: str | Path, sha256: str | None) -> Path:
@@ -201,6 +213,13 @@ class Model:
             raise ProviderError(f"{self.path}: asked for {asked[0]} but ONNX Runtime runs it on {self.provider} "
                                 f"(session providers {got}); check the CUDA / TensorRT installation")
         self.output_names = [o.name for o in probe.get_outputs()]
+        #: where :meth:`run_crops` cuts crops for an ONNX Runtime session: a torch device ("cuda"
+        #: under tensorrt / cuda with ``gpu_crops``), or None: OpenCV on the CPU
+        self.crop_device: str | None = None
+        if self.cfg.gpu_crops and self.provider in ("tensorrt", "cuda") and _torch_sees_cuda():
+            self.crop_device = "cuda"
+        #: why cutting on the device was given up ("error"), empty while it works
+        self.crop_failures: list[str] = []
         self.times = BatchTimes()
         #: running totals of :meth:`run`: wall seconds, process CPU seconds (all threads), crops
         self.spent = {"wall_s": 0.0, "cpu_s": 0.0, "crops": 0}
@@ -231,16 +250,52 @@ class Model:
 
     def run_crops(self, requests: list, value_range=(0.0, 1.0)) -> dict[str, np.ndarray]:
         """Outputs for ``(image, crop)`` requests (RGB uint8 images, appliance.inference.crops.
-        Crop), cut out to the model's input: on the model's device where the session can (the
-        torch providers: appliance.inference.torch_graph, each image sent there once), else on
-        the CPU (appliance.inference.crops.extract_many) and run as :meth:`run`. Cutting on
-        the device counts as the run's time (:attr:`spent`), on the CPU it does not."""
+        Crop), cut out to the model's input where :attr:`crops_cut_on` says: by the torch
+        providers on their device (appliance.inference.torch_graph, each image sent there
+        once); under tensorrt / cuda with ``gpu_crops`` on the GPU with PyTorch, bound to the
+        ONNX Runtime session in GPU memory; else on the CPU with OpenCV
+        (appliance.inference.crops.extract_many) and run as :meth:`run`. Cutting on a device
+        counts as the run's time (:attr:`spent`), with OpenCV it does not."""
         from appliance.inference.crops import extract_many
 
-        if not requests or not hasattr(self.session, "run_crops") or self.fixed_batch:
-            return self.run(extract_many(requests, self.input_chw[1], value_range))
-        t0, c0 = time.perf_counter(), time.process_time()
-        return self._spent(len(requests), t0, c0, self.session.run_crops(requests, value_range))
+        if requests and not self.fixed_batch:
+            t0, c0 = time.perf_counter(), time.process_time()
+            if hasattr(self.session, "run_crops"):
+                return self._spent(len(requests), t0, c0, self.session.run_crops(requests, value_range))
+            if self.crop_device is not None:
+                try:
+                    return self._spent(len(requests), t0, c0, self._run_bound(requests, value_range))
+                except Exception as exc:  # noqa: BLE001 - any failure: the CPU crops from now on
+                    self.crop_failures.append(f"{type(exc).__name__}: {exc}")
+                    log.warning("model %s: crops on %s failed (%s: %s); cutting them on the CPU from now on",
+                                self.name, self.crop_device, type(exc).__name__, exc)
+                    self.crop_device = None
+        return self.run(extract_many(requests, self.input_chw[1], value_range))
+
+    @property
+    def crops_cut_on(self) -> str:
+        """Where :meth:`run_crops` cuts the crops: "torch:<device>" or "opencv" (the CPU)."""
+        graph = getattr(self.session, "graph", None)
+        if graph is not None:
+            return f"torch:{graph.device.type}"
+        return f"torch:{self.crop_device}" if self.crop_device else "opencv"
+
+    def _run_bound(self, requests: list, value_range) -> list[np.ndarray]:
+        """The ONNX Runtime session on crops cut on :attr:`crop_device` and bound in its memory."""
+        import torch
+
+        from appliance.inference.torch_graph import cut_crops
+
+        x = cut_crops(requests, self.input_chw, value_range, self.crop_device)
+        if x.device.type == "cuda":
+            torch.cuda.current_stream(x.device).synchronize()   # ONNX Runtime reads it on its own stream
+        binding = self.session.io_binding()
+        binding.bind_input(self.input_name, x.device.type, x.device.index or 0, np.float32, tuple(x.shape),
+                           x.data_ptr())
+        for name in self.output_names:
+            binding.bind_output(name)
+        self.session.run_with_iobinding(binding)
+        return binding.copy_outputs_to_cpu()
 
     def _spent(self, n: int, t0: float, c0: float, outs: list) -> dict[str, np.ndarray]:
         wall = time.perf_counter() - t0

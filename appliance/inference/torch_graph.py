@@ -150,23 +150,8 @@ class TorchGraph:
         bilinearly from it (zero outside the image, as ``cv2.warpAffine`` in
         :func:`appliance.inference.crops.extract_many`, without its rounding to uint8) and
         scaled to ``value_range``. A (N, C, S, S) tensor in the graph's dtype and layout."""
-        import torch
-
-        images = images if images is not None else DeviceImages()
-        S = self.input_chw[1]
-        lo, hi = value_range
-        out = torch.empty((len(requests), self.input_chw[0], S, S), device=self.device, dtype=torch.float32)
-        by_image: dict[int, list[int]] = {}
-        for k, (image, _) in enumerate(requests):
-            by_image.setdefault(id(image), []).append(k)
-        with torch.no_grad():
-            for ks in by_image.values():
-                image = requests[ks[0]][0]
-                out[ks] = sample_crops(images.get(image, self.device), [requests[k][1].matrix(S) for k in ks], S)
-            out.mul_((hi - lo) / 255.0)
-            if lo:
-                out.add_(lo)
-            return out.to(self.dtype).contiguous(memory_format=self.layout)
+        return cut_crops(requests, self.input_chw, value_range, self.device, images).to(self.dtype).contiguous(
+            memory_format=self.layout)
 
     def padded(self, x: np.ndarray, batch: int) -> list[np.ndarray]:
         """What a graph captured for ``batch`` answers for ``x`` (zero rows added up to
@@ -367,6 +352,31 @@ class DeviceImages:
         while len(self._items) > self.keep:
             self._items.popitem(last=False)
         return t
+
+
+def cut_crops(requests: list, chw: tuple[int, int, int], value_range=(0.0, 1.0), device="cpu",
+              images: DeviceImages | None = None):
+    """(N, C, S, S) float32 contiguous network input of ``(image, crop)`` requests (RGB uint8
+    images, appliance.inference.crops.Crop) cut out on a torch ``device``: each image sent once
+    (``images``, default :data:`DEVICE_IMAGES`), the crops of one image sampled in one call
+    (:func:`sample_crops`), scaled to ``value_range``."""
+    import torch
+
+    images = images if images is not None else DEVICE_IMAGES
+    C, S = chw[0], chw[1]
+    lo, hi = value_range
+    out = torch.empty((len(requests), C, S, S), device=device, dtype=torch.float32)
+    by_image: dict[int, list[int]] = {}
+    for k, (image, _) in enumerate(requests):
+        by_image.setdefault(id(image), []).append(k)
+    with torch.no_grad():
+        for ks in by_image.values():
+            image = requests[ks[0]][0]
+            out[ks] = sample_crops(images.get(image, device), [requests[k][1].matrix(S) for k in ks], S)
+        out.mul_((hi - lo) / 255.0)
+        if lo:
+            out.add_(lo)
+    return out
 
 
 def sample_crops(image, matrices: list[np.ndarray], S: int):
