@@ -845,7 +845,11 @@ def test_crops_cut_on_the_torch_device_are_the_cpu_crops():
                   mirror=bool(k % 3 == 0)) for k in range(12)]
     want = extract_many([(img, c) for c in crops], 224, (0.0, 1.0)) * 255.0
     images = DeviceImages(keep=2)
-    got = sample_crops(images.get(img, "cpu"), [c.matrix(224) for c in crops], 224).numpy()
+    got = sample_crops(images.get(img, "cpu"), [c.inverse(224) for c in crops], 224).numpy()
+    for c in crops:                                   # the inverse undoes the forward map
+        M, Mi = c.matrix(224), c.inverse(224)
+        np.testing.assert_allclose(Mi[:, :2] @ M[:, :2], np.eye(2), atol=1e-12)
+        np.testing.assert_allclose(Mi[:, :2] @ M[:, 2] + Mi[:, 2], 0.0, atol=1e-9)
     assert got.shape == want.shape
     assert np.abs(got - want).max() < 0.55 and np.abs(got - want).mean() < 0.1
     assert want[:, :, 0, 0].min() == 0.0 or want[:, :, -1, -1].min() == 0.0       # some crops leave the image

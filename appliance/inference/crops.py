@@ -45,12 +45,17 @@ class Crop:
         a, b, c, d, tx, ty = self._rotation(S)
         return np.array([[a, b, tx], [c, d, ty]])
 
-    def to_image(self, pts: np.ndarray, S: int) -> np.ndarray:
-        """(N, 2) crop input px -> image px."""
+    def inverse(self, S: int) -> np.ndarray:
+        """(2, 3) affine map crop input px (``S x S``) -> image px: :meth:`matrix` inverted."""
         a, b, c, d, tx, ty = self._rotation(S)
         det = a * d - b * c
-        inv_t = np.array([[d, -c], [-b, a]]) / det                  # (A^-1)^T of A = [[a, b], [c, d]]
-        return (np.asarray(pts, float)[:, :2] - (tx, ty)) @ inv_t
+        ia, ib, ic, id_ = d / det, -b / det, -c / det, a / det
+        return np.array([[ia, ib, -(ia * tx + ib * ty)], [ic, id_, -(ic * tx + id_ * ty)]])
+
+    def to_image(self, pts: np.ndarray, S: int) -> np.ndarray:
+        """(N, 2) crop input px -> image px."""
+        M = self.inverse(S)
+        return np.asarray(pts, float)[:, :2] @ M[:, :2].T + M[:, 2]
 
     @property
     def box(self) -> np.ndarray:

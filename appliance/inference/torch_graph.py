@@ -372,27 +372,23 @@ def cut_crops(requests: list, chw: tuple[int, int, int], value_range=(0.0, 1.0),
     with torch.no_grad():
         for ks in by_image.values():
             image = requests[ks[0]][0]
-            out[ks] = sample_crops(images.get(image, device), [requests[k][1].matrix(S) for k in ks], S)
+            out[ks] = sample_crops(images.get(image, device), [requests[k][1].inverse(S) for k in ks], S)
         out.mul_((hi - lo) / 255.0)
         if lo:
             out.add_(lo)
     return out
 
 
-def sample_crops(image, matrices: list[np.ndarray], S: int):
+def sample_crops(image, inverses: list[np.ndarray], S: int):
     """(N, C, S, S) float32 crops of a (1, C, H, W) float32 image tensor: crop pixel (u, v)
-    takes the image at ``M^-1 (u, v, 1)`` (each M a (2, 3) image px -> crop px map, OpenCV
-    pixel centres), bilinear, zero outside the image."""
+    takes the image at ``M (u, v, 1)`` (each M a (2, 3) crop px -> image px map,
+    ``Crop.inverse``; OpenCV pixel centres), bilinear, zero outside the image."""
     import torch
     import torch.nn.functional as F
 
     _, C, H, W = image.shape
-    n = len(matrices)
-    inv = np.empty((n, 2, 3))
-    for k, M in enumerate(matrices):
-        A = np.linalg.inv(M[:, :2])
-        inv[k] = np.hstack([A, -A @ M[:, 2:]])
-    inv_t = torch.as_tensor(inv, dtype=torch.float32, device=image.device)
+    n = len(inverses)
+    inv_t = torch.as_tensor(np.asarray(inverses, np.float64), dtype=torch.float32, device=image.device)
     u = torch.arange(S, dtype=torch.float32, device=image.device)
     uv1 = torch.stack([u[None, :].expand(S, S), u[:, None].expand(S, S), torch.ones(S, S, device=image.device)], -1)
     xy = torch.einsum("nij,hwj->nhwi", inv_t, uv1)                  # image px of every crop px
