@@ -138,7 +138,7 @@ from appliance.capture.trigger import TriggerOrder
 from appliance.errors import ConfigError
 from appliance.geometry import CameraGroup
 from appliance.inference.crops import rgb_of
-from appliance.inference.engine import EngineConfig
+from appliance.inference.engine import EngineConfig, where_models_run
 from appliance.inference.frameset import FrameSetInference, InferenceSettings, load_role_models
 from appliance.inference.messages import body_view_body, face_view_body, hand_view_body
 from appliance.service.base import Service, main
@@ -284,10 +284,7 @@ class InferenceService(Service):
         body["frame_sets"] = self.n_body
         body["trigger_restarts"] = self._order.restarts
         body["crops_per_frame_set"] = {role: round(m.spent["crops"] / n, 2) for role, m in self.models.items()}
-        graphs = {role: g for role, m in self.models.items() if (g := m.cuda_graphs()) is not None}
-        if graphs:
-            body["cuda_graphs"] = graphs
-        body["crops_cut_on"] = {role: m.crops_cut_on for role, m in self.models.items()}
+        body.update(where_models_run(self.models))
         return body
 
     # -- frames -> body + faces -----------------------------------------------------------------

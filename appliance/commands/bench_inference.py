@@ -61,7 +61,7 @@ def _device() -> str:
 def run(args) -> int:
     from appliance.bootstrap.rois import hand_rois_for_view
     from appliance.commands._common import inference_settings, print_figures
-    from appliance.inference.engine import EngineConfig
+    from appliance.inference.engine import EngineConfig, where_models_run
     from appliance.inference.frameset import FrameSetInference, load_role_models
     from appliance.sim.export import load_sim_dataset
 
@@ -144,9 +144,6 @@ def run(args) -> int:
                          "image": f"{cams[0].width}x{cams[0].height}"},
            "crops": crops, "frame_set_where": where, "roles": roles, "device": _device(),
            "threads": args.threads, "load_average": [round(x, 2) for x in os.getloadavg()]}
-    graphs = {role: g for role, m in models.items() if (g := m.cuda_graphs()) is not None}
-    if graphs:
-        res["cuda_graphs"] = graphs
-    res["crops_cut_on"] = {role: m.crops_cut_on for role, m in models.items()}
+    res.update(where_models_run(models))
     print_figures(res, args.json, title=None if args.json else "bench inference")
     return 0

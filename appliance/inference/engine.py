@@ -119,6 +119,18 @@ def _provider_options(p: str, cfg: EngineConfig, input_name: str, chw: tuple[int
     return PROVIDER_NAMES[p]
 
 
+def where_models_run(models: dict) -> dict:
+    """What the heartbeat and ``bench inference`` say of ``models`` ({role: Model}) beyond their
+    providers: ``crops_cut_on`` {role: Model.crops_cut_on} and, where any model has CUDA graphs
+    asked for, ``cuda_graphs`` {role: Model.cuda_graphs()}."""
+    out = {}
+    graphs = {role: g for role, m in models.items() if (g := m.cuda_graphs()) is not None}
+    if graphs:
+        out["cuda_graphs"] = graphs
+    out["crops_cut_on"] = {role: m.crops_cut_on for role, m in models.items()}
+    return out
+
+
 def _torch_sees_cuda() -> bool:
     """PyTorch is installed and sees a CUDA device (torch imported only where a driver is)."""
     from appliance.inference.torch_graph import torch_providers
